@@ -1,0 +1,41 @@
+# One-command setup: `make demo` and `make test` build .venv themselves on a fresh machine.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export OPENBLAS_NUM_THREADS ?= 1
+export OMP_NUM_THREADS ?= 1
+export MPLBACKEND ?= Agg
+
+.PHONY: venv demo test lint evaluate benchmark clean
+
+venv: $(STAMP)
+
+# Reinstall only when the dependency lists or the package metadata change.
+$(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -r requirements.txt
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	$(BIN)/python -c "import tsma_ros.model.kernel"  # compile and cache the kernel once
+	touch $(STAMP)
+
+demo: venv
+	$(BIN)/python -m tsma_ros.cli simulate --profile idealised-140m --speed-kmh 120 --noise 0.03 --seed 0 \
+		--out demo_out/drive --plot demo_out/drive.png --force
+	$(BIN)/python -m tsma_ros.cli replay demo_out/drive --out demo_out/replay --force
+
+lint: venv
+	$(BIN)/ruff check tsma_ros test benchmarks
+
+test: venv lint
+	$(BIN)/python -m pytest -q test
+
+evaluate: venv
+	$(BIN)/python -m tsma_ros.cli evaluate
+
+benchmark: venv
+	$(BIN)/python benchmarks/bench_forward.py
+	$(BIN)/python benchmarks/bench_realtime.py
+
+clean:
+	rm -rf $(VENV) demo_out .pytest_cache

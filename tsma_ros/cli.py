@@ -1,0 +1,157 @@
+"""`tsma`: the offline command line (simulate, replay, play, evaluate).
+
+User mistakes end with one line on stderr and exit status 2; internal errors with status 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+from .config import ConfigError, load_config
+from .io.bag_reader import BagError
+from .profiles import ProfileError
+
+EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
+
+
+class UsageError(ValueError):
+    """A command-line mistake: reported in one line, exit status 2."""
+
+
+USER_ERRORS = (UsageError, ProfileError, BagError, ConfigError)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, not the usage block
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def _prepare_out(path: Path, force: bool) -> None:
+    if path.exists():
+        if not force:
+            raise UsageError(f"output '{path}' exists (use --force to replace it)")
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from . import profiles, synthetic
+
+    cfg = load_config(args.config)
+    prof = profiles.resolve(args.profile, cfg.track, seed=args.seed, length_m=args.length_m)
+    cfg = cfg.replace(track={"sleeper_spacing": prof.sleeper_spacing, "sleeper_offset": prof.sleeper_offset})
+    out = Path(args.out)
+    _prepare_out(out, args.force)
+    drive = synthetic.simulate_drive(prof, cfg, args.speed_kmh, args.noise, args.seed, args.start_m, args.end_m,
+                                     progress=not args.quiet)
+    synthetic.write_bag(drive, prof, out, cfg.integrator.dt)
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        synthetic.plot_drive(drive, prof, args.plot)
+    print(f"simulated {prof.name}: {drive.chainage[0]:.2f}-{drive.chainage[-1]:.2f} m at {args.speed_kmh:g} km/h, "
+          f"{drive.time_s.size} IMU samples, noise {args.noise:g} -> {out}")
+    return EXIT_OK
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import replay
+
+    cfg = load_config(args.config)
+    overrides = {}
+    if args.population is not None:
+        overrides["population"] = args.population
+    if overrides:
+        from .config import make_config
+        import dataclasses
+
+        base = {s: dataclasses.asdict(getattr(cfg, s)) for s in ("vehicle", "track", "integrator", "ce", "phases")}
+        base["ce"].update(overrides)
+        cfg = make_config(base)
+    out = Path(args.out)
+    if out.exists() and args.force:
+        shutil.rmtree(out)
+    summary = replay(args.bag, out, cfg, seed=args.seed, imu_topic=args.imu_topic, odom_topic=args.odom_topic,
+                     solver=args.solver, progress=not args.quiet)
+    print(summary.line())
+    return EXIT_OK
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluation import evaluate
+
+    evaluate(quick=args.quick, out=Path(args.out))
+    return EXIT_OK
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from .play import play
+
+    return play(args.bag, rate=args.rate, clock=args.clock, loop=args.loop)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="tsma", description="Track Stiffness Measurement Algorithm (TSMA), offline tools")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    s = sub.add_parser("simulate", help="a synthetic drive as a rosbag2 bag")
+    s.add_argument("--profile", default="idealised-140m", help="idealised-140m, field-like[-SEED] or a CSV file")
+    s.add_argument("--speed-kmh", type=float, default=120.0)
+    s.add_argument("--noise", type=float, default=0.03, help="noise std as a fraction of the signal RMS")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True)
+    s.add_argument("--start-m", type=float, default=None)
+    s.add_argument("--end-m", type=float, default=None)
+    s.add_argument("--length-m", type=float, default=350.0, help="length of a generated field-like profile")
+    s.add_argument("--plot", default=None, help="write a PNG of profile, acceleration and contact force")
+    s.add_argument("--config", default=None, help="YAML of parameter overrides")
+    s.add_argument("--force", action="store_true", help="replace an existing output")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("replay", help="offline inference of a bag")
+    r.add_argument("bag")
+    r.add_argument("--out", required=True)
+    r.add_argument("--population", type=int, default=None)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--imu-topic", default="/bogie/imu")
+    r.add_argument("--odom-topic", default="/odom")
+    r.add_argument("--solver", default="ce", choices=["ce"])
+    r.add_argument("--config", default=None)
+    r.add_argument("--force", action="store_true", help="start again in an existing output folder")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_replay)
+
+    e = sub.add_parser("evaluate", help="the paper's Section 4 studies -> docs/evaluation.md")
+    e.add_argument("--quick", action="store_true", help="shorter tracks and fewer repeats")
+    e.add_argument("--out", default="docs")
+    e.set_defaults(func=cmd_evaluate)
+
+    pl = sub.add_parser("play", help="publish a bag onto its ROS topics")
+    pl.add_argument("bag")
+    pl.add_argument("--rate", type=float, default=1.0)
+    pl.add_argument("--clock", action="store_true")
+    pl.add_argument("--loop", action="store_true")
+    pl.set_defaults(func=cmd_play)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except USER_ERRORS as exc:
+        print(f"tsma {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"tsma {args.command}: interrupted; finished results are kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,208 @@
+"""Physical and algorithmic parameters, with the paper's tables as defaults.
+
+Every value here is SI. The vehicle is Table 1, the rail Table 2 (single-rail values doubled for the
+planar model), the optimiser Table 4. Values the paper does not give are marked as our choice.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Half-bogie vehicle (Table 1): quarter carriage, half bogie frame, one wheelset."""
+
+    mc: float = 13_400.0  # quarter of the carriage body, kg
+    mb: float = 1_600.0  # half the bogie frame, kg
+    mw: float = 2_000.0  # wheelset, kg
+    cp: float = 20_000.0  # primary damping, Ns/m
+    cs: float = 5_000.0  # secondary damping, Ns/m
+    kp: float = 0.61e6  # primary stiffness, N/m
+    ks: float = 1.05e6  # secondary stiffness, N/m
+    kH: float = 1.4e9  # constant Hertzian contact stiffness, N/m
+
+    @property
+    def total_mass(self) -> float:
+        return self.mc + self.mb + self.mw
+
+
+@dataclass(frozen=True)
+class Track:
+    """UIC60 rail pair on discrete sleeper supports (Table 2)."""
+
+    E: float = 2.059e11  # rail Young's modulus, N/m^2
+    I_single: float = 3.217e-5  # one rail's second moment of area, m^4
+    mu_single: float = 60.64  # one rail's mass per length, kg/m
+    sleeper_spacing: float = 0.545  # Ls, m
+    sleeper_offset: float = 0.0  # chainage of sleeper 0, m
+    # The paper gives no support damping; 1e5 Ns/m per sleeper (both rails) is our documented
+    # choice, of the order of ballasted-track values, so the rail's own modes are damped.
+    support_damping: float = 1.0e5
+
+    @property
+    def EI(self) -> float:
+        return self.E * 2.0 * self.I_single
+
+    @property
+    def mu(self) -> float:
+        return 2.0 * self.mu_single
+
+    def chainage(self, sleeper: Any) -> Any:
+        return self.sleeper_offset + sleeper * self.sleeper_spacing
+
+
+@dataclass(frozen=True)
+class Integrator:
+    """Wilson-theta time integration."""
+
+    dt: float = 1.0e-3
+    theta: float = 1.420815
+
+
+@dataclass(frozen=True)
+class CrossEntropy:
+    """Cross-entropy settings (Table 4 and Section 3.2), plus the choices the paper leaves open."""
+
+    population: int = 100
+    elite: int = 10
+    A_mean: float = 0.0  # sleepers, from the first fitted sleeper
+    A_std: float = 25.0
+    B_mean: float = 2.5  # sleepers
+    B_std: float = 5.0
+    C_mean: float = 0.0  # N/m x sleepers (area of the Gaussian bump)
+    C_std: float = 1.0e8
+    D_mean: float = 60.0e6  # phase-1 baseline, N/m (our choice; the paper gives none)
+    D_std: float = 20.0e6
+    B_min: float = 0.3  # sleepers; keeps widths physical (B > 0)
+    k_floor: float = 1.0e6  # N/m; keeps every stiffness positive
+    smoothing: float = 0.8  # weight of the new elite statistics in the update
+    tol: float = 1.0e-3  # convergence: mean change relative to the initial std
+    max_generations: int = 60
+    agree_tol: float = 0.05  # two runs agree: means within this many initial stds ...
+    agree_objective: float = 0.02  # ... or objectives within this relative difference
+    max_runs: int = 5
+    retry_factor: float = 3.0  # objective above this many noise floors triggers a retry
+    max_retries: int = 1
+
+
+@dataclass(frozen=True)
+class Phases:
+    """Phase stepping (Section 3.3)."""
+
+    known: int = 15
+    kept: int = 15
+    lookahead: int = 15
+    max_gap_samples: int = 5  # an IMU gap longer than this inside a phase skips the phase
+    min_speed: float = 1.0  # m/s; below this no inference
+
+    @property
+    def model_sleepers(self) -> int:
+        return self.known + self.kept + self.lookahead
+
+    @property
+    def fitted(self) -> int:
+        return self.kept + self.lookahead
+
+
+@dataclass(frozen=True)
+class Config:
+    vehicle: Vehicle = field(default_factory=Vehicle)
+    track: Track = field(default_factory=Track)
+    integrator: Integrator = field(default_factory=Integrator)
+    ce: CrossEntropy = field(default_factory=CrossEntropy)
+    phases: Phases = field(default_factory=Phases)
+
+    def replace(self, **sections: Any) -> "Config":
+        """Return a copy with some fields of some sections changed: replace(ce={'population': 50})."""
+        changes = {}
+        for name, values in sections.items():
+            changes[name] = dataclasses.replace(getattr(self, name), **values)
+        return dataclasses.replace(self, **changes)
+
+
+class ConfigError(ValueError):
+    """A configuration value or file a user gave is invalid."""
+
+
+def _validate(cfg: Config) -> None:
+    for section in fields(cfg):
+        obj = getattr(cfg, section.name)
+        for f in fields(obj):
+            v = getattr(obj, f.name)
+            if isinstance(v, (int, float)) and v != v:
+                raise ConfigError(f"{section.name}.{f.name} is NaN")
+    positive = [
+        ("vehicle", "mc"), ("vehicle", "mb"), ("vehicle", "mw"), ("vehicle", "kp"),
+        ("vehicle", "ks"), ("vehicle", "kH"), ("track", "E"), ("track", "I_single"),
+        ("track", "mu_single"), ("track", "sleeper_spacing"), ("integrator", "dt"),
+        ("ce", "population"), ("ce", "elite"), ("ce", "A_std"), ("ce", "B_std"), ("ce", "C_std"),
+        ("ce", "D_mean"), ("ce", "B_min"), ("ce", "k_floor"), ("ce", "tol"),
+        ("ce", "max_generations"), ("ce", "max_runs"), ("phases", "known"), ("phases", "kept"),
+        ("phases", "lookahead"),
+    ]
+    for sec, name in positive:
+        if not getattr(getattr(cfg, sec), name) > 0:
+            raise ConfigError(f"{sec}.{name} must be > 0, got {getattr(getattr(cfg, sec), name)}")
+    for sec, name in [("vehicle", "cp"), ("vehicle", "cs"), ("track", "support_damping"),
+                      ("ce", "D_std"), ("phases", "max_gap_samples"), ("phases", "min_speed")]:
+        if getattr(getattr(cfg, sec), name) < 0:
+            raise ConfigError(f"{sec}.{name} must be >= 0")
+    if cfg.ce.elite > cfg.ce.population:
+        raise ConfigError(f"ce.elite ({cfg.ce.elite}) must not exceed ce.population ({cfg.ce.population})")
+    if cfg.ce.elite < 2:
+        raise ConfigError("ce.elite must be at least 2 (its spread gives the next std)")
+    if not 0 < cfg.ce.smoothing <= 1:
+        raise ConfigError("ce.smoothing must be in (0, 1]")
+    if not cfg.integrator.theta >= 1.37:
+        raise ConfigError("integrator.theta must be >= 1.37 for unconditional stability")
+
+
+def make_config(overrides: dict[str, dict[str, Any]] | None = None) -> Config:
+    """Build a validated Config from {section: {field: value}}; unknown keys are errors."""
+    cfg = Config()
+    overrides = overrides or {}
+    sections = {f.name: f for f in fields(cfg)}
+    changes: dict[str, dict[str, Any]] = {}
+    for sec, values in overrides.items():
+        if sec not in sections:
+            raise ConfigError(f"unknown config section '{sec}' (known: {', '.join(sections)})")
+        if not isinstance(values, dict):
+            raise ConfigError(f"config section '{sec}' must be a mapping")
+        obj = getattr(cfg, sec)
+        known = {f.name: f for f in fields(obj)}
+        for key, value in values.items():
+            if key not in known:
+                raise ConfigError(f"unknown config key '{sec}.{key}'")
+            default = getattr(obj, key)
+            try:
+                value = type(default)(value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"{sec}.{key} must be a {type(default).__name__}, got {value!r}") from None
+            changes.setdefault(sec, {})[key] = value
+    cfg = cfg.replace(**changes)
+    _validate(cfg)
+    return cfg
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a YAML file of {section: {field: value}}; None gives the defaults."""
+    if path is None:
+        return make_config()
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {p} must hold a mapping of sections")
+    return make_config(data)

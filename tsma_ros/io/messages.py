@@ -1,0 +1,63 @@
+"""Message layouts of the contract (CONVENTIONS.md), as plain dicts for the bag writer."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .bag_writer import stamp
+
+STIFFNESS_LABELS = "chainage_m,stiffness_n_per_m,stddev_n_per_m"
+
+
+def stiffness_array(chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndarray) -> dict:
+    """Float64MultiArray of N sleepers x (chainage, stiffness, stddev), row-major."""
+    n = int(len(chainage))
+    data = np.column_stack([chainage, stiffness, stddev]).astype(float).ravel()
+    return {
+        "layout": {
+            "dim": [
+                {"label": "sleeper", "size": n, "stride": 3 * n},
+                {"label": STIFFNESS_LABELS, "size": 3, "stride": 3},
+            ],
+            "data_offset": 0,
+        },
+        "data": data.tolist(),
+    }
+
+
+def parse_stiffness_array(layout_dims: list, data: np.ndarray) -> np.ndarray:
+    """Inverse of ``stiffness_array``: (N, 3) rows, checking the layout instead of guessing."""
+    if len(layout_dims) != 2 or layout_dims[1][1] != 3:
+        raise ValueError("stiffness array layout is not N x 3")
+    n = int(layout_dims[0][1])
+    return np.asarray(data, dtype=float).reshape(n, 3)
+
+
+def imu(t_ns: int, specific_force_z: float, frame_id: str = "bogie_imu") -> dict:
+    return {
+        "header": {"stamp": stamp(t_ns), "frame_id": frame_id},
+        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        "orientation_covariance": [-1.0] + [0.0] * 8,
+        "angular_velocity": {"x": 0.0, "y": 0.0, "z": 0.0},
+        "angular_velocity_covariance": [-1.0] + [0.0] * 8,
+        "linear_acceleration": {"x": 0.0, "y": 0.0, "z": float(specific_force_z)},
+        "linear_acceleration_covariance": [0.0] * 9,
+    }
+
+
+def odometry(t_ns: int, chainage: float, speed: float) -> dict:
+    zero6 = [0.0] * 36
+    return {
+        "header": {"stamp": stamp(t_ns), "frame_id": "track"},
+        "child_frame_id": "measuring_wheelset",
+        "pose": {
+            "pose": {"position": {"x": float(chainage), "y": 0.0, "z": 0.0},
+                     "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+            "covariance": zero6,
+        },
+        "twist": {
+            "twist": {"linear": {"x": float(speed), "y": 0.0, "z": 0.0},
+                      "angular": {"x": 0.0, "y": 0.0, "z": 0.0}},
+            "covariance": zero6,
+        },
+    }

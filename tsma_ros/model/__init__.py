@@ -1,0 +1,1 @@
+"""Vehicle, rail and the coupled vehicle-track simulation (Section 2 of the paper)."""

@@ -1,0 +1,119 @@
+"""Coupled vehicle-track interaction (Section 2.3): the Python face of the compiled kernel.
+
+Positions are local to the modelled beam (0 at its first sleeper) and given per time step, so the
+vehicle can be driven by any position-time history; ``constant_speed_positions`` makes the
+constant-speed one the paper uses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ..config import GRAVITY, Config, Track, Vehicle
+from . import kernel, rail
+
+NV = kernel.NV
+
+
+class SimulationError(RuntimeError):
+    """The simulation was asked for something outside the model (vehicle off the beam, bad k)."""
+
+
+def vehicle_vector(v: Vehicle) -> np.ndarray:
+    vec = np.empty(9)
+    vec[kernel.P_MC], vec[kernel.P_MB], vec[kernel.P_MW] = v.mc, v.mb, v.mw
+    vec[kernel.P_CS], vec[kernel.P_CP] = v.cs, v.cp
+    vec[kernel.P_KS], vec[kernel.P_KP], vec[kernel.P_KH] = v.ks, v.kp, v.kH
+    vec[kernel.P_G] = GRAVITY
+    return vec
+
+
+@lru_cache(maxsize=32)
+def _bands(track: Track, n_sleepers: int) -> tuple[np.ndarray, np.ndarray]:
+    Kb, Mb = rail.beam_bands(track, n_sleepers)
+    Kb.setflags(write=False)
+    Mb.setflags(write=False)
+    return Kb, Mb
+
+
+def n_dofs(n_sleepers: int) -> int:
+    return NV + 2 * n_sleepers
+
+
+def constant_speed_positions(x0: float, speed: float, n_steps: int, dt: float) -> np.ndarray:
+    """Positions at steps 0..n_steps for a vehicle at constant speed."""
+    return x0 + speed * dt * np.arange(n_steps + 1)
+
+
+def _check(k: np.ndarray, x: np.ndarray, n_sleepers: int, Ls: float) -> None:
+    if not np.all(np.isfinite(k)) or np.any(k <= 0):
+        raise SimulationError("support stiffness must be finite and > 0")
+    if x.size < 2 or x.min() < 0 or x.max() > (n_sleepers - 1) * Ls:
+        raise SimulationError(
+            f"vehicle positions {x.min():.3f}..{x.max():.3f} m leave the beam (0..{(n_sleepers - 1) * Ls:.3f} m)"
+        )
+
+
+def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
+    """State (u, v, a) at rest in static equilibrium with the contact at x0."""
+    k = np.ascontiguousarray(k, dtype=float)
+    Kb, _ = _bands(cfg.track, k.size)
+    state = np.zeros((3, n_dofs(k.size)))
+    state[0] = kernel.static_state(k, Kb, vehicle_vector(cfg.vehicle), float(x0), cfg.track.sleeper_spacing)
+    return state
+
+
+@dataclass
+class Run:
+    """One simulated crossing: outputs at steps 1..T and the state after the last step."""
+
+    bogie_acc: np.ndarray  # (T,) downward bogie acceleration, m/s^2
+    displacements: np.ndarray  # (T, 4) carriage, bogie, wheelset, rail under the wheel, m
+    contact_force: np.ndarray  # (T,) N, compression positive
+    state: np.ndarray  # (3, n) final u, v, a
+
+
+def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None) -> Run:
+    """Simulate one profile k (N/m per sleeper) over positions x[0..T]; static start if no state."""
+    k = np.ascontiguousarray(k, dtype=float)
+    x = np.ascontiguousarray(x, dtype=float)
+    _check(k, x, k.size, cfg.track.sleeper_spacing)
+    Kb, Mb = _bands(cfg.track, k.size)
+    st = static_state(k, x[0], cfg) if state is None else np.array(state, dtype=float, copy=True)
+    T = x.size - 1
+    acc = np.zeros(T)
+    rec = np.zeros((T, 5))
+    c_sup = np.full(k.size, cfg.track.support_damping)
+    kernel.run_one(k, c_sup, Kb, Mb, vehicle_vector(cfg.vehicle), x, cfg.track.sleeper_spacing,
+                   cfg.integrator.dt, cfg.integrator.theta, st, acc, rec)
+    return Run(acc, rec[:, :4].copy(), rec[:, 4].copy(), st)
+
+
+def simulate_batch(
+    K: np.ndarray, x: np.ndarray, cfg: Config, states: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Simulate a population of profiles K (P, N) over the same positions.
+
+    ``states`` is (3, n) shared by all, (P, 3, n), or None for static equilibrium of each.
+    Returns the bogie accelerations (P, T) and the final states (P, 3, n).
+    """
+    K = np.ascontiguousarray(K, dtype=float)
+    x = np.ascontiguousarray(x, dtype=float)
+    P, N = K.shape
+    _check(K, x, N, cfg.track.sleeper_spacing)
+    Kb, Mb = _bands(cfg.track, N)
+    n = n_dofs(N)
+    if states is None:
+        st = np.zeros((P, 3, n))
+        static = True
+    else:
+        st = np.array(np.broadcast_to(states, (P, 3, n)), dtype=float)
+        static = False
+    acc = np.empty((P, x.size - 1))
+    c_sup = np.full(N, cfg.track.support_damping)
+    kernel.run_batch(K, c_sup, Kb, Mb, vehicle_vector(cfg.vehicle), x, cfg.track.sleeper_spacing,
+                     cfg.integrator.dt, cfg.integrator.theta, st, static, acc)
+    return acc, st

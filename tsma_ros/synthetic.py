@@ -1,0 +1,127 @@
+"""Synthetic drives: the vehicle crossing a known profile, recorded as a train would record it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import GRAVITY, Config
+from .io import messages
+from .io.bag_writer import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, BagWriter
+from .model import simulation
+from .profiles import Profile, ProfileError
+
+T0_NS = 1_767_225_600 * 1_000_000_000  # 2026-01-01T00:00:00Z: recordings carry wall-clock stamps
+IMU_TOPIC, ODOM_TOPIC, TRUTH_TOPIC = "/bogie/imu", "/odom", "/tsma/true_stiffness"
+ODOM_DECIMATION = 20  # 50 Hz odometry from the 1 kHz model grid
+
+
+@dataclass
+class Drive:
+    time_s: np.ndarray  # (T+1,) from 0
+    chainage: np.ndarray  # (T+1,) of the measuring wheelset, m
+    speed: float
+    clean_acc: np.ndarray  # (T+1,) downward bogie acceleration, m/s^2 (0 at the static start)
+    measured_acc: np.ndarray  # clean + noise
+    contact_force: np.ndarray
+    displacements: np.ndarray
+
+
+def default_range(profile: Profile) -> tuple[float, float]:
+    """From the 16th sleeper to the 16th-last, leaving 15 sleepers of rail at each end."""
+    return float(profile.chainage[15]), float(profile.chainage[-16])
+
+
+def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float, seed: int,
+                   start_m: float | None = None, end_m: float | None = None,
+                   progress: bool = False) -> Drive:
+    c0, c1 = default_range(profile)
+    lo, hi = float(profile.chainage[0]), float(profile.chainage[-1])
+    start = c0 if start_m is None else start_m
+    end = c1 if end_m is None else end_m
+    if not lo <= start < hi:
+        raise ProfileError(f"--start-m {start:g} is outside the profile ({lo:g}..{hi:g} m)")
+    if not lo < end <= hi:
+        raise ProfileError(f"--end-m {end:g} is outside the profile ({lo:g}..{hi:g} m)")
+    if end <= start:
+        raise ProfileError(f"--end-m {end:g} must be beyond --start-m {start:g}")
+    if not speed_kmh > 0:
+        raise ProfileError(f"--speed-kmh must be > 0, got {speed_kmh:g}")
+    if not noise >= 0:
+        raise ProfileError(f"--noise must be >= 0, got {noise:g}")
+    v = speed_kmh / 3.6
+    dt = cfg.integrator.dt
+    T = int(np.floor((end - start) / (v * dt)))
+    if T < 2:
+        raise ProfileError("the drive is shorter than two time steps")
+    x_local = simulation.constant_speed_positions(start - profile.sleeper_offset, v, T, dt)
+    k = profile.stiffness
+    state = simulation.static_state(k, x_local[0], cfg)
+    acc = np.zeros(T + 1)
+    force = np.zeros(T + 1)
+    disp = np.zeros((T + 1, 4))
+    force[0] = cfg.vehicle.total_mass * GRAVITY
+    disp[0] = state[0, :3].tolist() + [state[0, 2] - force[0] / cfg.vehicle.kH]
+    chunk = 500
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=T, unit="step", desc="simulate", leave=False)
+    for s in range(0, T, chunk):
+        e = min(T, s + chunk)
+        run = simulation.simulate(k, x_local[s : e + 1], cfg, state)
+        state = run.state
+        acc[s + 1 : e + 1] = run.bogie_acc
+        force[s + 1 : e + 1] = run.contact_force
+        disp[s + 1 : e + 1] = run.displacements
+        if bar is not None:
+            bar.update(e - s)
+    if bar is not None:
+        bar.close()
+    rng = np.random.default_rng(seed)
+    sigma = noise * np.sqrt(np.mean(acc**2))
+    measured = acc + rng.normal(0.0, sigma, acc.size) if sigma > 0 else acc.copy()
+    return Drive(np.arange(T + 1) * dt, x_local + profile.sleeper_offset, v, acc, measured, force, disp)
+
+
+def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float) -> None:
+    """The drive as a rosbag2 bag folder: /bogie/imu 1 kHz, /odom 50 Hz, /tsma/true_stiffness once."""
+    with BagWriter(out) as bag:
+        bag.add_topic(IMU_TOPIC, "sensor_msgs/msg/Imu", SENSOR_QOS)
+        bag.add_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry", RELIABLE_QOS)
+        bag.add_topic(TRUTH_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
+        bag.write(TRUTH_TOPIC, messages.stiffness_array(profile.chainage, profile.stiffness,
+                                                        np.zeros(profile.n_sleepers)), T0_NS)
+        step_ns = int(round(dt * 1e9))
+        for i in range(drive.time_s.size):
+            t_ns = T0_NS + i * step_ns
+            if i % ODOM_DECIMATION == 0:
+                bag.write(ODOM_TOPIC, messages.odometry(t_ns, drive.chainage[i], drive.speed), t_ns)
+            bag.write(IMU_TOPIC, messages.imu(t_ns, GRAVITY - drive.measured_acc[i]), t_ns)
+
+
+def plot_drive(drive: Drive, profile: Profile, path: str | Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    ax[0].plot(profile.chainage, profile.stiffness / 1e6, ".-", ms=3, lw=0.8)
+    ax[0].set_ylabel("stiffness (MN/m)")
+    ax[0].set_title(f"{profile.name}: {drive.speed * 3.6:.0f} km/h")
+    ax[1].plot(drive.chainage, drive.clean_acc, lw=1.0, color="k", label="clean")
+    ax[1].plot(drive.chainage, drive.measured_acc, lw=0.5, alpha=0.7, label="measured")
+    ax[1].set_ylabel("bogie acc. (m/s², down)")
+    ax[1].legend(loc="upper right")
+    ax[2].plot(drive.chainage, drive.contact_force / 1e3, lw=0.8)
+    ax[2].set_ylabel("contact force (kN)")
+    ax[2].set_xlabel("chainage (m)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
