@@ -98,6 +98,10 @@ class Phases:
     known: int = 15
     kept: int = 15
     lookahead: int = 15
+    # Sleepers of the look-ahead the vehicle also crosses for the objective (our choice, see
+    # docs/method.md): the bogie answers a change of stiffness over the next ~5 m, so a window over
+    # the kept sleepers alone never sees most of the response to its own last sleepers.
+    window_extra: int = 7
     max_gap_samples: int = 5  # an IMU gap longer than this inside a phase skips the phase
     min_speed: float = 1.0  # m/s; below this no inference
 
@@ -150,9 +154,12 @@ def _validate(cfg: Config) -> None:
         if not getattr(getattr(cfg, sec), name) > 0:
             raise ConfigError(f"{sec}.{name} must be > 0, got {getattr(getattr(cfg, sec), name)}")
     for sec, name in [("vehicle", "cp"), ("vehicle", "cs"), ("track", "support_damping"),
-                      ("ce", "D_std"), ("phases", "max_gap_samples"), ("phases", "min_speed")]:
+                      ("ce", "D_std"), ("phases", "max_gap_samples"), ("phases", "min_speed"),
+                      ("phases", "window_extra")]:
         if getattr(getattr(cfg, sec), name) < 0:
             raise ConfigError(f"{sec}.{name} must be >= 0")
+    if cfg.phases.window_extra > cfg.phases.lookahead - 6:
+        raise ConfigError("phases.window_extra must leave at least 6 sleepers of rail ahead of the wheel")
     if cfg.ce.elite > cfg.ce.population:
         raise ConfigError(f"ce.elite ({cfg.ce.elite}) must not exceed ce.population ({cfg.ce.population})")
     if cfg.ce.elite < 2:

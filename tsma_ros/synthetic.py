@@ -98,7 +98,7 @@ def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float) -> Non
         step_ns = int(round(dt * 1e9))
         for i in range(drive.time_s.size):
             t_ns = T0_NS + i * step_ns
-            if i % ODOM_DECIMATION == 0:
+            if i % ODOM_DECIMATION == 0 or i == drive.time_s.size - 1:
                 bag.write(ODOM_TOPIC, messages.odometry(t_ns, drive.chainage[i], drive.speed), t_ns)
             bag.write(IMU_TOPIC, messages.imu(t_ns, GRAVITY - drive.measured_acc[i]), t_ns)
 

@@ -1,0 +1,223 @@
+"""Stepping along the track in phases (Section 3.3), with the state carried between phases.
+
+Geometry of phase p, in global sleeper indices (chainage = offset + s * Ls):
+- the model is the 45 sleepers s0 .. s0+44 with s0 = first + p * kept;
+- the first ``known`` (15) carry stiffness inferred before (or the baseline, in phase 1);
+- the template spans the ``fitted`` (30) after them; the central ``kept`` (15) are kept;
+- the measurement window is the samples whose wheelset chainage lies over the kept sleepers,
+  [c(s0+15), c(s0+30)). The model runs from the state at the sample before the window.
+
+The best fit's state at the last window sample is shifted back by ``kept`` sleepers (the rail DOFs
+of model node j+15 become node j; the new nodes ahead start at rest, far from the wheel), so the
+next phase starts in dynamic equilibrium. Phase 1, and the first phase after a skipped one, start
+from static equilibrium on their candidate profile instead.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import Config
+from ..io.measurements import Measurements
+from ..model import simulation
+from . import cross_entropy, metrics, template
+
+
+@dataclass(frozen=True)
+class PhaseSpec:
+    index: int
+    s0: int  # global index of the model's first sleeper
+    j_win0: int  # first grid sample of the window
+    j_win1: int  # one past the last kept-window sample: the state is carried from j_win1 - 1
+    j_obj1: int  # one past the last sample of the objective (window plus window_extra sleepers)
+
+
+@dataclass
+class PhaseResult:
+    index: int
+    start_m: float
+    end_m: float
+    status: str  # inferred, skipped, failed
+    reason: str
+    objective: float = float("nan")
+    generations: int = 0
+    simulations: int = 0
+    wall_s: float = 0.0
+    chainage: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    stiffness: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    stddev: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    params: np.ndarray | None = None
+    noise_floor: float = float("nan")
+    fit_t: np.ndarray | None = None  # grid indices of the fitted samples
+    fit_acc: np.ndarray | None = None
+    speed: float = float("nan")
+    length_m: float = 0.0
+
+
+class PhaseError(RuntimeError):
+    """A phase cannot be inferred from the data it has; it is skipped with this reason."""
+
+
+def first_sleeper(meas_start_chainage: float, cfg: Config) -> int:
+    """Global index of phase 0's model start: the first sleeper the data fully covers, minus known."""
+    Ls, off = cfg.track.sleeper_spacing, cfg.track.sleeper_offset
+    return int(math.ceil((meas_start_chainage - off) / Ls - 1e-9)) - cfg.phases.known
+
+
+def spec(index: int, s_first: int, chainage: np.ndarray, cfg: Config) -> PhaseSpec | None:
+    """Phase ``index`` if the data reach the end of its window, else None."""
+    ph, tr = cfg.phases, cfg.track
+    s0 = s_first + index * ph.kept
+    lo = tr.chainage(s0 + ph.known)
+    hi = tr.chainage(s0 + ph.known + ph.kept)
+    hi_obj = tr.chainage(s0 + ph.known + ph.kept + ph.window_extra)
+    if chainage.size == 0 or np.max(chainage) < hi_obj:
+        return None
+    reach = np.maximum.accumulate(chainage)
+    j0 = int(np.searchsorted(reach, lo - 1e-9, side="left"))
+    j1 = int(np.searchsorted(reach, hi - 1e-9, side="left"))
+    j2 = int(np.searchsorted(reach, hi_obj - 1e-9, side="left"))
+    return PhaseSpec(index, s0, j0, j1, j2)
+
+
+class PhaseStepper:
+    """TSMA state between phases: known sleepers, the baseline and the carried dynamic state."""
+
+    def __init__(self, cfg: Config, seed: int = 0) -> None:
+        self.cfg = cfg
+        self.seed = seed
+        self.known: dict[int, float] = {}
+        self.baseline: float | None = None
+        self._state: np.ndarray | None = None  # (3, n) at grid sample _state_j, for model start _state_s0
+        self._state_j = -1
+        self._state_s0 = 0
+
+    # -- checks before fitting -------------------------------------------------
+    def _check(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> None:
+        ph = self.cfg.phases
+        if sp.j_win1 - sp.j_win0 < 3:
+            raise PhaseError("window has fewer than 3 samples")
+        valid = meas.valid[j_state : sp.j_obj1]
+        if not np.all(valid):
+            run = longest_run(~valid)
+            if run > ph.max_gap_samples:
+                raise PhaseError(f"IMU gap of {run} samples (> {ph.max_gap_samples})")
+        v = meas.speed[j_state : sp.j_obj1]
+        if np.min(v) < ph.min_speed:
+            raise PhaseError(f"speed {np.min(v):.2f} m/s below the minimum {ph.min_speed:g} m/s")
+        if np.any(np.diff(meas.chainage[j_state : sp.j_obj1]) < 0):
+            raise PhaseError("chainage decreases within the phase (reversing)")
+
+    # -- one phase -------------------------------------------------------------
+    def run(self, sp: PhaseSpec, meas: Measurements) -> PhaseResult:
+        cfg, ph, tr = self.cfg, self.cfg.phases, self.cfg.track
+        t_start = time.perf_counter()
+        kept_s = np.arange(sp.s0 + ph.known, sp.s0 + ph.known + ph.kept)
+        res = PhaseResult(sp.index, tr.chainage(kept_s[0]), tr.chainage(kept_s[-1] + 1), "skipped", "")
+        carried = self._state is not None and self._state_j == sp.j_win0 - 1 and self._state_s0 == sp.s0
+        j_state = sp.j_win0 - 1 if carried else sp.j_win0
+        try:
+            self._check(sp, meas, j_state)
+            self._fit(sp, meas, j_state, carried, res)
+            res.status, res.wall_s = "inferred", time.perf_counter() - t_start
+        except PhaseError as exc:
+            res.status, res.reason = "skipped", str(exc)
+            self._state = None  # the next phase restarts from static equilibrium
+        except Exception as exc:  # a fault must not stop the line: mark it and carry on
+            res.status, res.reason = "failed", f"{exc.__class__.__name__}: {exc}".replace("\n", " ")
+            self._state = None
+        res.wall_s = time.perf_counter() - t_start
+        return res
+
+    def _fit(self, sp: PhaseSpec, meas: Measurements, j_state: int, carried: bool, res: PhaseResult) -> None:
+        cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
+        s_model = np.arange(sp.s0, sp.s0 + ph.model_sleepers)
+        x_local = meas.chainage[j_state : sp.j_obj1] - tr_chainage(cfg, sp.s0)
+        target = meas.acc[j_state + 1 : sp.j_obj1]
+        mask = meas.valid[j_state + 1 : sp.j_obj1].astype(float)
+        n_obj = float(mask.sum())
+        with_baseline = self.baseline is None
+        base = None if with_baseline else self.baseline
+        fallback = self.baseline if self.baseline is not None else ce.D_mean
+        known = np.array([self.known.get(int(s), np.nan) for s in s_model[: ph.known]])
+        state = self._state if carried else None
+
+        def profiles(params: np.ndarray) -> np.ndarray:
+            fit = template.fitted_profiles(params, ph.fitted, base)
+            kn = np.where(np.isfinite(known), known, fallback)[None, :].repeat(params.shape[0], 0)
+            if with_baseline:
+                kn = np.where(np.isfinite(known)[None, :], kn, params[:, template.D : template.D + 1])
+            return np.concatenate([kn, fit], axis=1)
+
+        def objective(params: np.ndarray) -> np.ndarray:
+            acc, _ = simulation.simulate_batch(profiles(params), x_local, cfg, state)
+            return ((acc - target[None, :]) ** 2 * mask[None, :]).sum(axis=1)
+
+        sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt)
+        floor = max(n_obj * sigma2, 1e-30)
+        mean0, std0 = template.initial_distribution(ce, with_baseline)
+        if with_baseline and np.isfinite(known).any():
+            mean0[template.D] = float(np.nanmedian(known))
+        a_range = (-float(ph.known), float(ph.fitted + ph.known))
+
+        def sanitize(p: np.ndarray) -> np.ndarray:
+            return template.make_physical(p, base, ce, a_range)
+
+        rng = np.random.default_rng([self.seed, sp.index])
+        result = cross_entropy.minimize(objective, mean0, std0, ce, rng, sanitize)
+        sims, gens, retries = result.simulations, result.generations, 0
+        while result.best_objective > ce.retry_factor * floor and retries < ce.max_retries:
+            retries += 1
+            again = cross_entropy.minimize(objective, mean0, std0 * 1.5, ce, rng, sanitize)
+            sims, gens = sims + again.simulations, gens + again.generations
+            if again.best_objective < result.best_objective:
+                result = again
+        best_k = profiles(result.best[None, :])[0]
+        elite_k = profiles(result.elite)
+        run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
+        self._carry(run.state, sp, meas.chainage[sp.j_win1 - 1])
+        kept = slice(ph.known, ph.known + ph.kept)
+        for s, k in zip(s_model[kept], best_k[kept], strict=True):
+            self.known[int(s)] = float(k)
+        if with_baseline:
+            self.baseline = float(result.best[template.D])
+        res.chainage = tr_chainage(cfg, s_model[kept])
+        res.stiffness = best_k[kept].copy()
+        res.stddev = elite_k[:, kept].std(axis=0, ddof=1)
+        res.params = result.best.copy()
+        res.objective = result.best_objective
+        res.generations, res.simulations = gens, sims + 1
+        res.noise_floor = floor
+        res.fit_t = np.arange(j_state + 1, sp.j_win1)
+        res.fit_acc = run.bogie_acc
+        res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
+        res.length_m = ph.kept * cfg.track.sleeper_spacing
+        if retries:
+            res.reason = f"retried {retries}x: objective was {result.best_objective / floor:.1f}x the noise floor"
+
+    def _carry(self, state: np.ndarray, sp: PhaseSpec, _chainage: float) -> None:
+        ph = self.cfg.phases
+        shifted = np.zeros_like(state)
+        nv = simulation.NV
+        shifted[:, :nv] = state[:, :nv]
+        keep = 2 * (ph.model_sleepers - ph.kept)
+        shifted[:, nv : nv + keep] = state[:, nv + 2 * ph.kept :]
+        self._state = shifted
+        self._state_j = sp.j_win1 - 1
+        self._state_s0 = sp.s0 + ph.kept
+
+
+def tr_chainage(cfg: Config, s):
+    return cfg.track.chainage(s)
+
+
+def longest_run(flags: np.ndarray) -> int:
+    best = cur = 0
+    for f in flags:
+        cur = cur + 1 if f else 0
+        best = max(best, cur)
+    return best
