@@ -57,14 +57,15 @@ class BagWriter:
     renames it. A run that fails leaves no folder that looks like a complete bag.
     """
 
-    def __init__(self, folder: str | Path, *, atomic: bool = True, chunk_size: int = 256 * 1024) -> None:
+    def __init__(self, folder: str | Path, *, atomic: bool = True, chunk_size: int = 256 * 1024,
+                 file_name: str | None = None) -> None:
         self.folder = Path(folder)
         self._atomic = atomic
         self._work = self.folder.with_name(self.folder.name + ".partial") if atomic else self.folder
         if self._work.exists() and atomic:
             shutil.rmtree(self._work)
         self._work.mkdir(parents=True, exist_ok=True)
-        self.file_name = f"{self.folder.name}_0.mcap"
+        self.file_name = file_name or f"{self.folder.name}_0.mcap"
         self._stream = open(self._work / self.file_name, "wb")
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=Profile.ROS2, library="tsma_ros")
@@ -106,6 +107,8 @@ class BagWriter:
         self._t_max = time_ns if self._t_max is None else max(self._t_max, time_ns)
 
     def flush(self) -> None:
+        """Finish the chunk in progress and push it to disk: a power cut keeps what is written."""
+        self._writer.flush()
         self._stream.flush()
         os.fsync(self._stream.fileno())
 

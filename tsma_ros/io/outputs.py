@@ -1,0 +1,136 @@
+"""Result files, written as each phase ends so that an interrupted run keeps what it finished.
+
+DIR/profile.csv, DIR/phases.csv (columns in CONVENTIONS.md), DIR/stiffness.mcap (+ metadata.yaml,
+so DIR is also a rosbag2 bag of what the node publishes) and, at the end, DIR/profile.png.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..inference.phases import PhaseResult
+from . import messages
+from .bag_writer import LATCHED_QOS, RELIABLE_QOS, BagWriter
+
+PROFILE_COLUMNS = ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m"]
+PHASE_COLUMNS = ["phase", "start_m", "end_m", "status", "reason", "objective", "generations", "simulations",
+                 "wall_s"]
+STIFFNESS_TOPIC, PROFILE_TOPIC = "/tsma/stiffness", "/tsma/profile"
+
+
+class ProfileStore:
+    """Every sleeper inferred so far, by chainage."""
+
+    def __init__(self) -> None:
+        self._rows: dict[float, tuple[float, float]] = {}
+
+    def add(self, r: PhaseResult) -> None:
+        for c, k, s in zip(r.chainage, r.stiffness, r.stddev, strict=True):
+            self._rows[round(float(c), 6)] = (float(k), float(s))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        keys = sorted(self._rows)
+        k = np.array([self._rows[c][0] for c in keys])
+        s = np.array([self._rows[c][1] for c in keys])
+        return np.array(keys, dtype=float), k, s
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+
+def _fmt(v: float) -> str:
+    return "" if isinstance(v, float) and math.isnan(v) else f"{v:.9g}"
+
+
+class _CsvAppender:
+    def __init__(self, path: Path, columns: list[str]) -> None:
+        new = not path.exists() or path.stat().st_size == 0
+        self._fh = path.open("a", newline="")
+        self._w = csv.writer(self._fh)
+        if new:
+            self._w.writerow(columns)
+            self.flush()
+
+    def rows(self, rows: list[list]) -> None:
+        self._w.writerows(rows)
+        self.flush()
+
+    def flush(self) -> None:
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+class OutputDir:
+    """The output folder of a replay or of the node."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.profile = ProfileStore()
+        self._profile_csv = _CsvAppender(self.path / "profile.csv", PROFILE_COLUMNS)
+        self._phases_csv = _CsvAppender(self.path / "phases.csv", PHASE_COLUMNS)
+        self._bag = BagWriter(self.path, atomic=False, chunk_size=64 * 1024, file_name="stiffness.mcap")
+        self._bag.add_topic(STIFFNESS_TOPIC, "std_msgs/msg/Float64MultiArray", RELIABLE_QOS)
+        self._bag.add_topic(PROFILE_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
+
+    def phase_done(self, r: PhaseResult, time_ns: int) -> tuple[dict, dict] | None:
+        """Record a finished phase; returns the (stiffness, profile) messages if it was inferred."""
+        self._phases_csv.rows([[r.index, _fmt(r.start_m), _fmt(r.end_m), r.status, r.reason, _fmt(r.objective),
+                                r.generations, r.simulations, f"{r.wall_s:.3f}"]])
+        if r.status != "inferred":
+            return None
+        self.profile.add(r)
+        self._profile_csv.rows([[_fmt(c), _fmt(k), _fmt(s)] for c, k, s in
+                                zip(r.chainage, r.stiffness, r.stddev, strict=True)])
+        stiff = messages.stiffness_array(r.chainage, r.stiffness, r.stddev)
+        prof = messages.stiffness_array(*self.profile.arrays())
+        self._bag.write(STIFFNESS_TOPIC, stiff, time_ns)
+        self._bag.write(PROFILE_TOPIC, prof, time_ns)
+        self._bag.flush()
+        return stiff, prof
+
+    def close(self) -> None:
+        self._profile_csv.close()
+        self._phases_csv.close()
+        self._bag.close()
+
+
+def plot_profile(path: str | Path, profile: ProfileStore, truth: np.ndarray | None,
+                 acc_chainage: np.ndarray, acc: np.ndarray, fits: list[tuple[np.ndarray, np.ndarray]],
+                 title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c, k, s = profile.arrays()
+    fig, ax = plt.subplots(2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    if truth is not None:
+        ax[0].plot(truth[:, 0], truth[:, 1] / 1e6, "k-", lw=1.2, label="true")
+    if c.size:
+        ax[0].fill_between(c, (k - s) / 1e6, (k + s) / 1e6, color="C1", alpha=0.3, label="±1σ (final elite)")
+        ax[0].plot(c, k / 1e6, "C1.-", ms=3, lw=1.0, label="inferred")
+        pad = 5.0
+        ax[0].set_xlim(c.min() - pad, c.max() + pad)
+    ax[0].set_ylabel("stiffness per sleeper (MN/m)")
+    ax[0].set_title(title)
+    ax[0].legend(loc="best")
+    ax[1].plot(acc_chainage, acc, lw=0.5, color="0.4", label="measured")
+    for i, (fc, fa) in enumerate(fits):
+        ax[1].plot(fc, fa, lw=0.9, color="C1", label="best fit" if i == 0 else None)
+    ax[1].set_ylabel("bogie acc. (m/s², down)")
+    ax[1].set_xlabel("chainage (m)")
+    ax[1].legend(loc="upper right")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
