@@ -67,8 +67,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.population is not None:
         overrides["population"] = args.population
     if overrides:
-        from .config import make_config
         import dataclasses
+
+        from .config import make_config
 
         base = {s: dataclasses.asdict(getattr(cfg, s)) for s in ("vehicle", "track", "integrator", "ce", "phases")}
         base["ce"].update(overrides)

@@ -122,7 +122,7 @@ class Config:
     ce: CrossEntropy = field(default_factory=CrossEntropy)
     phases: Phases = field(default_factory=Phases)
 
-    def replace(self, **sections: Any) -> "Config":
+    def replace(self, **sections: Any) -> Config:
         """Return a copy with some fields of some sections changed: replace(ce={'population': 50})."""
         changes = {}
         for name, values in sections.items():

@@ -53,7 +53,7 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
         raise ProfileError(f"--noise must be >= 0, got {noise:g}")
     v = speed_kmh / 3.6
     dt = cfg.integrator.dt
-    T = int(np.floor((end - start) / (v * dt)))
+    T = int(np.floor((end - start) / (v * dt) + 1e-9))
     if T < 2:
         raise ProfileError("the drive is shorter than two time steps")
     x_local = simulation.constant_speed_positions(start - profile.sleeper_offset, v, T, dt)

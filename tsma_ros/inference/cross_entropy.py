@@ -39,7 +39,7 @@ def _run(objective: Callable[[np.ndarray], np.ndarray], mean: np.ndarray, std0: 
     elite = elite_obj = None
     best = None
     best_obj = np.inf
-    for gen in range(1, ce.max_generations + 1):
+    for gen in range(1, ce.max_generations + 1):  # noqa: B007 (the count is returned)
         pop = sanitize(mean + std * rng.standard_normal((ce.population, mean.size)))
         if best is not None:
             pop[0] = best  # keep the best so far in play (elitism): the run never gets worse
@@ -69,7 +69,7 @@ def minimize(objective: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, s
     agreed = False
     runs = 0
     elite = elite_obj = None
-    for runs in range(1, ce.max_runs + 1):
+    for runs in range(1, ce.max_runs + 1):  # noqa: B007 (the count is returned)
         mean, elite, elite_obj, gens = _run(objective, mean, std0, ce, rng, sanitize)
         generations += gens
         run_obj = float(elite_obj[0])

@@ -114,7 +114,7 @@ class PhaseStepper:
 
     # -- one phase -------------------------------------------------------------
     def run(self, sp: PhaseSpec, meas: Measurements) -> PhaseResult:
-        cfg, ph, tr = self.cfg, self.cfg.phases, self.cfg.track
+        ph, tr = self.cfg.phases, self.cfg.track
         t_start = time.perf_counter()
         kept_s = np.arange(sp.s0 + ph.known, sp.s0 + ph.known + ph.kept)
         res = PhaseResult(sp.index, tr.chainage(kept_s[0]), tr.chainage(kept_s[-1] + 1), "skipped", "")

@@ -65,7 +65,9 @@ def step(state: np.ndarray, x0: float, x1: float, k: np.ndarray, cfg: Config) ->
     return np.stack([u_new, v_new, a_new])
 
 
-def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def simulate(
+    k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Bogie acceleration at steps 1..T and the final state."""
     st = static_state(k, x[0], cfg) if state is None else np.array(state, dtype=float)
     acc = np.empty(x.size - 1)
