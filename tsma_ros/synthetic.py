@@ -87,8 +87,12 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
     return Drive(np.arange(T + 1) * dt, x_local + profile.sleeper_offset, v, acc, measured, force, disp)
 
 
-def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float) -> None:
-    """The drive as a rosbag2 bag folder: /bogie/imu 1 kHz, /odom 50 Hz, /tsma/true_stiffness once."""
+def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
+              imu_recorded: np.ndarray | None = None) -> None:
+    """The drive as a rosbag2 bag folder: /bogie/imu 1 kHz, /odom 50 Hz, /tsma/true_stiffness once.
+
+    ``imu_recorded`` (bool per sample) leaves out IMU samples, to record a sensor dropout.
+    """
     with BagWriter(out) as bag:
         bag.add_topic(IMU_TOPIC, "sensor_msgs/msg/Imu", SENSOR_QOS)
         bag.add_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry", RELIABLE_QOS)
@@ -100,7 +104,8 @@ def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float) -> Non
             t_ns = T0_NS + i * step_ns
             if i % ODOM_DECIMATION == 0 or i == drive.time_s.size - 1:
                 bag.write(ODOM_TOPIC, messages.odometry(t_ns, drive.chainage[i], drive.speed), t_ns)
-            bag.write(IMU_TOPIC, messages.imu(t_ns, GRAVITY - drive.measured_acc[i]), t_ns)
+            if imu_recorded is None or imu_recorded[i]:
+                bag.write(IMU_TOPIC, messages.imu(t_ns, GRAVITY - drive.measured_acc[i]), t_ns)
 
 
 def plot_drive(drive: Drive, profile: Profile, path: str | Path) -> None:

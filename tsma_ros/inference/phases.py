@@ -170,6 +170,7 @@ class PhaseStepper:
         rng = np.random.default_rng([self.seed, sp.index])
         result = cross_entropy.minimize(objective, mean0, std0, ce, rng, sanitize)
         sims, gens, retries = result.simulations, result.generations, 0
+        first_ratio = result.best_objective / floor
         while result.best_objective > ce.retry_factor * floor and retries < ce.max_retries:
             retries += 1
             again = cross_entropy.minimize(objective, mean0, std0 * 1.5, ce, rng, sanitize)
@@ -197,7 +198,8 @@ class PhaseStepper:
         res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
         res.length_m = ph.kept * cfg.track.sleeper_spacing
         if retries:
-            res.reason = f"retried {retries}x: objective was {result.best_objective / floor:.1f}x the noise floor"
+            res.reason = (f"retried {retries}x: objective was {first_ratio:.1f}x the noise floor, "
+                          f"now {result.best_objective / floor:.1f}x")
 
     def _carry(self, state: np.ndarray, sp: PhaseSpec, _chainage: float) -> None:
         ph = self.cfg.phases

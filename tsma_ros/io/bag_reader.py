@@ -2,7 +2,10 @@
 
 Recordings on a train get cut off by power loss, so the reader walks the records itself instead of
 trusting the summary section: every complete message is returned, including those at the start
-of a partly written chunk; a chunk whose CRC does not match is skipped with a warning.
+of a partly written chunk (as far as its compression can be decoded: zstd in blocks of up to
+128 KiB, lz4 in frame blocks, uncompressed chunks message by message); a chunk whose CRC does not
+match is skipped with a warning. Schemas and channels are taken from the summary section when the
+file has one, so a skipped chunk loses only its own messages.
 """
 
 from __future__ import annotations
@@ -181,6 +184,7 @@ def read_bag(path: str | Path) -> BagData:
     if not buf.startswith(MAGIC):
         raise BagError(f"{mcap} is not an MCAP file")
     w = _Walker(mcap)
+    _summary_channels(mcap, w)
     try:
         w.records(buf, len(MAGIC), inner=False)
     except (struct.error, UnicodeDecodeError, ValueError) as exc:
@@ -189,6 +193,22 @@ def read_bag(path: str | Path) -> BagData:
     if w.truncated:
         w.warnings.insert(0, f"{mcap.name} is truncated (no summary/footer): read every complete message")
     return BagData(mcap, w.topics, w.warnings, w.truncated, w.skipped)
+
+
+def _summary_channels(mcap: Path, w: _Walker) -> None:
+    from mcap.reader import make_reader
+
+    try:
+        with open(mcap, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # no or broken summary: channels come from the records themselves
+        return
+    if summary is None:
+        return
+    for sid, sc in summary.schemas.items():
+        w.schemas[sid] = (sc.name, sc.data.decode("utf-8", "replace"))
+    for cid, ch in summary.channels.items():
+        w.channels[cid] = (ch.topic, ch.schema_id)
 
 
 def decoder(td: TopicData):
