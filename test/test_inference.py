@@ -5,8 +5,8 @@ import shutil
 
 import numpy as np
 import pytest
-
 from helpers import dip_profile, fast_config, make_bag
+
 from tsma_ros.cli import main
 from tsma_ros.inference import cross_entropy, metrics, template
 from tsma_ros.inference.phases import PhaseStepper, first_sleeper, spec
