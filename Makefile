@@ -16,6 +16,8 @@ $(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -r requirements.txt
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	# setup.cfg puts the scripts where `ros2 run` looks (lib/tsma_ros); link them onto the venv's PATH too
+	for s in tsma tsma_node; do ln -sf ../lib/tsma_ros/$$s $(BIN)/$$s; done
 	$(BIN)/python -c "import tsma_ros.model.kernel"  # compile and cache the kernel once
 	touch $(STAMP)
 

@@ -71,11 +71,11 @@ class Pipeline:
             return None
         if self.s_first is None:
             self.s_first = first_sleeper(float(meas.chainage[0]), self.cfg)
-        return spec(self.next_index, self.s_first, meas.chainage, self.cfg)
+        return spec(self.next_index, self.s_first, meas.chainage, self.cfg, meas.j_base)
 
     def run(self, sp: PhaseSpec, meas: Measurements) -> PhaseResult:
         r = self.stepper.run(sp, meas)
-        self.next_index = sp.index + 1
+        self.next_index = max(self.next_index, sp.index + 1)
         self.record(r, meas.t0_ns + int(round((sp.j_obj1 - 1) * meas.dt * 1e9)))
         return r
 

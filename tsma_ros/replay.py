@@ -54,7 +54,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
             bar.close()
         od.close()
         pipe.score(meas.truth)
-        fits = [(meas.chainage[r.fit_t], r.fit_acc) for r in pipe.results if r.fit_t is not None]
+        fits = [(meas.chainage[r.fit_t - meas.j_base], r.fit_acc) for r in pipe.results if r.fit_t is not None]
         plot_profile(out / "profile.png", od.profile, meas.truth, meas.chainage, meas.acc, fits,
                      f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}")
     return pipe.summary

@@ -68,8 +68,8 @@ def first_sleeper(meas_start_chainage: float, cfg: Config) -> int:
     return int(math.ceil((meas_start_chainage - off) / Ls - 1e-9)) - cfg.phases.known
 
 
-def spec(index: int, s_first: int, chainage: np.ndarray, cfg: Config) -> PhaseSpec | None:
-    """Phase ``index`` if the data reach the end of its window, else None."""
+def spec(index: int, s_first: int, chainage: np.ndarray, cfg: Config, j_base: int = 0) -> PhaseSpec | None:
+    """Phase ``index`` if the data reach the end of its window, else None (grid indices global)."""
     ph, tr = cfg.phases, cfg.track
     s0 = s_first + index * ph.kept
     lo = tr.chainage(s0 + ph.known)
@@ -81,7 +81,7 @@ def spec(index: int, s_first: int, chainage: np.ndarray, cfg: Config) -> PhaseSp
     j0 = int(np.searchsorted(reach, lo - 1e-9, side="left"))
     j1 = int(np.searchsorted(reach, hi - 1e-9, side="left"))
     j2 = int(np.searchsorted(reach, hi_obj - 1e-9, side="left"))
-    return PhaseSpec(index, s0, j0, j1, j2)
+    return PhaseSpec(index, s0, j0 + j_base, j1 + j_base, j2 + j_base)
 
 
 class PhaseStepper:
@@ -99,6 +99,7 @@ class PhaseStepper:
     # -- checks before fitting -------------------------------------------------
     def _check(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> None:
         ph = self.cfg.phases
+        sp, j_state = _local(sp, meas), j_state - meas.j_base
         if sp.j_win1 - sp.j_win0 < 3:
             raise PhaseError("window has fewer than 3 samples")
         valid = meas.valid[j_state : sp.j_obj1]
@@ -120,6 +121,8 @@ class PhaseStepper:
         res = PhaseResult(sp.index, tr.chainage(kept_s[0]), tr.chainage(kept_s[-1] + 1), "skipped", "")
         carried = self._state is not None and self._state_j == sp.j_win0 - 1 and self._state_s0 == sp.s0
         j_state = sp.j_win0 - 1 if carried else sp.j_win0
+        if j_state < meas.j_base:
+            raise ValueError("measurements do not reach back to the phase's start")
         try:
             self._check(sp, meas, j_state)
             self._fit(sp, meas, j_state, carried, res)
@@ -133,8 +136,10 @@ class PhaseStepper:
         res.wall_s = time.perf_counter() - t_start
         return res
 
-    def _fit(self, sp: PhaseSpec, meas: Measurements, j_state: int, carried: bool, res: PhaseResult) -> None:
+    def _fit(self, sp_global: PhaseSpec, meas: Measurements, j_state_global: int, carried: bool,
+             res: PhaseResult) -> None:
         cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
+        sp, j_state = _local(sp_global, meas), j_state_global - meas.j_base
         s_model = np.arange(sp.s0, sp.s0 + ph.model_sleepers)
         x_local = meas.chainage[j_state : sp.j_obj1] - tr_chainage(cfg, sp.s0)
         target = meas.acc[j_state + 1 : sp.j_obj1]
@@ -180,7 +185,7 @@ class PhaseStepper:
         best_k = profiles(result.best[None, :])[0]
         elite_k = profiles(result.elite)
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
-        self._carry(run.state, sp, meas.chainage[sp.j_win1 - 1])
+        self._carry(run.state, sp_global, 0.0)
         kept = slice(ph.known, ph.known + ph.kept)
         for s, k in zip(s_model[kept], best_k[kept], strict=True):
             self.known[int(s)] = float(k)
@@ -193,7 +198,7 @@ class PhaseStepper:
         res.objective = result.best_objective
         res.generations, res.simulations = gens, sims + 1
         res.noise_floor = floor
-        res.fit_t = np.arange(j_state + 1, sp.j_win1)
+        res.fit_t = np.arange(j_state + 1, sp.j_win1) + meas.j_base
         res.fit_acc = run.bogie_acc
         res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
         res.length_m = ph.kept * cfg.track.sleeper_spacing
@@ -213,7 +218,12 @@ class PhaseStepper:
         self._state_s0 = sp.s0 + ph.kept
 
 
-def tr_chainage(cfg: Config, s):
+def _local(sp: PhaseSpec, meas: Measurements) -> PhaseSpec:
+    b = meas.j_base
+    return PhaseSpec(sp.index, sp.s0, sp.j_win0 - b, sp.j_win1 - b, sp.j_obj1 - b)
+
+
+def tr_chainage(cfg: Config, s: int | np.ndarray) -> float | np.ndarray:
     return cfg.track.chainage(s)
 
 

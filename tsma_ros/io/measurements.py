@@ -35,6 +35,9 @@ class Samples:
 
 @dataclass
 class Measurements:
+    """The measured signal on the model's grid. Grid point i is global index j_base + i, at time
+    t0_ns + (j_base + i) * dt: a live buffer that drops old samples keeps the indices of a replay."""
+
     t0_ns: int
     dt: float
     acc: np.ndarray  # downward dynamic bogie acceleration on the grid, m/s^2
@@ -43,6 +46,7 @@ class Measurements:
     speed: np.ndarray  # m/s from odometry
     rejected: dict[str, int]
     truth: np.ndarray | None = None  # (N, 3) chainage, stiffness, stddev
+    j_base: int = 0
 
     @property
     def n(self) -> int:
@@ -122,8 +126,12 @@ def clean(imu_t: np.ndarray, imu_fz: np.ndarray, odom_t: np.ndarray, odom_x: np.
     return Samples(imu_t, imu_fz, odom_t, odom_x, odom_v, rejected)
 
 
-def to_grid(s: Samples, dt: float) -> Measurements:
-    """Resample onto a grid of step dt starting at the first IMU stamp inside the odometry span."""
+def to_grid(s: Samples, dt: float, t0_ns: int | None = None) -> Measurements:
+    """Resample onto a grid of step dt from the first IMU stamp inside the odometry span.
+
+    With ``t0_ns`` the grid keeps that origin (global indices) and starts at its first point
+    inside the data.
+    """
     if s.imu_t.size < 2:
         raise BagError(f"too few usable IMU samples ({s.imu_t.size})")
     if s.odom_t.size < 2:
@@ -133,9 +141,13 @@ def to_grid(s: Samples, dt: float) -> Measurements:
         raise BagError("IMU and odometry stamps do not overlap")
     t_imu = s.imu_t[inside]
     f = s.imu_fz[inside]
-    t0 = int(t_imu[0])
     step = int(round(dt * 1e9))
+    t_origin = int(t_imu[0]) if t0_ns is None else int(t0_ns)
+    j_base = 0 if t0_ns is None else max(0, -(-(int(t_imu[0]) - t_origin) // step))
+    t0 = t_origin + j_base * step
     n = int((int(t_imu[-1]) - t0) // step) + 1
+    if n < 2:
+        raise BagError("too few IMU samples on the grid")
     rel_imu = (t_imu - t0).astype(float)
     tg = np.arange(n, dtype=float) * step
     acc = GRAVITY - np.interp(tg, rel_imu, f)
@@ -145,7 +157,7 @@ def to_grid(s: Samples, dt: float) -> Measurements:
     rel_odom = (s.odom_t - t0).astype(float)
     chainage = np.interp(tg, rel_odom, s.odom_x)
     speed = np.interp(tg, rel_odom, s.odom_v)
-    return Measurements(t0, dt, acc, valid, chainage, speed, dict(s.rejected))
+    return Measurements(t_origin, dt, acc, valid, chainage, speed, dict(s.rejected), j_base=j_base)
 
 
 def truth_from_bag(bag: BagData, topic: str = "/tsma/true_stiffness") -> np.ndarray | None:

@@ -1,0 +1,58 @@
+tsma_node:
+  ros__parameters:
+    imu_topic: "/bogie/imu"  # bogie accelerometer topic (sensor_msgs/Imu)
+    odom_topic: "/odom"  # odometry topic (nav_msgs/Odometry), x = chainage
+    imu_frame: ""  # accept IMU samples of this frame only ('' accepts any)
+    output_dir: "tsma_out"  # folder for profile.csv, phases.csv and stiffness.mcap
+    solver: "ce"  # inference solver: ce (the paper's cross-entropy)
+    seed: 0  # random seed of the CE sampling (per phase: [seed, phase])
+    backlog: 4  # pending phases kept when inference falls behind; the oldest is dropped
+    soft_spot_fraction: 0.7  # a sleeper below this fraction of the local median is a soft spot
+    poll_period: 0.05  # seconds between checks for a complete phase
+    vehicle:
+      mc: 13400.0  # quarter of the carriage body mass, kg (Table 1)
+      mb: 1600.0  # half the bogie frame mass, kg
+      mw: 2000.0  # wheelset mass, kg
+      cp: 20000.0  # primary suspension damping, Ns/m
+      cs: 5000.0  # secondary suspension damping, Ns/m
+      kp: 610000.0  # primary suspension stiffness, N/m
+      ks: 1050000.0  # secondary suspension stiffness, N/m
+      kH: 1400000000.0  # constant Hertzian contact stiffness, N/m
+    track:
+      E: 205900000000.0  # rail Young's modulus, N/m^2 (Table 2)
+      I_single: 3.217e-05  # second moment of area of one rail, m^4 (doubled for the planar model)
+      mu_single: 60.64  # mass per length of one rail, kg/m (doubled for the planar model)
+      sleeper_spacing: 0.545  # sleeper spacing Ls, m
+      sleeper_offset: 0.0  # chainage of sleeper 0, m
+      support_damping: 100000.0  # viscous damping per sleeper support, both rails, Ns/m
+    integrator:
+      dt: 0.001  # model time step, s (the IMU grid)
+      theta: 1.420815  # Wilson-theta parameter (>= 1.37 for unconditional stability)
+    ce:
+      population: 100  # cross-entropy population per generation
+      elite: 10  # elite size that updates the sampling distribution
+      A_mean: 0.0  # ce setting A_mean (see docs/method.md)
+      A_std: 25.0  # ce setting A_std (see docs/method.md)
+      B_mean: 2.5  # ce setting B_mean (see docs/method.md)
+      B_std: 5.0  # ce setting B_std (see docs/method.md)
+      C_mean: 0.0  # ce setting C_mean (see docs/method.md)
+      C_std: 100000000.0  # ce setting C_std (see docs/method.md)
+      D_mean: 60000000.0  # ce setting D_mean (see docs/method.md)
+      D_std: 20000000.0  # ce setting D_std (see docs/method.md)
+      B_min: 0.3  # ce setting B_min (see docs/method.md)
+      k_floor: 1000000.0  # ce setting k_floor (see docs/method.md)
+      smoothing: 0.8  # ce setting smoothing (see docs/method.md)
+      tol: 0.001  # ce setting tol (see docs/method.md)
+      max_generations: 60  # generation limit of one CE run
+      agree_tol: 0.05  # ce setting agree_tol (see docs/method.md)
+      agree_objective: 0.02  # ce setting agree_objective (see docs/method.md)
+      max_runs: 5  # restart limit while waiting for two runs to agree
+      retry_factor: 3.0  # ce setting retry_factor (see docs/method.md)
+      max_retries: 1  # retries of a phase whose fit stays far above the noise floor
+    phases:
+      known: 15  # sleepers behind the fitted section, from earlier phases
+      kept: 15  # sleepers kept per phase (the step)
+      lookahead: 15  # fitted sleepers beyond the kept ones
+      window_extra: 7  # look-ahead sleepers also crossed for the objective
+      max_gap_samples: 5  # longest IMU dropout (samples) inside a phase before it is skipped
+      min_speed: 1.0  # no inference below this speed, m/s

@@ -1,0 +1,258 @@
+"""tsma_node: parameters, in-process round trip, DDS round trip across processes, live == offline,
+backlog, shutdown. Every test uses its own ROS_DOMAIN_ID."""
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from helpers import dip_profile, make_bag
+
+rclpy = pytest.importorskip("rclpy")
+
+ROOT = Path(__file__).resolve().parents[1]
+_domains = itertools.count(40 + (os.getpid() % 50))
+POP = "12"
+
+
+def _env(domain: int) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED="1")
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _node(out: Path, domain: int, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "tsma_ros.node", "--ros-args", "-p", f"output_dir:={out}",
+           "-p", f"ce.population:={POP}", "-p", "ce.max_retries:=0", *extra]
+    return subprocess.Popen(cmd, env=_env(domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for(proc: subprocess.Popen, needle: str, timeout: float = 30.0) -> str:
+    seen = []
+    end = time.monotonic() + timeout
+    os.set_blocking(proc.stdout.fileno(), False)
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if line:
+            seen.append(line)
+            if needle in line:
+                return "".join(seen)
+        else:
+            if proc.poll() is not None:
+                break
+            time.sleep(0.05)
+    raise AssertionError(f"'{needle}' not seen; output: {''.join(seen)}")
+
+
+def _phases(out: Path) -> list[dict]:
+    import csv
+
+    with open(out / "phases.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    d = tmp_path_factory.mktemp("nodebag")
+    make_bag(d / "bag", dip_profile(n=80, centre=40.0), noise=0.02)
+    return d / "bag"
+
+
+def test_yaml_holds_every_declared_default():
+    from tsma_ros.params import node_params, yaml_text
+
+    text = (ROOT / "config" / "tsma.yaml").read_text()
+    assert text == yaml_text()
+    import yaml
+
+    loaded = yaml.safe_load(text)["tsma_node"]["ros__parameters"]
+    for p in node_params():
+        node = loaded
+        for part in p.name.split("."):
+            node = node[part]
+        assert node == p.default, p.name
+
+
+@pytest.mark.parametrize("arg, needle", [("ce.population:=-5", "ce.population"),
+                                         ("ce.elite:=500", "ce.elite"),
+                                         ("solver:=magic", "solver")])
+def test_invalid_parameter_stops_startup(tmp_path, arg, needle):
+    r = subprocess.run([sys.executable, "-m", "tsma_ros.node", "--ros-args", "-p", f"output_dir:={tmp_path}",
+                        "-p", arg], env=_env(next(_domains)), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_params_file_loads_and_sigterm_exits_0(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "tsma_ros.node", "--ros-args", "--params-file",
+                             str(ROOT / "config" / "tsma.yaml"), "-p", f"output_dir:={tmp_path}"],
+                            env=_env(next(_domains)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = _wait_for(proc, "listening on")
+    assert "population 100" in log
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 0
+    assert (tmp_path / "phases.csv").exists()
+
+
+def test_in_process_round_trip(tmp_path, bag):
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import Imu
+    from std_msgs.msg import Float64MultiArray
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from tsma_ros.io.bag_reader import read_bag
+    from tsma_ros.node import TsmaNode
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=next(_domains))
+    try:
+        node = TsmaNode(context=ctx, parameter_overrides=[
+            Parameter("output_dir", value=str(tmp_path / "out")), Parameter("ce.population", value=int(POP)),
+            Parameter("ce.max_retries", value=0)])
+        feeder = rclpy.create_node("feeder", context=ctx)
+        listener = rclpy.create_node("listener", context=ctx)
+        got = {"stiffness": [], "profile": [], "diag": []}
+        listener.create_subscription(Float64MultiArray, "/tsma/stiffness", got["stiffness"].append,
+                                     QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        listener.create_subscription(Float64MultiArray, "/tsma/profile", got["profile"].append,
+                                     QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                                durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        listener.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 10)
+        pubs = {"/bogie/imu": (feeder.create_publisher(Imu, "/bogie/imu", 100), Imu),
+                "/odom": (feeder.create_publisher(Odometry, "/odom", 100), Odometry)}
+        ex = SingleThreadedExecutor(context=ctx)
+        for n in (node, feeder, listener):
+            ex.add_node(n)
+        end = time.monotonic() + 5
+        while time.monotonic() < end and pubs["/bogie/imu"][0].get_subscription_count() == 0:
+            ex.spin_once(timeout_sec=0.05)
+        data = read_bag(bag)
+        events = sorted((t, topic, p) for topic in pubs for t, p in
+                        zip(data.topics[topic].log_times, data.topics[topic].payloads, strict=True))
+        for i, (_t, topic, payload) in enumerate(events):
+            pub, typ = pubs[topic]
+            pub.publish(deserialize_message(payload, typ))
+            if i % 10 == 0:
+                ex.spin_once(timeout_sec=0)
+        end = time.monotonic() + 60
+        while time.monotonic() < end and (len(got["stiffness"]) < 2 or not got["diag"]):
+            ex.spin_once(timeout_sec=0.05)
+        node.live.wait_idle(30)
+        for _ in range(40):
+            ex.spin_once(timeout_sec=0.05)
+        n_imu = len(data.topics["/bogie/imu"].payloads)
+        assert node.input.counters.imu == n_imu  # no callback lost
+        assert len(got["stiffness"]) == 2
+        first = got["stiffness"][0]
+        assert first.layout.dim[0].label == "sleeper" and first.layout.dim[0].size == 15
+        assert first.layout.dim[1].label == "chainage_m,stiffness_n_per_m,stddev_n_per_m"
+        rows = np.asarray(first.data).reshape(15, 3)
+        assert np.allclose(np.diff(rows[:, 0]), 0.545)
+        assert got["profile"][-1].layout.dim[0].size == 30
+        names = {s.name for d in got["diag"] for s in d.status}
+        assert {"tsma_node: input", "tsma_node: inference"} <= names
+        node.shutdown()
+        ex.shutdown()
+        for n in (node, feeder, listener):
+            n.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def _listen(domain: int, seconds: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ROOT / "test" / "listener.py"), str(seconds)], env=_env(domain),
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+
+
+def _play(bag: Path, domain: int, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tsma_ros.cli", "play", str(bag), *extra], env=_env(domain),
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_dds_round_trip_across_processes_and_live_equals_offline(tmp_path, bag):
+    domain = next(_domains)
+    node = _node(tmp_path / "live", domain)
+    _wait_for(node, "listening on")
+    listener = _listen(domain, 40.0)
+    played = _play(bag, domain)
+    assert played.returncode == 0, played.stderr
+    deadline = time.monotonic() + 40
+    while time.monotonic() < deadline and len([p for p in _phases(tmp_path / "live")]) < 2:
+        time.sleep(0.2)
+    time.sleep(2.5)  # one more diagnostics period
+    node.send_signal(signal.SIGINT)
+    assert node.wait(timeout=30) == 0
+    listener.wait(timeout=60)
+    msgs = [json.loads(line) for line in listener.stdout.read().splitlines() if line.startswith("{")]
+    stiff = [m for m in msgs if m["topic"] == "/tsma/stiffness"]
+    prof = [m for m in msgs if m["topic"] == "/tsma/profile"]
+    diag = [m for m in msgs if m["topic"] == "/diagnostics"]
+    assert len(stiff) == 2 and stiff[0]["dims"][0] == ["sleeper", 15, 45]
+    assert prof and prof[-1]["dims"][0][1] == 30
+    inference = [s for d in diag for s in d["status"] if s["name"] == "tsma_node: inference"]
+    assert inference and int(inference[-1]["values"]["phases_inferred"]) == 2
+    # live equals offline: the same bag through `tsma replay`, same seed and population
+    from tsma_ros.cli import main
+
+    assert main(["replay", str(bag), "--out", str(tmp_path / "offline"), "--population", POP, "--quiet",
+                 "--config", str(_cfg(tmp_path))]) == 0
+    live = np.genfromtxt(tmp_path / "live" / "profile.csv", delimiter=",", skip_header=1)
+    offline = np.genfromtxt(tmp_path / "offline" / "profile.csv", delimiter=",", skip_header=1)
+    assert live.shape == offline.shape
+    assert np.allclose(live, offline, rtol=1e-9, atol=0)
+
+
+def _cfg(tmp_path: Path) -> Path:
+    p = tmp_path / "cfg.yaml"
+    p.write_text("ce: {max_retries: 0}\n")
+    return p
+
+
+def test_backlog_drops_oldest_with_a_reason_and_loses_no_input(tmp_path):
+    long_bag = tmp_path / "bag"
+    make_bag(long_bag, dip_profile(n=110, centre=40.0), noise=0.02)  # 4 phases
+    from tsma_ros.io.bag_reader import read_bag
+
+    n_imu = len(read_bag(long_bag).topics["/bogie/imu"].payloads)
+    domain = next(_domains)
+    node = _node(tmp_path / "out", domain, "-p", "backlog:=1", "-p", "ce.population:=60")
+    _wait_for(node, "listening on")
+    played = _play(long_bag, domain, "--rate", "10")
+    assert played.returncode == 0
+    log = ""
+    time.sleep(1.0)
+    node.send_signal(signal.SIGINT)
+    assert node.wait(timeout=120) == 0
+    log += node.stdout.read()
+    assert f"received {n_imu} IMU" in log  # no callback blocked or lost a sample
+    rows = _phases(tmp_path / "out")
+    assert sorted(int(r["phase"]) for r in rows) == [0, 1, 2, 3]  # every phase accounted for
+    dropped = [r for r in rows if r["status"] == "skipped"]
+    assert dropped and all("backlog full" in r["reason"] or "shut down" in r["reason"] for r in dropped)
+    assert any("backlog full" in r["reason"] for r in dropped)
+    for r in rows:
+        assert r["status"] == "inferred" or r["reason"]
+
+
+def test_sigint_with_pending_phases_keeps_finished_ones(tmp_path, bag):
+    domain = next(_domains)
+    node = _node(tmp_path / "out", domain, "-p", "ce.population:=80")
+    _wait_for(node, "listening on")
+    assert _play(bag, domain, "--rate", "20").returncode == 0
+    node.send_signal(signal.SIGINT)
+    assert node.wait(timeout=60) == 0
+    rows = _phases(tmp_path / "out")
+    profile_rows = (tmp_path / "out" / "profile.csv").read_text().strip().splitlines()[1:]
+    assert len(profile_rows) == 15 * sum(r["status"] == "inferred" for r in rows)
+    assert all(r["status"] == "inferred" or r["reason"] for r in rows)

@@ -1,0 +1,234 @@
+"""Live inference without ROS: a buffer fed sample by sample, phases handed to a worker thread.
+
+The ROS node is a thin adapter around this: its callbacks call ``add_imu``/``add_odom`` (O(1)
+appends), a timer calls ``poll``. The worker runs the shared Pipeline one phase at a time, in
+order, because each phase starts from the state and sleepers of the one before. The compiled
+kernel releases the GIL, so a thread is enough and the executor keeps receiving meanwhile.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import Config
+from .inference.phases import PhaseResult, PhaseSpec, first_sleeper, spec
+from .io.bag_reader import BagError
+from .io.measurements import MAX_ABS_SPECIFIC_FORCE, Measurements, clean, to_grid
+from .io.outputs import OutputDir
+from .pipeline import Pipeline
+
+
+@dataclass
+class InputCounters:
+    imu: int = 0
+    odom: int = 0
+    rejected: dict[str, int] = field(default_factory=lambda: {"non_finite": 0, "absurd": 0, "wrong_frame": 0})
+
+
+class LiveInput:
+    """IMU and odometry samples by header stamp, appended in O(1), trimmed as phases are taken."""
+
+    def __init__(self, imu_frame: str = "") -> None:
+        self.imu_frame = imu_frame
+        self._lock = threading.Lock()
+        self._it: list[int] = []
+        self._if: list[float] = []
+        self._ot: list[int] = []
+        self._ox: list[float] = []
+        self._ov: list[float] = []
+        self.counters = InputCounters()
+        self.max_odom_x = -math.inf
+
+    def add_imu(self, t_ns: int, fz: float, frame_id: str = "") -> None:
+        c = self.counters
+        c.imu += 1
+        if not math.isfinite(fz):
+            c.rejected["non_finite"] += 1
+            return
+        if abs(fz) > MAX_ABS_SPECIFIC_FORCE:
+            c.rejected["absurd"] += 1
+            return
+        if self.imu_frame and frame_id != self.imu_frame:
+            c.rejected["wrong_frame"] += 1
+            return
+        with self._lock:
+            self._it.append(t_ns)
+            self._if.append(fz)
+
+    def add_odom(self, t_ns: int, x: float, v: float) -> None:
+        self.counters.odom += 1
+        if not (math.isfinite(x) and math.isfinite(v)):
+            self.counters.rejected["non_finite"] += 1
+            return
+        with self._lock:
+            self._ot.append(t_ns)
+            self._ox.append(x)
+            self._ov.append(v)
+        self.max_odom_x = max(self.max_odom_x, x)
+
+    def snapshot(self, dt: float, t0_ns: int | None) -> Measurements | None:
+        with self._lock:
+            it, fz = np.array(self._it, dtype=np.int64), np.array(self._if)
+            ot, ox, ov = np.array(self._ot, dtype=np.int64), np.array(self._ox), np.array(self._ov)
+        try:
+            return to_grid(clean(it, fz, ot, ox, ov), dt, t0_ns)
+        except BagError:
+            return None  # not enough data yet
+
+    def trim_before(self, t_ns: int, odom_margin_ns: int = 1_000_000_000) -> None:
+        """Forget IMU samples before t_ns and odometry well before it."""
+        with self._lock:
+            k = int(np.searchsorted(np.array(self._it, dtype=np.int64), t_ns)) if self._it else 0
+            del self._it[:k], self._if[:k]
+            ot = np.array(self._ot, dtype=np.int64)
+            k = max(0, int(np.searchsorted(ot, t_ns - odom_margin_ns)) - 1) if ot.size else 0
+            del self._ot[:k], self._ox[:k], self._ov[:k]
+
+    def __len__(self) -> int:
+        return len(self._it)
+
+
+class LiveInference:
+    """Queues ready phases (bounded backlog, oldest dropped with a reason) and runs them in order."""
+
+    def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, backlog: int = 4, solver: str = "ce",
+                 on_result: Callable[[PhaseResult, tuple[dict, dict] | None], None] | None = None) -> None:
+        self.cfg = cfg
+        self.pipeline = Pipeline(cfg, out, seed=seed, solver=solver)
+        self.backlog = backlog
+        self.on_result = on_result
+        self.dropped = 0
+        self.last_solve_s = float("nan")
+        self.output_error: str | None = None
+        self._t0_ns: int | None = None
+        self._s_first: int | None = None
+        self._next = 0
+        self._queue: deque[tuple[PhaseSpec, Measurements]] = deque()
+        self._cv = threading.Condition()
+        self._record_lock = threading.Lock()
+        self._stop = False
+        self._busy = False
+        self._worker = threading.Thread(target=self._work, name="tsma-worker", daemon=True)
+        self._worker.start()
+
+    # -- feeding ---------------------------------------------------------------------------
+    def _next_end(self) -> float:
+        ph, tr = self.cfg.phases, self.cfg.track
+        s0 = self._s_first + self._next * ph.kept
+        return tr.chainage(s0 + ph.known + ph.kept + ph.window_extra)
+
+    def poll(self, inp: LiveInput) -> int:
+        """Queue every phase whose data are complete; returns how many were queued."""
+        if self._s_first is not None and inp.max_odom_x < self._next_end():
+            return 0
+        meas = inp.snapshot(self.cfg.integrator.dt, self._t0_ns)
+        if meas is None:
+            return 0
+        if self._t0_ns is None:
+            self._t0_ns = meas.t0_ns
+            self._s_first = first_sleeper(float(meas.chainage[0]), self.cfg)
+            self.pipeline.s_first = self._s_first
+        queued = 0
+        while (sp := spec(self._next, self._s_first, meas.chainage, self.cfg, meas.j_base)) is not None:
+            self._enqueue(sp, meas)
+            self._next = sp.index + 1
+            queued += 1
+            # keep what the next phase needs: from its state sample on
+            keep_j = sp.j_win1 - 2
+            inp.trim_before(self._t0_ns + keep_j * int(round(self.cfg.integrator.dt * 1e9)))
+        return queued
+
+    def _enqueue(self, sp: PhaseSpec, meas: Measurements) -> None:
+        with self._cv:
+            if len(self._queue) >= self.backlog:
+                old, _ = self._queue.popleft()
+                self.dropped += 1
+                self._record(self._dropped_result(old, "backlog full: inference fell behind, oldest pending "
+                                                       "phase dropped"), None)
+            self._queue.append((sp, meas))
+            self._cv.notify()
+
+    def _dropped_result(self, sp: PhaseSpec, reason: str) -> PhaseResult:
+        ph, tr = self.cfg.phases, self.cfg.track
+        first = sp.s0 + ph.known
+        return PhaseResult(sp.index, tr.chainage(first), tr.chainage(first + ph.kept), "skipped", reason)
+
+    # -- the worker --------------------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while not self._queue and not self._stop:
+                    self._cv.wait()
+                if self._stop and not self._queue:
+                    return
+                if self._stop:
+                    return
+                sp, meas = self._queue.popleft()
+                self._busy = True
+            try:
+                r = self.pipeline.stepper.run(sp, meas)
+                self.last_solve_s = r.wall_s
+                t_ns = meas.t0_ns + int(round((sp.j_obj1 - 1) * meas.dt * 1e9))
+                self._record(r, t_ns)
+            finally:
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()
+
+    def _record(self, r: PhaseResult, t_ns: int | None) -> None:
+        with self._record_lock:
+            msgs = None
+            try:
+                msgs = self.pipeline.record(r, t_ns or 0)
+                self.output_error = None
+            except OSError as exc:
+                self.output_error = f"cannot write outputs: {exc.strerror or exc}"
+                if r.status == "inferred":
+                    from .io import messages
+                    from .io.outputs import ProfileStore
+
+                    store = getattr(self, "_fallback_store", None) or ProfileStore()
+                    self._fallback_store = store
+                    store.add(r)
+                    msgs = (messages.stiffness_array(r.chainage, r.stiffness, r.stddev),
+                            messages.stiffness_array(*store.arrays()))
+            self.pipeline.next_index = max(self.pipeline.next_index, r.index + 1)
+        if self.on_result is not None:
+            try:
+                self.on_result(r, msgs)
+            except Exception as exc:  # a publishing fault must not stop the worker
+                self.output_error = f"publishing failed: {exc}"
+
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def pending(self) -> int:
+        with self._cv:
+            return len(self._queue) + (1 if self._busy else 0)
+
+    def wait_idle(self, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        with self._cv:
+            while self._queue or self._busy:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cv.wait(left)
+        return True
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Finish the phase in progress; record every phase still pending as skipped."""
+        with self._cv:
+            pending = list(self._queue)
+            self._queue.clear()
+            self._stop = True
+            self._cv.notify_all()
+        self._worker.join(timeout)
+        for sp, _ in pending:
+            self._record(self._dropped_result(sp, "node shut down before this phase was inferred"), None)

@@ -1,0 +1,250 @@
+"""tsma_node: live TSMA on the train, a thin rclpy adapter over tsma_ros.live and the pipeline.
+
+Subscribes to the bogie IMU and odometry (sensor-data QoS), hands complete phases to a worker
+thread, publishes /tsma/stiffness per phase, /tsma/profile (transient local) and /diagnostics at
+1 Hz, and writes everything to its output folder as it goes.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Imu
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from .config import ConfigError, make_config
+from .inference.phases import PhaseResult
+from .io.outputs import OutputDir
+from .live import LiveInference, LiveInput
+from .params import NodeParam, node_params
+from .pipeline import SOLVERS
+
+BIG = 1e300
+
+
+class StartupError(RuntimeError):
+    """An invalid parameter: the node does not start."""
+
+
+def _descriptor(p: NodeParam) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=p.description, read_only=p.read_only)
+    if isinstance(p.default, bool) or isinstance(p.default, str):
+        return d
+    if isinstance(p.default, int):
+        d.integer_range = [IntegerRange(from_value=int(p.min_value if p.min_value is not None else -(2**62)),
+                                        to_value=int(p.max_value if p.max_value is not None else 2**62), step=0)]
+    elif isinstance(p.default, float):
+        d.floating_point_range = [FloatingPointRange(
+            from_value=float(p.min_value if p.min_value is not None else -BIG),
+            to_value=float(p.max_value if p.max_value is not None else BIG), step=0.0)]
+    return d
+
+
+def to_ros_array(msg: dict) -> Float64MultiArray:
+    out = Float64MultiArray()
+    out.layout.dim = [MultiArrayDimension(label=d["label"], size=d["size"], stride=d["stride"])
+                      for d in msg["layout"]["dim"]]
+    out.layout.data_offset = msg["layout"]["data_offset"]
+    out.data = [float(v) for v in msg["data"]]
+    return out
+
+
+def soft_spots(c: np.ndarray, k: np.ndarray, fraction: float,
+               half_window: int = 15) -> list[tuple[float, float, float]]:
+    """Sleepers below ``fraction`` of the median of the 2*half_window+1 sleepers around them."""
+    spots = []
+    for i in range(k.size):
+        lo, hi = max(0, i - half_window), min(k.size, i + half_window + 1)
+        med = float(np.median(k[lo:hi]))
+        if k[i] < fraction * med:
+            spots.append((float(c[i]), float(k[i]), med))
+    return spots
+
+
+class TsmaNode(Node):
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__("tsma_node", **node_kwargs)
+        self._params = {p.name: p for p in node_params()}
+        for p in self._params.values():
+            self.declare_parameter(p.name, p.default, _descriptor(p))
+        self.cfg = self._read_config()
+        g = self.get_parameter
+        solver = g("solver").value
+        if solver not in SOLVERS:
+            raise StartupError(f"solver must be one of {', '.join(SOLVERS)}, got '{solver}'")
+        self.soft_fraction = float(g("soft_spot_fraction").value)
+        try:
+            self.out = OutputDir(g("output_dir").value)
+        except OSError as exc:
+            raise StartupError(f"cannot open output_dir '{g('output_dir').value}': {exc.strerror or exc}") from None
+        self.input = LiveInput(g("imu_frame").value)
+        self.live = LiveInference(self.cfg, self.out, seed=int(g("seed").value), backlog=int(g("backlog").value),
+                                  solver=solver, on_result=self._on_result)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        sensor_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                durability=DurabilityPolicy.VOLATILE)
+        self.create_subscription(Imu, g("imu_topic").value, self._on_imu, sensor_qos)
+        self.create_subscription(Odometry, g("odom_topic").value, self._on_odom, sensor_qos)
+        self.pub_stiffness = self.create_publisher(
+            Float64MultiArray, "/tsma/stiffness",
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
+        self.pub_profile = self.create_publisher(
+            Float64MultiArray, "/tsma/profile",
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(float(g("poll_period").value), self._poll)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._rate_mark = (time.monotonic(), 0, 0)
+        self._spots: list[tuple[float, float, float]] = []
+        self.get_logger().info(
+            f"tsma_node: solver {solver}, population {self.cfg.ce.population}, phases of {self.cfg.phases.kept} "
+            f"sleepers; listening on {g('imu_topic').value} and {g('odom_topic').value}; "
+            f"writing to {self.out.path}")
+
+    # -- parameters -------------------------------------------------------------------------
+    def _read_config(self):
+        sections: dict[str, dict] = {}
+        for name in self._params:
+            if "." in name:
+                sec, key = name.split(".", 1)
+                sections.setdefault(sec, {})[key] = self.get_parameter(name).value
+        try:
+            return make_config(sections)
+        except ConfigError as exc:
+            raise StartupError(str(exc)) from None
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        for p in params:
+            if p.name == "soft_spot_fraction" and not 0.0 < float(p.value) <= 1.0:
+                return SetParametersResult(successful=False, reason="soft_spot_fraction must be in (0, 1]")
+            if p.name == "backlog" and int(p.value) < 1:
+                return SetParametersResult(successful=False, reason="backlog must be >= 1")
+        for p in params:
+            if p.name == "soft_spot_fraction":
+                self.soft_fraction = float(p.value)
+            elif p.name == "backlog":
+                self.live.backlog = int(p.value)
+        return SetParametersResult(successful=True)
+
+    # -- input: append only -----------------------------------------------------------------
+    def _on_imu(self, msg: Imu) -> None:
+        st = msg.header.stamp
+        self.input.add_imu(st.sec * 1_000_000_000 + st.nanosec, msg.linear_acceleration.z, msg.header.frame_id)
+
+    def _on_odom(self, msg: Odometry) -> None:
+        st = msg.header.stamp
+        self.input.add_odom(st.sec * 1_000_000_000 + st.nanosec, msg.pose.pose.position.x,
+                            msg.twist.twist.linear.x)
+
+    def _poll(self) -> None:
+        self.live.poll(self.input)
+
+    # -- output -----------------------------------------------------------------------------
+    def _on_result(self, r: PhaseResult, msgs: tuple[dict, dict] | None) -> None:
+        if r.status != "inferred":
+            self.get_logger().warning(f"phase {r.index} ({r.start_m:.1f}-{r.end_m:.1f} m) {r.status}: {r.reason}")
+            return
+        if msgs is not None:
+            stiff, prof = msgs
+            rows = np.asarray(prof["data"]).reshape(-1, 3)
+            self._spots = soft_spots(rows[:, 0], rows[:, 1], self.soft_fraction)
+            if not self.context.ok():
+                return  # shutting down: the phase is in the files, there is no one to publish to
+            try:
+                self.pub_stiffness.publish(to_ros_array(stiff))
+                self.pub_profile.publish(to_ros_array(prof))
+            except RCLError as exc:  # context shut down between the check and here
+                self.get_logger().warning(f"phase {r.index} not published: {exc}")
+                return
+        self.get_logger().info(f"phase {r.index} inferred: {r.start_m:.1f}-{r.end_m:.1f} m in {r.wall_s:.2f} s")
+
+    def _publish_diagnostics(self) -> None:
+        now = time.monotonic()
+        t_prev, imu_prev, odom_prev = self._rate_mark
+        c = self.input.counters
+        span = max(now - t_prev, 1e-9)
+        imu_rate, odom_rate = (c.imu - imu_prev) / span, (c.odom - odom_prev) / span
+        self._rate_mark = (now, c.imu, c.odom)
+        s = self.live.pipeline.summary
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+
+        def kv(pairs):
+            return [KeyValue(key=k, value=str(v)) for k, v in pairs]
+
+        inp = DiagnosticStatus(level=DiagnosticStatus.OK, name="tsma_node: input", hardware_id="bogie_imu",
+                               message="receiving" if imu_rate > 0 else "no IMU data")
+        if imu_rate == 0:
+            inp.level = DiagnosticStatus.WARN
+        inp.values = kv([("imu_rate_hz", f"{imu_rate:.1f}"), ("odom_rate_hz", f"{odom_rate:.1f}"),
+                         ("imu_received", c.imu), ("odom_received", c.odom),
+                         ("rejected_samples", sum(c.rejected.values()))]
+                        + [(f"rejected_{k}", v) for k, v in c.rejected.items()])
+        inf = DiagnosticStatus(level=DiagnosticStatus.OK, name="tsma_node: inference", hardware_id="tsma",
+                               message=f"{s.inferred} phases inferred")
+        if self.live.output_error:
+            inf.level, inf.message = DiagnosticStatus.ERROR, self.live.output_error
+        elif self.live.dropped:
+            inf.level, inf.message = DiagnosticStatus.WARN, f"{self.live.dropped} phases dropped (backlog full)"
+        inf.values = kv([("phases_inferred", s.inferred), ("phases_skipped", s.skipped), ("phases_failed", s.failed),
+                         ("phases_pending", self.live.pending), ("phases_dropped", self.live.dropped),
+                         ("sleepers_inferred", s.sleepers), ("last_solve_s", f"{self.live.last_solve_s:.3f}"),
+                         ("real_time_factor", f"{s.rtf:.3f}")])
+        arr.status = [inp, inf]
+        for ch, k, med in self._spots:
+            st = DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"tsma_node: soft spot at {ch:.2f} m",
+                                  hardware_id="track",
+                                  message=f"sleeper at {ch:.2f} m: {k / 1e6:.1f} MN/m, "
+                                          f"{100 * k / med:.0f}% of the local median")
+            st.values = kv([("chainage_m", f"{ch:.3f}"), ("stiffness_n_per_m", f"{k:.0f}"),
+                            ("local_median_n_per_m", f"{med:.0f}")])
+            arr.status.append(st)
+        self.pub_diag.publish(arr)
+
+    def shutdown(self) -> None:
+        """Finish the phase in progress, record pending phases, close the files."""
+        self.live.stop()
+        self.out.close()
+        c = self.input.counters
+        s = self.live.pipeline.summary
+        self.get_logger().info(
+            f"stopped: received {c.imu} IMU and {c.odom} odometry messages, rejected {sum(c.rejected.values())}; "
+            f"phases {s.inferred} inferred, {s.skipped} skipped ({self.live.dropped} dropped), {s.failed} failed")
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    try:
+        node = TsmaNode()
+    except (StartupError, rclpy.exceptions.InvalidParameterValueException,
+            rclpy.exceptions.ParameterException) as exc:
+        print(f"tsma_node: error: {exc}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.shutdown()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""The node's parameters: names, defaults, descriptions and ranges, derived from the Config sections.
+
+No ROS imports here, so config/tsma.yaml can be generated and checked without rclpy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from .config import Config
+
+SECTIONS = ("vehicle", "track", "integrator", "ce", "phases")
+SIGNED = {"track.sleeper_offset", "ce.A_mean", "ce.C_mean"}
+
+DESCRIPTIONS = {
+    "vehicle.mc": "quarter of the carriage body mass, kg (Table 1)",
+    "vehicle.mb": "half the bogie frame mass, kg",
+    "vehicle.mw": "wheelset mass, kg",
+    "vehicle.cp": "primary suspension damping, Ns/m",
+    "vehicle.cs": "secondary suspension damping, Ns/m",
+    "vehicle.kp": "primary suspension stiffness, N/m",
+    "vehicle.ks": "secondary suspension stiffness, N/m",
+    "vehicle.kH": "constant Hertzian contact stiffness, N/m",
+    "track.E": "rail Young's modulus, N/m^2 (Table 2)",
+    "track.I_single": "second moment of area of one rail, m^4 (doubled for the planar model)",
+    "track.mu_single": "mass per length of one rail, kg/m (doubled for the planar model)",
+    "track.sleeper_spacing": "sleeper spacing Ls, m",
+    "track.sleeper_offset": "chainage of sleeper 0, m",
+    "track.support_damping": "viscous damping per sleeper support, both rails, Ns/m",
+    "integrator.dt": "model time step, s (the IMU grid)",
+    "integrator.theta": "Wilson-theta parameter (>= 1.37 for unconditional stability)",
+    "ce.population": "cross-entropy population per generation",
+    "ce.elite": "elite size that updates the sampling distribution",
+    "ce.max_generations": "generation limit of one CE run",
+    "ce.max_runs": "restart limit while waiting for two runs to agree",
+    "ce.max_retries": "retries of a phase whose fit stays far above the noise floor",
+    "phases.known": "sleepers behind the fitted section, from earlier phases",
+    "phases.kept": "sleepers kept per phase (the step)",
+    "phases.lookahead": "fitted sleepers beyond the kept ones",
+    "phases.window_extra": "look-ahead sleepers also crossed for the objective",
+    "phases.max_gap_samples": "longest IMU dropout (samples) inside a phase before it is skipped",
+    "phases.min_speed": "no inference below this speed, m/s",
+}
+
+
+@dataclass(frozen=True)
+class NodeParam:
+    name: str
+    default: Any
+    description: str
+    read_only: bool = True
+    min_value: float | None = None
+    max_value: float | None = None
+
+
+def node_params(cfg: Config | None = None) -> list[NodeParam]:
+    cfg = cfg or Config()
+    out = [
+        NodeParam("imu_topic", "/bogie/imu", "bogie accelerometer topic (sensor_msgs/Imu)"),
+        NodeParam("odom_topic", "/odom", "odometry topic (nav_msgs/Odometry), x = chainage"),
+        NodeParam("imu_frame", "", "accept IMU samples of this frame only ('' accepts any)"),
+        NodeParam("output_dir", "tsma_out", "folder for profile.csv, phases.csv and stiffness.mcap"),
+        NodeParam("solver", "ce", "inference solver: ce (the paper's cross-entropy)"),
+        NodeParam("seed", 0, "random seed of the CE sampling (per phase: [seed, phase])", min_value=0,
+                  max_value=2**31 - 1),
+        NodeParam("backlog", 4, "pending phases kept when inference falls behind; the oldest is dropped",
+                  read_only=False, min_value=1, max_value=1000),
+        NodeParam("soft_spot_fraction", 0.7, "a sleeper below this fraction of the local median is a soft spot",
+                  read_only=False, min_value=0.05, max_value=1.0),
+        NodeParam("poll_period", 0.05, "seconds between checks for a complete phase", min_value=0.001,
+                  max_value=10.0),
+    ]
+    for sec in SECTIONS:
+        obj = getattr(cfg, sec)
+        for f in dataclasses.fields(obj):
+            name = f"{sec}.{f.name}"
+            v = getattr(obj, f.name)
+            lo = None if name in SIGNED else (0.0 if isinstance(v, float) else 0)
+            out.append(NodeParam(name, v, DESCRIPTIONS.get(name, f"{sec} setting {f.name} (see docs/method.md)"),
+                                 min_value=lo))
+    return out
+
+
+def _yaml_value(v: Any) -> str:
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, bool):
+        return str(v).lower()
+    return repr(v) if isinstance(v, float) else str(v)
+
+
+def yaml_text(node_name: str = "tsma_node") -> str:
+    """config/tsma.yaml: every default in the ros__parameters layout (sections as nested maps)."""
+    lines = [f"{node_name}:", "  ros__parameters:"]
+    section = None
+    for p in node_params():
+        if "." in p.name:
+            sec, key = p.name.split(".", 1)
+            if sec != section:
+                lines.append(f"    {sec}:")
+                section = sec
+            lines.append(f"      {key}: {_yaml_value(p.default)}  # {p.description}")
+        else:
+            lines.append(f"    {p.name}: {_yaml_value(p.default)}  # {p.description}")
+    return "\n".join(lines) + "\n"
