@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import dip_profile, make_bag
 
 rclpy = pytest.importorskip("rclpy")
@@ -102,6 +101,7 @@ def test_params_file_loads_and_sigterm_exits_0(tmp_path):
 
 
 def test_in_process_round_trip(tmp_path, bag):
+    from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
@@ -109,7 +109,6 @@ def test_in_process_round_trip(tmp_path, bag):
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import Imu
     from std_msgs.msg import Float64MultiArray
-    from diagnostic_msgs.msg import DiagnosticArray
 
     from tsma_ros.io.bag_reader import read_bag
     from tsma_ros.node import TsmaNode
