@@ -39,6 +39,8 @@ tsma_node:
       C_std: 100000000.0  # ce setting C_std (see docs/method.md)
       D_mean: 60000000.0  # ce setting D_mean (see docs/method.md)
       D_std: 20000000.0  # ce setting D_std (see docs/method.md)
+      baseline_drift: 0.0  # relative prior std of later phases' baseline around phase 1's (0: fixed)
+      feature_significance: 10.0  # objective gain (noise variances) a fitted change must bring to be kept
       B_min: 0.3  # ce setting B_min (see docs/method.md)
       k_floor: 1000000.0  # ce setting k_floor (see docs/method.md)
       smoothing: 0.8  # ce setting smoothing (see docs/method.md)
@@ -47,7 +49,7 @@ tsma_node:
       agree_tol: 0.05  # ce setting agree_tol (see docs/method.md)
       agree_objective: 0.02  # ce setting agree_objective (see docs/method.md)
       max_runs: 5  # restart limit while waiting for two runs to agree
-      retry_factor: 3.0  # ce setting retry_factor (see docs/method.md)
+      retry_factor: 3.0  # retry a phase whose objective stays above this many noise floors
       max_retries: 1  # retries of a phase whose fit stays far above the noise floor
     phases:
       known: 15  # sleepers behind the fitted section, from earlier phases

@@ -79,6 +79,13 @@ class CrossEntropy:
     C_std: float = 1.0e8
     D_mean: float = 60.0e6  # phase-1 baseline, N/m (our choice; the paper gives none)
     D_std: float = 20.0e6
+    # Later phases re-fit the baseline, starting from the previous phase's, under a Gaussian prior
+    # around phase 1's with this relative std: it may follow the track locally but cannot drift
+    # away; 0 keeps phase 1's baseline fixed.
+    baseline_drift: float = 0.0
+    # A fitted change is kept only if it lowers the objective by more than this many noise
+    # variances against no change at all: CE always finds some Gaussian, even in pure noise.
+    feature_significance: float = 10.0
     B_min: float = 0.3  # sleepers; keeps widths physical (B > 0)
     k_floor: float = 1.0e6  # N/m; keeps every stiffness positive
     smoothing: float = 0.8  # weight of the new elite statistics in the update
@@ -154,7 +161,8 @@ def _validate(cfg: Config) -> None:
         if not getattr(getattr(cfg, sec), name) > 0:
             raise ConfigError(f"{sec}.{name} must be > 0, got {getattr(getattr(cfg, sec), name)}")
     for sec, name in [("vehicle", "cp"), ("vehicle", "cs"), ("track", "support_damping"),
-                      ("ce", "D_std"), ("phases", "max_gap_samples"), ("phases", "min_speed"),
+                      ("ce", "D_std"), ("ce", "baseline_drift"), ("ce", "feature_significance"),
+                      ("phases", "max_gap_samples"), ("phases", "min_speed"),
                       ("phases", "window_extra")]:
         if getattr(getattr(cfg, sec), name) < 0:
             raise ConfigError(f"{sec}.{name} must be >= 0")

@@ -91,7 +91,8 @@ class PhaseStepper:
         self.cfg = cfg
         self.seed = seed
         self.known: dict[int, float] = {}
-        self.baseline: float | None = None
+        self.baseline: float | None = None  # the template's baseline in the last phase
+        self.anchor: float | None = None  # phase 1's baseline: the prior mean of every later one
         self._state: np.ndarray | None = None  # (3, n) at grid sample _state_j, for model start _state_s0
         self._state_j = -1
         self._state_s0 = 0
@@ -145,7 +146,8 @@ class PhaseStepper:
         target = meas.acc[j_state + 1 : sp.j_obj1]
         mask = meas.valid[j_state + 1 : sp.j_obj1].astype(float)
         n_obj = float(mask.sum())
-        with_baseline = self.baseline is None
+        first = self.baseline is None
+        with_baseline = first or ce.baseline_drift > 0
         base = None if with_baseline else self.baseline
         fallback = self.baseline if self.baseline is not None else ce.D_mean
         known = np.array([self.known.get(int(s), np.nan) for s in s_model[: ph.known]])
@@ -158,15 +160,23 @@ class PhaseStepper:
                 kn = np.where(np.isfinite(known)[None, :], kn, params[:, template.D : template.D + 1])
             return np.concatenate([kn, fit], axis=1)
 
+        sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt)
+
         def objective(params: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(profiles(params), x_local, cfg, state)
-            return ((acc - target[None, :]) ** 2 * mask[None, :]).sum(axis=1)
+            o = ((acc - target[None, :]) ** 2 * mask[None, :]).sum(axis=1)
+            if with_baseline and not first:  # MAP: the baseline's prior around phase 1's, in objective units
+                o = o + sigma2 * ((params[:, template.D] - self.anchor) / (ce.baseline_drift * self.anchor)) ** 2
+            return o
 
-        sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt)
         floor = max(n_obj * sigma2, 1e-30)
         mean0, std0 = template.initial_distribution(ce, with_baseline)
-        if with_baseline and np.isfinite(known).any():
-            mean0[template.D] = float(np.nanmedian(known))
+        if first:
+            if np.isfinite(known).any():
+                mean0[template.D] = float(np.nanmedian(known))
+        elif with_baseline:
+            mean0[template.D] = self.baseline
+            std0[template.D] = ce.baseline_drift * self.baseline
         a_range = (-float(ph.known), float(ph.fitted + ph.known))
 
         def sanitize(p: np.ndarray) -> np.ndarray:
@@ -176,12 +186,32 @@ class PhaseStepper:
         result = cross_entropy.minimize(objective, mean0, std0, ce, rng, sanitize)
         sims, gens, retries = result.simulations, result.generations, 0
         first_ratio = result.best_objective / floor
+        # A poor fit is most often CE settling on a change of the wrong sign (a wide stiff zone
+        # and a shallow soft one look alike to the bogie at first), so each retry restarts CE from
+        # both signs of the scale, with the location spread over the fitted section.
         while result.best_objective > ce.retry_factor * floor and retries < ce.max_retries:
             retries += 1
-            again = cross_entropy.minimize(objective, mean0, std0 * 1.5, ce, rng, sanitize)
-            sims, gens = sims + again.simulations, gens + again.generations
-            if again.best_objective < result.best_objective:
-                result = again
+            for sign in (1.0, -1.0):
+                start = mean0.copy()
+                start[template.C] = sign * std0[template.C]
+                start[template.A] = ph.fitted / 3.0 * retries
+                again = cross_entropy.minimize(objective, start, std0, ce, rng, sanitize)
+                sims, gens = sims + again.simulations, gens + again.generations
+                if again.best_objective < result.best_objective:
+                    result = again
+        notes = []
+        if retries:
+            notes.append(f"retried {retries}x: objective was {first_ratio:.1f}x the noise floor, "
+                         f"now {result.best_objective / floor:.1f}x")
+        if ce.feature_significance > 0:
+            flat = result.best.copy()
+            flat[template.C] = 0.0
+            flat_objective = float(objective(flat[None, :])[0])
+            sims += 1
+            gain = flat_objective - result.best_objective
+            if gain < ce.feature_significance * sigma2:
+                result.best, result.best_objective = flat, flat_objective
+                notes.append(f"no significant change: the fit gained {gain / sigma2:.1f} noise variances")
         best_k = profiles(result.best[None, :])[0]
         elite_k = profiles(result.elite)
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
@@ -191,6 +221,8 @@ class PhaseStepper:
             self.known[int(s)] = float(k)
         if with_baseline:
             self.baseline = float(result.best[template.D])
+        if first:
+            self.anchor = self.baseline
         res.chainage = tr_chainage(cfg, s_model[kept])
         res.stiffness = best_k[kept].copy()
         res.stddev = elite_k[:, kept].std(axis=0, ddof=1)
@@ -202,9 +234,7 @@ class PhaseStepper:
         res.fit_acc = run.bogie_acc
         res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
         res.length_m = ph.kept * cfg.track.sleeper_spacing
-        if retries:
-            res.reason = (f"retried {retries}x: objective was {first_ratio:.1f}x the noise floor, "
-                          f"now {result.best_objective / floor:.1f}x")
+        res.reason = "; ".join(notes)
 
     def _carry(self, state: np.ndarray, sp: PhaseSpec, _chainage: float) -> None:
         ph = self.cfg.phases
