@@ -4,7 +4,7 @@ tsma_node:
     odom_topic: "/odom"  # odometry topic (nav_msgs/Odometry), x = chainage
     imu_frame: ""  # accept IMU samples of this frame only ('' accepts any)
     output_dir: "tsma_out"  # folder for profile.csv, phases.csv and stiffness.mcap
-    solver: "ce"  # inference solver: ce (the paper's cross-entropy)
+    solver: "ce"  # inference solver: ce (the paper's cross-entropy) or lsq (least squares, CE fallback)
     seed: 0  # random seed of the CE sampling (per phase: [seed, phase])
     backlog: 4  # pending phases kept when inference falls behind; the oldest is dropped
     soft_spot_fraction: 0.7  # a sleeper below this fraction of the local median is a soft spot

@@ -261,3 +261,25 @@ def test_existing_nonempty_output_needs_force(tmp_path, capsys):
     (tmp_path / "o" / "x").write_text("x")
     assert main(["replay", str(tmp_path / "bag"), "--out", str(tmp_path / "o")]) == 2
     shutil.rmtree(tmp_path / "o")
+
+
+def test_lsq_solver_reproduces_the_truth_and_gives_a_spread(replayed, tmp_path):
+    prof, d, _ = replayed
+    assert main(["replay", str(d / "bag"), "--out", str(tmp_path / "lsq"), "--solver", "lsq", "--quiet"]) == 0
+    data = np.genfromtxt(tmp_path / "lsq" / "profile.csv", delimiter=",", names=True)
+    kt = np.interp(data["chainage_m"], prof.chainage, prof.stiffness)
+    assert metrics.relative_rms(kt, data["stiffness_n_per_m"]) < 0.03
+    assert abs(data["chainage_m"][np.argmin(data["stiffness_n_per_m"])] - prof.chainage[50]) <= 2 * 0.545
+    assert np.all(np.isfinite(data["stddev_n_per_m"])) and np.all(data["stddev_n_per_m"] >= 0)
+
+
+def test_significance_test_keeps_uniform_track_flat(tmp_path):
+    flat = dip_profile(n=62, depth=0.0)
+    make_bag(tmp_path / "bag", flat, noise=0.03)
+    assert main(["replay", str(tmp_path / "bag"), "--out", str(tmp_path / "o"), "--population", "30",
+                 "--quiet"]) == 0
+    with open(tmp_path / "o" / "phases.csv") as fh:
+        ph = list(csv.DictReader(fh))
+    assert "no significant change" in ph[0]["reason"]
+    data = np.genfromtxt(tmp_path / "o" / "profile.csv", delimiter=",", names=True)
+    assert np.ptp(data["stiffness_n_per_m"]) < 1e-6 * 60e6  # one level, no spurious bump

@@ -122,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--imu-topic", default="/bogie/imu")
     r.add_argument("--odom-topic", default="/odom")
-    r.add_argument("--solver", default="ce", choices=["ce"])
+    r.add_argument("--solver", default="ce", choices=["ce", "lsq"],
+                   help="ce: the paper's cross-entropy (default); lsq: trust-region least squares, CE fallback")
     r.add_argument("--config", default=None)
     r.add_argument("--force", action="store_true", help="start again in an existing output folder")
     r.add_argument("--quiet", action="store_true")

@@ -13,11 +13,9 @@ import numpy as np
 
 from .config import Config
 from .inference import metrics
-from .inference.phases import PhaseResult, PhaseSpec, PhaseStepper, first_sleeper, spec
+from .inference.phases import SOLVERS, PhaseResult, PhaseSpec, PhaseStepper, first_sleeper, spec
 from .io.measurements import Measurements
 from .io.outputs import OutputDir
-
-SOLVERS = ("ce",)
 
 
 @dataclass
@@ -59,7 +57,7 @@ class Pipeline:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         self.cfg = cfg
         self.out = out
-        self.stepper = PhaseStepper(cfg, seed)
+        self.stepper = PhaseStepper(cfg, seed, solver)
         self.results: list[PhaseResult] = []
         self.s_first: int | None = None
         self.next_index = 0

@@ -24,7 +24,9 @@ import numpy as np
 from ..config import Config
 from ..io.measurements import Measurements
 from ..model import simulation
-from . import cross_entropy, metrics, template
+from . import cross_entropy, least_squares, metrics, template
+
+SOLVERS = ("ce", "lsq")
 
 
 @dataclass(frozen=True)
@@ -87,9 +89,13 @@ def spec(index: int, s_first: int, chainage: np.ndarray, cfg: Config, j_base: in
 class PhaseStepper:
     """TSMA state between phases: known sleepers, the baseline and the carried dynamic state."""
 
-    def __init__(self, cfg: Config, seed: int = 0) -> None:
+    def __init__(self, cfg: Config, seed: int = 0, solver: str = "ce") -> None:
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         self.cfg = cfg
         self.seed = seed
+        self.solver = solver
+        self._last_params: np.ndarray | None = None  # previous phase's best, for a warm start
         self.known: dict[int, float] = {}
         self.baseline: float | None = None  # the template's baseline in the last phase
         self.anchor: float | None = None  # phase 1's baseline: the prior mean of every later one
@@ -183,13 +189,27 @@ class PhaseStepper:
             return template.make_physical(p, base, ce, a_range)
 
         rng = np.random.default_rng([self.seed, sp.index])
-        result = cross_entropy.minimize(objective, mean0, std0, ce, rng, sanitize)
-        sims, gens, retries = result.simulations, result.generations, 0
+        param_std = None
+        if self.solver == "lsq":
+            lsq, result = self._lsq(profiles, x_local, target, mask, state, mean0, std0, sanitize, sigma2,
+                                    with_baseline, a_range)
+            sims, gens = lsq.simulations, lsq.iterations
+            param_std = lsq.covariance
+            if result.best_objective > ce.retry_factor * floor:  # fall back on the paper's method
+                fallback_ce = cross_entropy.minimize(objective, mean0, std0, ce, rng, sanitize)
+                sims, gens = sims + fallback_ce.simulations, gens + fallback_ce.generations
+                if fallback_ce.best_objective < result.best_objective:
+                    result, param_std = fallback_ce, None
+        else:
+            result = cross_entropy.minimize(objective, mean0, std0, ce, rng, sanitize)
+            sims, gens = result.simulations, result.generations
+        retries = 0
         first_ratio = result.best_objective / floor
         # A poor fit is most often CE settling on a change of the wrong sign (a wide stiff zone
         # and a shallow soft one look alike to the bogie at first), so each retry restarts CE from
         # both signs of the scale, with the location spread over the fitted section.
-        while result.best_objective > ce.retry_factor * floor and retries < ce.max_retries:
+        while (self.solver == "ce" and result.best_objective > ce.retry_factor * floor
+               and retries < ce.max_retries):
             retries += 1
             for sign in (1.0, -1.0):
                 start = mean0.copy()
@@ -213,7 +233,13 @@ class PhaseStepper:
                 result.best, result.best_objective = flat, flat_objective
                 notes.append(f"no significant change: the fit gained {gain / sigma2:.1f} noise variances")
         best_k = profiles(result.best[None, :])[0]
-        elite_k = profiles(result.elite)
+        if result.elite is not None:
+            stddev = profiles(result.elite).std(axis=0, ddof=1)
+        elif param_std is not None:
+            stddev = _propagate(profiles, result.best, param_std)
+        else:
+            stddev = np.full(best_k.size, np.nan)
+        self._last_params = result.best.copy()
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
         self._carry(run.state, sp_global, 0.0)
         kept = slice(ph.known, ph.known + ph.kept)
@@ -225,7 +251,7 @@ class PhaseStepper:
             self.anchor = self.baseline
         res.chainage = tr_chainage(cfg, s_model[kept])
         res.stiffness = best_k[kept].copy()
-        res.stddev = elite_k[:, kept].std(axis=0, ddof=1)
+        res.stddev = stddev[kept]
         res.params = result.best.copy()
         res.objective = result.best_objective
         res.generations, res.simulations = gens, sims + 1
@@ -235,6 +261,27 @@ class PhaseStepper:
         res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
         res.length_m = ph.kept * cfg.track.sleeper_spacing
         res.reason = "; ".join(notes)
+
+    def _lsq(self, profiles, x_local, target, mask, state, mean0, std0, sanitize, sigma2, with_baseline,
+             a_range):
+        cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
+        w = np.sqrt(mask)
+
+        def residuals(params: np.ndarray) -> np.ndarray:
+            acc, _ = simulation.simulate_batch(profiles(sanitize(params)), x_local, cfg, state)
+            return (acc - target[None, :]) * w[None, :]
+
+        lower = np.array([a_range[0], ce.B_min, -np.inf] + ([2 * ce.k_floor] if with_baseline else []))
+        upper = np.array([a_range[1], 4.0 * ph.fitted, np.inf] + ([np.inf] if with_baseline else []))
+        warm = None
+        if self._last_params is not None and not with_baseline:
+            warm = self._last_params[: template.D].copy()
+            warm[template.A] -= ph.kept  # the same change, seen from the next phase
+        lsq = least_squares.fit(residuals, mean0, std0, lower, upper, sanitize, ph.fitted, sigma2, warm)
+        best = sanitize(lsq.best[None, :])[0]
+        res = cross_entropy.CEResult(best, lsq.best_objective, None, None, best, lsq.iterations,
+                                     lsq.simulations, 1, True)
+        return lsq, res
 
     def _carry(self, state: np.ndarray, sp: PhaseSpec, _chainage: float) -> None:
         ph = self.cfg.phases
@@ -246,6 +293,15 @@ class PhaseStepper:
         self._state = shifted
         self._state_j = sp.j_win1 - 1
         self._state_s0 = sp.s0 + ph.kept
+
+
+def _propagate(profiles, params: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Standard deviation of each sleeper's stiffness from the parameter covariance (linearised)."""
+    h = 1e-6 * np.maximum(np.abs(params), 1e-3)
+    base = profiles(params[None, :])[0]
+    J = np.stack([(profiles((params + np.eye(params.size)[i] * h[i])[None, :])[0] - base) / h[i]
+                  for i in range(params.size)], axis=1)
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", J, cov, J), 0.0))
 
 
 def _local(sp: PhaseSpec, meas: Measurements) -> PhaseSpec:

@@ -1,0 +1,96 @@
+"""A fast solver for the same template beside CE: trust-region least squares (solver ``lsq``).
+
+Per phase: a coarse batch of starts (a grid over location, width and sign of the change, plus the
+previous phase's change carried forward, plus no change) is simulated as one population; the two
+best seed scipy's trust-region-reflective least squares, whose Jacobian is one batched forward run
+of the perturbed parameters. The caller falls back to CE when the fit stays far above the noise
+floor, so speed is never bought with a derailed profile.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from . import template
+
+
+@dataclass
+class LsqResult:
+    best: np.ndarray
+    best_objective: float
+    covariance: np.ndarray | None  # of the parameters, sigma^2 (J^T J)^-1
+    simulations: int
+    iterations: int
+
+
+def starts(fitted: int, mean0: np.ndarray, std0: np.ndarray, warm: np.ndarray | None) -> np.ndarray:
+    rows = []
+    for a in np.linspace(0.0, fitted - 5.0, 6):
+        for b in (1.5, 4.0):
+            for sign in (-1.0, 1.0):
+                p = mean0.copy()
+                p[template.A], p[template.B], p[template.C] = a, b, sign * std0[template.C]
+                rows.append(p)
+    flat = mean0.copy()
+    flat[template.C] = 0.0
+    rows.append(flat)
+    if warm is not None:
+        rows.append(warm)
+    return np.array(rows)
+
+
+def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, std0: np.ndarray,
+        lower: np.ndarray, upper: np.ndarray, sanitize: Callable[[np.ndarray], np.ndarray], fitted: int,
+        sigma2: float, warm: np.ndarray | None = None, n_starts: int = 2, max_nfev: int = 40) -> LsqResult:
+    """Minimise the sum of squared residuals; residuals_batch maps (P, d) -> (P, T)."""
+    pop = sanitize(starts(fitted, mean0, std0, warm))
+    r0 = residuals_batch(pop)
+    sims = pop.shape[0]
+    obj0 = np.sum(r0**2, axis=1)
+    order = np.argsort(obj0)[:n_starts]
+    scale = std0.copy()
+    best, best_obj, best_jac, iters = pop[order[0]], float(obj0[order[0]]), None, 0
+    cache: dict[bytes, np.ndarray] = {}
+
+    def with_jacobian(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = x.tobytes()
+        if key in cache:
+            return cache[key]
+        h = 1e-4 * scale
+        batch = np.vstack([x[None, :], x[None, :] + np.diag(h)])
+        r = residuals_batch(batch)
+        out = (r[0], ((r[1:] - r[0]) / h[:, None]).T)
+        cache.clear()
+        cache[key] = out
+        return out
+
+    for j in order:
+        x0 = np.clip(pop[j], lower + 1e-9 * scale, upper - 1e-9 * scale)
+        count = {"n": 0}
+
+        def fun(x: np.ndarray, count: dict = count) -> np.ndarray:
+            count["n"] += 1
+            return with_jacobian(x)[0]
+
+        def jac(x: np.ndarray) -> np.ndarray:
+            return with_jacobian(x)[1]
+
+        sol = least_squares(fun, x0, jac=jac, bounds=(lower, upper), method="trf", x_scale=scale,
+                            max_nfev=max_nfev, xtol=1e-6, ftol=1e-8)
+        sims += (len(mean0) + 1) * count["n"]
+        iters += int(sol.nfev)
+        obj = float(np.sum(sol.fun**2))
+        if obj < best_obj:
+            best, best_obj, best_jac = sol.x, obj, sol.jac
+    if best_jac is None:  # no start was improved on: take the Jacobian where we stand
+        best_jac = with_jacobian(np.asarray(best, dtype=float))[1]
+        sims += len(mean0) + 1
+    try:
+        cov = sigma2 * np.linalg.pinv(best_jac.T @ best_jac)
+    except np.linalg.LinAlgError:
+        cov = None
+    return LsqResult(np.asarray(best, dtype=float), best_obj, cov, sims, iters)
