@@ -283,3 +283,23 @@ def test_significance_test_keeps_uniform_track_flat(tmp_path):
     assert "no significant change" in ph[0]["reason"]
     data = np.genfromtxt(tmp_path / "o" / "profile.csv", delimiter=",", names=True)
     assert np.ptp(data["stiffness_n_per_m"]) < 1e-6 * 60e6  # one level, no spurious bump
+
+
+def test_empty_bag_and_wrong_type_exit_2(tmp_path, capsys):
+    from tsma_ros.io.bag_writer import RELIABLE_QOS, BagWriter
+
+    with BagWriter(tmp_path / "empty") as bag:
+        bag.add_topic("/bogie/imu", "sensor_msgs/msg/Imu", RELIABLE_QOS)
+    assert main(["replay", str(tmp_path / "empty"), "--out", str(tmp_path / "o1")]) == 2
+    err = capsys.readouterr().err
+    assert "/bogie/imu" in err and len(err.strip().splitlines()) == 1
+    with BagWriter(tmp_path / "wrong") as bag:
+        bag.add_topic("/bogie/imu", "nav_msgs/msg/Odometry", RELIABLE_QOS)
+        bag.add_topic("/odom", "nav_msgs/msg/Odometry", RELIABLE_QOS)
+        from tsma_ros.io import messages
+
+        bag.write("/bogie/imu", messages.odometry(0, 0.0, 1.0), 0)
+        bag.write("/odom", messages.odometry(0, 0.0, 1.0), 0)
+    assert main(["replay", str(tmp_path / "wrong"), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert "expected sensor_msgs/msg/Imu" in err and len(err.strip().splitlines()) == 1
