@@ -104,11 +104,13 @@ def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
 
 
 def build_cases(quick: bool, track) -> list[Case]:
-    field_len = 80.0 if quick else 150.0
+    # The paper's 350 m field sections would take hours here at population 100 (most field phases
+    # need CE's retries); 75 m of field-like track, five seeds, keeps the whole study near 40 min.
+    field_len = 60.0 if quick else 75.0
     seeds = [0, 1] if quick else [0, 1, 2, 3, 4]
     pops = [25, 100] if quick else [25, 50, 100, 200]
     noises = [0.0, 0.10] if quick else [0.0, 0.01, 0.03, 0.05, 0.10]
-    repeats = 1 if quick else 5
+    repeats = 1 if quick else 3
     cases = [Case("4.1 idealised", "idealised-140m", profiles.idealised_140m(track))]
     fl = profiles.field_like(track, length_m=field_len, seed=7)
     for s in seeds:
@@ -156,9 +158,15 @@ def evaluate(quick: bool = False, out: Path = Path("docs")) -> Path:
     figs = out / "figures"
     figs.mkdir(exist_ok=True)
     t_all = time.perf_counter()
+    done: dict[tuple, dict] = {}
     with tempfile.TemporaryDirectory(prefix="tsma-eval-") as tmp:
         for case in tqdm(cases, unit="case", desc="evaluate"):
-            run_case(case, Path(tmp), base)
+            key = (case.profile.name, case.noise, case.population, case.seed, case.vehicle_uncertainty,
+                   case.uncertainty_seed)
+            if key in done:  # the same run serves several studies (e.g. population 100 = seed 0)
+                case.result = done[key]
+                continue
+            done[key] = run_case(case, Path(tmp), base)
     total = time.perf_counter() - t_all
     studies: dict[str, list[Case]] = {}
     for cs in cases:
