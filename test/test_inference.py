@@ -106,7 +106,7 @@ def test_state_transfer_keeps_acceleration_continuous(cfg):
     run0 = simulation.simulate(prof.stiffness[:45], meas_x[:j1], cfg)
     from tsma_ros.inference.phases import PhaseSpec
 
-    st._carry(run0.state, PhaseSpec(0, 0, 0, j1, j1), 0.0)
+    st._carry(run0.state, PhaseSpec(0, 0, 0, j1, j1))
     x1 = meas_x[j1 - 1 :] - 15 * Ls
     run1 = simulation.simulate(prof.stiffness[15:60], x1, cfg, st._state)
     stitched = np.concatenate([run0.bogie_acc, run1.bogie_acc])

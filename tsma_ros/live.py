@@ -19,9 +19,10 @@ import numpy as np
 
 from .config import Config
 from .inference.phases import PhaseResult, PhaseSpec, first_sleeper, spec
+from .io import messages
 from .io.bag_reader import BagError
 from .io.measurements import MAX_ABS_SPECIFIC_FORCE, Measurements, clean, to_grid
-from .io.outputs import OutputDir
+from .io.outputs import OutputDir, ProfileStore
 from .pipeline import Pipeline
 
 
@@ -107,6 +108,7 @@ class LiveInference:
         self.dropped = 0
         self.last_solve_s = float("nan")
         self.output_error: str | None = None
+        self._published = ProfileStore()  # what was published, kept even when the disk fails
         self._t0_ns: int | None = None
         self._s_first: int | None = None
         self._next = 0
@@ -166,17 +168,17 @@ class LiveInference:
             with self._cv:
                 while not self._queue and not self._stop:
                     self._cv.wait()
-                if self._stop and not self._queue:
-                    return
-                if self._stop:
+                if self._stop:  # stop() has taken the pending phases
                     return
                 sp, meas = self._queue.popleft()
                 self._busy = True
             try:
-                r = self.pipeline.stepper.run(sp, meas)
+                r = self.pipeline.stepper.run(sp, meas)  # never raises: faults come back as 'failed'
                 self.last_solve_s = r.wall_s
                 t_ns = meas.t0_ns + int(round((sp.j_obj1 - 1) * meas.dt * 1e9))
                 self._record(r, t_ns)
+            except Exception as exc:  # the worker must outlive any fault in recording
+                self.output_error = f"{exc.__class__.__name__}: {exc}"
             finally:
                 with self._cv:
                     self._busy = False
@@ -188,17 +190,13 @@ class LiveInference:
             try:
                 msgs = self.pipeline.record(r, t_ns or 0)
                 self.output_error = None
-            except OSError as exc:
+            except OSError as exc:  # disk full or unwritable: report it, keep inferring and publishing
                 self.output_error = f"cannot write outputs: {exc.strerror or exc}"
-                if r.status == "inferred":
-                    from .io import messages
-                    from .io.outputs import ProfileStore
-
-                    store = getattr(self, "_fallback_store", None) or ProfileStore()
-                    self._fallback_store = store
-                    store.add(r)
+            if r.status == "inferred":
+                self._published.add(r)
+                if msgs is None:
                     msgs = (messages.stiffness_array(r.chainage, r.stiffness, r.stddev),
-                            messages.stiffness_array(*store.arrays()))
+                            messages.stiffness_array(*self._published.arrays()))
             self.pipeline.next_index = max(self.pipeline.next_index, r.index + 1)
         if self.on_result is not None:
             try:

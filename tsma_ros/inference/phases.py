@@ -241,7 +241,7 @@ class PhaseStepper:
             stddev = np.full(best_k.size, np.nan)
         self._last_params = result.best.copy()
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
-        self._carry(run.state, sp_global, 0.0)
+        self._carry(run.state, sp_global)
         kept = slice(ph.known, ph.known + ph.kept)
         for s, k in zip(s_model[kept], best_k[kept], strict=True):
             self.known[int(s)] = float(k)
@@ -283,7 +283,7 @@ class PhaseStepper:
                                      lsq.simulations, 1, True)
         return lsq, res
 
-    def _carry(self, state: np.ndarray, sp: PhaseSpec, _chainage: float) -> None:
+    def _carry(self, state: np.ndarray, sp: PhaseSpec) -> None:
         ph = self.cfg.phases
         shifted = np.zeros_like(state)
         nv = simulation.NV
