@@ -181,7 +181,7 @@ def _play(bag: Path, domain: int, *extra: str) -> subprocess.CompletedProcess:
 
 def test_dds_round_trip_across_processes_and_live_equals_offline(tmp_path, bag):
     domain = next(_domains)
-    node = _node(tmp_path / "live", domain)
+    node = _node(tmp_path / "live", domain, "-p", "soft_spot_fraction:=0.8")
     _wait_for(node, "listening on")
     listener = _listen(domain, 40.0)
     played = _play(bag, domain)
@@ -201,6 +201,12 @@ def test_dds_round_trip_across_processes_and_live_equals_offline(tmp_path, bag):
     assert prof and prof[-1]["dims"][0][1] == 30
     inference = [s for d in diag for s in d["status"] if s["name"] == "tsma_node: inference"]
     assert inference and int(inference[-1]["values"]["phases_inferred"]) == 2
+    inputs = [s for d in diag for s in d["status"] if s["name"] == "tsma_node: input"]
+    assert inputs and "imu_rate_hz" in inputs[-1]["values"] and "rejected_samples" in inputs[-1]["values"]
+    # the 35 % dip at sleeper 40 (21.8 m) is a soft spot below 0.8 of the local median: a WARN
+    spots = [s for d in diag for s in d["status"] if s["name"].startswith("tsma_node: soft spot")]
+    assert spots and all(s["level"] == 1 for s in spots)
+    assert any(abs(float(s["values"]["chainage_m"]) - 40 * 0.545) <= 2 * 0.545 for s in spots)
     # live equals offline: the same bag through `tsma replay`, same seed and population
     from tsma_ros.cli import main
 
