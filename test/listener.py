@@ -24,7 +24,8 @@ def main() -> None:
         return cb
 
     def diag(msg):
-        out("/diagnostics", {"status": [{"name": s.name, "level": int.from_bytes(s.level, "little")
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        out("/diagnostics", {"stamp": stamp, "status": [{"name": s.name, "level": int.from_bytes(s.level, "little")
                                          if isinstance(s.level, bytes) else int(s.level),
                                          "message": s.message, "values": {v.key: v.value for v in s.values}}
                                         for s in msg.status]})

@@ -261,3 +261,21 @@ def test_sigint_with_pending_phases_keeps_finished_ones(tmp_path, bag):
     profile_rows = (tmp_path / "out" / "profile.csv").read_text().strip().splitlines()[1:]
     assert len(profile_rows) == 15 * sum(r["status"] == "inferred" for r in rows)
     assert all(r["status"] == "inferred" or r["reason"] for r in rows)
+
+
+def test_use_sim_time_follows_the_bag_clock(tmp_path, bag):
+    """With use_sim_time and `tsma play --clock`, the node's clock (diagnostics stamps) is bag time."""
+    domain = next(_domains)
+    node = _node(tmp_path / "out", domain, "-p", "use_sim_time:=true")
+    _wait_for(node, "listening on")
+    listener = _listen(domain, 25.0)
+    played = _play(bag, domain, "--clock", "--rate", "0.5")
+    assert played.returncode == 0, played.stderr
+    node.send_signal(signal.SIGINT)
+    assert node.wait(timeout=60) == 0
+    listener.wait(timeout=60)
+    diag = [json.loads(line) for line in listener.stdout.read().splitlines() if '"/diagnostics"' in line]
+    assert diag, "no diagnostics on sim time"
+    bag_t0 = 1_767_225_600  # the simulated recording's first stamp (2026-01-01)
+    assert all(bag_t0 - 1 <= d["stamp"] <= bag_t0 + 60 for d in diag)
+    assert any(r["status"] == "inferred" for r in _phases(tmp_path / "out"))
