@@ -148,7 +148,7 @@ class PhaseStepper:
         cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
         sp, j_state = _local(sp_global, meas), j_state_global - meas.j_base
         s_model = np.arange(sp.s0, sp.s0 + ph.model_sleepers)
-        x_local = meas.chainage[j_state : sp.j_obj1] - tr_chainage(cfg, sp.s0)
+        x_local = meas.chainage[j_state : sp.j_obj1] - cfg.track.chainage(sp.s0)
         target = meas.acc[j_state + 1 : sp.j_obj1]
         mask = meas.valid[j_state + 1 : sp.j_obj1].astype(float)
         n_obj = float(mask.sum())
@@ -249,7 +249,7 @@ class PhaseStepper:
             self.baseline = float(result.best[template.D])
         if first:
             self.anchor = self.baseline
-        res.chainage = tr_chainage(cfg, s_model[kept])
+        res.chainage = cfg.track.chainage(s_model[kept])
         res.stiffness = best_k[kept].copy()
         res.stddev = stddev[kept]
         res.params = result.best.copy()
@@ -307,10 +307,6 @@ def _propagate(profiles, params: np.ndarray, cov: np.ndarray) -> np.ndarray:
 def _local(sp: PhaseSpec, meas: Measurements) -> PhaseSpec:
     b = meas.j_base
     return PhaseSpec(sp.index, sp.s0, sp.j_win0 - b, sp.j_win1 - b, sp.j_obj1 - b)
-
-
-def tr_chainage(cfg: Config, s: int | np.ndarray) -> float | np.ndarray:
-    return cfg.track.chainage(s)
 
 
 def longest_run(flags: np.ndarray) -> int:
