@@ -1,7 +1,7 @@
 """A fast solver for the same template beside CE: trust-region least squares (solver ``lsq``).
 
 Per phase: a coarse batch of starts (a grid over location, width and sign of the change, plus the
-previous phase's change carried forward, plus no change) is simulated as one population; the two
+previous phase's change carried forward, plus no change) is simulated as one population; the four
 best seed scipy's trust-region-reflective least squares, whose Jacobian is one batched forward run
 of the perturbed parameters. The caller falls back to CE when the fit stays far above the noise
 floor, so speed is never bought with a derailed profile.
@@ -45,7 +45,7 @@ def starts(fitted: int, mean0: np.ndarray, std0: np.ndarray, warm: np.ndarray | 
 
 def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, std0: np.ndarray,
         lower: np.ndarray, upper: np.ndarray, sanitize: Callable[[np.ndarray], np.ndarray], fitted: int,
-        sigma2: float, warm: np.ndarray | None = None, n_starts: int = 2, max_nfev: int = 40) -> LsqResult:
+        sigma2: float, warm: np.ndarray | None = None, n_starts: int = 4, max_nfev: int = 40) -> LsqResult:
     """Minimise the sum of squared residuals; residuals_batch maps (P, d) -> (P, T)."""
     pop = sanitize(starts(fitted, mean0, std0, warm))
     r0 = residuals_batch(pop)
