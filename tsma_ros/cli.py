@@ -10,7 +10,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from .config import ConfigError, load_config
+from .config import ConfigError, load_config, validate
 from .io.bag_reader import BagError
 from .profiles import ProfileError
 
@@ -63,17 +63,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from .replay import replay
 
     cfg = load_config(args.config)
-    overrides = {}
     if args.population is not None:
-        overrides["population"] = args.population
-    if overrides:
-        import dataclasses
-
-        from .config import make_config
-
-        base = {s: dataclasses.asdict(getattr(cfg, s)) for s in ("vehicle", "track", "integrator", "ce", "phases")}
-        base["ce"].update(overrides)
-        cfg = make_config(base)
+        cfg = cfg.replace(ce={"population": args.population})
+        validate(cfg)
     out = Path(args.out)
     if out.exists() and args.force:
         shutil.rmtree(out)

@@ -141,7 +141,8 @@ class ConfigError(ValueError):
     """A configuration value or file a user gave is invalid."""
 
 
-def _validate(cfg: Config) -> None:
+def validate(cfg: Config) -> None:
+    """Raise ConfigError for the first value out of its range."""
     for section in fields(cfg):
         obj = getattr(cfg, section.name)
         for f in fields(obj):
@@ -201,7 +202,7 @@ def make_config(overrides: dict[str, dict[str, Any]] | None = None) -> Config:
                 raise ConfigError(f"{sec}.{key} must be a {type(default).__name__}, got {value!r}") from None
             changes.setdefault(sec, {})[key] = value
     cfg = cfg.replace(**changes)
-    _validate(cfg)
+    validate(cfg)
     return cfg
 
 

@@ -175,8 +175,7 @@ class LiveInference:
             try:
                 r = self.pipeline.stepper.run(sp, meas)  # never raises: faults come back as 'failed'
                 self.last_solve_s = r.wall_s
-                t_ns = meas.t0_ns + int(round((sp.j_obj1 - 1) * meas.dt * 1e9))
-                self._record(r, t_ns)
+                self._record(r, meas.time_ns(sp.j_obj1 - 1))
             except Exception as exc:  # the worker must outlive any fault in recording
                 self.output_error = f"{exc.__class__.__name__}: {exc}"
             finally:

@@ -74,7 +74,7 @@ class Pipeline:
     def run(self, sp: PhaseSpec, meas: Measurements) -> PhaseResult:
         r = self.stepper.run(sp, meas)
         self.next_index = max(self.next_index, sp.index + 1)
-        self.record(r, meas.t0_ns + int(round((sp.j_obj1 - 1) * meas.dt * 1e9)))
+        self.record(r, meas.time_ns(sp.j_obj1 - 1))
         return r
 
     def record(self, r: PhaseResult, time_ns: int) -> tuple[dict, dict] | None:

@@ -133,7 +133,7 @@ class PhaseStepper:
         try:
             self._check(sp, meas, j_state)
             self._fit(sp, meas, j_state, carried, res)
-            res.status, res.wall_s = "inferred", time.perf_counter() - t_start
+            res.status = "inferred"
         except PhaseError as exc:
             res.status, res.reason = "skipped", str(exc)
             self._state = None  # the next phase restarts from static equilibrium

@@ -52,6 +52,10 @@ class Measurements:
     def n(self) -> int:
         return int(self.acc.size)
 
+    def time_ns(self, j: int) -> int:
+        """Stamp of global grid index j."""
+        return self.t0_ns + int(round(j * self.dt * 1e9))
+
 
 def _stamp_ns(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
