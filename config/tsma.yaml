@@ -4,7 +4,7 @@ tsma_node:
     odom_topic: "/odom"  # odometry topic (nav_msgs/Odometry), x = chainage
     imu_frame: ""  # accept IMU samples of this frame only ('' accepts any)
     output_dir: "tsma_out"  # folder for profile.csv, phases.csv and stiffness.mcap
-    solver: "ce"  # inference solver: ce (the paper's cross-entropy) or lsq (least squares, CE fallback)
+    solver: "ce"  # inference solver: ce (the paper's cross-entropy), lsq (least squares on the template, CE fallback) or sleepers (one stiffness per sleeper, regularised Gauss-Newton)
     seed: 0  # random seed of the CE sampling (per phase: [seed, phase])
     backlog: 4  # pending phases kept when inference falls behind; the oldest is dropped
     soft_spot_fraction: 0.7  # a sleeper below this fraction of the local median is a soft spot
@@ -51,6 +51,17 @@ tsma_node:
       max_runs: 5  # restart limit while waiting for two runs to agree
       retry_factor: 3.0  # retry a phase whose objective stays above this many noise floors
       max_retries: 1  # retries of a phase whose fit stays far above the noise floor
+    sleepers:
+      penalty: "huber"  # regulariser on neighbouring ln k differences: huber, tv or quadratic
+      huber_delta: 0.05  # Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)
+      discrepancy: 1.0  # target data misfit in expected noise energies (discrepancy principle)
+      lambda_min: 0.0001  # smallest regularisation weight tried, relative to mean diag(J^T J)
+      lambda_max: 10.0  # largest regularisation weight tried, relative to mean diag(J^T J)
+      lambda_count: 11  # regularisation weights tried per Gauss-Newton iteration (one batch)
+      max_iterations: 8  # Gauss-Newton iteration limit per phase
+      step_tol: 0.002  # stop when no ln k moves by more than this
+      fd_step: 0.001  # finite-difference step in ln k for the batched Jacobian
+      start_levels: 9  # uniform start profiles tried in the first phase
     phases:
       known: 15  # sleepers behind the fitted section, from earlier phases
       kept: 15  # sleepers kept per phase (the step)

@@ -10,7 +10,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from .config import ConfigError, load_config, validate
+from .config import SOLVERS, ConfigError, load_config, validate
 from .io.bag_reader import BagError
 from .profiles import ProfileError
 
@@ -114,8 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--imu-topic", default="/bogie/imu")
     r.add_argument("--odom-topic", default="/odom")
-    r.add_argument("--solver", default="ce", choices=["ce", "lsq"],
-                   help="ce: the paper's cross-entropy (default); lsq: trust-region least squares, CE fallback")
+    r.add_argument("--solver", default="ce", choices=list(SOLVERS),
+                   help="ce: the paper's cross-entropy (default); lsq: trust-region least squares on the template, "
+                        "CE fallback; sleepers: one stiffness per sleeper")
     r.add_argument("--config", default=None)
     r.add_argument("--force", action="store_true", help="start again in an existing output folder")
     r.add_argument("--quiet", action="store_true")

@@ -12,6 +12,9 @@ from pathlib import Path
 from typing import Any
 
 GRAVITY = 9.81
+# ce: the paper's cross-entropy on the template; lsq: least squares on the template;
+# sleepers: one stiffness per sleeper, regularised Gauss-Newton
+SOLVERS = ("ce", "lsq", "sleepers")
 
 
 @dataclass(frozen=True)
@@ -99,6 +102,26 @@ class CrossEntropy:
 
 
 @dataclass(frozen=True)
+class Sleepers:
+    """Sleeper-by-sleeper inversion (solver ``sleepers``); all values are our choices."""
+
+    penalty: str = "huber"  # huber, tv or quadratic, on neighbouring ln k differences
+    # Huber's corner: differences of ln k beyond 0.05 (5 % between neighbours, above the
+    # background's sleeper-to-sleeper change) are penalised linearly, so edges survive.
+    huber_delta: float = 0.05
+    discrepancy: float = 1.0  # target misfit, in expected noise energies n sigma^2
+    lambda_min: float = 1.0e-4  # range of lam tried per iteration, relative to mean diag(J^T J)
+    lambda_max: float = 10.0
+    lambda_count: int = 11
+    max_iterations: int = 8
+    step_tol: float = 2.0e-3  # stop when no ln k moves by more than this
+    fd_step: float = 1.0e-3  # finite-difference step in ln k for the Jacobian
+    # Phase 1 has no profile behind it: the start level is the best of this many uniform
+    # profiles, log-spaced from 0.25 to 4 times ce.D_mean, simulated as one batch.
+    start_levels: int = 9
+
+
+@dataclass(frozen=True)
 class Phases:
     """Phase stepping (Section 3.3)."""
 
@@ -127,6 +150,7 @@ class Config:
     track: Track = field(default_factory=Track)
     integrator: Integrator = field(default_factory=Integrator)
     ce: CrossEntropy = field(default_factory=CrossEntropy)
+    sleepers: Sleepers = field(default_factory=Sleepers)
     phases: Phases = field(default_factory=Phases)
 
     def replace(self, **sections: Any) -> Config:
@@ -175,6 +199,15 @@ def validate(cfg: Config) -> None:
         raise ConfigError("ce.elite must be at least 2 (its spread gives the next std)")
     if not 0 < cfg.ce.smoothing <= 1:
         raise ConfigError("ce.smoothing must be in (0, 1]")
+    sl = cfg.sleepers
+    if sl.penalty not in ("huber", "tv", "quadratic"):
+        raise ConfigError(f"sleepers.penalty must be huber, tv or quadratic, got '{sl.penalty}'")
+    for name in ("huber_delta", "discrepancy", "lambda_min", "lambda_max", "lambda_count", "max_iterations",
+                 "step_tol", "fd_step", "start_levels"):
+        if not getattr(sl, name) > 0:
+            raise ConfigError(f"sleepers.{name} must be > 0, got {getattr(sl, name)}")
+    if sl.lambda_max < sl.lambda_min:
+        raise ConfigError("sleepers.lambda_max must be >= sleepers.lambda_min")
     if not cfg.integrator.theta >= 1.37:
         raise ConfigError("integrator.theta must be >= 1.37 for unconditional stability")
 

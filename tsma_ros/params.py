@@ -11,7 +11,7 @@ from typing import Any
 
 from .config import Config
 
-SECTIONS = ("vehicle", "track", "integrator", "ce", "phases")
+SECTIONS = ("vehicle", "track", "integrator", "ce", "sleepers", "phases")
 SIGNED = {"track.sleeper_offset", "ce.A_mean", "ce.C_mean"}
 
 DESCRIPTIONS = {
@@ -39,6 +39,16 @@ DESCRIPTIONS = {
     "ce.baseline_drift": "relative prior std of later phases' baseline around phase 1's (0: fixed)",
     "ce.feature_significance": "objective gain (noise variances) a fitted change must bring to be kept",
     "ce.retry_factor": "retry a phase whose objective stays above this many noise floors",
+    "sleepers.penalty": "regulariser on neighbouring ln k differences: huber, tv or quadratic",
+    "sleepers.huber_delta": "Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)",
+    "sleepers.discrepancy": "target data misfit in expected noise energies (discrepancy principle)",
+    "sleepers.lambda_min": "smallest regularisation weight tried, relative to mean diag(J^T J)",
+    "sleepers.lambda_max": "largest regularisation weight tried, relative to mean diag(J^T J)",
+    "sleepers.lambda_count": "regularisation weights tried per Gauss-Newton iteration (one batch)",
+    "sleepers.max_iterations": "Gauss-Newton iteration limit per phase",
+    "sleepers.step_tol": "stop when no ln k moves by more than this",
+    "sleepers.fd_step": "finite-difference step in ln k for the batched Jacobian",
+    "sleepers.start_levels": "uniform start profiles tried in the first phase",
     "phases.known": "sleepers behind the fitted section, from earlier phases",
     "phases.kept": "sleepers kept per phase (the step)",
     "phases.lookahead": "fitted sleepers beyond the kept ones",
@@ -66,7 +76,8 @@ def node_params(cfg: Config | None = None) -> list[NodeParam]:
         NodeParam("imu_frame", "", "accept IMU samples of this frame only ('' accepts any)"),
         NodeParam("output_dir", "tsma_out", "folder for profile.csv, phases.csv and stiffness.mcap"),
         NodeParam("solver", "ce",
-                  "inference solver: ce (the paper's cross-entropy) or lsq (least squares, CE fallback)"),
+                  "inference solver: ce (the paper's cross-entropy), lsq (least squares on the template, CE "
+                  "fallback) or sleepers (one stiffness per sleeper, regularised Gauss-Newton)"),
         NodeParam("seed", 0, "random seed of the CE sampling (per phase: [seed, phase])", min_value=0,
                   max_value=2**31 - 1),
         NodeParam("backlog", 4, "pending phases kept when inference falls behind; the oldest is dropped",
@@ -81,7 +92,10 @@ def node_params(cfg: Config | None = None) -> list[NodeParam]:
         for f in dataclasses.fields(obj):
             name = f"{sec}.{f.name}"
             v = getattr(obj, f.name)
-            lo = None if name in SIGNED else (0.0 if isinstance(v, float) else 0)
+            if name in SIGNED or isinstance(v, str):
+                lo = None
+            else:
+                lo = 0.0 if isinstance(v, float) else 0
             out.append(NodeParam(name, v, DESCRIPTIONS.get(name, f"{sec} setting {f.name} (see docs/method.md)"),
                                  min_value=lo))
     return out

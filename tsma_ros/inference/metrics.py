@@ -20,16 +20,21 @@ def relative_rms(k_true: np.ndarray, k_inf: np.ndarray) -> float:
 def noise_variance(signal: np.ndarray, dt: float, f_min: float = 350.0) -> float:
     """White-noise variance from the spectrum above f_min, where the vehicle has no content.
 
-    For white noise of variance s^2 an unnormalised DFT has E|X_f|^2 = n s^2 at every bin.
+    The window is Hann-tapered: an untapered (boxcar) window of a few hundred samples leaks the
+    strong low-frequency response into the high band through its 1/f sidelobes, and would report
+    noise where there is none (about 1 % of the signal's RMS on a noiseless drive at 120 km/h).
+    For white noise of variance s^2, E|X_f|^2 = s^2 * sum(w^2) at every bin of the tapered DFT.
     """
     x = np.asarray(signal, float)
-    x = x - x.mean()
     n = x.size
     if n < 16:
         return float(np.var(x))
-    X = np.fft.rfft(x)
+    t = np.arange(n)
+    x = x - np.polyval(np.polyfit(t, x, 1), t)
+    w = np.hanning(n)
+    X = np.fft.rfft(x * w)
     f = np.fft.rfftfreq(n, dt)
     band = (f >= f_min) & (f < 0.5 / dt * 0.98)
     if not np.any(band):
         return float(np.var(x))
-    return float(np.mean(np.abs(X[band]) ** 2) / n)
+    return float(np.mean(np.abs(X[band]) ** 2) / np.sum(w**2))

@@ -21,12 +21,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import Config
+from ..config import SOLVERS, Config
 from ..io.measurements import Measurements
 from ..model import simulation
-from . import cross_entropy, least_squares, metrics, template
+from . import cross_entropy, least_squares, metrics, sleepers, template
 
-SOLVERS = ("ce", "lsq")
+__all__ = ["SOLVERS", "PhaseResult", "PhaseSpec", "PhaseStepper"]
 
 
 @dataclass(frozen=True)
@@ -102,6 +102,8 @@ class PhaseStepper:
         self._state: np.ndarray | None = None  # (3, n) at grid sample _state_j, for model start _state_s0
         self._state_j = -1
         self._state_s0 = 0
+        # last sleepers phase: {global sleeper: row}, ln k, posterior covariance (warm start and prior)
+        self._posterior: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
 
     # -- checks before fitting -------------------------------------------------
     def _check(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> None:
@@ -145,19 +147,92 @@ class PhaseStepper:
 
     def _fit(self, sp_global: PhaseSpec, meas: Measurements, j_state_global: int, carried: bool,
              res: PhaseResult) -> None:
-        cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
+        cfg, ph = self.cfg, self.cfg.phases
         sp, j_state = _local(sp_global, meas), j_state_global - meas.j_base
         s_model = np.arange(sp.s0, sp.s0 + ph.model_sleepers)
         x_local = meas.chainage[j_state : sp.j_obj1] - cfg.track.chainage(sp.s0)
         target = meas.acc[j_state + 1 : sp.j_obj1]
         mask = meas.valid[j_state + 1 : sp.j_obj1].astype(float)
         n_obj = float(mask.sum())
+        known = np.array([self.known.get(int(s), np.nan) for s in s_model[: ph.known]])
+        state = self._state if carried else None
+        sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt)
+        # a noiseless signal would give sigma ~ 0 and a target no model reaches in floating point
+        sigma2 = max(sigma2, 1e-8 * float(np.mean(target[mask > 0] ** 2)))
+        floor = max(n_obj * sigma2, 1e-30)
+        if self.solver == "sleepers":
+            best_k, stddev, objective_value, gens, sims, notes, params = self._solve_sleepers(
+                s_model, known, x_local, target, mask, state, sigma2, n_obj)
+        else:
+            best_k, stddev, objective_value, gens, sims, notes, params = self._solve_template(
+                sp, s_model, known, x_local, target, mask, state, sigma2, floor)
+        run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
+        self._carry(run.state, sp_global)
+        kept = slice(ph.known, ph.known + ph.kept)
+        for s, k in zip(s_model[kept], best_k[kept], strict=True):
+            self.known[int(s)] = float(k)
+        res.chainage = cfg.track.chainage(s_model[kept])
+        res.stiffness = best_k[kept].copy()
+        res.stddev = stddev[kept]
+        res.params = params
+        res.objective = objective_value
+        res.generations, res.simulations = gens, sims + 1
+        res.noise_floor = floor
+        res.fit_t = np.arange(j_state + 1, sp.j_win1) + meas.j_base
+        res.fit_acc = run.bogie_acc
+        res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
+        res.length_m = ph.kept * cfg.track.sleeper_spacing
+        res.reason = "; ".join(notes)
+
+    def _solve_sleepers(self, s_model, known, x_local, target, mask, state, sigma2, n_obj):
+        cfg, ph, sl = self.cfg, self.cfg.phases, self.cfg.sleepers
+        w = np.sqrt(mask) / np.sqrt(sigma2)
+        have = np.isfinite(known)
+        fitted_s = s_model[ph.known :]
+
+        def profiles(u: np.ndarray) -> np.ndarray:
+            k_fit = np.exp(u)
+            kn = np.where(have[None, :], known[None, :], k_fit[:, :1])  # unknown ones follow the first fitted
+            return np.concatenate([kn, k_fit], axis=1)
+
+        def residuals(u: np.ndarray) -> np.ndarray:
+            acc, _ = simulation.simulate_batch(profiles(u), x_local, cfg, state)
+            return (acc - target[None, :]) * w[None, :]
+
+        sims = 0
+        post = self._posterior
+        if post is not None and all(int(s) in post[0] for s in fitted_s[: ph.kept]):
+            last = post[1][post[0][int(fitted_s[ph.kept - 1])]]
+            u0 = np.array([post[1][post[0][int(s)]] if int(s) in post[0] else last for s in fitted_s])
+        else:  # nothing ahead is known yet: the best uniform level, from one batch
+            levels = np.log(cfg.ce.D_mean) + np.linspace(np.log(0.25), np.log(4.0), sl.start_levels)
+            if have[-1]:
+                levels = np.append(levels, np.log(known[-1]))
+            R = residuals(np.repeat(levels[:, None], ph.fitted, axis=1))
+            sims += levels.size
+            u0 = np.full(ph.fitted, levels[int(np.argmin(np.sum(R**2, axis=1)))])
+        anchor = float(np.log(known[-1])) if have[-1] else None
+        anchor_var = 0.0
+        if anchor is not None and post is not None and int(s_model[ph.known - 1]) in post[0]:
+            i = post[0][int(s_model[ph.known - 1])]
+            anchor_var = float(post[2][i, i])
+        grid = np.logspace(np.log10(sl.lambda_min), np.log10(sl.lambda_max), sl.lambda_count)
+        out = sleepers.fit(residuals, u0, n_obj, anchor, anchor_var, sl.penalty, sl.huber_delta, sl.discrepancy,
+                           grid, sl.max_iterations, sl.step_tol, sl.fd_step)
+        self._posterior = ({int(s): i for i, s in enumerate(fitted_s)}, out.u.copy(), out.cov.copy())
+        best_k = profiles(out.u[None, :])[0]
+        std_u = np.sqrt(np.maximum(np.diag(out.cov), 0.0))
+        stddev = np.concatenate([np.full(ph.known, np.nan), np.exp(out.u) * std_u])
+        notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / n_obj:.2f} noise energies "
+                 f"(target {sl.discrepancy:g})"]
+        return best_k, stddev, out.misfit * sigma2, out.iterations, sims + out.simulations, notes, out.u.copy()
+
+    def _solve_template(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor):
+        cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
         first = self.baseline is None
         with_baseline = first or ce.baseline_drift > 0
         base = None if with_baseline else self.baseline
         fallback = self.baseline if self.baseline is not None else ce.D_mean
-        known = np.array([self.known.get(int(s), np.nan) for s in s_model[: ph.known]])
-        state = self._state if carried else None
 
         def profiles(params: np.ndarray) -> np.ndarray:
             fit = template.fitted_profiles(params, ph.fitted, base)
@@ -166,8 +241,6 @@ class PhaseStepper:
                 kn = np.where(np.isfinite(known)[None, :], kn, params[:, template.D : template.D + 1])
             return np.concatenate([kn, fit], axis=1)
 
-        sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt)
-
         def objective(params: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(profiles(params), x_local, cfg, state)
             o = ((acc - target[None, :]) ** 2 * mask[None, :]).sum(axis=1)
@@ -175,7 +248,6 @@ class PhaseStepper:
                 o = o + sigma2 * ((params[:, template.D] - self.anchor) / (ce.baseline_drift * self.anchor)) ** 2
             return o
 
-        floor = max(n_obj * sigma2, 1e-30)
         mean0, std0 = template.initial_distribution(ce, with_baseline)
         if first:
             if np.isfinite(known).any():
@@ -240,27 +312,11 @@ class PhaseStepper:
         else:
             stddev = np.full(best_k.size, np.nan)
         self._last_params = result.best.copy()
-        run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
-        self._carry(run.state, sp_global)
-        kept = slice(ph.known, ph.known + ph.kept)
-        for s, k in zip(s_model[kept], best_k[kept], strict=True):
-            self.known[int(s)] = float(k)
         if with_baseline:
             self.baseline = float(result.best[template.D])
         if first:
             self.anchor = self.baseline
-        res.chainage = cfg.track.chainage(s_model[kept])
-        res.stiffness = best_k[kept].copy()
-        res.stddev = stddev[kept]
-        res.params = result.best.copy()
-        res.objective = result.best_objective
-        res.generations, res.simulations = gens, sims + 1
-        res.noise_floor = floor
-        res.fit_t = np.arange(j_state + 1, sp.j_win1) + meas.j_base
-        res.fit_acc = run.bogie_acc
-        res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
-        res.length_m = ph.kept * cfg.track.sleeper_spacing
-        res.reason = "; ".join(notes)
+        return best_k, stddev, result.best_objective, gens, sims, notes, result.best.copy()
 
     def _lsq(self, profiles, x_local, target, mask, state, mean0, std0, sanitize, sigma2, with_baseline,
              a_range):

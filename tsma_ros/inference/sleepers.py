@@ -1,0 +1,168 @@
+"""Sleeper-by-sleeper inversion (solver ``sleepers``): one log-stiffness per fitted sleeper.
+
+The paper's template gives a phase one Gaussian on a baseline; here every fitted sleeper has its own
+unknown u_i = ln k_i, so stiffness stays positive and a step, two features in one phase or a single
+hanging sleeper can all be represented. The objective is Eq. 7 in units of the noise variance plus a
+regulariser on the differences of u between neighbouring sleepers:
+
+    Phi(u) = sum_t (a_sim(u)_t - a_meas_t)^2 / sigma^2 + lam * sum_i rho(d_i),   d = D u - c,
+
+where d_0 links the first fitted sleeper to the last known one (a fixed value, so the profile
+continues the one already inferred), and rho is quadratic (smooth), Huber (edge-preserving: linear
+beyond ``huber_delta``) or a smoothed total variation (Huber with a tiny delta). The edge-preserving
+penalties are handled by iteratively reweighted least squares: at each iterate rho(d) is majorised by
+w d^2 with w = min(1, delta / |d|).
+
+The Jacobian of the residuals in u is one batched forward run of the perturbed profiles. Each
+Gauss-Newton iteration chooses lam from the data alone, in the manner of Occam's inversion
+(Constable, Parker & Constable 1987): the linearised step is solved for a grid of lam, all the
+candidate profiles are simulated as one batch, and the largest lam whose true misfit reaches the
+discrepancy target tau * n * sigma^2 is taken (sigma^2 estimated from the signal's spectrum above
+the vehicle's band); if none reaches it, the candidate with the lowest misfit is taken. So lam
+follows the noise: heavy smoothing at 10 % noise, light at 1 %.
+
+The posterior covariance of u is (J^T J + lam D^T W D)^-1 (J already divided by sigma), the
+Gauss-Newton approximation at the solution; the standard deviation of k_i is k_i times that of u_i.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+PENALTIES = ("huber", "tv", "quadratic")
+TV_DELTA = 1.0e-3  # a smoothed total variation: Huber with this delta
+
+
+@dataclass
+class SleeperFit:
+    u: np.ndarray  # ln k of the fitted sleepers
+    cov: np.ndarray  # posterior covariance of u
+    misfit: float  # sum of squared residuals over sigma^2, at the solution
+    target: float  # the discrepancy target it was aimed at
+    lam: float  # the regularisation weight chosen
+    iterations: int
+    simulations: int
+
+
+def differences(n: int, anchored: bool) -> np.ndarray:
+    """D: first differences of u (n unknowns), with a first row u_0 - anchor when anchored."""
+    rows = []
+    if anchored:
+        r = np.zeros(n)
+        r[0] = 1.0
+        rows.append(r)
+    for i in range(n - 1):
+        r = np.zeros(n)
+        r[i], r[i + 1] = -1.0, 1.0
+        rows.append(r)
+    return np.array(rows).reshape(-1, n)
+
+
+def penalty_weights(d: np.ndarray, penalty: str, delta: float) -> np.ndarray:
+    """IRLS weights w so that w d^2 majorises rho(d) at the current d (rho(d) = d^2 when small)."""
+    if penalty == "quadratic":
+        return np.ones_like(d)
+    if penalty == "tv":
+        delta = TV_DELTA
+    a = np.abs(d)
+    return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
+
+
+def penalty_value(d: np.ndarray, penalty: str, delta: float) -> float:
+    if penalty == "quadratic":
+        return float(np.sum(d**2))
+    if penalty == "tv":
+        delta = TV_DELTA
+    a = np.abs(d)
+    return float(np.sum(np.where(a <= delta, a**2, 2.0 * delta * a - delta**2)))
+
+
+def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_data: float,
+        anchor: float | None = None, anchor_var: float = 0.0, penalty: str = "huber", delta: float = 0.05,
+        tau: float = 1.0, lam_grid: np.ndarray | None = None, max_iterations: int = 8, step_tol: float = 2e-3,
+        fd_step: float = 1e-3) -> SleeperFit:
+    """Minimise the data misfit plus the regulariser over u = ln k.
+
+    residuals_batch maps (P, n) log-stiffness rows to (P, T) residuals already divided by sigma.
+    n_data is the number of measured samples in the objective; the target misfit is tau * n_data.
+    anchor is ln k of the last known sleeper (a fixed link), or None in the first phase; its
+    variance anchor_var is propagated linearly into the covariance (u* moves with the anchor by
+    du*/dc = H^-1 lam D^T W e_0), so the level's uncertainty accumulates along the line.
+    lam_grid is relative to the mean diagonal of J^T J, so it does not depend on units.
+    """
+    if penalty not in PENALTIES:
+        raise ValueError(f"unknown penalty '{penalty}' (known: {', '.join(PENALTIES)})")
+    n = u0.size
+    Dm = differences(n, anchor is not None)
+    c = np.zeros(Dm.shape[0])
+    if anchor is not None:
+        c[0] = anchor
+    if lam_grid is None:
+        lam_grid = np.logspace(-4.0, 1.0, 11)
+    target = tau * n_data
+    u = np.asarray(u0, dtype=float).copy()
+    eye = np.eye(n)
+
+    def jacobian(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R = residuals_batch(np.vstack([u[None, :], u[None, :] + fd_step * eye]))
+        return R[0], ((R[1:] - R[0]) / fd_step).T
+
+    sims, iterations = 0, 0
+    lam = float("nan")
+    misfit_prev = np.inf
+    for _ in range(max_iterations):
+        iterations += 1
+        r, J = jacobian(u)
+        sims += n + 1
+        misfit = float(r @ r)
+        d = Dm @ u - c
+        w = penalty_weights(d, penalty, delta)
+        JtJ = J.T @ J
+        scale = max(float(np.mean(np.diag(JtJ))), 1e-300)
+        G = Dm.T @ (w[:, None] * Dm)
+        g_data = J.T @ r
+        g_reg = Dm.T @ (w * d)
+        cands = []
+        for rel in lam_grid:
+            lm = rel * scale
+            try:
+                step = np.linalg.solve(JtJ + lm * G + 1e-12 * scale * eye, -(g_data + lm * g_reg))
+            except np.linalg.LinAlgError:
+                continue
+            # a log-stiffness step beyond +/-1 (a factor 2.7) per iteration is the linearisation
+            # speaking, not the data: shorten it
+            step *= min(1.0, 1.0 / max(np.max(np.abs(step)), 1e-300))
+            cands.append((lm, u + step))
+        U = np.array([cu for _, cu in cands])
+        Rc = residuals_batch(U)
+        sims += U.shape[0]
+        mis = np.sum(Rc**2, axis=1)
+        # the largest lam that meets the target; if none does (the noise estimate is a few percent
+        # low, or the model cannot follow), the largest lam within 1 % of the best fit, so that a
+        # target just out of reach does not throw the smoothing away
+        ok = np.flatnonzero(mis <= max(target, 1.01 * float(np.min(mis))))
+        pick = int(ok[np.argmax([cands[i][0] for i in ok])])
+        if mis[pick] >= misfit and misfit_prev <= misfit * (1 + 1e-9) and misfit > target:
+            break  # no candidate fits better than where we stand: converged as far as the data allow
+        lam, u_new = cands[pick][0], cands[pick][1]
+        moved = float(np.max(np.abs(u_new - u)))
+        u, misfit_prev = u_new, float(mis[pick])
+        if moved < step_tol:
+            break
+    # the posterior at the solution, with the lam chosen there
+    r, J = jacobian(u)
+    sims += n + 1
+    w = penalty_weights(Dm @ u - c, penalty, delta)
+    if not np.isfinite(lam):
+        lam = float(lam_grid[len(lam_grid) // 2] * max(float(np.mean(np.sum(J**2, axis=0))), 1e-300))
+    H = J.T @ J + lam * Dm.T @ (w[:, None] * Dm)
+    cov = np.linalg.pinv(H)
+    if anchor is not None and anchor_var > 0:
+        e0 = np.zeros(Dm.shape[0])
+        e0[0] = 1.0
+        sens = cov @ (lam * Dm.T @ (w * e0))
+        cov = cov + anchor_var * np.outer(sens, sens)
+    return SleeperFit(u, cov, float(r @ r), target, lam, iterations, sims)
