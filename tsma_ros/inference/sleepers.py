@@ -42,7 +42,8 @@ class SleeperFit:
     cov: np.ndarray  # posterior covariance of u
     misfit: float  # sum of squared residuals over sigma^2, at the solution
     target: float  # the discrepancy target it was aimed at
-    lam: float  # the regularisation weight chosen
+    lam: float  # the regularisation weight chosen (the prior precision of the differences)
+    lam_relative: float  # lam over the mean diagonal of J^T J: smoothing against the data's weight
     iterations: int
     simulations: int
 
@@ -80,6 +81,13 @@ def penalty_value(d: np.ndarray, penalty: str, delta: float) -> float:
     return float(np.sum(np.where(a <= delta, a**2, 2.0 * delta * a - delta**2)))
 
 
+def jacobian(residuals_batch: Callable[[np.ndarray], np.ndarray], u: np.ndarray,
+             fd_step: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals at u and their Jacobian (T, n), from one batch of u and its n forward perturbations."""
+    R = residuals_batch(np.vstack([u[None, :], u[None, :] + fd_step * np.eye(u.size)]))
+    return R[0], ((R[1:] - R[0]) / fd_step).T
+
+
 def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_data: float,
         anchor: float | None = None, anchor_var: float = 0.0, penalty: str = "huber", delta: float = 0.05,
         tau: float = 1.0, lam_grid: np.ndarray | None = None, max_iterations: int = 8, step_tol: float = 2e-3,
@@ -106,16 +114,12 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     u = np.asarray(u0, dtype=float).copy()
     eye = np.eye(n)
 
-    def jacobian(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        R = residuals_batch(np.vstack([u[None, :], u[None, :] + fd_step * eye]))
-        return R[0], ((R[1:] - R[0]) / fd_step).T
-
     sims, iterations = 0, 0
     lam = float("nan")
     misfit_prev = np.inf
     for _ in range(max_iterations):
         iterations += 1
-        r, J = jacobian(u)
+        r, J = jacobian(residuals_batch, u, fd_step)
         sims += n + 1
         misfit = float(r @ r)
         d = Dm @ u - c
@@ -153,11 +157,12 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         if moved < step_tol:
             break
     # the posterior at the solution, with the lam chosen there
-    r, J = jacobian(u)
+    r, J = jacobian(residuals_batch, u, fd_step)
     sims += n + 1
     w = penalty_weights(Dm @ u - c, penalty, delta)
     if not np.isfinite(lam):
         lam = float(lam_grid[len(lam_grid) // 2] * max(float(np.mean(np.sum(J**2, axis=0))), 1e-300))
+    lam_relative = lam / max(float(np.mean(np.sum(J**2, axis=0))), 1e-300)
     H = J.T @ J + lam * Dm.T @ (w[:, None] * Dm)
     cov = np.linalg.pinv(H)
     if anchor is not None and anchor_var > 0:
@@ -165,4 +170,4 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         e0[0] = 1.0
         sens = cov @ (lam * Dm.T @ (w * e0))
         cov = cov + anchor_var * np.outer(sens, sens)
-    return SleeperFit(u, cov, float(r @ r), target, lam, iterations, sims)
+    return SleeperFit(u, cov, float(r @ r), target, lam, lam_relative, iterations, sims)
