@@ -100,7 +100,8 @@ def test_params_file_loads_and_sigterm_exits_0(tmp_path):
     assert (tmp_path / "phases.csv").exists()
 
 
-def test_in_process_round_trip(tmp_path, bag):
+@pytest.mark.parametrize("solver", ["ce", "sleepers"])
+def test_in_process_round_trip(tmp_path, bag, solver):
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
@@ -118,7 +119,7 @@ def test_in_process_round_trip(tmp_path, bag):
     try:
         node = TsmaNode(context=ctx, parameter_overrides=[
             Parameter("output_dir", value=str(tmp_path / "out")), Parameter("ce.population", value=int(POP)),
-            Parameter("ce.max_retries", value=0)])
+            Parameter("ce.max_retries", value=0), Parameter("solver", value=solver)])
         feeder = rclpy.create_node("feeder", context=ctx)
         listener = rclpy.create_node("listener", context=ctx)
         got = {"stiffness": [], "profile": [], "diag": []}
@@ -158,6 +159,7 @@ def test_in_process_round_trip(tmp_path, bag):
         assert first.layout.dim[1].label == "chainage_m,stiffness_n_per_m,stddev_n_per_m"
         rows = np.asarray(first.data).reshape(15, 3)
         assert np.allclose(np.diff(rows[:, 0]), 0.545)
+        assert np.all(rows[:, 2] > 0)  # every sleeper has its standard deviation, from either solver
         assert got["profile"][-1].layout.dim[0].size == 30
         names = {s.name for d in got["diag"] for s in d.status}
         assert {"tsma_node: input", "tsma_node: inference"} <= names

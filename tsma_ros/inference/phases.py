@@ -156,7 +156,7 @@ class PhaseStepper:
         n_obj = float(mask.sum())
         known = np.array([self.known.get(int(s), np.nan) for s in s_model[: ph.known]])
         state = self._state if carried else None
-        sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt)
+        sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt, taper=self.solver == "sleepers")
         # a noiseless signal would give sigma ~ 0 and a target no model reaches in floating point
         sigma2 = max(sigma2, 1e-8 * float(np.mean(target[mask > 0] ** 2)))
         floor = max(n_obj * sigma2, 1e-30)
