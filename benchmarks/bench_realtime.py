@@ -1,10 +1,11 @@
-"""Real-time factor of `tsma replay` at 80, 120 and 160 km/h, for the CE and lsq solvers.
+"""Real-time factor of `tsma replay` at 80, 120 and 160 km/h, for the ce, lsq and sleepers solvers.
 
 RTF = track length inferred / wall time / train speed (>= 1 keeps up with the train). Each drive
 is the first 52 m of idealised-140m (its first soft spot included), 3 % noise, simulated here; the
 replay uses its defaults (CE: population 100, elite 10, the restart rule). Also prints a profile of
-one CE phase: where the time goes.
-Run: .venv/bin/python benchmarks/bench_realtime.py [--quick]
+one CE phase and of one sleepers replay: where the time goes. The sleepers solver also runs over
+field-like-7 (75 m), the profile its accuracy targets are set on.
+Run: .venv/bin/python benchmarks/bench_realtime.py [--quick] [--solvers ce,lsq,sleepers]
 """
 
 from __future__ import annotations
@@ -23,53 +24,70 @@ from tsma_ros.config import make_config
 from tsma_ros.replay import replay
 
 
-def drive(tmp: Path, speed_kmh: float) -> Path:
+def drive(tmp: Path, speed_kmh: float, field: bool = False) -> Path:
     cfg = make_config()
-    prof = profiles.idealised_140m(cfg.track)
-    d = synthetic.simulate_drive(prof, cfg, speed_kmh, 0.03, 0, end_m=52.0)
-    bag = tmp / f"drive-{speed_kmh:.0f}"
+    if field:
+        prof = profiles.field_like(cfg.track, length_m=75.0, seed=7)
+        d = synthetic.simulate_drive(prof, cfg, speed_kmh, 0.03, 0)
+    else:
+        prof = profiles.idealised_140m(cfg.track)
+        d = synthetic.simulate_drive(prof, cfg, speed_kmh, 0.03, 0, end_m=52.0)
+    bag = tmp / f"drive-{speed_kmh:.0f}{'-field' if field else ''}"
     synthetic.write_bag(d, prof, bag, cfg.integrator.dt)
     return bag
 
 
 def main() -> None:
     quick = "--quick" in sys.argv
+    solvers = ["ce", "lsq", "sleepers"]
+    if "--solvers" in sys.argv:
+        solvers = sys.argv[sys.argv.index("--solvers") + 1].split(",")
     cfg = make_config()
     print(f"machine: {os.cpu_count()} cores")
     speeds = [120.0] if quick else [80.0, 120.0, 160.0]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rows = []
-        for solver in ("ce", "lsq"):
-            for v in speeds:
-                bag = drive(tmp, v)
-                out = tmp / f"out-{solver}-{v:.0f}"
+        runs = [(sv, v, False) for sv in solvers for v in speeds]
+        if "sleepers" in solvers:
+            runs += [("sleepers", v, True) for v in speeds]
+        for solver, v, field in runs:
+                bag = drive(tmp, v, field)
+                out = tmp / f"out-{solver}-{v:.0f}{'-field' if field else ''}"
                 t0 = time.perf_counter()
                 s = replay(bag, out, cfg, solver=solver, progress=False)
                 wall = time.perf_counter() - t0
                 per_phase = s.wall_s / max(s.phases, 1)
                 budget = cfg.phases.kept * cfg.track.sleeper_spacing / (v / 3.6)
-                rows.append((solver, v, s.sleepers, s.track_m, wall, per_phase, budget, s.rtf, s.rel_rms))
-        print(f"{'solver':6} {'km/h':>5} {'sleepers':>8} {'m':>6} {'wall s':>7} {'s/phase':>8} {'budget s':>8} "
-              f"{'RTF':>6} {'rel RMS':>8}")
-        for solver, v, n, m, wall, pp, budget, rtf, rel in rows:
-            print(f"{solver:6} {v:5.0f} {n:8d} {m:6.1f} {wall:7.1f} {pp:8.3f} {budget:8.3f} {rtf:6.3f} "
+                rows.append((solver, "field-like-7" if field else "idealised", v, s.sleepers, s.track_m, wall,
+                             per_phase, budget, s.rtf, s.rel_rms))
+        print(f"{'solver':8} {'drive':12} {'km/h':>5} {'sleepers':>8} {'m':>6} {'wall s':>7} {'s/phase':>8} "
+              f"{'budget s':>8} {'RTF':>6} {'rel RMS':>8}")
+        for solver, name, v, n, m, wall, pp, budget, rtf, rel in rows:
+            print(f"{solver:8} {name:12} {v:5.0f} {n:8d} {m:6.1f} {wall:7.1f} {pp:8.3f} {budget:8.3f} {rtf:6.3f} "
                   f"{100 * rel:7.2f}%")
+        if "sleepers" in solvers:
+            _profile(tmp, drive(tmp, 120.0, True), cfg, "sleepers")
+        if "ce" not in solvers:
+            return
         # where the time of one CE phase goes
         bag = drive(tmp, 120.0)
-        prof = cProfile.Profile()
-        small = cfg.replace(ce={"max_runs": 2})
-        prof.enable()
-        replay(bag, tmp / "prof", small, progress=False)
-        prof.disable()
-        buf = io.StringIO()
-        st = pstats.Stats(prof, stream=buf).sort_stats("tottime")
-        total = sum(v[2] for v in st.stats.values())
-        kernel = sum(v[2] for k, v in st.stats.items() if "run_batch" in k[2] or "run_one" in k[2])
-        print(f"profile of a CE replay at 120 km/h: {100 * kernel / total:.0f}% of the time in the compiled "
-              f"kernel, {100 * (1 - kernel / total):.0f}% in Python and numpy around it")
-        st.print_stats(8)
-        print("\n".join(buf.getvalue().splitlines()[:30]))
+        _profile(tmp, bag, cfg.replace(ce={"max_runs": 2}), "ce")
+
+
+def _profile(tmp: Path, bag: Path, cfg, solver: str) -> None:
+    prof = cProfile.Profile()
+    prof.enable()
+    replay(bag, tmp / f"prof-{solver}", cfg, solver=solver, progress=False)
+    prof.disable()
+    buf = io.StringIO()
+    st = pstats.Stats(prof, stream=buf).sort_stats("tottime")
+    total = sum(v[2] for v in st.stats.values())
+    kernel = sum(v[2] for k, v in st.stats.items() if "run_batch" in k[2] or "run_one" in k[2])
+    print(f"profile of a {solver} replay at 120 km/h: {100 * kernel / total:.0f}% of the time in the compiled "
+          f"kernel, {100 * (1 - kernel / total):.0f}% in Python and numpy around it")
+    st.print_stats(8)
+    print("\n".join(buf.getvalue().splitlines()[:30]))
 
 
 if __name__ == "__main__":

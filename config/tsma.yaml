@@ -59,7 +59,7 @@ tsma_node:
       lambda_max: 10.0  # largest regularisation weight tried, relative to mean diag(J^T J)
       lambda_count: 11  # regularisation weights tried per Gauss-Newton iteration (one batch)
       max_iterations: 8  # Gauss-Newton iteration limit per phase
-      step_tol: 0.002  # stop when no ln k moves by more than this
+      step_tol: 0.0001  # stop when no ln k moves by more than this
       fd_step: 0.001  # finite-difference step in ln k for the batched Jacobian
       start_levels: 9  # uniform start profiles tried in the first phase
     phases:

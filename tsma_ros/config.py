@@ -114,7 +114,7 @@ class Sleepers:
     lambda_max: float = 10.0
     lambda_count: int = 11
     max_iterations: int = 8
-    step_tol: float = 2.0e-3  # stop when no ln k moves by more than this
+    step_tol: float = 1.0e-4  # stop when no ln k moves by more than this
     fd_step: float = 1.0e-3  # finite-difference step in ln k for the Jacobian
     # Phase 1 has no profile behind it: the start level is the best of this many uniform
     # profiles, log-spaced from 0.25 to 4 times ce.D_mean, simulated as one batch.

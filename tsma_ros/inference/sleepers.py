@@ -90,7 +90,7 @@ def jacobian(residuals_batch: Callable[[np.ndarray], np.ndarray], u: np.ndarray,
 
 def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_data: float,
         anchor: float | None = None, anchor_var: float = 0.0, penalty: str = "huber", delta: float = 0.05,
-        tau: float = 1.0, lam_grid: np.ndarray | None = None, max_iterations: int = 8, step_tol: float = 2e-3,
+        tau: float = 1.0, lam_grid: np.ndarray | None = None, max_iterations: int = 8, step_tol: float = 1e-4,
         fd_step: float = 1e-3) -> SleeperFit:
     """Minimise the data misfit plus the regulariser over u = ln k.
 
@@ -151,10 +151,12 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         pick = int(ok[np.argmax([cands[i][0] for i in ok])])
         if mis[pick] >= misfit and misfit_prev <= misfit * (1 + 1e-9) and misfit > target:
             break  # no candidate fits better than where we stand: converged as far as the data allow
-        lam, u_new = cands[pick][0], cands[pick][1]
+        lam_prev, lam, u_new = lam, cands[pick][0], cands[pick][1]
         moved = float(np.max(np.abs(u_new - u)))
         u, misfit_prev = u_new, float(mis[pick])
-        if moved < step_tol:
+        # converged when lam has settled and the misfit no longer moves (the data are so sensitive
+        # that a step of 1e-3 in ln k can still be worth a noise energy: the misfit is the measure)
+        if moved < step_tol or (lam == lam_prev and abs(misfit - misfit_prev) < 1e-3 * target):
             break
     # the posterior at the solution, with the lam chosen there
     r, J = jacobian(residuals_batch, u, fd_step)
