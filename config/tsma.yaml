@@ -69,3 +69,6 @@ tsma_node:
       window_extra: 7  # look-ahead sleepers also crossed for the objective
       max_gap_samples: 5  # longest IMU dropout (samples) inside a phase before it is skipped
       min_speed: 1.0  # no inference below this speed, m/s
+      new_run_after_s: 1.0  # stamps jumping back by more than this (s) start a new run (a looped bag)
+      max_speed_change: 0.2  # skip a phase whose speed changes by more than this fraction
+      max_odom_gap_s: 0.5  # skip a phase with an odometry silence longer than this, s

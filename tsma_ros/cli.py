@@ -69,8 +69,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and args.force:
         shutil.rmtree(out)
+    if args.force and args.resume:
+        raise UsageError("--force starts again and --resume continues: give one of them")
     summary = replay(args.bag, out, cfg, seed=args.seed, imu_topic=args.imu_topic, odom_topic=args.odom_topic,
-                     solver=args.solver, progress=not args.quiet)
+                     solver=args.solver, progress=not args.quiet, resume=args.resume, imu_frame=args.imu_frame)
     print(summary.line())
     return EXIT_OK
 
@@ -114,11 +116,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--imu-topic", default="/bogie/imu")
     r.add_argument("--odom-topic", default="/odom")
+    r.add_argument("--imu-frame", default=None, help="accept IMU samples of this frame_id only (default: any)")
     r.add_argument("--solver", default="ce", choices=list(SOLVERS),
                    help="ce: the paper's cross-entropy (default); lsq: trust-region least squares on the template, "
                         "CE fallback; sleepers: one stiffness per sleeper")
     r.add_argument("--config", default=None)
     r.add_argument("--force", action="store_true", help="start again in an existing output folder")
+    r.add_argument("--resume", action="store_true",
+                   help="continue an output folder an interrupted replay left: its phases are not recorded again")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=cmd_replay)
 

@@ -134,6 +134,15 @@ class Phases:
     window_extra: int = 7
     max_gap_samples: int = 5  # an IMU gap longer than this inside a phase skips the phase
     min_speed: float = 1.0  # m/s; below this no inference
+    # Stamps that jump back by more than this (a looped bag, a restarted clock) start a new run;
+    # smaller steps back are samples out of order, and are sorted.
+    new_run_after_s: float = 1.0
+    # The moving load follows the measured chainage sample by sample, so the model itself takes
+    # any speed history; but the paper's method and our studies are at constant speed, and a
+    # phase whose speed changes by more than this fraction (e.g. hard braking) is skipped.
+    max_speed_change: float = 0.2
+    # Odometry is interpolated between messages; a phase with a longer silence is skipped.
+    max_odom_gap_s: float = 0.5
 
     @property
     def model_sleepers(self) -> int:
@@ -180,7 +189,8 @@ def validate(cfg: Config) -> None:
         ("ce", "population"), ("ce", "elite"), ("ce", "A_std"), ("ce", "B_std"), ("ce", "C_std"),
         ("ce", "D_mean"), ("ce", "B_min"), ("ce", "k_floor"), ("ce", "tol"),
         ("ce", "max_generations"), ("ce", "max_runs"), ("phases", "known"), ("phases", "kept"),
-        ("phases", "lookahead"),
+        ("phases", "lookahead"), ("phases", "new_run_after_s"), ("phases", "max_speed_change"),
+        ("phases", "max_odom_gap_s"),
     ]
     for sec, name in positive:
         if not getattr(getattr(cfg, sec), name) > 0:

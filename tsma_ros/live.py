@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import Config
-from .inference.phases import PhaseResult, PhaseSpec, first_sleeper, spec
+from .inference.phases import PhaseResult, PhaseSpec
 from .io import messages
 from .io.bag_reader import BagError
 from .io.measurements import MAX_ABS_SPECIFIC_FORCE, Measurements, clean, to_grid
@@ -36,8 +36,12 @@ class InputCounters:
 class LiveInput:
     """IMU and odometry samples by header stamp, appended in O(1), trimmed as phases are taken."""
 
-    def __init__(self, imu_frame: str = "") -> None:
+    def __init__(self, imu_frame: str = "", new_run_after_s: float = 1.0) -> None:
         self.imu_frame = imu_frame
+        self.new_run_after_ns = int(new_run_after_s * 1e9)
+        self.run = 1  # bumped when the stamps jump back: a looped bag, a restarted clock
+        self.run_note = ""
+        self._latest = -(2**62)  # latest stamp of this run, over both topics
         self._lock = threading.Lock()
         self._it: list[int] = []
         self._if: list[float] = []
@@ -60,6 +64,7 @@ class LiveInput:
             c.rejected["wrong_frame"] += 1
             return
         with self._lock:
+            self._check_run(t_ns)
             self._it.append(t_ns)
             self._if.append(fz)
 
@@ -69,23 +74,41 @@ class LiveInput:
             self.counters.rejected["non_finite"] += 1
             return
         with self._lock:
+            self._check_run(t_ns)
             self._ot.append(t_ns)
             self._ox.append(x)
             self._ov.append(v)
-        self.max_odom_x = max(self.max_odom_x, x)
+            self.max_odom_x = max(self.max_odom_x, x)
 
-    def snapshot(self, dt: float, t0_ns: int | None) -> Measurements | None:
+    def _check_run(self, t_ns: int) -> None:
+        """A stamp far behind the latest one starts a new run: the buffers start again (the
+        incomplete phase of the old run cannot be inferred; it is reported, not dropped silently)."""
+        if t_ns < self._latest - self.new_run_after_ns:
+            self.run_note = (f"stamps jumped back {(self._latest - t_ns) / 1e9:.1f} s: run {self.run + 1} starts; "
+                             f"{len(self._it)} buffered IMU samples of run {self.run}'s unfinished phase dropped")
+            self.run += 1
+            self._it.clear(), self._if.clear(), self._ot.clear(), self._ox.clear(), self._ov.clear()
+            self.max_odom_x = -math.inf
+            self._latest = t_ns
+        else:
+            self._latest = max(self._latest, t_ns)
+
+    def snapshot(self, dt: float, t0_ns: int | None) -> tuple[int, Measurements | None]:
+        """(run, measurements of the buffer on the grid), or (run, None) while there are too few."""
         with self._lock:
+            run = self.run
             it, fz = np.array(self._it, dtype=np.int64), np.array(self._if)
             ot, ox, ov = np.array(self._ot, dtype=np.int64), np.array(self._ox), np.array(self._ov)
         try:
-            return to_grid(clean(it, fz, ot, ox, ov), dt, t0_ns)
+            return run, to_grid(clean(it, fz, ot, ox, ov), dt, t0_ns)
         except BagError:
-            return None  # not enough data yet
+            return run, None  # not enough data yet
 
-    def trim_before(self, t_ns: int, odom_margin_ns: int = 1_000_000_000) -> None:
-        """Forget IMU samples before t_ns and odometry well before it."""
+    def trim_before(self, t_ns: int, run: int, odom_margin_ns: int = 1_000_000_000) -> None:
+        """Forget IMU samples before t_ns and odometry well before it (if still in that run)."""
         with self._lock:
+            if run != self.run:
+                return
             k = int(np.searchsorted(np.array(self._it, dtype=np.int64), t_ns)) if self._it else 0
             del self._it[:k], self._if[:k]
             ot = np.array(self._ot, dtype=np.int64)
@@ -110,9 +133,11 @@ class LiveInference:
         self.output_error: str | None = None
         self._published = ProfileStore()  # what was published, kept even when the disk fails
         self._t0_ns: int | None = None
-        self._s_first: int | None = None
-        self._next = 0
-        self._queue: deque[tuple[PhaseSpec, Measurements]] = deque()
+        self._run = 1  # the input run the queued phases come from
+        self._worker_run = 1  # the run of the phases the worker is on
+        self._run_notes: dict[int, str] = {}
+        self._next_end_m: float | None = None  # odometry must pass this before the next phase is ready
+        self._queue: deque[tuple[int, PhaseSpec, Measurements]] = deque()
         self._cv = threading.Condition()
         self._record_lock = threading.Lock()
         self._stop = False
@@ -121,40 +146,44 @@ class LiveInference:
         self._worker.start()
 
     # -- feeding ---------------------------------------------------------------------------
-    def _next_end(self) -> float:
+    def _end_of(self, sp: PhaseSpec) -> float:
         ph, tr = self.cfg.phases, self.cfg.track
-        s0 = self._s_first + self._next * ph.kept
-        return tr.chainage(s0 + ph.known + ph.kept + ph.window_extra)
+        return tr.chainage(sp.s0 + ph.kept + ph.known + ph.kept + ph.window_extra)
 
     def poll(self, inp: LiveInput) -> int:
         """Queue every phase whose data are complete; returns how many were queued."""
-        if self._s_first is not None and inp.max_odom_x < self._next_end():
+        if inp.run != self._run:  # the stamps jumped back: a new run, on a new grid
+            self._run = inp.run
+            self._run_notes[inp.run] = inp.run_note
+            self._t0_ns = None
+            self._next_end_m = None
+            self.pipeline.new_run(inp.run_note, reset_stepper=False)
+        if self._next_end_m is not None and inp.max_odom_x < self._next_end_m:
             return 0
-        meas = inp.snapshot(self.cfg.integrator.dt, self._t0_ns)
-        if meas is None:
+        run, meas = inp.snapshot(self.cfg.integrator.dt, self._t0_ns)
+        if meas is None or run != self._run:
             return 0
         if self._t0_ns is None:
             self._t0_ns = meas.t0_ns
-            self._s_first = first_sleeper(float(meas.chainage[0]), self.cfg)
-            self.pipeline.s_first = self._s_first
         queued = 0
-        while (sp := spec(self._next, self._s_first, meas.chainage, self.cfg, meas.j_base)) is not None:
-            self._enqueue(sp, meas)
-            self._next = sp.index + 1
+        while (sp := self.pipeline.ready(meas)) is not None:
+            self.pipeline.take(sp)
+            self._enqueue(run, sp, meas)
             queued += 1
+            self._next_end_m = self._end_of(sp)
             # keep what the next phase needs: from its state sample on
             keep_j = sp.j_win1 - 2
-            inp.trim_before(self._t0_ns + keep_j * int(round(self.cfg.integrator.dt * 1e9)))
+            inp.trim_before(self._t0_ns + keep_j * int(round(self.cfg.integrator.dt * 1e9)), run)
         return queued
 
-    def _enqueue(self, sp: PhaseSpec, meas: Measurements) -> None:
+    def _enqueue(self, run: int, sp: PhaseSpec, meas: Measurements) -> None:
         with self._cv:
             if len(self._queue) >= self.backlog:
-                old, _ = self._queue.popleft()
+                _, old, _ = self._queue.popleft()
                 self.dropped += 1
                 self._record(self._dropped_result(old, "backlog full: inference fell behind, oldest pending "
                                                        "phase dropped"), None)
-            self._queue.append((sp, meas))
+            self._queue.append((run, sp, meas))
             self._cv.notify()
 
     def _dropped_result(self, sp: PhaseSpec, reason: str) -> PhaseResult:
@@ -170,10 +199,17 @@ class LiveInference:
                     self._cv.wait()
                 if self._stop:  # stop() has taken the pending phases
                     return
-                sp, meas = self._queue.popleft()
+                run, sp, meas = self._queue.popleft()
                 self._busy = True
             try:
+                note = ""
+                if run != self._worker_run:  # the first phase of a new run starts afresh
+                    self._worker_run = run
+                    self.pipeline.reset_stepper()
+                    note = self._run_notes.pop(run, "")
                 r = self.pipeline.stepper.run(sp, meas)  # never raises: faults come back as 'failed'
+                if note:
+                    r.reason = "; ".join(x for x in (note, r.reason) if x)
                 self.last_solve_s = r.wall_s
                 self._record(r, meas.time_ns(sp.j_obj1 - 1))
             except Exception as exc:  # the worker must outlive any fault in recording
@@ -196,7 +232,6 @@ class LiveInference:
                 if msgs is None:
                     msgs = (messages.stiffness_array(r.chainage, r.stiffness, r.stddev),
                             messages.stiffness_array(*self._published.arrays()))
-            self.pipeline.next_index = max(self.pipeline.next_index, r.index + 1)
         if self.on_result is not None:
             try:
                 self.on_result(r, msgs)
@@ -227,5 +262,5 @@ class LiveInference:
             self._stop = True
             self._cv.notify_all()
         self._worker.join(timeout)
-        for sp, _ in pending:
+        for _, sp, _ in pending:
             self._record(self._dropped_result(sp, "node shut down before this phase was inferred"), None)

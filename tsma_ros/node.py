@@ -24,6 +24,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .config import ConfigError, make_config
 from .inference.phases import PhaseResult
+from .io import messages
 from .io.outputs import OutputDir
 from .live import LiveInference, LiveInput
 from .params import NodeParam, node_params
@@ -87,7 +88,7 @@ class TsmaNode(Node):
             self.out = OutputDir(g("output_dir").value)
         except OSError as exc:
             raise StartupError(f"cannot open output_dir '{g('output_dir').value}': {exc.strerror or exc}") from None
-        self.input = LiveInput(g("imu_frame").value)
+        self.input = LiveInput(g("imu_frame").value, self.cfg.phases.new_run_after_s)
         self.live = LiveInference(self.cfg, self.out, seed=int(g("seed").value), backlog=int(g("backlog").value),
                                   solver=solver, on_result=self._on_result)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -107,6 +108,14 @@ class TsmaNode(Node):
         self.create_timer(1.0, self._publish_diagnostics)
         self._rate_mark = (time.monotonic(), 0, 0)
         self._spots: list[tuple[float, float, float]] = []
+        rec = self.out.recovered
+        for note in rec.notes:
+            self.get_logger().warning(f"output_dir: {note}")
+        if rec.phases:
+            self.get_logger().info(
+                f"output_dir holds {rec.phases} phases and {len(self.out.profile)} sleepers of an earlier run: "
+                f"appending from phase {rec.last_phase + 1}; data already covered are not inferred again")
+            self.pub_profile.publish(to_ros_array(messages.stiffness_array(*self.out.profile.arrays())))
         self.get_logger().info(
             f"tsma_node: solver {solver}, population {self.cfg.ce.population}, phases of {self.cfg.phases.kept} "
             f"sleepers; listening on {g('imu_topic').value} and {g('odom_topic').value}; "
@@ -200,7 +209,8 @@ class TsmaNode(Node):
         inf.values = kv([("phases_inferred", s.inferred), ("phases_skipped", s.skipped), ("phases_failed", s.failed),
                          ("phases_pending", self.live.pending), ("phases_dropped", self.live.dropped),
                          ("sleepers_inferred", s.sleepers), ("last_solve_s", f"{self.live.last_solve_s:.3f}"),
-                         ("real_time_factor", f"{s.rtf:.3f}")])
+                         ("real_time_factor", f"{s.rtf:.3f}"), ("runs", s.runs),
+                         ("phases_already_recorded", s.already_done)])
         arr.status = [inp, inf]
         for ch, k, med in self._spots:
             st = DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"tsma_node: soft spot at {ch:.2f} m",

@@ -55,6 +55,9 @@ DESCRIPTIONS = {
     "phases.window_extra": "look-ahead sleepers also crossed for the objective",
     "phases.max_gap_samples": "longest IMU dropout (samples) inside a phase before it is skipped",
     "phases.min_speed": "no inference below this speed, m/s",
+    "phases.max_speed_change": "skip a phase whose speed changes by more than this fraction",
+    "phases.max_odom_gap_s": "skip a phase with an odometry silence longer than this, s",
+    "phases.new_run_after_s": "stamps jumping back by more than this (s) start a new run (a looped bag)",
 }
 
 

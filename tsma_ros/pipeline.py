@@ -7,6 +7,7 @@ for it, so the same data give the same phases, seeds and profile either way.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +33,8 @@ class Summary:
     rel_rms: float | None = None
     rejected: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    runs: int = 1
+    already_done: int = 0  # phases an earlier process had recorded in the same output folder
 
     @property
     def rtf(self) -> float:
@@ -45,6 +48,10 @@ class Summary:
             parts.append(f"E_RSS {self.e_rss:,.0f} N/m/m, relative RMS {100 * self.rel_rms:.2f}%")
         parts.append(f"wall {self.wall_s:.1f} s")
         parts.append(f"real-time factor {self.rtf:.2f}")
+        if self.runs > 1:
+            parts.append(f"{self.runs} runs (stamps jumped back)")
+        if self.already_done:
+            parts.append(f"resumed: {self.already_done} phases were already recorded")
         rej = sum(self.rejected.values())
         if rej:
             parts.append("rejected samples " + ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v))
@@ -52,16 +59,51 @@ class Summary:
 
 
 class Pipeline:
+    """Phases are numbered on from what the output folder already holds, across runs.
+
+    A run is one stretch of data with increasing stamps; a recording that restarts (a looped bag)
+    or a restarted clock begins a new run, which starts afresh (new geometry, static start) and
+    keeps every result of the runs before. When the output folder holds the results of an earlier
+    process, phases whose data it already covers are passed over, so nothing is recorded twice,
+    and the sleepers it inferred are the known sleepers of the first new phase.
+    """
+
     def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, solver: str = "ce") -> None:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         self.cfg = cfg
         self.out = out
-        self.stepper = PhaseStepper(cfg, seed, solver)
+        self.seed = seed
+        self.solver = solver
         self.results: list[PhaseResult] = []
-        self.s_first: int | None = None
-        self.next_index = 0
         self.summary = Summary()
+        rec = out.recovered if out is not None else None
+        self.number = rec.last_phase + 1 if rec is not None else 0  # the next phase's number
+        self._done_until_ns = rec.last_time_ns if rec is not None else None
+        self._done_spans = list(rec.spans) if rec is not None else []
+        self.stepper = PhaseStepper(cfg, seed, solver)
+        if out is not None and len(out.profile):
+            c, k, _ = out.profile.arrays()
+            sleeper = np.rint((c - cfg.track.sleeper_offset) / cfg.track.sleeper_spacing).astype(int)
+            self.stepper.known.update({int(i): float(v) for i, v in zip(sleeper, k, strict=True)})
+        self.s_first: int | None = None
+        self._run_next = 0  # the next phase of this run, counted from the run's first
+        self._run_note = ""
+
+    def new_run(self, note: str, reset_stepper: bool = True) -> None:
+        """Start a new run: fresh geometry and phase state; the results so far stay.
+
+        The node resets the stepper itself (``reset_stepper=False``), in its worker, when the
+        worker reaches the new run's first phase; phases of the old run may still be queued."""
+        if reset_stepper:
+            self.reset_stepper()
+            self._run_note = note
+        self.s_first = None
+        self._run_next = 0
+        self.summary.runs += 1
+
+    def reset_stepper(self) -> None:
+        self.stepper = PhaseStepper(self.cfg, self.seed, self.solver)
 
     def ready(self, meas: Measurements) -> PhaseSpec | None:
         """The next phase if the measurements reach the end of its window, else None."""
@@ -69,15 +111,37 @@ class Pipeline:
             return None
         if self.s_first is None:
             self.s_first = first_sleeper(float(meas.chainage[0]), self.cfg)
-        return spec(self.next_index, self.s_first, meas.chainage, self.cfg, meas.j_base)
+        ph, tr = self.cfg.phases, self.cfg.track
+        while (sp := spec(self._run_next, self.s_first, meas.chainage, self.cfg, meas.j_base)) is not None:
+            span = (round(float(tr.chainage(sp.s0 + ph.known)), 6), round(float(tr.chainage(sp.s0 + ph.known
+                                                                                             + ph.kept)), 6))
+            done = self._done_until_ns is not None and meas.time_ns(sp.j_obj1 - 1) <= self._done_until_ns
+            if span in self._done_spans:  # recorded already; the spans before it are behind us too
+                del self._done_spans[: self._done_spans.index(span) + 1]
+                done = True
+            if not done:  # the first phase not recorded: from here on everything is new
+                self._done_until_ns = None
+                self._done_spans = []
+                return dataclasses.replace(sp, index=self.number)
+            self._run_next += 1
+            self.summary.already_done += 1
+        return None
+
+    def take(self, sp: PhaseSpec) -> None:
+        """The phase from ``ready`` is handed on (run now, or queued by the node)."""
+        self._run_next += 1
+        self.number = sp.index + 1
 
     def run(self, sp: PhaseSpec, meas: Measurements) -> PhaseResult:
+        self.take(sp)
         r = self.stepper.run(sp, meas)
-        self.next_index = max(self.next_index, sp.index + 1)
         self.record(r, meas.time_ns(sp.j_obj1 - 1))
         return r
 
     def record(self, r: PhaseResult, time_ns: int) -> tuple[dict, dict] | None:
+        if self._run_note:
+            r.reason = "; ".join(x for x in (self._run_note, r.reason) if x)
+            self._run_note = ""
         self.results.append(r)
         s = self.summary
         s.phases += 1

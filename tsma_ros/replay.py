@@ -15,47 +15,78 @@ class OutputExists(ValueError):
     pass
 
 
-def load(bag: str | Path, cfg: Config, imu_topic: str, odom_topic: str):
+def load(bag: str | Path, cfg: Config, imu_topic: str, odom_topic: str, imu_frame: str | None = None):
+    """The bag's data and its runs on the model grid (one per stretch of increasing stamps)."""
     data = bag_reader.read_bag(bag)
     for w in data.warnings:
         print(f"tsma replay: warning: {w}", file=sys.stderr)
-    samples = measurements.samples_from_bag(data, imu_topic, odom_topic)
-    meas = measurements.to_grid(samples, cfg.integrator.dt)
-    meas.truth = measurements.truth_from_bag(data)
-    return data, meas
+    runs = measurements.runs_from_bag(data, imu_topic, odom_topic, imu_frame or None,
+                                      new_run_after_s=cfg.phases.new_run_after_s)
+    grids = []
+    for i, samples in enumerate(runs):
+        try:
+            grids.append(measurements.to_grid(samples, cfg.integrator.dt))
+        except bag_reader.BagError as exc:
+            if len(runs) == 1:
+                raise
+            print(f"tsma replay: warning: run {i + 1} skipped: {exc}", file=sys.stderr)
+    if not grids:
+        raise bag_reader.BagError("no run of the bag has usable data")
+    truth = measurements.truth_from_bag(data)
+    for g in grids:
+        g.truth = truth
+    return data, grids
 
 
 def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_topic: str = "/bogie/imu",
-           odom_topic: str = "/odom", solver: str = "ce", progress: bool = True) -> Summary:
+           odom_topic: str = "/odom", solver: str = "ce", progress: bool = True, resume: bool = False,
+           imu_frame: str | None = None) -> Summary:
+    """Infer a bag into ``out``. With ``resume`` an output folder left by an interrupted replay
+    of the same bag is continued: phases it holds are not recorded again."""
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise bag_reader.BagError(f"output folder '{out}' is not empty (use --force to start again)")
-    data, meas = load(bag, cfg, imu_topic, odom_topic)
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise bag_reader.BagError(f"output folder '{out}' is not empty (use --force to start again, "
+                                  "--resume to continue it)")
+    data, runs = load(bag, cfg, imu_topic, odom_topic, imu_frame)
     od = OutputDir(out)
+    for note in od.recovered.notes:
+        print(f"tsma replay: warning: {note}", file=sys.stderr)
     pipe = Pipeline(cfg, od, seed=seed, solver=solver)
-    pipe.summary.rejected = {k: v for k, v in meas.rejected.items() if v}
+    pipe.summary.rejected = {}
+    for meas in runs:
+        for k, v in meas.rejected.items():
+            if v:
+                pipe.summary.rejected[k] = pipe.summary.rejected.get(k, 0) + v
     pipe.summary.warnings = list(data.warnings)
     bar = None
-    n_total = _count_phases(pipe, meas)
+    n_total = sum(_count_phases(pipe, meas) for meas in runs)
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n_total, unit="phase", desc="replay", leave=False)
     try:
-        while (sp := pipe.ready(meas)) is not None:
-            r = pipe.run(sp, meas)
-            if r.status != "inferred":
-                print(f"tsma replay: warning: phase {r.index} {r.status}: {r.reason}", file=sys.stderr)
-            if bar is not None:
-                bar.set_postfix_str(f"phase {r.index} {r.status} {r.wall_s:.1f}s")
-                bar.update(1)
+        for i, meas in enumerate(runs):
+            if i:
+                back = (runs[i - 1].time_ns(runs[i - 1].n - 1) - meas.t0_ns) / 1e9
+                note = f"run {i + 1}: stamps jumped back {back:.1f} s, a new run starts here"
+                print(f"tsma replay: warning: {note}", file=sys.stderr)
+                pipe.new_run(note)
+            while (sp := pipe.ready(meas)) is not None:
+                r = pipe.run(sp, meas)
+                if r.status != "inferred":
+                    print(f"tsma replay: warning: phase {r.index} {r.status}: {r.reason}", file=sys.stderr)
+                if bar is not None:
+                    bar.set_postfix_str(f"phase {r.index} {r.status} {r.wall_s:.1f}s")
+                    bar.update(1)
     finally:
         if bar is not None:
             bar.close()
         od.close()
-        pipe.score(meas.truth)
-        fits = [(meas.chainage[r.fit_t - meas.j_base], r.fit_acc) for r in pipe.results if r.fit_t is not None]
-        plot_profile(out / "profile.png", od.profile, meas.truth, meas.chainage, meas.acc, fits,
+        pipe.score(runs[0].truth)
+        fits = [(m.chainage[r.fit_t - m.j_base], r.fit_acc) for m in runs[-1:] for r in pipe.results
+                if r.fit_t is not None and r.fit_t[-1] - m.j_base < m.n and r.fit_t[0] >= m.j_base]
+        last = runs[-1]
+        plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
                      f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}")
     return pipe.summary
 

@@ -117,10 +117,28 @@ class PhaseStepper:
             if run > ph.max_gap_samples:
                 raise PhaseError(f"IMU gap of {run} samples (> {ph.max_gap_samples})")
         v = meas.speed[j_state : sp.j_obj1]
+        if np.any(np.diff(meas.chainage[j_state : sp.j_obj1]) < 0) or np.min(v) < 0:
+            raise PhaseError("chainage decreases within the phase (reversing)")
         if np.min(v) < ph.min_speed:
             raise PhaseError(f"speed {np.min(v):.2f} m/s below the minimum {ph.min_speed:g} m/s")
-        if np.any(np.diff(meas.chainage[j_state : sp.j_obj1]) < 0):
-            raise PhaseError("chainage decreases within the phase (reversing)")
+        if meas.odom_age is not None:
+            gap = 2.0 * float(np.max(meas.odom_age[j_state : sp.j_obj1]))  # the farthest point is mid-gap
+            if gap > ph.max_odom_gap_s:
+                raise PhaseError(f"odometry gap: {gap:.2f} s without odometry (> {ph.max_odom_gap_s:g} s)")
+        dt = self.cfg.integrator.dt
+        # the chainage must move as the odometry's own speed says; a jump (a reset, a correction)
+        # would put the wheel metres from where it was
+        moved = np.diff(meas.chainage[j_state : sp.j_obj1]) / dt
+        v_mid = 0.5 * (v[1:] + v[:-1])
+        bad = np.abs(moved - v_mid) > np.maximum(0.5 * np.abs(v_mid), 2.0)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise PhaseError(f"odometry jump: chainage moves at {moved[i]:.1f} m/s where the odometry speed is "
+                             f"{v_mid[i]:.1f} m/s")
+        change = (np.max(v) - np.min(v)) / max(float(np.mean(v)), 1e-9)
+        if change > ph.max_speed_change:
+            raise PhaseError(f"speed changes by {100 * change:.0f}% within the phase (> {100 * ph.max_speed_change:g}%,"
+                             " the range the constant-speed studies validate)")
 
     # -- one phase -------------------------------------------------------------
     def run(self, sp: PhaseSpec, meas: Measurements) -> PhaseResult:

@@ -97,8 +97,12 @@ class BagWriter:
 
     def write(self, topic: str, message: dict, time_ns: int) -> None:
         """Write a message given as a nested dict of its fields; log time = time_ns."""
-        cid, msgtype, _ = self._channels[topic]
-        data = self._encoders[msgtype](message)
+        _, msgtype, _ = self._channels[topic]
+        self.write_raw(topic, self._encoders[msgtype](message), time_ns)
+
+    def write_raw(self, topic: str, data: bytes, time_ns: int) -> None:
+        """Write a message already serialised as CDR (e.g. copied from another bag)."""
+        cid, _, _ = self._channels[topic]
         self._writer.add_message(channel_id=cid, log_time=time_ns, publish_time=time_ns, data=data,
                                  sequence=self._seq[topic])
         self._seq[topic] += 1

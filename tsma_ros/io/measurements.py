@@ -45,6 +45,7 @@ class Measurements:
     chainage: np.ndarray  # m, of the measuring wheelset
     speed: np.ndarray  # m/s from odometry
     rejected: dict[str, int]
+    odom_age: np.ndarray | None = None  # s from each grid point to the nearest odometry message
     truth: np.ndarray | None = None  # (N, 3) chainage, stiffness, stddev
     j_base: int = 0
 
@@ -62,6 +63,31 @@ def _stamp_ns(header) -> int:
 
 
 def samples_from_bag(bag: BagData, imu_topic: str, odom_topic: str, imu_frame: str | None = None) -> Samples:
+    """The samples of the bag's first run (see runs_from_bag)."""
+    return runs_from_bag(bag, imu_topic, odom_topic, imu_frame)[0]
+
+
+def run_starts(stamps: np.ndarray, jump_ns: int) -> np.ndarray:
+    """Indices (in arrival order) where a new run starts: a stamp more than jump_ns before the
+    latest one seen so far. Smaller steps back are only out of order, and get sorted."""
+    if stamps.size == 0:
+        return np.zeros(0, dtype=int)
+    starts = []
+    top = stamps[0]
+    for i in range(1, stamps.size):  # a run's latest stamp restarts with the run
+        if stamps[i] < top - jump_ns:
+            starts.append(i)
+            top = stamps[i]
+        else:
+            top = max(top, stamps[i])
+    return np.array(starts, dtype=int)
+
+
+def runs_from_bag(bag: BagData, imu_topic: str, odom_topic: str, imu_frame: str | None = None,
+                  new_run_after_s: float = 1.0) -> list[Samples]:
+    """IMU and odometry samples split into runs where the stamps jump back (a looped recording,
+    a restarted clock) by more than new_run_after_s; the n-th IMU run goes with the n-th odometry
+    run. Each run is cleaned on its own."""
     missing = [t for t in (imu_topic, odom_topic) if t not in bag.topics]
     if missing:
         found = ", ".join(f"{t} ({d.msgtype})" for t, d in sorted(bag.topics.items())) or "none"
@@ -100,8 +126,20 @@ def samples_from_bag(bag: BagData, imu_topic: str, odom_topic: str, imu_frame: s
         ot.append(_stamp_ns(m.header))
         ox.append(x)
         ov.append(v)
-    return clean(np.array(t, dtype=np.int64), np.array(fz, dtype=float), np.array(ot, dtype=np.int64),
-                 np.array(ox, dtype=float), np.array(ov, dtype=float), rejected)
+    t, fz = np.array(t, dtype=np.int64), np.array(fz, dtype=float)
+    ot, ox, ov = np.array(ot, dtype=np.int64), np.array(ox, dtype=float), np.array(ov, dtype=float)
+    jump = int(new_run_after_s * 1e9)
+    cut_i = np.r_[0, run_starts(t, jump), t.size]
+    cut_o = np.r_[0, run_starts(ot, jump), ot.size]
+    n = min(cut_i.size, cut_o.size) - 1
+    if cut_i.size != cut_o.size:  # a run on one topic with nothing on the other: its samples are unusable
+        rejected["unpaired_run"] = int(abs(cut_i.size - cut_o.size))
+    runs = []
+    for r in range(n):
+        i0, i1 = cut_i[r], cut_i[r + 1]
+        o0, o1 = cut_o[r], cut_o[r + 1]
+        runs.append(clean(t[i0:i1], fz[i0:i1], ot[o0:o1], ox[o0:o1], ov[o0:o1], rejected if r == 0 else {}))
+    return runs
 
 
 def clean(imu_t: np.ndarray, imu_fz: np.ndarray, odom_t: np.ndarray, odom_x: np.ndarray,
@@ -161,7 +199,9 @@ def to_grid(s: Samples, dt: float, t0_ns: int | None = None) -> Measurements:
     rel_odom = (s.odom_t - t0).astype(float)
     chainage = np.interp(tg, rel_odom, s.odom_x)
     speed = np.interp(tg, rel_odom, s.odom_v)
-    return Measurements(t_origin, dt, acc, valid, chainage, speed, dict(s.rejected), j_base=j_base)
+    k = np.clip(np.searchsorted(rel_odom, tg), 1, rel_odom.size - 1)
+    age = np.minimum(np.abs(rel_odom[k] - tg), np.abs(rel_odom[k - 1] - tg)) * 1e-9
+    return Measurements(t_origin, dt, acc, valid, chainage, speed, dict(s.rejected), odom_age=age, j_base=j_base)
 
 
 def truth_from_bag(bag: BagData, topic: str = "/tsma/true_stiffness") -> np.ndarray | None:

@@ -9,12 +9,14 @@ from __future__ import annotations
 import csv
 import math
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..inference.phases import PhaseResult
 from . import messages
+from .bag_reader import BagError, read_bag
 from .bag_writer import LATCHED_QOS, RELIABLE_QOS, BagWriter
 
 PROFILE_COLUMNS = ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m"]
@@ -31,7 +33,10 @@ class ProfileStore:
 
     def add(self, r: PhaseResult) -> None:
         for c, k, s in zip(r.chainage, r.stiffness, r.stddev, strict=True):
-            self._rows[round(float(c), 6)] = (float(k), float(s))
+            self.add_row(c, k, s)
+
+    def add_row(self, chainage: float, stiffness: float, stddev: float) -> None:
+        self._rows[round(float(chainage), 6)] = (float(stiffness), float(stddev))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         keys = sorted(self._rows)
@@ -45,6 +50,37 @@ class ProfileStore:
 
 def _fmt(v: float) -> str:
     return "" if isinstance(v, float) and math.isnan(v) else f"{v:.9g}"
+
+
+def _repair_tail(path: Path) -> int:
+    """Cut a last line that a crash left half written; returns the bytes removed."""
+    if not path.exists() or path.stat().st_size == 0:
+        return 0
+    data = path.read_bytes()
+    if data.endswith(b"\n"):
+        return 0
+    keep = data.rfind(b"\n") + 1
+    with path.open("r+b") as fh:
+        fh.truncate(keep)
+        fh.flush()
+        os.fsync(fh.fileno())
+    return len(data) - keep
+
+
+@dataclass
+class Recovered:
+    """What an output folder already held when it was opened again (after a crash or a stop)."""
+
+    phases: int = 0
+    last_phase: int = -1  # the highest phase number recorded
+    sleepers: int = 0
+    messages: int = 0
+    last_time_ns: int | None = None  # stamp of the last phase published: data up to it are done
+    # every phase recorded, as (start_m, end_m) in file order: phases after the last published
+    # one (skipped, failed, or published just before a crash cut the mcap) have no stamp on disk,
+    # so a resumed run recognises them by their span
+    spans: list[tuple[float, float]] = field(default_factory=list)
+    notes: tuple[str, ...] = ()
 
 
 class _CsvAppender:
@@ -72,14 +108,81 @@ class OutputDir:
     """The output folder of a replay or of the node."""
 
     def __init__(self, path: str | Path) -> None:
+        """Open the folder, new or not. What it already holds is kept and appended to: a node
+        restarted after a crash (or a resumed replay) continues the same files, the phase numbers
+        go on from the last one, and ``recovered.last_time_ns`` tells the pipeline which data are
+        done, so no phase is recorded twice."""
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.profile = ProfileStore()
+        self.recovered = self._recover()
         self._profile_csv = _CsvAppender(self.path / "profile.csv", PROFILE_COLUMNS)
         self._phases_csv = _CsvAppender(self.path / "phases.csv", PHASE_COLUMNS)
+        old = self._old_messages()
         self._bag = BagWriter(self.path, atomic=False, chunk_size=64 * 1024, file_name="stiffness.mcap")
         self._bag.add_topic(STIFFNESS_TOPIC, "std_msgs/msg/Float64MultiArray", RELIABLE_QOS)
         self._bag.add_topic(PROFILE_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
+        if old is not None:
+            for topic, t_ns, data in old:
+                self._bag.write_raw(topic, data, t_ns)
+            self._bag.flush()
+            (self.path / "stiffness.mcap.recovering").unlink()
+
+    def _recover(self) -> Recovered:
+        notes = []
+        for name in ("profile.csv", "phases.csv"):
+            cut = _repair_tail(self.path / name)
+            if cut:
+                notes.append(f"{name}: cut a half-written last line ({cut} bytes)")
+        rec = Recovered(notes=tuple(notes))
+        prof = self.path / "profile.csv"
+        if prof.exists():
+            with prof.open(newline="") as fh:
+                for row in csv.DictReader(fh):
+                    try:
+                        self.profile.add_row(float(row["chainage_m"]), float(row["stiffness_n_per_m"]),
+                                             float(row["stddev_n_per_m"] or "nan"))
+                        rec.sleepers += 1
+                    except (KeyError, TypeError, ValueError):
+                        continue
+        phases = self.path / "phases.csv"
+        if phases.exists():
+            with phases.open(newline="") as fh:
+                for row in csv.DictReader(fh):
+                    try:
+                        rec.last_phase = max(rec.last_phase, int(row["phase"]))
+                        rec.phases += 1
+                        span = (round(float(row["start_m"]), 6), round(float(row["end_m"]), 6))
+                    except (KeyError, TypeError, ValueError):
+                        continue
+                    rec.spans.append(span)
+        return rec
+
+    def _old_messages(self) -> list[tuple[str, int, bytes]] | None:
+        """The messages of a stiffness.mcap left by an earlier process, to be copied into the new one.
+
+        The old file is renamed first; until the copy is flushed, the renamed file is the one a
+        second crash would recover from."""
+        current, moving = self.path / "stiffness.mcap", self.path / "stiffness.mcap.recovering"
+        if current.exists() and not moving.exists():
+            current.rename(moving)
+        if not moving.exists():
+            return None
+        try:
+            data = read_bag(moving)
+        except BagError:
+            self.recovered.notes += ("stiffness.mcap of the earlier run was unreadable and is not carried over",)
+            return []
+        old = []
+        for topic in (STIFFNESS_TOPIC, PROFILE_TOPIC):
+            td = data.topics.get(topic)
+            if td is not None:
+                old += [(topic, t, p) for t, p in zip(td.log_times, td.payloads, strict=True)]
+        old.sort(key=lambda m: m[1])
+        self.recovered.messages = len(old)
+        if old:
+            self.recovered.last_time_ns = max(t for _, t, _ in old)
+        return old
 
     def phase_done(self, r: PhaseResult, time_ns: int) -> tuple[dict, dict] | None:
         """Record a finished phase; returns the (stiffness, profile) messages if it was inferred."""
@@ -116,7 +219,7 @@ def plot_profile(path: str | Path, profile: ProfileStore, truth: np.ndarray | No
     if truth is not None:
         ax[0].plot(truth[:, 0], truth[:, 1] / 1e6, "k-", lw=1.2, label="true")
     if c.size:
-        ax[0].fill_between(c, (k - s) / 1e6, (k + s) / 1e6, color="C1", alpha=0.3, label="±1σ (final elite)")
+        ax[0].fill_between(c, (k - s) / 1e6, (k + s) / 1e6, color="C1", alpha=0.3, label="±1σ")
         ax[0].plot(c, k / 1e6, "C1.-", ms=3, lw=1.0, label="inferred")
         pad = 5.0
         ax[0].set_xlim(c.min() - pad, c.max() + pad)
