@@ -281,3 +281,26 @@ def test_use_sim_time_follows_the_bag_clock(tmp_path, bag):
     bag_t0 = 1_767_225_600  # the simulated recording's first stamp (2026-01-01)
     assert all(bag_t0 - 1 <= d["stamp"] <= bag_t0 + 60 for d in diag)
     assert any(r["status"] == "inferred" for r in _phases(tmp_path / "out"))
+
+
+def test_a_bad_value_set_at_runtime_is_rejected_and_the_old_value_stays(tmp_path):
+    from rclpy.parameter import Parameter
+
+    from tsma_ros.node import TsmaNode
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=next(_domains))
+    try:
+        node = TsmaNode(context=ctx, parameter_overrides=[Parameter("output_dir", value=str(tmp_path / "o"))])
+        for name, value, needle in (("backlog", 0, "backlog"), ("soft_spot_fraction", 1.5, "soft_spot_fraction"),
+                                    ("solver", "lsq", "read-only"), ("ce.population", 7, "read-only")):
+            old = node.get_parameter(name).value
+            (res,) = node.set_parameters([Parameter(name, value=value)])
+            assert not res.successful and needle in res.reason, (name, res.reason)
+            assert node.get_parameter(name).value == old
+        (res,) = node.set_parameters([Parameter("backlog", value=8)])  # a good value is taken
+        assert res.successful and node.live.backlog == 8
+        node.shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
