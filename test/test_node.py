@@ -304,3 +304,52 @@ def test_a_bad_value_set_at_runtime_is_rejected_and_the_old_value_stays(tmp_path
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+WRONG_TYPE_PUBLISHER = """
+import time, rclpy
+from std_msgs.msg import String
+rclpy.init()
+n = rclpy.create_node("wrong_type")
+p = n.create_publisher(String, "/bogie/imu", 10)
+end = time.monotonic() + 6
+while time.monotonic() < end:
+    p.publish(String(data="not an Imu"))
+    time.sleep(0.01)
+"""
+
+
+def test_a_wrong_message_type_on_the_imu_topic_shows_as_no_imu_data(tmp_path):
+    """DDS does not match a publisher of another type: the node sees nothing and says so."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from tsma_ros.node import TsmaNode
+
+    domain = next(_domains)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    other = subprocess.Popen([sys.executable, "-c", WRONG_TYPE_PUBLISHER], env=_env(domain))
+    try:
+        node = TsmaNode(context=ctx, parameter_overrides=[Parameter("output_dir", value=str(tmp_path / "o"))])
+        listener = rclpy.create_node("diag_listener", context=ctx)
+        diags = []
+        listener.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        ex.add_node(listener)
+        end = time.monotonic() + 4.5
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        inputs = [s for d in diags for s in d.status if s.name == "tsma_node: input"]
+        assert inputs and all(s.level == DiagnosticStatus.WARN and s.message == "no IMU data" for s in inputs)
+        assert node.input.counters.imu == 0
+        node.shutdown()
+        ex.shutdown()
+        node.destroy_node()
+        listener.destroy_node()
+    finally:
+        other.kill()
+        other.wait()
+        rclpy.try_shutdown(context=ctx)

@@ -253,3 +253,38 @@ def test_samples_on_the_wrong_frame_are_rejected_and_counted(tmp_path, capsys):
 def test_force_and_resume_together_is_a_usage_error(tmp_path, drive_bag, capsys):
     assert main(["replay", str(drive_bag), "--out", str(tmp_path / "o"), "--force", "--resume"]) == 2
     assert "one of them" in capsys.readouterr().err
+
+
+def test_live_restart_on_the_same_output_folder_appends_without_duplicates(tmp_path, drive_bag):
+    """A node killed after its first phase, restarted on the same folder, fed the same data again."""
+    from tsma_ros.io.outputs import OutputDir
+
+    _, imu, odom = _decoded(drive_bag)
+    out = OutputDir(tmp_path / "out")
+    live = LiveInference(SLEEPERS, out, solver="sleepers", backlog=10)
+    inp = LiveInput()
+    meas = _meas(drive_bag)
+    sp0 = spec(0, first_sleeper(meas.chainage[0], SLEEPERS), meas.chainage, SLEEPERS)
+    n_first = sp0.j_obj1 + 50  # the data of phase 0, and not of phase 1
+    _feed(inp, imu[:n_first], [m for m in odom if _stamp(m) <= _stamp(imu[n_first])])
+    live.poll(inp)
+    assert live.wait_idle(60)
+    live.stop()  # no out.close(): the process dies here, stiffness.mcap has no summary
+    first = _phases(tmp_path / "out")
+    assert [r["status"] for r in first] == ["inferred"]
+    out2 = OutputDir(tmp_path / "out")
+    assert out2.recovered.phases == len(first)
+    live2 = LiveInference(SLEEPERS, out2, solver="sleepers", backlog=10)
+    inp2 = LiveInput()
+    _feed(inp2, imu, odom)
+    _feed(inp2, imu[-5:], [])  # and a few samples sent twice
+    assert inp2.counters.rejected["duplicate_stamp"] == 5
+    live2.poll(inp2)
+    assert live2.wait_idle(60)
+    live2.stop()
+    out2.close()
+    rows = _phases(tmp_path / "out")
+    spans = [(r["start_m"], r["end_m"]) for r in rows]
+    assert len(spans) == len(set(spans)) and len(rows) > len(first)
+    assert [int(r["phase"]) for r in rows] == list(range(len(rows)))
+    assert live2.pipeline.summary.already_done == len(first)

@@ -30,7 +30,8 @@ from .pipeline import Pipeline
 class InputCounters:
     imu: int = 0
     odom: int = 0
-    rejected: dict[str, int] = field(default_factory=lambda: {"non_finite": 0, "absurd": 0, "wrong_frame": 0})
+    rejected: dict[str, int] = field(default_factory=lambda: {"non_finite": 0, "absurd": 0, "wrong_frame": 0,
+                                                              "duplicate_stamp": 0})
 
 
 class LiveInput:
@@ -49,6 +50,8 @@ class LiveInput:
         self._ox: list[float] = []
         self._ov: list[float] = []
         self.counters = InputCounters()
+        self._recent: deque[int] = deque(maxlen=1024)  # the last IMU stamps, to count repeats in O(1)
+        self._recent_set: set[int] = set()
         self.max_odom_x = -math.inf
 
     def add_imu(self, t_ns: int, fz: float, frame_id: str = "") -> None:
@@ -65,6 +68,13 @@ class LiveInput:
             return
         with self._lock:
             self._check_run(t_ns)
+            if t_ns in self._recent_set:  # a sample sent twice: counted here, not dropped unseen later
+                c.rejected["duplicate_stamp"] += 1
+                return
+            if len(self._recent) == self._recent.maxlen:
+                self._recent_set.discard(self._recent[0])
+            self._recent.append(t_ns)
+            self._recent_set.add(t_ns)
             self._it.append(t_ns)
             self._if.append(fz)
 
@@ -88,6 +98,7 @@ class LiveInput:
                              f"{len(self._it)} buffered IMU samples of run {self.run}'s unfinished phase dropped")
             self.run += 1
             self._it.clear(), self._if.clear(), self._ot.clear(), self._ox.clear(), self._ov.clear()
+            self._recent.clear(), self._recent_set.clear()
             self.max_odom_x = -math.inf
             self._latest = t_ns
         else:

@@ -1,0 +1,175 @@
+"""Soak test of the live node: a long simulated drive at 1 kHz through `tsma_node`, in real time.
+
+Not in CI (it takes the drive's length in wall time). The drive is idealised-140m at 120 km/h,
+simulated once; its measured acceleration is repeated end to end while the chainage runs on at
+constant speed. The physics is not continuous at the joins (the soak measures the software, not
+the accuracy), so phases there fit worse, but every one must be accounted for. A publisher in this process sends
+/bogie/imu at 1 kHz and /odom at 50 Hz with the drive's stamps, paced by the wall clock; the node
+runs in its own process with its own ROS_DOMAIN_ID. Reported:
+- callbacks lost: messages published minus messages the node says it received;
+- phases accounted for: rows in phases.csv against the phases the drive contains;
+- the node's peak RSS, and its growth (a line fitted to the RSS over the second half of the run).
+
+Run: .venv/bin/python benchmarks/soak_node.py [--minutes 10] [--solver sleepers]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--solver", default="sleepers")
+    ap.add_argument("--domain", type=int, default=90 + os.getpid() % 10)
+    args = ap.parse_args()
+
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    from tsma_ros import profiles, synthetic
+    from tsma_ros.config import GRAVITY, make_config
+    from tsma_ros.inference.phases import first_sleeper, spec
+
+    cfg = make_config()
+    prof = profiles.idealised_140m(cfg.track)
+    drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 0)
+    lap_n = drive.time_s.size
+    n_total = int(args.minutes * 60 / cfg.integrator.dt)
+    reps = -(-n_total // lap_n)
+    acc = np.tile(drive.measured_acc[:lap_n], reps)[:n_total]
+    x = (drive.chainage[0] + drive.speed * cfg.integrator.dt * np.arange(n_total))
+    print(f"soak: {args.minutes:g} min drive, {n_total} IMU samples, {x[-1] - x[0]:.0f} m, solver {args.solver}, "
+          f"ROS_DOMAIN_ID {args.domain}", flush=True)
+    s_first = first_sleeper(float(x[0]), cfg)
+    expected = 0
+    while spec(expected, s_first, x, cfg) is not None:
+        expected += 1
+
+    env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp")
+    out = Path(tempfile.mkdtemp(prefix="tsma-soak-"))
+    node = subprocess.Popen([sys.executable, "-m", "tsma_ros.node", "--ros-args", "-p", f"output_dir:={out}",
+                             "-p", f"solver:={args.solver}"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    os.environ["ROS_DOMAIN_ID"] = str(args.domain)
+    rclpy.init()
+    pub_node = rclpy.create_node("tsma_soak_player")
+    qos = QoSProfile(depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT)
+    pub_imu = pub_node.create_publisher(Imu, "/bogie/imu", qos)
+    pub_odom = pub_node.create_publisher(Odometry, "/odom", qos)
+    end = time.monotonic() + 30
+    while time.monotonic() < end and (pub_imu.get_subscription_count() == 0 or pub_odom.get_subscription_count() == 0):
+        time.sleep(0.1)
+    if pub_imu.get_subscription_count() == 0:
+        print("soak: the node did not subscribe within 30 s", file=sys.stderr)
+        node.kill()
+        return 1
+    time.sleep(1.0)
+
+    imu, odom = Imu(), Odometry()
+    imu.header.frame_id = "bogie_imu"
+    imu.orientation_covariance[0] = -1.0
+    odom.header.frame_id = "track"
+    odom.twist.twist.linear.x = float(drive.speed)
+    step = int(round(cfg.integrator.dt * 1e9))
+    sent_imu = sent_odom = 0
+    rss: list[tuple[float, float]] = []
+    t_start = time.monotonic()
+    next_report = t_start
+    batch = 10  # publish 10 ms of samples per wake-up
+    for i0 in range(0, n_total, batch):
+        due = t_start + i0 * cfg.integrator.dt
+        lag = due - time.monotonic()
+        if lag > 0:
+            time.sleep(lag)
+        for i in range(i0, min(i0 + batch, n_total)):
+            t_ns = synthetic.T0_NS + i * step
+            sec, nsec = divmod(t_ns, 1_000_000_000)
+            imu.header.stamp.sec, imu.header.stamp.nanosec = int(sec), int(nsec)
+            imu.linear_acceleration.z = float(GRAVITY - acc[i])
+            pub_imu.publish(imu)
+            sent_imu += 1
+            if i % 20 == 0 or i == n_total - 1:
+                odom.header.stamp = imu.header.stamp
+                odom.pose.pose.position.x = float(x[i])
+                pub_odom.publish(odom)
+                sent_odom += 1
+        now = time.monotonic()
+        if now >= next_report:
+            rss.append((now - t_start, rss_mb(node.pid)))
+            next_report = now + 5.0
+            if len(rss) % 12 == 1:
+                print(f"soak: {now - t_start:6.0f} s, {sent_imu} IMU sent, node RSS {rss[-1][1]:.0f} MB", flush=True)
+    late = time.monotonic() - (t_start + n_total * cfg.integrator.dt)
+    time.sleep(5.0)  # the last phases: the worker finishes them, then the node is stopped
+    wait_end = time.monotonic() + 120
+    while time.monotonic() < wait_end:
+        try:
+            rows = list(csv.DictReader(open(out / "phases.csv")))
+        except OSError:
+            rows = []
+        if len(rows) >= expected:
+            break
+        time.sleep(1.0)
+    rss.append((time.monotonic() - t_start, rss_mb(node.pid)))
+    node.send_signal(signal.SIGINT)
+    try:
+        log, _ = node.communicate(timeout=60)
+        code = node.returncode
+    except subprocess.TimeoutExpired:
+        node.kill()
+        log, code = node.communicate()[0], "killed (hung on SIGINT)"
+    pub_node.destroy_node()
+    rclpy.shutdown()
+
+    m = re.search(r"received (\d+) IMU and (\d+) odometry messages", log or "")
+    got_imu, got_odom = (int(m.group(1)), int(m.group(2))) if m else (-1, -1)
+    rows = list(csv.DictReader(open(out / "phases.csv")))
+    status = {s: sum(r["status"] == s for r in rows) for s in ("inferred", "skipped", "failed")}
+    reasons: dict[str, int] = {}
+    for r in rows:
+        if r["status"] != "inferred":
+            key = r["reason"].split(":")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+    t = np.array([a for a, _ in rss])
+    r_mb = np.array([b for _, b in rss])
+    half = t >= t[-1] / 2
+    slope = np.polyfit(t[half], r_mb[half], 1)[0] * 60 if half.sum() >= 2 else float("nan")
+    print()
+    print(f"drive: {args.minutes:g} min, {x[-1] - x[0]:.0f} m at 120 km/h, solver {args.solver}, "
+          f"{os.cpu_count()} cores; player finished {late:+.1f} s from real time")
+    print(f"callbacks lost: IMU {sent_imu - got_imu} of {sent_imu}, odometry {sent_odom - got_odom} of {sent_odom}")
+    print(f"phases accounted for: {len(rows)} of {expected} ({status['inferred']} inferred, {status['skipped']} "
+          f"skipped, {status['failed']} failed){'; skipped: ' + str(reasons) if reasons else ''}")
+    print(f"node RSS: start {r_mb[0]:.0f} MB, peak {np.nanmax(r_mb):.0f} MB, end {r_mb[-1]:.0f} MB; "
+          f"growth over the second half {slope:+.2f} MB/min")
+    print(f"node exit: {code}; outputs in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
