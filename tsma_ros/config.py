@@ -119,6 +119,13 @@ class Sleepers:
     # Phase 1 has no profile behind it: the start level is the best of this many uniform
     # profiles, log-spaced from 0.25 to 4 times ce.D_mean, simulated as one batch.
     start_levels: int = 9
+    # The published standard deviation is the Gauss-Newton posterior's times this factor. The
+    # posterior of one phase takes the previous phase's sleepers and dynamic state as exact, and
+    # leaves out the smoothing bias, so along a line errors run 3-4 times wider than it says
+    # (docs/method.md). 3.3 is the 68 % quantile of |error| / posterior std over two held-out
+    # profiles (field-like seeds 11 and 12, 75 m, 120 km/h, 3 % noise), which are not among the
+    # evaluation cases; 1 publishes the raw posterior.
+    std_inflation: float = 3.3
 
 
 @dataclass(frozen=True)
@@ -213,7 +220,7 @@ def validate(cfg: Config) -> None:
     if sl.penalty not in ("huber", "tv", "quadratic"):
         raise ConfigError(f"sleepers.penalty must be huber, tv or quadratic, got '{sl.penalty}'")
     for name in ("huber_delta", "discrepancy", "lambda_min", "lambda_max", "lambda_count", "max_iterations",
-                 "step_tol", "fd_step", "start_levels"):
+                 "step_tol", "fd_step", "start_levels", "std_inflation"):
         if not getattr(sl, name) > 0:
             raise ConfigError(f"sleepers.{name} must be > 0, got {getattr(sl, name)}")
     if sl.lambda_max < sl.lambda_min:

@@ -107,6 +107,9 @@ def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
         "phases": f"{summary.inferred}/{summary.phases}",
         "features": feats,
         "inside_1sigma": int(np.sum(np.abs(k - kt) <= sd)),
+        # the raw Gauss-Newton posterior, before the calibration factor (sleepers only)
+        "inside_1sigma_raw": int(np.sum(np.abs(k - kt) <= sd / (cfg_inf.sleepers.std_inflation
+                                                                 if case.solver == "sleepers" else 1.0))),
         "c": c, "k": k, "kt": kt,
     }
     case.result = res
@@ -251,7 +254,8 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
                      f"{100 * (max(errs) - min(errs)):.2f} points (target <= {targets['field']}% each).")
         for c in fc[:1] if solver == "sleepers" else fc:
             for kind, ch, err, found in c.result["features"]:
-                lines.append(f"  - {c.name}: {kind} at {ch:.1f} m located within {err:.0f} sleeper(s), found: "
+                who = c.name if solver == "ce" else c.profile.name
+                lines.append(f"  - {who}: {kind} at {ch:.1f} m located within {err:.0f} sleeper(s), found: "
                              f"{found} (target within {targets['loc']})")
         noise10 = [c for c in of("4.4 noise", solver) if c.noise == 0.10]
         if noise10:
@@ -266,8 +270,11 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
             distinct = {c.key(): c for c in cases if c.solver == "sleepers"}.values()
             inside = sum(c.result["inside_1sigma"] for c in distinct)
             n = sum(c.result["k"].size for c in distinct)
-            lines.append(f"- uncertainty calibration: {100 * inside / n:.0f}% of {n} true values inside ±1σ over "
-                         f"{len(distinct)} distinct runs (target 55-80%).")
+            raw = sum(c.result["inside_1sigma_raw"] for c in distinct)
+            lines.append(f"- uncertainty calibration: {100 * inside / n:.0f}% of {n} true values inside the published "
+                         f"±1σ over {len(distinct)} distinct runs (target 55-80%). The published σ is the posterior's "
+                         f"times `sleepers.std_inflation`, fitted on two held-out profiles (docs/method.md); the raw "
+                         f"posterior's ±1σ holds {100 * raw / n:.0f}%.")
             rtf = [c.result["rtf"] for c in distinct]
             lines.append(f"- real-time factor at 120 km/h: {min(rtf):.2f}-{max(rtf):.2f} (target >= 1; "
                          "benchmarks/bench_realtime.py measures it without other load).")

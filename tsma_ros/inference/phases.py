@@ -239,7 +239,7 @@ class PhaseStepper:
                            grid, sl.max_iterations, sl.step_tol, sl.fd_step)
         self._posterior = ({int(s): i for i, s in enumerate(fitted_s)}, out.u.copy(), out.cov.copy())
         best_k = profiles(out.u[None, :])[0]
-        std_u = np.sqrt(np.maximum(np.diag(out.cov), 0.0))
+        std_u = sl.std_inflation * np.sqrt(np.maximum(np.diag(out.cov), 0.0))
         stddev = np.concatenate([np.full(ph.known, np.nan), np.exp(out.u) * std_u])
         notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / n_obj:.2f} noise energies "
                  f"(target {sl.discrepancy:g})"]
