@@ -102,7 +102,8 @@ class PhaseStepper:
         self._state: np.ndarray | None = None  # (3, n) at grid sample _state_j, for model start _state_s0
         self._state_j = -1
         self._state_s0 = 0
-        # last sleepers phase: {global sleeper: row}, ln k, posterior covariance (warm start and prior)
+        # the last sleepers phase: {global sleeper: row}, ln k, posterior covariance (the next phase's
+        # start, and the variance of its anchor)
         self._posterior: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
 
     # -- checks before fitting -------------------------------------------------
