@@ -26,6 +26,10 @@ PAPER = {
 }
 
 
+class EvaluationError(RuntimeError):
+    pass
+
+
 @dataclass
 class Case:
     study: str
@@ -85,7 +89,7 @@ def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
     cfg_true = base_cfg.replace(track={"sleeper_spacing": case.profile.sleeper_spacing,
                                        "sleeper_offset": case.profile.sleeper_offset})
     drive = synthetic.simulate_drive(case.profile, cfg_true, 120.0, case.noise, case.seed + 1000)
-    bag = work / f"{case.study}-{case.name}".replace(" ", "_").replace("%", "pct")
+    bag = work / f"{case.study}-{case.name}-{case.solver}".replace(" ", "_").replace("%", "pct")
     synthetic.write_bag(drive, case.profile, bag, cfg_true.integrator.dt)
     cfg_inf = perturbed_vehicle(cfg_true, case.vehicle_uncertainty, case.uncertainty_seed)
     cfg_inf = cfg_inf.replace(ce={"population": case.population})
@@ -174,12 +178,17 @@ def evaluate(quick: bool = False, out: Path = Path("docs")) -> Path:
     t_all = time.perf_counter()
     done: dict[tuple, dict] = {}
     with tempfile.TemporaryDirectory(prefix="tsma-eval-") as tmp:
-        for case in tqdm(cases, unit="case", desc="evaluate"):
+        # the fast sleepers runs first: a fault in them shows in minutes, not after the CE runs
+        for case in tqdm(sorted(cases, key=lambda c: c.solver != "sleepers"), unit="case", desc="evaluate"):
             key = case.key()
             if key in done:  # the same run serves several studies (e.g. population 100 = seed 0)
                 case.result = done[key]
                 continue
-            done[key] = run_case(case, Path(tmp), base)
+            try:
+                done[key] = run_case(case, Path(tmp), base)
+            except Exception as exc:  # one broken case must not cost the others' results
+                raise EvaluationError(f"case '{case.study} / {case.name}' ({case.solver}) failed: "
+                                      f"{exc.__class__.__name__}: {exc}") from exc
     total = time.perf_counter() - t_all
     studies: dict[str, list[Case]] = {}
     for cs in cases:
