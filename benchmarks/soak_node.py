@@ -72,8 +72,11 @@ def main() -> int:
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain), RMW_IMPLEMENTATION="rmw_fastrtps_cpp")
     out = Path(tempfile.mkdtemp(prefix="tsma-soak-"))
+    # The node's log goes to a file: into a pipe that nobody reads until the end, the log writes
+    # block once the pipe is full (about 650 phases), holding the GIL, and the node stalls.
+    node_log = open(out / "node.log", "w")
     node = subprocess.Popen([sys.executable, "-m", "tsma_ros.node", "--ros-args", "-p", f"output_dir:={out}",
-                             "-p", f"solver:={args.solver}"], env=env, stdout=subprocess.PIPE,
+                             "-p", f"solver:={args.solver}"], env=env, stdout=node_log,
                             stderr=subprocess.STDOUT, text=True)
     os.environ["ROS_DOMAIN_ID"] = str(args.domain)
     rclpy.init()
@@ -122,8 +125,13 @@ def main() -> int:
         if now >= next_report:
             rss.append((now - t_start, rss_mb(node.pid)))
             next_report = now + 5.0
-            if len(rss) % 12 == 1:
-                print(f"soak: {now - t_start:6.0f} s, {sent_imu} IMU sent, node RSS {rss[-1][1]:.0f} MB", flush=True)
+            if len(rss) % 6 == 1:
+                try:
+                    done = sum(1 for _ in open(out / "phases.csv")) - 1
+                except OSError:
+                    done = 0
+                print(f"soak: {now - t_start:6.0f} s, {sent_imu} IMU sent ({sent_imu * 0.001 * drive.speed:.0f} m), "
+                      f"{done} phases recorded, node RSS {rss[-1][1]:.0f} MB", flush=True)
     late = time.monotonic() - (t_start + n_total * cfg.integrator.dt)
     time.sleep(5.0)  # the last phases: the worker finishes them, then the node is stopped
     wait_end = time.monotonic() + 120
@@ -138,11 +146,12 @@ def main() -> int:
     rss.append((time.monotonic() - t_start, rss_mb(node.pid)))
     node.send_signal(signal.SIGINT)
     try:
-        log, _ = node.communicate(timeout=60)
-        code = node.returncode
+        code = node.wait(timeout=60)
     except subprocess.TimeoutExpired:
         node.kill()
-        log, code = node.communicate()[0], "killed (hung on SIGINT)"
+        code = "killed (hung on SIGINT)"
+    node_log.close()
+    log = (out / "node.log").read_text()
     pub_node.destroy_node()
     rclpy.shutdown()
 

@@ -220,7 +220,12 @@ class TsmaNode(Node):
             st.values = kv([("chainage_m", f"{ch:.3f}"), ("stiffness_n_per_m", f"{k:.0f}"),
                             ("local_median_n_per_m", f"{med:.0f}")])
             arr.status.append(st)
-        self.pub_diag.publish(arr)
+        if not self.context.ok():
+            return  # shutting down (SIGINT between the timer firing and here)
+        try:
+            self.pub_diag.publish(arr)
+        except RCLError:  # the context was shut down between the check and the publish
+            pass
 
     def shutdown(self) -> None:
         """Finish the phase in progress, record pending phases, close the files."""
@@ -248,6 +253,10 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        if rclpy.ok():
+            raise
+        # a callback that was running when SIGINT shut the context down: the stop is still clean
     finally:
         node.shutdown()
         executor.shutdown()
