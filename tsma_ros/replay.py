@@ -65,7 +65,9 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
 
         bar = tqdm(total=n_total, unit="phase", desc="replay", leave=False)
     try:
+        last_run_first = 0  # the plot shows the last run's fits: earlier runs' indices are another grid's
         for i, meas in enumerate(runs):
+            last_run_first = len(pipe.results)
             if i:
                 back = (runs[i - 1].time_ns(runs[i - 1].n - 1) - meas.t0_ns) / 1e9
                 note = f"run {i + 1}: stamps jumped back {back:.1f} s, a new run starts here"
@@ -83,9 +85,9 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
             bar.close()
         od.close()
         pipe.score(runs[0].truth)
-        fits = [(m.chainage[r.fit_t - m.j_base], r.fit_acc) for m in runs[-1:] for r in pipe.results
-                if r.fit_t is not None and r.fit_t[-1] - m.j_base < m.n and r.fit_t[0] >= m.j_base]
         last = runs[-1]
+        fits = [(last.chainage[r.fit_t - last.j_base], r.fit_acc) for r in pipe.results[last_run_first:]
+                if r.fit_t is not None]
         plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
                      f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}")
     return pipe.summary
