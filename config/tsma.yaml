@@ -63,6 +63,7 @@ tsma_node:
       fd_step: 0.001  # finite-difference step in ln k for the batched Jacobian
       start_levels: 9  # uniform start profiles tried in the first phase
       std_inflation: 3.3  # published std = posterior std x this (calibrated on held-out profiles)
+      vehicle_uncertainty: 0.03  # relative std of each vehicle property, propagated into the published std (0 off)
     phases:
       known: 15  # sleepers behind the fitted section, from earlier phases
       kept: 15  # sleepers kept per phase (the step)

@@ -142,3 +142,46 @@ def test_huber_keeps_an_edge_without_giving_up_smoothing(cfg):
     scatter = {p: np.std(out.u[sound]) for p, out in fits.items()}
     assert fits["huber"].lam_relative > 3 * fits["quadratic"].lam_relative
     assert scatter["huber"] < scatter["quadratic"], scatter
+
+
+def test_vehicle_sensitivity_predicts_the_profile_a_wrong_vehicle_infers(cfg):
+    """du*/dtheta = -H^-1 J^T J_theta: the first-order change of the inferred ln k when the
+    inference model's wheelset or carriage mass is 3 % off, against a second fit."""
+    k = _field_section(cfg)
+    Ls = cfg.track.sleeper_spacing
+    x = 15 * Ls + V * cfg.integrator.dt * np.arange(int(22 * Ls / V / cfg.integrator.dt) + 1)
+    meas = simulation.simulate(k, x, cfg).bogie_acc
+    meas = meas + 0.03 * np.sqrt(np.mean(meas**2)) * np.random.default_rng(5).standard_normal(meas.size)
+    s2 = metrics.noise_variance(meas, cfg.integrator.dt, taper=True)
+
+    def residuals_for(c):
+        def residuals(u):
+            K = np.concatenate([np.repeat(k[None, :15], u.shape[0], 0), np.exp(u)], axis=1)
+            return (simulation.simulate_batch(K, x, c)[0] - meas[None, :]) / np.sqrt(s2)
+        return residuals
+
+    lam = np.array([0.01])  # one lam, so that both fits solve the same regularised problem
+
+    def converged(c, u):
+        # the solver stops on the misfit, a noise energy at most; the formula holds at the optimum
+        for _ in range(4):
+            out = sleepers.fit(residuals_for(c), u, meas.size, np.log(k[14]), penalty="quadratic", lam_grid=lam)
+            u = out.u
+        return out
+
+    nominal = converged(cfg, np.log(k[15:]))
+    for name in ("mw", "mc"):  # the two that move ln k most (a few % per % of error)
+        eps = 0.03
+        wrong = cfg.replace(vehicle={name: getattr(cfg.vehicle, name) * (1 + eps)})
+        h = 1e-3
+        plus = cfg.replace(vehicle={name: getattr(cfg.vehicle, name) * (1 + h)})
+        K = np.concatenate([k[:15], np.exp(nominal.u)])[None, :]
+        J_theta = ((simulation.simulate_batch(K, x, plus)[0] - simulation.simulate_batch(K, x, cfg)[0])[0]
+                   / np.sqrt(s2) / h)[:, None]
+        predicted = sleepers.parameter_sensitivity(nominal, J_theta)[:, 0] * eps
+        again = converged(wrong, nominal.u)
+        moved = again.u - nominal.u
+        crossed = slice(0, 15)  # the sleepers the wheel crosses, where the data speak
+        assert np.linalg.norm(moved[crossed]) > 1e-3, name  # a 3 % error does move the profile
+        rel = np.linalg.norm(predicted[crossed] - moved[crossed]) / np.linalg.norm(moved[crossed])
+        assert rel < 0.2, (name, rel)

@@ -126,6 +126,12 @@ class Sleepers:
     # profiles (field-like seeds 11 and 12, 75 m, 120 km/h, 3 % noise), which are not among the
     # evaluation cases; 1 publishes the raw posterior.
     std_inflation: float = 3.3
+    # Relative standard deviation of each vehicle property (masses, suspension and contact
+    # stiffnesses, dampings) as the inference model knows it. Its effect on each sleeper is
+    # propagated linearly (du/dtheta = -H^-1 J^T J_theta, one extra simulation per property) and
+    # added to the published variance, since the noise posterior knows nothing of a wrong vehicle.
+    # 3 % is the smaller of the paper's Section 4.5 levels, a typical data-sheet tolerance; 0 off.
+    vehicle_uncertainty: float = 0.03
 
 
 @dataclass(frozen=True)
@@ -223,6 +229,8 @@ def validate(cfg: Config) -> None:
                  "step_tol", "fd_step", "start_levels", "std_inflation"):
         if not getattr(sl, name) > 0:
             raise ConfigError(f"sleepers.{name} must be > 0, got {getattr(sl, name)}")
+    if not 0 <= sl.vehicle_uncertainty < 0.5:
+        raise ConfigError(f"sleepers.vehicle_uncertainty must be in [0, 0.5), got {sl.vehicle_uncertainty}")
     if sl.lambda_max < sl.lambda_min:
         raise ConfigError("sleepers.lambda_max must be >= sleepers.lambda_min")
     if not cfg.integrator.theta >= 1.37:

@@ -111,13 +111,16 @@ def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
         "phases": f"{summary.inferred}/{summary.phases}",
         "features": feats,
         "inside_1sigma": int(np.sum(np.abs(k - kt) <= sd)),
-        # the raw Gauss-Newton posterior, before the calibration factor (sleepers only)
-        "inside_1sigma_raw": int(np.sum(np.abs(k - kt) <= sd / (cfg_inf.sleepers.std_inflation
-                                                                 if case.solver == "sleepers" else 1.0))),
+        "sleepers_cfg": cfg_inf.sleepers,
         "c": c, "k": k, "kt": kt,
     }
     case.result = res
     return res
+
+
+def base_cfg_sleepers(cases: list[Case]):
+    """The sleepers settings the evaluation ran with (the same for every case)."""
+    return next(c.result["sleepers_cfg"] for c in cases if c.result)
 
 
 def build_cases(quick: bool, track) -> list[Case]:
@@ -279,11 +282,20 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
             distinct = {c.key(): c for c in cases if c.solver == "sleepers"}.values()
             inside = sum(c.result["inside_1sigma"] for c in distinct)
             n = sum(c.result["k"].size for c in distinct)
-            raw = sum(c.result["inside_1sigma_raw"] for c in distinct)
+            right = [c for c in distinct if c.vehicle_uncertainty == 0]
+            wrong = [c for c in distinct if c.vehicle_uncertainty > 0]
+
+            def share(group: list[Case]) -> str:
+                m = sum(c.result["k"].size for c in group)
+                return f"{100 * sum(c.result['inside_1sigma'] for c in group) / max(m, 1):.0f}%"
+
             lines.append(f"- uncertainty calibration: {100 * inside / n:.0f}% of {n} true values inside the published "
-                         f"±1σ over {len(distinct)} distinct runs (target 55-80%). The published σ is the posterior's "
-                         f"times `sleepers.std_inflation`, fitted on two held-out profiles (docs/method.md); the raw "
-                         f"posterior's ±1σ holds {100 * raw / n:.0f}%.")
+                         f"±1σ over {len(distinct)} distinct runs (target 55-80%): {share(right)} on the "
+                         f"{len(right)} runs whose vehicle is right, {share(wrong)} on the {len(wrong)} runs under "
+                         "vehicle-property uncertainty. The published σ combines the Gauss-Newton posterior times "
+                         "`sleepers.std_inflation` (fitted on two held-out profiles) and the linearised effect of "
+                         f"a {100 * base_cfg_sleepers(cases).vehicle_uncertainty:g}% error in every vehicle property "
+                         "(`sleepers.vehicle_uncertainty`), chained along the line (docs/method.md).")
             rtf = [c.result["rtf"] for c in distinct]
             lines.append(f"- real-time factor at 120 km/h: {min(rtf):.2f}-{max(rtf):.2f} (target >= 1; "
                          "benchmarks/bench_realtime.py measures it without other load).")

@@ -49,6 +49,7 @@ DESCRIPTIONS = {
     "sleepers.step_tol": "stop when no ln k moves by more than this",
     "sleepers.fd_step": "finite-difference step in ln k for the batched Jacobian",
     "sleepers.std_inflation": "published std = posterior std x this (calibrated on held-out profiles)",
+    "sleepers.vehicle_uncertainty": "relative std of each vehicle property, propagated into the published std (0 off)",
     "sleepers.start_levels": "uniform start profiles tried in the first phase",
     "phases.known": "sleepers behind the fitted section, from earlier phases",
     "phases.kept": "sleepers kept per phase (the step)",

@@ -15,16 +15,20 @@ from static equilibrium on their candidate profile instead.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import SOLVERS, Config
+from ..config import SOLVERS, Config, Vehicle
 from ..io.measurements import Measurements
 from ..model import simulation
 from . import cross_entropy, least_squares, metrics, sleepers, template
+
+# every vehicle property the model has (Table 1); the evaluation's Section 4.5 perturbs the same ones
+VEHICLE_PROPERTIES = tuple(f.name for f in dataclasses.fields(Vehicle))
 
 __all__ = ["SOLVERS", "PhaseResult", "PhaseSpec", "PhaseStepper"]
 
@@ -105,6 +109,8 @@ class PhaseStepper:
         # the last sleepers phase: {global sleeper: row}, ln k, posterior covariance (the next phase's
         # start, and the variance of its anchor)
         self._posterior: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
+        # d ln k / d(relative vehicle property) of the last sleepers phase's fitted sleepers
+        self._vehicle_sensitivity: dict[int, np.ndarray] = {}
 
     # -- checks before fitting -------------------------------------------------
     def _check(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> None:
@@ -240,11 +246,55 @@ class PhaseStepper:
                            grid, sl.max_iterations, sl.step_tol, sl.fd_step)
         self._posterior = ({int(s): i for i, s in enumerate(fitted_s)}, out.u.copy(), out.cov.copy())
         best_k = profiles(out.u[None, :])[0]
-        std_u = sl.std_inflation * np.sqrt(np.maximum(np.diag(out.cov), 0.0))
+        var_u = sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
+        if sl.vehicle_uncertainty > 0:
+            J_theta, J_level = self._vehicle_jacobian(best_k, x_local, w, state, ph.known)
+            S = sleepers.parameter_sensitivity(out, J_theta)
+            # A wrong vehicle is wrong in every phase, and the error it put into the sleepers behind
+            # comes into this phase through them (the rail they carry, the anchor): so the
+            # sensitivities are chained along the line. The known sleepers' own sensitivities are
+            # nearly a common level, so one simulation with their ln k shifted together stands for
+            # all of them.
+            prev = [self._vehicle_sensitivity.get(int(s)) for s in s_model[: ph.known]]
+            if anchor is not None and all(p is not None for p in prev):
+                d_level = sleepers.parameter_sensitivity(out, J_level[:, None])[:, 0] + out.anchor_sensitivity
+                S = S + np.outer(d_level, np.mean(prev, axis=0))
+            self._vehicle_sensitivity = {int(s): S[i] for i, s in enumerate(fitted_s)}
+            var_u = var_u + sl.vehicle_uncertainty**2 * np.sum(S**2, axis=1)
+            sims += len(VEHICLE_PROPERTIES) + 2
+        std_u = np.sqrt(var_u)
         stddev = np.concatenate([np.full(ph.known, np.nan), np.exp(out.u) * std_u])
         notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / n_obj:.2f} noise energies "
                  f"(target {sl.discrepancy:g})"]
         return best_k, stddev, out.misfit * sigma2, out.iterations, sims + out.simulations, notes, out.u.copy()
+
+    def _vehicle_jacobian(self, k: np.ndarray, x_local: np.ndarray, w: np.ndarray, state: np.ndarray | None,
+                          n_known: int) -> tuple[np.ndarray, np.ndarray]:
+        """Derivatives of the weighted residuals: (T, m) in each vehicle property's relative change,
+        and (T,) in a common change of ln k of the first n_known (known) sleepers."""
+        h = 1e-2  # 1 %: inside the tolerance being propagated, far above the kernel's round-off
+        shifted = k.copy()
+        shifted[:n_known] *= np.exp(h)
+        static0 = None if state is None else simulation.static_state(k, x_local[0], self.cfg)
+        acc0, _ = simulation.simulate_batch(k[None, :], x_local, self.cfg, state)
+        st = state
+        if state is not None:  # the state carried over stiffer sleepers sits higher on them
+            st = state.copy()
+            st[0] += simulation.static_state(shifted, x_local[0], self.cfg)[0] - static0[0]
+        acc1, _ = simulation.simulate_batch(shifted[None, :], x_local, self.cfg, st)
+        level = (acc1[0] - acc0[0]) * w / h
+        cols = []
+        for name in VEHICLE_PROPERTIES:
+            cfg = self.cfg.replace(vehicle={name: getattr(self.cfg.vehicle, name) * (1.0 + h)})
+            st = state
+            if state is not None:
+                # the carried state is in equilibrium with the nominal vehicle; a heavier carriage
+                # would have arrived sitting lower on its springs, not dropping from where it was
+                st = state.copy()
+                st[0] += simulation.static_state(k, x_local[0], cfg)[0] - static0[0]
+            acc, _ = simulation.simulate_batch(k[None, :], x_local, cfg, st)
+            cols.append((acc[0] - acc0[0]) * w / h)
+        return np.stack(cols, axis=1), level
 
     def _solve_template(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor):
         cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce

@@ -46,6 +46,18 @@ class SleeperFit:
     lam_relative: float  # lam over the mean diagonal of J^T J: smoothing against the data's weight
     iterations: int
     simulations: int
+    jac: np.ndarray  # (T, n) of the residuals at u
+    precision: np.ndarray  # H = J^T J + lam D^T W D at u, before the anchor's variance
+    anchor_sensitivity: np.ndarray  # du*/d(anchor) (n,); zeros without an anchor
+
+
+def parameter_sensitivity(fit: SleeperFit, jac_theta: np.ndarray) -> np.ndarray:
+    """du*/dtheta (n, m) for model parameters theta whose residual Jacobian is jac_theta (T, m).
+
+    At the solution the gradient J^T r + lam D^T W (D u - c) vanishes; moving theta by dtheta moves
+    the residuals by J_theta dtheta, and the solution by -H^-1 J^T J_theta dtheta.
+    """
+    return -np.linalg.pinv(fit.precision) @ (fit.jac.T @ jac_theta)
 
 
 def differences(n: int, anchored: bool) -> np.ndarray:
@@ -167,9 +179,11 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     lam_relative = lam / max(float(np.mean(np.sum(J**2, axis=0))), 1e-300)
     H = J.T @ J + lam * Dm.T @ (w[:, None] * Dm)
     cov = np.linalg.pinv(H)
-    if anchor is not None and anchor_var > 0:
+    sens = np.zeros(n)
+    if anchor is not None:
         e0 = np.zeros(Dm.shape[0])
         e0[0] = 1.0
         sens = cov @ (lam * Dm.T @ (w * e0))
-        cov = cov + anchor_var * np.outer(sens, sens)
-    return SleeperFit(u, cov, float(r @ r), target, lam, lam_relative, iterations, sims)
+        if anchor_var > 0:
+            cov = cov + anchor_var * np.outer(sens, sens)
+    return SleeperFit(u, cov, float(r @ r), target, lam, lam_relative, iterations, sims, J, H, sens)
