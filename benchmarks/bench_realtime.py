@@ -1,11 +1,15 @@
 """Real-time factor of `tsma replay` at 80, 120 and 160 km/h, for the ce, lsq and sleepers solvers.
 
+``ce`` is the default CE, its population scored on the linearised model (ce.surrogate);
+``ce-direct`` is the same CE with every candidate simulated (ce.surrogate false), run in the same
+process as the reference the speed-up is measured against.
+
 RTF = track length inferred / wall time / train speed (>= 1 keeps up with the train). Each drive
 is the first 52 m of idealised-140m (its first soft spot included), 3 % noise, simulated here; the
 replay uses its defaults (CE: population 100, elite 10, the restart rule). Also prints a profile of
 one CE phase and of one sleepers replay: where the time goes. The sleepers solver also runs over
 field-like-7 (75 m), the profile its accuracy targets are set on.
-Run: .venv/bin/python benchmarks/bench_realtime.py [--quick] [--solvers ce,lsq,sleepers]
+Run: .venv/bin/python benchmarks/bench_realtime.py [--quick] [--solvers ce,ce-direct,lsq,sleepers]
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ def drive(tmp: Path, speed_kmh: float, field: bool = False) -> Path:
 
 def main() -> None:
     quick = "--quick" in sys.argv
-    solvers = ["ce", "lsq", "sleepers"]
+    solvers = ["ce", "ce-direct", "lsq", "sleepers"]
     if "--solvers" in sys.argv:
         solvers = sys.argv[sys.argv.index("--solvers") + 1].split(",")
     cfg = make_config()
@@ -48,31 +52,39 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rows = []
+        # ce-direct is the reference: the same CE with every candidate simulated, as the paper does
         runs = [(sv, v, False) for sv in solvers for v in speeds]
-        if "sleepers" in solvers:
-            runs += [("sleepers", v, True) for v in speeds]
-        for solver, v, field in runs:
+        runs += [(sv, v, True) for sv in solvers if sv in ("ce", "sleepers", "lsq") for v in speeds]
+        for label, v, field in runs:
+                solver = "ce" if label == "ce-direct" else label
+                run_cfg = cfg.replace(ce={"surrogate": label != "ce-direct"})
                 bag = drive(tmp, v, field)
-                out = tmp / f"out-{solver}-{v:.0f}{'-field' if field else ''}"
+                out = tmp / f"out-{label}-{v:.0f}{'-field' if field else ''}"
                 t0 = time.perf_counter()
-                s = replay(bag, out, cfg, solver=solver, progress=False)
+                s = replay(bag, out, run_cfg, solver=solver, progress=False)
                 wall = time.perf_counter() - t0
                 per_phase = s.wall_s / max(s.phases, 1)
                 budget = cfg.phases.kept * cfg.track.sleeper_spacing / (v / 3.6)
-                rows.append((solver, "field-like-7" if field else "idealised", v, s.sleepers, s.track_m, wall,
+                rows.append((label, "field-like-7" if field else "idealised", v, s.sleepers, s.track_m, wall,
                              per_phase, budget, s.rtf, s.rel_rms))
-        print(f"{'solver':8} {'drive':12} {'km/h':>5} {'sleepers':>8} {'m':>6} {'wall s':>7} {'s/phase':>8} "
+        print(f"{'solver':9} {'drive':12} {'km/h':>5} {'sleepers':>8} {'m':>6} {'wall s':>7} {'s/phase':>8} "
               f"{'budget s':>8} {'RTF':>6} {'rel RMS':>8}")
         for solver, name, v, n, m, wall, pp, budget, rtf, rel in rows:
-            print(f"{solver:8} {name:12} {v:5.0f} {n:8d} {m:6.1f} {wall:7.1f} {pp:8.3f} {budget:8.3f} {rtf:6.3f} "
+            print(f"{solver:9} {name:12} {v:5.0f} {n:8d} {m:6.1f} {wall:7.1f} {pp:8.3f} {budget:8.3f} {rtf:6.3f} "
                   f"{100 * rel:7.2f}%")
+        ref = {(r[1], r[2]): r for r in rows if r[0] == "ce-direct"}
+        for r in rows:
+            if r[0] == "ce" and (r[1], r[2]) in ref:
+                d = ref[(r[1], r[2])]
+                print(f"ce (surrogate) against ce-direct, {r[1]} at {r[2]:.0f} km/h: {d[5] / r[5]:.1f}x faster, "
+                      f"relative RMS {100 * r[9]:.2f}% against {100 * d[9]:.2f}%")
         if "sleepers" in solvers:
             _profile(tmp, drive(tmp, 120.0, True), cfg, "sleepers")
         if "ce" not in solvers:
             return
         # where the time of one CE phase goes
         bag = drive(tmp, 120.0)
-        _profile(tmp, bag, cfg.replace(ce={"max_runs": 2}), "ce")
+        _profile(tmp, bag, cfg, "ce")
 
 
 def _profile(tmp: Path, bag: Path, cfg, solver: str) -> None:

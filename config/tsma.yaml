@@ -51,6 +51,8 @@ tsma_node:
       max_runs: 5  # restart limit while waiting for two runs to agree
       retry_factor: 3.0  # retry a phase whose objective stays above this many noise floors
       max_retries: 1  # retries of a phase whose fit stays far above the noise floor
+      surrogate: true  # score CE's population on the linearised forward model, re-centred on the simulation
+      surrogate_iterations: 6  # linearisations per phase at most (ce.surrogate)
     sleepers:
       penalty: "huber"  # regulariser on neighbouring ln k differences: huber, tv or quadratic
       huber_delta: 0.05  # Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)

@@ -99,6 +99,11 @@ class CrossEntropy:
     max_runs: int = 5
     retry_factor: float = 3.0  # objective above this many noise floors triggers a retry
     max_retries: int = 1
+    # Score the population on the forward model linearised in each sleeper's ln k, re-centred on
+    # the simulated winner until the simulation stops improving (inference/surrogate.py): the same
+    # CE, 30 times fewer simulations. False scores every candidate by simulation, as the paper does.
+    surrogate: bool = True
+    surrogate_iterations: int = 6  # linearisations per phase at most
 
 
 @dataclass(frozen=True)

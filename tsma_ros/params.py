@@ -38,6 +38,8 @@ DESCRIPTIONS = {
     "ce.max_retries": "retries of a phase whose fit stays far above the noise floor",
     "ce.baseline_drift": "relative prior std of later phases' baseline around phase 1's (0: fixed)",
     "ce.feature_significance": "objective gain (noise variances) a fitted change must bring to be kept",
+    "ce.surrogate": "score CE's population on the linearised forward model, re-centred on the simulation",
+    "ce.surrogate_iterations": "linearisations per phase at most (ce.surrogate)",
     "ce.retry_factor": "retry a phase whose objective stays above this many noise floors",
     "sleepers.penalty": "regulariser on neighbouring ln k differences: huber, tv or quadratic",
     "sleepers.huber_delta": "Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)",

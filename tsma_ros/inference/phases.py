@@ -25,7 +25,7 @@ import numpy as np
 from ..config import SOLVERS, Config, Vehicle
 from ..io.measurements import Measurements
 from ..model import simulation
-from . import cross_entropy, least_squares, metrics, sleepers, template
+from . import cross_entropy, least_squares, metrics, sleepers, surrogate, template
 
 # every vehicle property the model has (Table 1); the evaluation's Section 4.5 perturbs the same ones
 VEHICLE_PROPERTIES = tuple(f.name for f in dataclasses.fields(Vehicle))
@@ -310,13 +310,6 @@ class PhaseStepper:
                 kn = np.where(np.isfinite(known)[None, :], kn, params[:, template.D : template.D + 1])
             return np.concatenate([kn, fit], axis=1)
 
-        def objective(params: np.ndarray) -> np.ndarray:
-            acc, _ = simulation.simulate_batch(profiles(params), x_local, cfg, state)
-            o = ((acc - target[None, :]) ** 2 * mask[None, :]).sum(axis=1)
-            if with_baseline and not first:  # MAP: the baseline's prior around phase 1's, in objective units
-                o = o + sigma2 * ((params[:, template.D] - self.anchor) / (ce.baseline_drift * self.anchor)) ** 2
-            return o
-
         mean0, std0 = template.initial_distribution(ce, with_baseline)
         if first:
             if np.isfinite(known).any():
@@ -330,40 +323,73 @@ class PhaseStepper:
             return template.make_physical(p, base, ce, a_range)
 
         rng = np.random.default_rng([self.seed, sp.index])
-        param_std = None
-        if self.solver == "lsq":
-            lsq, result = self._lsq(profiles, x_local, target, mask, state, mean0, std0, sanitize, sigma2,
-                                    with_baseline, a_range)
-            sims, gens = lsq.simulations, lsq.iterations
-            param_std = lsq.covariance
-            if result.best_objective > ce.retry_factor * floor:  # fall back on the paper's method
-                fallback_ce = cross_entropy.minimize(objective, mean0, std0, ce, rng, sanitize)
-                sims, gens = sims + fallback_ce.simulations, gens + fallback_ce.generations
-                if fallback_ce.best_objective < result.best_objective:
-                    result, param_std = fallback_ce, None
+        w = np.sqrt(mask)
+
+        def prior(params: np.ndarray) -> np.ndarray:
+            if with_baseline and not first:  # MAP: the baseline's prior around phase 1's, in objective units
+                return sigma2 * ((params[:, template.D] - self.anchor) / (ce.baseline_drift * self.anchor)) ** 2
+            return np.zeros(params.shape[0])
+
+        def simulated_residuals(K: np.ndarray) -> np.ndarray:
+            acc, _ = simulation.simulate_batch(K, x_local, cfg, state)
+            return (acc - target[None, :]) * w[None, :]
+
+        def objective(params: np.ndarray) -> np.ndarray:
+            r = simulated_residuals(profiles(params))
+            return np.sum(r**2, axis=1) + prior(params)
+
+        def optimise(obj, residuals, start=None):
+            """The template solver on one objective: CE with its restart rule and retries, or lsq.
+
+            With a start (a re-centred model), CE runs as the restart rule's next run would, from
+            the start with the initial stds, and without retries: the first model settled which
+            change to follow, this one only refines it.
+            """
+            param_std = None
+            if start is not None and self.solver == "ce":
+                result = cross_entropy.minimize(obj, start, std0, ce, rng, sanitize)
+                return result, None, result.simulations, result.generations, []
+            if self.solver == "lsq":
+                lsq, result = self._lsq(residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, start)
+                evals, gens = lsq.simulations, lsq.iterations
+                param_std = lsq.covariance
+                if result.best_objective > ce.retry_factor * floor:  # fall back on the paper's method
+                    fallback_ce = cross_entropy.minimize(obj, mean0, std0, ce, rng, sanitize)
+                    evals, gens = evals + fallback_ce.simulations, gens + fallback_ce.generations
+                    if fallback_ce.best_objective < result.best_objective:
+                        result, param_std = fallback_ce, None
+            else:
+                result = cross_entropy.minimize(obj, mean0, std0, ce, rng, sanitize)
+                evals, gens = result.simulations, result.generations
+            retries = 0
+            first_ratio = result.best_objective / floor
+            # A poor fit is most often CE settling on a change of the wrong sign (a wide stiff zone
+            # and a shallow soft one look alike to the bogie at first), so each retry restarts CE from
+            # both signs of the scale, with the location spread over the fitted section.
+            while (self.solver == "ce" and result.best_objective > ce.retry_factor * floor
+                   and retries < ce.max_retries):
+                retries += 1
+                for sign in (1.0, -1.0):
+                    start = mean0.copy()
+                    start[template.C] = sign * std0[template.C]
+                    start[template.A] = ph.fitted / 3.0 * retries
+                    again = cross_entropy.minimize(obj, start, std0, ce, rng, sanitize)
+                    evals, gens = evals + again.simulations, gens + again.generations
+                    if again.best_objective < result.best_objective:
+                        result = again
+            notes = []
+            if retries:
+                notes.append(f"retried {retries}x: objective was {first_ratio:.1f}x the noise floor, "
+                             f"now {result.best_objective / floor:.1f}x")
+            return result, param_std, evals, gens, notes
+
+        if not ce.surrogate:
+            result, param_std, sims, gens, notes = optimise(
+                objective, lambda params: simulated_residuals(profiles(sanitize(params))))
         else:
-            result = cross_entropy.minimize(objective, mean0, std0, ce, rng, sanitize)
-            sims, gens = result.simulations, result.generations
-        retries = 0
-        first_ratio = result.best_objective / floor
-        # A poor fit is most often CE settling on a change of the wrong sign (a wide stiff zone
-        # and a shallow soft one look alike to the bogie at first), so each retry restarts CE from
-        # both signs of the scale, with the location spread over the fitted section.
-        while (self.solver == "ce" and result.best_objective > ce.retry_factor * floor
-               and retries < ce.max_retries):
-            retries += 1
-            for sign in (1.0, -1.0):
-                start = mean0.copy()
-                start[template.C] = sign * std0[template.C]
-                start[template.A] = ph.fitted / 3.0 * retries
-                again = cross_entropy.minimize(objective, start, std0, ce, rng, sanitize)
-                sims, gens = sims + again.simulations, gens + again.generations
-                if again.best_objective < result.best_objective:
-                    result = again
-        notes = []
-        if retries:
-            notes.append(f"retried {retries}x: objective was {first_ratio:.1f}x the noise floor, "
-                         f"now {result.best_objective / floor:.1f}x")
+            result, param_std, sims, gens, notes = self._surrogate_loop(
+                optimise, objective, prior, profiles, sanitize, simulated_residuals, known, with_baseline, mean0,
+                std0, sigma2)
         if ce.feature_significance > 0:
             flat = result.best.copy()
             flat[template.C] = 0.0
@@ -387,19 +413,81 @@ class PhaseStepper:
             self.anchor = self.baseline
         return best_k, stddev, result.best_objective, gens, sims, notes, result.best.copy()
 
-    def _lsq(self, profiles, x_local, target, mask, state, mean0, std0, sanitize, sigma2, with_baseline,
-             a_range):
-        cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
-        w = np.sqrt(mask)
+    def _surrogate_loop(self, optimise, objective, prior, profiles, sanitize, simulated_residuals, known,
+                        with_baseline, mean0, std0, sigma2):
+        """The template solver on a linearised forward model, re-centred until the simulation agrees."""
+        ph, ce = self.cfg.phases, self.cfg.ce
+        # the supports whose stiffness the template sets: the fitted ones and, while the baseline
+        # is free, the known ones not yet inferred (all at the baseline: one column for them)
+        group = np.flatnonzero(~np.isfinite(known)) if with_baseline else np.zeros(0, dtype=int)
+        cols = np.concatenate([group[:1], np.arange(ph.known, ph.model_sleepers)]).astype(int)
+        fixed = profiles(sanitize(mean0[None, :]))[0]
+        k_ref = fixed[cols].copy()
 
-        def residuals(params: np.ndarray) -> np.ndarray:
-            acc, _ = simulation.simulate_batch(profiles(sanitize(params)), x_local, cfg, state)
-            return (acc - target[None, :]) * w[None, :]
+        def free(params: np.ndarray) -> np.ndarray:
+            return surrogate.coordinates(profiles(params)[:, cols], k_ref)
 
+        def expand(U: np.ndarray) -> np.ndarray:
+            K = np.repeat(fixed[None, :], U.shape[0], axis=0)
+            K[:, cols] = surrogate.stiffness(U, k_ref)
+            if group.size:
+                K[:, group] = K[:, cols[:1]]
+            return K
+
+        def residuals_u(U: np.ndarray) -> np.ndarray:
+            return simulated_residuals(expand(U))
+
+        # The model is only as good as its centre: far from it a large change is mispredicted
+        # enough to hide the true minimum. So the first centre is the best of a coarse grid of
+        # changes (location, width, sign; plus none, plus the previous phase's), simulated as one
+        # batch: the simulation explores, the model refines.
+        warm = None
+        if self._last_params is not None and not with_baseline:
+            warm = self._last_params[: template.D].copy()
+            warm[template.A] -= ph.kept  # the previous phase's change, seen from this phase
+        grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm))
+        grid_objective = objective(grid)
+        centre = grid[int(np.argmin(grid_objective))]
+        model = surrogate.linearise(residuals_u, free(centre[None, :])[0])
+        sims = grid.shape[0] + cols.size + 1
+        centre_objective = model.centre_objective + float(prior(centre[None, :])[0])
+        best, best_true = None, np.inf
+        gens = evals = 0
+        notes: list[str] = []
+        linearisations = 1
+        for _ in range(ce.surrogate_iterations):
+            result, param_std, n_eval, n_gen, more = optimise(
+                lambda P, m=model: m.objective(free(P)) + prior(P),
+                lambda P, m=model: m.residuals(free(sanitize(P))),
+                None if best is None else best[0].best)
+            notes = more or notes
+            evals, gens = evals + n_eval, gens + n_gen
+            true = float(objective(result.best[None, :])[0])
+            sims += 1
+            if true >= best_true:
+                break  # no better than the last winner: the model has nothing more to give
+            result.best_objective = true
+            best, best_true = (result, param_std, notes), true
+            gain = centre_objective - true
+            if 0 <= gain < sigma2:  # within one noise variance of the centre: converged
+                break
+            # (a winner worse than its centre means the model misled far from it: start again there)
+            model = surrogate.linearise(residuals_u, free(result.best[None, :])[0])
+            centre_objective = true
+            sims += cols.size + 1
+            linearisations += 1
+        result, param_std, notes = best
+        notes = notes + [f"surrogate: {linearisations} linearisation(s), {evals} model evaluations"]
+        return result, param_std, sims, gens, notes
+
+    def _lsq(self, residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, start=None):
+        ph, ce = self.cfg.phases, self.cfg.ce
         lower = np.array([a_range[0], ce.B_min, -np.inf] + ([2 * ce.k_floor] if with_baseline else []))
         upper = np.array([a_range[1], 4.0 * ph.fitted, np.inf] + ([np.inf] if with_baseline else []))
         warm = None
-        if self._last_params is not None and not with_baseline:
+        if start is not None:
+            warm = start.copy()
+        elif self._last_params is not None and not with_baseline:
             warm = self._last_params[: template.D].copy()
             warm[template.A] -= ph.kept  # the same change, seen from the next phase
         lsq = least_squares.fit(residuals, mean0, std0, lower, upper, sanitize, ph.fitted, sigma2, warm)

@@ -1,0 +1,109 @@
+"""The linearised forward model behind ce.surrogate: its error, and CE on it against CE by simulation."""
+
+import numpy as np
+import pytest
+from helpers import dip_profile, fast_config, make_bag
+
+from tsma_ros.inference import metrics, surrogate, template
+from tsma_ros.inference.phases import PhaseStepper, first_sleeper, spec
+from tsma_ros.io import bag_reader, measurements
+from tsma_ros.model import simulation
+
+V = 120 / 3.6
+
+
+def _crossing(cfg):
+    """A wheel crossing fitted sleepers 0..21 of a 45-sleeper model from static equilibrium."""
+    Ls = cfg.track.sleeper_spacing
+    x = 15 * Ls + V * cfg.integrator.dt * np.arange(int(22 * Ls / V / cfg.integrator.dt) + 1)
+    k = np.full(45, 60e6)
+    st = simulation.static_state(k, x[0], cfg)
+
+    def acc(K):
+        return simulation.simulate_batch(K, x, cfg, st)[0]
+
+    return k, acc
+
+
+def _dip(depth):
+    i = np.arange(30)
+    return 1.0 - depth * np.exp(-0.5 * ((i - 6.0) / 2.0) ** 2)
+
+
+def test_linear_model_error_is_second_order_in_the_change(cfg):
+    k, acc = _crossing(cfg)
+    cols = np.arange(15, 45)
+
+    def residuals(Z):
+        K = np.repeat(k[None, :], Z.shape[0], 0)
+        K[:, cols] = surrogate.stiffness(Z, k[cols])
+        return acc(K)
+
+    model = surrogate.linearise(residuals, np.ones(30))
+    errors = []
+    for depth in (0.1, 0.05, 0.025):
+        z = surrogate.coordinates(k[cols] * _dip(depth), k[cols])[None, :]
+        errors.append(np.linalg.norm(model.residuals(z)[0] - residuals(z)[0]))
+    # halving the change quarters the error (a wrong Jacobian would only halve it)
+    assert 3.5 < errors[0] / errors[1] < 6.0 and 3.5 < errors[1] / errors[2] < 6.0
+    # and the quadratic form is the sum of the predicted residuals squared
+    z = surrogate.coordinates(k[cols] * _dip(0.3), k[cols])[None, :]
+    assert model.objective(z)[0] == pytest.approx(np.sum(model.residuals(z) ** 2), rel=1e-9)
+
+
+def test_compliance_coordinate_predicts_a_deep_soft_spot_better_than_log_stiffness(cfg):
+    k, acc = _crossing(cfg)
+    cols = np.arange(15, 45)
+
+    def by_z(Z):
+        K = np.repeat(k[None, :], Z.shape[0], 0)
+        K[:, cols] = surrogate.stiffness(Z, k[cols])
+        return acc(K)
+
+    def by_log(U):
+        K = np.repeat(k[None, :], U.shape[0], 0)
+        K[:, cols] = np.exp(U)
+        return acc(K)
+
+    lin_z = surrogate.linearise(by_z, np.ones(30))
+    lin_u = surrogate.linearise(by_log, np.log(k[cols]))
+    dipped = k[cols] * _dip(0.5)
+    truth = acc(np.concatenate([k[:15], dipped])[None, :])[0]
+    change = np.linalg.norm(truth - acc(k[None, :])[0])
+    err_z = np.linalg.norm(lin_z.residuals(surrogate.coordinates(dipped, k[cols])[None, :])[0] - truth)
+    err_u = np.linalg.norm(lin_u.residuals(np.log(dipped)[None, :])[0] - truth)
+    assert err_z < 0.5 * err_u  # the deflection goes as k^(-3/4), not as ln k
+    assert err_z < 0.1 * change
+
+
+@pytest.fixture(scope="module")
+def two_ways(tmp_path_factory):
+    """Two phases over a 35 % dip at 1 % noise, CE scored on the model and by simulation."""
+    d = tmp_path_factory.mktemp("surrogate")
+    prof, _ = make_bag(d / "bag", dip_profile(centre=38.0), noise=0.01)
+    meas = measurements.to_grid(measurements.samples_from_bag(bag_reader.read_bag(d / "bag"), "/bogie/imu",
+                                                              "/odom"), 1e-3)
+    out = {}
+    for use in (True, False):
+        cfg = fast_config(ce={"surrogate": use})
+        st = PhaseStepper(cfg, seed=0)
+        s_first = first_sleeper(meas.chainage[0], cfg)
+        out[use] = [st.run(spec(i, s_first, meas.chainage, cfg), meas) for i in range(2)]
+    return prof, out
+
+
+def test_ce_on_the_model_is_as_accurate_as_ce_by_simulation_with_far_fewer_simulations(two_ways):
+    prof, out = two_ways
+    err, sims, objective = {}, {}, {}
+    for use, results in out.items():
+        assert all(r.status == "inferred" for r in results), [r.reason for r in results]
+        c = np.concatenate([r.chainage for r in results])
+        k = np.concatenate([r.stiffness for r in results])
+        base = results[0].params[template.D]  # the level is weakly observable: compare the shape
+        err[use] = metrics.relative_rms(np.interp(c, prof.chainage, prof.stiffness) * base / 60e6, k)
+        sims[use] = sum(r.simulations for r in results)
+        objective[use] = sum(r.objective for r in results)  # both the simulation's Eq. 7
+    assert err[True] < 0.02
+    assert err[True] <= err[False] + 0.005
+    assert objective[True] <= 1.1 * objective[False]
+    assert sims[True] * 10 < sims[False]
