@@ -53,6 +53,8 @@ tsma_node:
       max_retries: 1  # retries of a phase whose fit stays far above the noise floor
       surrogate: true  # score CE's population on the linearised forward model, re-centred on the simulation
       surrogate_iterations: 6  # linearisations per phase at most (ce.surrogate)
+      carry_change: true  # also fit later phases on a baseline continuing the previous change; the better fit wins
+      hanging_start: 0.75  # ce setting hanging_start (see docs/method.md)
     sleepers:
       penalty: "huber"  # regulariser on neighbouring ln k differences: huber, tv or quadratic
       huber_delta: 0.05  # Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)

@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 from helpers import dip_profile, fast_config, make_bag
 
+from tsma_ros import profiles
+from tsma_ros.config import make_config
 from tsma_ros.inference import metrics, surrogate, template
 from tsma_ros.inference.phases import PhaseStepper, first_sleeper, spec
 from tsma_ros.io import bag_reader, measurements
@@ -107,3 +109,45 @@ def test_ce_on_the_model_is_as_accurate_as_ce_by_simulation_with_far_fewer_simul
     assert err[True] <= err[False] + 0.005
     assert objective[True] <= 1.1 * objective[False]
     assert sims[True] * 10 < sims[False]
+
+
+def _hanging_profile(n=95, at=50, base=60e6):
+    k = np.full(n, base)
+    k[at] = 0.25 * base
+    return profiles.Profile("hanging", k, 0.545, 0.0)
+
+
+@pytest.fixture(scope="module")
+def hanging_runs(tmp_path_factory):
+    """Default CE over a single hanging sleeper at 25 % (27.3 m), 3 % noise, with and without the
+    single-sleeper starts of the surrogate's grid."""
+    d = tmp_path_factory.mktemp("hanging")
+    prof, _ = make_bag(d / "bag", _hanging_profile(), noise=0.03)
+    meas = measurements.to_grid(measurements.samples_from_bag(bag_reader.read_bag(d / "bag"), "/bogie/imu",
+                                                              "/odom"), 1e-3)
+    out = {}
+    for depth in (0.75, 0.0):
+        cfg = make_config({"ce": {"hanging_start": depth}})
+        st = PhaseStepper(cfg, seed=0)
+        s_first = first_sleeper(meas.chainage[0], cfg)
+        res = [st.run(spec(i, s_first, meas.chainage, cfg), meas) for i in range(3)]
+        c = np.concatenate([r.chainage for r in res])
+        k = np.concatenate([r.stiffness for r in res])
+        out[depth] = (c, k)
+    return prof, out
+
+
+def test_ce_finds_a_hanging_sleeper(hanging_runs):
+    prof, out = hanging_runs
+    c, k = out[0.75]
+    kt = np.interp(c, prof.chainage, prof.stiffness)
+    j = int(np.argmin(k))
+    assert abs(c[j] - 50 * 0.545) <= 0.545 + 1e-9  # within one sleeper
+    assert k[j] / np.median(k) == pytest.approx(0.25, abs=0.1)
+    assert metrics.relative_rms(kt, k) < 0.03
+
+
+def test_the_single_sleeper_starts_are_what_finds_it(hanging_runs):
+    prof, out = hanging_runs
+    errs = {d: metrics.relative_rms(np.interp(c, prof.chainage, prof.stiffness), k) for d, (c, k) in out.items()}
+    assert errs[0.75] < 0.7 * errs[0.0], errs

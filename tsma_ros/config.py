@@ -104,6 +104,13 @@ class CrossEntropy:
     # CE, 30 times fewer simulations. False scores every candidate by simulation, as the paper does.
     surrogate: bool = True
     surrogate_iterations: int = 6  # linearisations per phase at most
+    # Later phases are fitted twice: on phase 1's baseline, and on a baseline that continues the
+    # previous phase's change into this phase's sleepers; the lower Eq. 7 wins (docs/method.md).
+    # False fits on phase 1's baseline alone.
+    carry_change: bool = True
+    # The surrogate's grid of first centres also holds a dip of this depth on each single fitted
+    # sleeper (a hanging sleeper at 25 % of its neighbours'); 0 leaves them out.
+    hanging_start: float = 0.75
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,10 @@ class LsqResult:
     iterations: int
 
 
-def starts(fitted: int, mean0: np.ndarray, std0: np.ndarray, warm: np.ndarray | None) -> np.ndarray:
+def starts(fitted: int, mean0: np.ndarray, std0: np.ndarray, warm: np.ndarray | None,
+           dip_depth: float = 0.0, level: float | None = None) -> np.ndarray:
+    """Coarse starts: changes of both signs at 6 locations and 2 widths, none, the warm start and,
+    with dip_depth > 0, a dip of that fraction of ``level`` on each single fitted sleeper."""
     rows = []
     for a in np.linspace(0.0, fitted - 5.0, 6):
         for b in (1.5, 4.0):
@@ -40,6 +43,15 @@ def starts(fitted: int, mean0: np.ndarray, std0: np.ndarray, warm: np.ndarray | 
     rows.append(flat)
     if warm is not None:
         rows.append(warm)
+    if dip_depth > 0 and level is not None:
+        # a hanging sleeper is one sleeper wide: a grid 5 sleepers apart misses it by a sleeper or
+        # more, and CE from the grid's best then never finds it (its B would have to shrink 5-fold)
+        width = 0.4
+        for a in range(fitted):
+            p = flat.copy()
+            p[template.A], p[template.B] = float(a), width
+            p[template.C] = -dip_depth * level * width * template.SQRT_2PI
+            rows.append(p)
     return np.array(rows)
 
 

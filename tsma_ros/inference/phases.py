@@ -100,6 +100,8 @@ class PhaseStepper:
         self.seed = seed
         self.solver = solver
         self._last_params: np.ndarray | None = None  # previous phase's best, for a warm start
+        self._last_s0 = -(10**9)
+        self._warm_ok = True
         self.known: dict[int, float] = {}
         self.baseline: float | None = None  # the template's baseline in the last phase
         self.anchor: float | None = None  # phase 1's baseline: the prior mean of every later one
@@ -297,14 +299,55 @@ class PhaseStepper:
         return np.stack(cols, axis=1), level
 
     def _solve_template(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor):
+        """The template fit; with ce.carry_change, on two baselines, and the lower Eq. 7 wins.
+
+        The baseline of a later phase is phase 1's. But the previous phase's change often reaches
+        into this phase's sleepers (a soft spot seen at the end of its window, a transition's
+        flank), and a single new Gaussian on a flat baseline cannot both continue it and fit the
+        next change. So, when the previous phase was fitted, the phase is also fitted on a
+        baseline that continues the previous change (phase 1's level plus the previous Gaussian,
+        evaluated at these sleepers), and the data decide between the two.
+        """
+        ce = self.cfg.ce
+        tail = self._carried_change(sp) if ce.carry_change else None
+        args = (sp, s_model, known, x_local, target, mask, state, sigma2, floor)
+        if tail is None:
+            return self._solve_on_baseline(*args, None)
+        before = self._last_params
+        flat = self._solve_on_baseline(*args, None)
+        if flat[2] <= ce.retry_factor * floor:
+            return flat  # the data are fitted to their noise: nothing left for another baseline to explain
+        after_flat, self._last_params = self._last_params, before
+        carried = self._solve_on_baseline(*args, tail)
+        sims = flat[4] + carried[4]
+        if carried[2] < flat[2]:
+            return carried[:4] + (sims, carried[5] + ["on the previous change continued"]) + carried[6:]
+        self._last_params = after_flat
+        return flat[:4] + (sims,) + flat[5:]
+
+    def _carried_change(self, sp: PhaseSpec) -> np.ndarray | None:
+        """The previous phase's change at this phase's fitted sleepers, if the previous phase was
+        the one just before this and had a fixed baseline."""
+        ce, ph = self.cfg.ce, self.cfg.phases
+        if (self._last_params is None or self.baseline is None or ce.baseline_drift > 0
+                or self._last_s0 != sp.s0 - ph.kept):
+            return None
+        prev = self._last_params[None, : template.D]
+        return template.shape(np.arange(ph.fitted, dtype=float) + ph.kept, prev)[0]
+
+    def _solve_on_baseline(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor, tail):
         cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
         first = self.baseline is None
         with_baseline = first or ce.baseline_drift > 0
         base = None if with_baseline else self.baseline
         fallback = self.baseline if self.baseline is not None else ce.D_mean
+        base_fit = base if tail is None else np.maximum(base + tail, 2.0 * ce.k_floor)[None, :]
+        base_min = base if tail is None else float(np.min(base_fit))
+        # on the continued baseline the previous change is already in place: no warm start repeats it
+        self._warm_ok = tail is None
 
         def profiles(params: np.ndarray) -> np.ndarray:
-            fit = template.fitted_profiles(params, ph.fitted, base)
+            fit = template.fitted_profiles(params, ph.fitted, base_fit)
             kn = np.where(np.isfinite(known), known, fallback)[None, :].repeat(params.shape[0], 0)
             if with_baseline:
                 kn = np.where(np.isfinite(known)[None, :], kn, params[:, template.D : template.D + 1])
@@ -320,7 +363,7 @@ class PhaseStepper:
         a_range = (-float(ph.known), float(ph.fitted + ph.known))
 
         def sanitize(p: np.ndarray) -> np.ndarray:
-            return template.make_physical(p, base, ce, a_range)
+            return template.make_physical(p, base_min, ce, a_range)
 
         rng = np.random.default_rng([self.seed, sp.index])
         w = np.sqrt(mask)
@@ -407,6 +450,7 @@ class PhaseStepper:
         else:
             stddev = np.full(best_k.size, np.nan)
         self._last_params = result.best.copy()
+        self._last_s0 = sp.s0
         if with_baseline:
             self.baseline = float(result.best[template.D])
         if first:
@@ -442,10 +486,11 @@ class PhaseStepper:
         # changes (location, width, sign; plus none, plus the previous phase's), simulated as one
         # batch: the simulation explores, the model refines.
         warm = None
-        if self._last_params is not None and not with_baseline:
+        if self._last_params is not None and not with_baseline and self._warm_ok:
             warm = self._last_params[: template.D].copy()
             warm[template.A] -= ph.kept  # the previous phase's change, seen from this phase
-        grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm))
+        level = float(mean0[template.D]) if with_baseline else float(self.baseline)
+        grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm, ce.hanging_start, level))
         grid_objective = objective(grid)
         centre = grid[int(np.argmin(grid_objective))]
         model = surrogate.linearise(residuals_u, free(centre[None, :])[0])
@@ -469,7 +514,9 @@ class PhaseStepper:
             result.best_objective = true
             best, best_true = (result, param_std, notes), true
             gain = centre_objective - true
-            if 0 <= gain < sigma2:  # within one noise variance of the centre: converged
+            # converged when the step gains less than the restart rule's agreement in objective (or
+            # one noise variance): two consecutive results the paper's CE would accept as the same
+            if 0 <= gain < max(sigma2, ce.agree_objective * true):
                 break
             # (a winner worse than its centre means the model misled far from it: start again there)
             model = surrogate.linearise(residuals_u, free(result.best[None, :])[0])
@@ -487,7 +534,7 @@ class PhaseStepper:
         warm = None
         if start is not None:
             warm = start.copy()
-        elif self._last_params is not None and not with_baseline:
+        elif self._last_params is not None and not with_baseline and self._warm_ok:
             warm = self._last_params[: template.D].copy()
             warm[template.A] -= ph.kept  # the same change, seen from the next phase
         lsq = least_squares.fit(residuals, mean0, std0, lower, upper, sanitize, ph.fitted, sigma2, warm)
