@@ -125,12 +125,12 @@ def base_cfg_sleepers(cases: list[Case]):
 
 def build_cases(quick: bool, track) -> list[Case]:
     # The paper's 350 m field sections would take hours here at population 100 (most field phases
-    # need CE's retries); 75 m of field-like track, five seeds, keeps the whole study near 40 min.
+    # need CE's retries); 75 m of field-like track, five seeds, keeps the whole study to minutes.
     field_len = 60.0 if quick else 75.0
     seeds = [0, 1] if quick else [0, 1, 2, 3, 4]
     pops = [25, 100] if quick else [25, 50, 100, 200]
     noises = [0.0, 0.10] if quick else [0.0, 0.01, 0.03, 0.05, 0.10]
-    repeats = 1 if quick else 3
+    repeats = 1 if quick else 5  # the paper's five repeats per level
     cases = [Case("4.1 idealised", "idealised-140m", profiles.idealised_140m(track))]
     fl = profiles.field_like(track, length_m=field_len, seed=7)
     for s in seeds:
@@ -242,11 +242,11 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
     lines.append(f"| E_RSS | 52,176 N/m/m (Swedish data, 1.5 km, population 400) | {e_field['ce']:,.0f} N/m/m "
                  f"(field-like, mean of {len(field_cases['ce'])} CE seeds, population 100) | "
                  f"{e_field['sleepers']:,.0f} N/m/m |")
-    lines.append(f"| run time, idealised 140 m | 11 h (population 750, Matlab) | {ideal['ce']['wall_s'] / 60:.1f} min "
-                 f"(population 100) | {ideal['sleepers']['wall_s']:.0f} s |")
+    lines.append(f"| run time, idealised 140 m | 11 h (population 750, Matlab) | {ideal['ce']['wall_s']:.1f} s "
+                 f"(population 100) | {ideal['sleepers']['wall_s']:.1f} s |")
     per_km = {sv: np.mean([c.result["wall_s"] / c.result["length_m"] for c in cs]) * 1500 / 3600
               for sv, cs in field_cases.items()}
-    lines.append(f"| run time, 1.5 km | 40 h (population 400) | {per_km['ce']:.2f} h | "
+    lines.append(f"| run time, 1.5 km | 40 h (population 400) | {60 * per_km['ce']:.1f} min | "
                  f"{60 * per_km['sleepers']:.1f} min |")
     lines += ["", "(1.5 km times are extrapolated from the field-like cases.)"]
     for solver, title, targets in (
