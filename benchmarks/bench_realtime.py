@@ -9,7 +9,7 @@ is the first 52 m of idealised-140m (its first soft spot included), 3 % noise, s
 replay uses its defaults (CE: population 100, elite 10, the restart rule). Also prints a profile of
 one CE phase and of one sleepers replay: where the time goes. The sleepers solver also runs over
 field-like-7 (75 m), the profile its accuracy targets are set on.
-Run: .venv/bin/python benchmarks/bench_realtime.py [--quick] [--solvers ce,ce-direct,lsq,sleepers]
+Run: .venv/bin/python benchmarks/bench_realtime.py [--quick] [--repeat 3] [--solvers ce,ce-direct,lsq,sleepers]
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from tsma_ros import profiles, synthetic
 from tsma_ros.config import make_config
@@ -43,6 +45,7 @@ def drive(tmp: Path, speed_kmh: float, field: bool = False) -> Path:
 
 def main() -> None:
     quick = "--quick" in sys.argv
+    repeat = int(sys.argv[sys.argv.index("--repeat") + 1]) if "--repeat" in sys.argv else 3
     solvers = ["ce", "ce-direct", "lsq", "sleepers"]
     if "--solvers" in sys.argv:
         solvers = sys.argv[sys.argv.index("--solvers") + 1].split(",")
@@ -55,29 +58,37 @@ def main() -> None:
         # ce-direct is the reference: the same CE with every candidate simulated, as the paper does
         runs = [(sv, v, False) for sv in solvers for v in speeds]
         runs += [(sv, v, True) for sv in solvers if sv in ("ce", "sleepers", "lsq") for v in speeds]
+        bags = {}
         for label, v, field in runs:
                 solver = "ce" if label == "ce-direct" else label
                 run_cfg = cfg.replace(ce={"surrogate": label != "ce-direct"})
-                bag = drive(tmp, v, field)
-                out = tmp / f"out-{label}-{v:.0f}{'-field' if field else ''}"
-                t0 = time.perf_counter()
-                s = replay(bag, out, run_cfg, solver=solver, progress=False)
-                wall = time.perf_counter() - t0
+                if (v, field) not in bags:
+                    bags[(v, field)] = drive(tmp, v, field)
+                # the same replay several times (this VM's speed wanders by up to 2x between runs):
+                # the median is the figure, the slowest is the worst case a train would see
+                rtfs, walls = [], []
+                for r in range(1 if label == "ce-direct" else repeat):
+                    out = tmp / f"out-{label}-{v:.0f}{'-field' if field else ''}-{r}"
+                    t0 = time.perf_counter()
+                    s = replay(bags[(v, field)], out, run_cfg, solver=solver, progress=False)
+                    walls.append(time.perf_counter() - t0)
+                    rtfs.append(s.rtf)
                 per_phase = s.wall_s / max(s.phases, 1)
                 budget = cfg.phases.kept * cfg.track.sleeper_spacing / (v / 3.6)
-                rows.append((label, "field-like-7" if field else "idealised", v, s.sleepers, s.track_m, wall,
-                             per_phase, budget, s.rtf, s.rel_rms))
+                rows.append((label, "field-like-7" if field else "idealised", v, s.sleepers, s.track_m,
+                             float(np.median(walls)), per_phase, budget, float(np.median(rtfs)), min(rtfs), s.rel_rms))
+        print(f"RTF: median of {repeat} replays (ce-direct: 1), and the slowest of them")
         print(f"{'solver':9} {'drive':12} {'km/h':>5} {'sleepers':>8} {'m':>6} {'wall s':>7} {'s/phase':>8} "
-              f"{'budget s':>8} {'RTF':>6} {'rel RMS':>8}")
-        for solver, name, v, n, m, wall, pp, budget, rtf, rel in rows:
+              f"{'budget s':>8} {'RTF':>6} {'slowest':>7} {'rel RMS':>8}")
+        for solver, name, v, n, m, wall, pp, budget, rtf, rtf_min, rel in rows:
             print(f"{solver:9} {name:12} {v:5.0f} {n:8d} {m:6.1f} {wall:7.1f} {pp:8.3f} {budget:8.3f} {rtf:6.3f} "
-                  f"{100 * rel:7.2f}%")
+                  f"{rtf_min:7.3f} {100 * rel:7.2f}%")
         ref = {(r[1], r[2]): r for r in rows if r[0] == "ce-direct"}
         for r in rows:
             if r[0] == "ce" and (r[1], r[2]) in ref:
                 d = ref[(r[1], r[2])]
                 print(f"ce (surrogate) against ce-direct, {r[1]} at {r[2]:.0f} km/h: {d[5] / r[5]:.1f}x faster, "
-                      f"relative RMS {100 * r[9]:.2f}% against {100 * d[9]:.2f}%")
+                      f"relative RMS {100 * r[10]:.2f}% against {100 * d[10]:.2f}%")
         if "sleepers" in solvers:
             _profile(tmp, drive(tmp, 120.0, True), cfg, "sleepers")
         if "ce" not in solvers:

@@ -431,8 +431,8 @@ class PhaseStepper:
                 objective, lambda params: simulated_residuals(profiles(sanitize(params))))
         else:
             result, param_std, sims, gens, notes = self._surrogate_loop(
-                optimise, objective, prior, profiles, sanitize, simulated_residuals, known, with_baseline, mean0,
-                std0, sigma2)
+                optimise, objective, prior, profiles, lambda P: template.fitted_profiles(P, ph.fitted, base_fit),
+                sanitize, simulated_residuals, known, with_baseline, mean0, std0, sigma2)
         if ce.feature_significance > 0:
             flat = result.best.copy()
             flat[template.C] = 0.0
@@ -457,7 +457,7 @@ class PhaseStepper:
             self.anchor = self.baseline
         return best_k, stddev, result.best_objective, gens, sims, notes, result.best.copy()
 
-    def _surrogate_loop(self, optimise, objective, prior, profiles, sanitize, simulated_residuals, known,
+    def _surrogate_loop(self, optimise, objective, prior, profiles, fitted, sanitize, simulated_residuals, known,
                         with_baseline, mean0, std0, sigma2):
         """The template solver on a linearised forward model, re-centred until the simulation agrees."""
         ph, ce = self.cfg.phases, self.cfg.ce
@@ -469,7 +469,11 @@ class PhaseStepper:
         k_ref = fixed[cols].copy()
 
         def free(params: np.ndarray) -> np.ndarray:
-            return surrogate.coordinates(profiles(params)[:, cols], k_ref)
+            # the template's fitted part only: this runs for every candidate of every generation
+            k = fitted(params)
+            if group.size:
+                k = np.concatenate([params[:, template.D : template.D + 1], k], axis=1)
+            return surrogate.coordinates(k, k_ref)
 
         def expand(U: np.ndarray) -> np.ndarray:
             K = np.repeat(fixed[None, :], U.shape[0], axis=0)
