@@ -135,6 +135,11 @@ def build_cases(quick: bool, track) -> list[Case]:
     fl = profiles.field_like(track, length_m=field_len, seed=7)
     for s in seeds:
         cases.append(Case("4.2 field-like", f"CE seed {s}", fl, seed=s))
+    # Profiles no setting was chosen on (field-like-7 is the one every study above uses, and seeds
+    # 11 and 12 calibrated sleepers.std_inflation): do the figures carry over to other track?
+    for s in ([13] if quick else [13, 14, 15, 16]):
+        other = profiles.field_like(track, length_m=field_len, seed=s)
+        cases.append(Case("4.2b other field-like profiles", other.name, other))
     for p in pops:
         cases.append(Case("4.3 population", f"population {p}", fl, population=p))
     for n in noises:
@@ -153,6 +158,22 @@ def _plot(cases: list[Case], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if len({cs.profile.name for cs in cases}) > 1:  # one panel per profile, each with its truth
+        fig, axes = plt.subplots(len(cases), 1, figsize=(11, 2.6 * len(cases)), squeeze=False)
+        for ax, cs in zip(axes[:, 0], cases, strict=True):
+            ax.plot(cs.profile.chainage, cs.profile.stiffness / 1e6, "k-", lw=1.4, label="true")
+            ax.plot(cs.result["c"], cs.result["k"] / 1e6, ".-", ms=2, lw=0.8,
+                    label=f"{cs.name}: {100 * cs.result['rel_rms']:.1f} %")
+            ax.set_xlim(cs.result["c"].min() - 3, cs.result["c"].max() + 3)
+            ax.set_ylabel("MN/m")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        axes[0, 0].set_title(title)
+        axes[-1, 0].set_xlabel("chainage (m)")
+        fig.tight_layout()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        return
     fig, ax = plt.subplots(figsize=(11, 4))
     first = cases[0]
     ax.plot(first.profile.chainage, first.profile.stiffness / 1e6, "k-", lw=1.4, label="true")
@@ -269,6 +290,11 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
                 who = c.name if solver == "ce" else c.profile.name
                 lines.append(f"  - {who}: {kind} at {ch:.1f} m located within {err:.0f} sleeper(s), found: "
                              f"{found} (target within {targets['loc']})")
+        others = of("4.2b other field-like profiles", solver)
+        if others:
+            lines.append("- other field-like profiles, no setting chosen on them, 3% noise: relative RMS "
+                         + ", ".join(f"{c.profile.name} {100 * c.result['rel_rms']:.2f}%" for c in others)
+                         + f" (target <= {targets['field']}% on field-like profiles).")
         noise10 = [c for c in of("4.4 noise", solver) if c.noise == 0.10]
         if noise10:
             lines.append(f"- 10% noise: relative RMS {100 * noise10[0].result['rel_rms']:.2f}% "
