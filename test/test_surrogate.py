@@ -15,7 +15,8 @@ V = 120 / 3.6
 
 
 def _crossing(cfg):
-    """A wheel crossing fitted sleepers 0..21 of a 45-sleeper model from static equilibrium."""
+    """A wheel crossing fitted sleepers 0..21 of a 45-sleeper model from static equilibrium:
+    the uniform profile, and the bogie acceleration of fitted supports in z or in ln k."""
     Ls = cfg.track.sleeper_spacing
     x = 15 * Ls + V * cfg.integrator.dt * np.arange(int(22 * Ls / V / cfg.integrator.dt) + 1)
     k = np.full(45, 60e6)
@@ -24,7 +25,12 @@ def _crossing(cfg):
     def acc(K):
         return simulation.simulate_batch(K, x, cfg, st)[0]
 
-    return k, acc
+    def with_fitted(values):
+        K = np.repeat(k[None, :], values.shape[0], 0)
+        K[:, 15:] = values
+        return acc(K)
+
+    return k, acc, (lambda Z: with_fitted(surrogate.stiffness(Z, k[15:]))), (lambda U: with_fitted(np.exp(U)))
 
 
 def _dip(depth):
@@ -33,14 +39,8 @@ def _dip(depth):
 
 
 def test_linear_model_error_is_second_order_in_the_change(cfg):
-    k, acc = _crossing(cfg)
+    k, _, residuals, _ = _crossing(cfg)
     cols = np.arange(15, 45)
-
-    def residuals(Z):
-        K = np.repeat(k[None, :], Z.shape[0], 0)
-        K[:, cols] = surrogate.stiffness(Z, k[cols])
-        return acc(K)
-
     model = surrogate.linearise(residuals, np.ones(30))
     errors = []
     for depth in (0.1, 0.05, 0.025):
@@ -54,18 +54,8 @@ def test_linear_model_error_is_second_order_in_the_change(cfg):
 
 
 def test_compliance_coordinate_predicts_a_deep_soft_spot_better_than_log_stiffness(cfg):
-    k, acc = _crossing(cfg)
+    k, acc, by_z, by_log = _crossing(cfg)
     cols = np.arange(15, 45)
-
-    def by_z(Z):
-        K = np.repeat(k[None, :], Z.shape[0], 0)
-        K[:, cols] = surrogate.stiffness(Z, k[cols])
-        return acc(K)
-
-    def by_log(U):
-        K = np.repeat(k[None, :], U.shape[0], 0)
-        K[:, cols] = np.exp(U)
-        return acc(K)
 
     lin_z = surrogate.linearise(by_z, np.ones(30))
     lin_u = surrogate.linearise(by_log, np.log(k[cols]))
