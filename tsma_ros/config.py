@@ -111,6 +111,9 @@ class CrossEntropy:
     # The surrogate's grid of first centres also holds a dip of this depth on each single fitted
     # sleeper (a hanging sleeper at 25 % of its neighbours'); 0 leaves them out.
     hanging_start: float = 0.75
+    # lsq first refines the previous change carried forward with this many trust-region steps on
+    # the simulation; if that fits to within retry_factor noise floors the phase is done
+    lsq_quick_steps: int = 6
 
 
 @dataclass(frozen=True)

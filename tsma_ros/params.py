@@ -41,6 +41,7 @@ DESCRIPTIONS = {
     "ce.surrogate": "score CE's population on the linearised forward model, re-centred on the simulation",
     "ce.surrogate_iterations": "linearisations per phase at most (ce.surrogate)",
     "ce.carry_change": "also fit later phases on a baseline continuing the previous change; the better fit wins",
+    "ce.lsq_quick_steps": "lsq: trust-region steps on the previous change before the full search",
     "ce.retry_factor": "retry a phase whose objective stays above this many noise floors",
     "sleepers.penalty": "regulariser on neighbouring ln k differences: huber, tv or quadratic",
     "sleepers.huber_delta": "Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)",

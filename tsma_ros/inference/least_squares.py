@@ -55,6 +55,31 @@ def starts(fitted: int, mean0: np.ndarray, std0: np.ndarray, warm: np.ndarray | 
     return np.array(rows)
 
 
+def refine(residuals_batch: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, lower: np.ndarray,
+           upper: np.ndarray, scale: np.ndarray, max_nfev: int = 40) -> tuple[np.ndarray, float, np.ndarray, int, int]:
+    """Trust-region least squares from x0; the Jacobian is one batched run of the d perturbed rows.
+
+    Returns the solution, its sum of squares, its Jacobian, simulations and evaluations used.
+    """
+    cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+    count = {"sims": 0}
+
+    def with_jacobian(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = x.tobytes()
+        if key not in cache:
+            h = 1e-4 * scale
+            r = residuals_batch(np.vstack([x[None, :], x[None, :] + np.diag(h)]))
+            count["sims"] += x.size + 1
+            cache.clear()
+            cache[key] = (r[0], ((r[1:] - r[0]) / h[:, None]).T)
+        return cache[key]
+
+    x0 = np.clip(x0, lower + 1e-9 * scale, upper - 1e-9 * scale)
+    sol = least_squares(lambda x: with_jacobian(x)[0], x0, jac=lambda x: with_jacobian(x)[1], bounds=(lower, upper),
+                        method="trf", x_scale=scale, max_nfev=max_nfev, xtol=1e-6, ftol=1e-8)
+    return sol.x, float(np.sum(sol.fun**2)), sol.jac, count["sims"], int(sol.nfev)
+
+
 def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, std0: np.ndarray,
         lower: np.ndarray, upper: np.ndarray, sanitize: Callable[[np.ndarray], np.ndarray], fitted: int,
         sigma2: float, warm: np.ndarray | None = None, n_starts: int = 4, max_nfev: int = 40) -> LsqResult:
@@ -66,40 +91,16 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, 
     order = np.argsort(obj0)[:n_starts]
     scale = std0.copy()
     best, best_obj, best_jac, iters = pop[order[0]], float(obj0[order[0]]), None, 0
-    cache: dict[bytes, np.ndarray] = {}
-
-    def with_jacobian(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        key = x.tobytes()
-        if key in cache:
-            return cache[key]
-        h = 1e-4 * scale
-        batch = np.vstack([x[None, :], x[None, :] + np.diag(h)])
-        r = residuals_batch(batch)
-        out = (r[0], ((r[1:] - r[0]) / h[:, None]).T)
-        cache.clear()
-        cache[key] = out
-        return out
-
     for j in order:
-        x0 = np.clip(pop[j], lower + 1e-9 * scale, upper - 1e-9 * scale)
-        count = {"n": 0}
-
-        def fun(x: np.ndarray, count: dict = count) -> np.ndarray:
-            count["n"] += 1
-            return with_jacobian(x)[0]
-
-        def jac(x: np.ndarray) -> np.ndarray:
-            return with_jacobian(x)[1]
-
-        sol = least_squares(fun, x0, jac=jac, bounds=(lower, upper), method="trf", x_scale=scale,
-                            max_nfev=max_nfev, xtol=1e-6, ftol=1e-8)
-        sims += (len(mean0) + 1) * count["n"]
-        iters += int(sol.nfev)
-        obj = float(np.sum(sol.fun**2))
+        x, obj, jac, n_sims, n_eval = refine(residuals_batch, pop[j], lower, upper, scale, max_nfev)
+        sims, iters = sims + n_sims, iters + n_eval
         if obj < best_obj:
-            best, best_obj, best_jac = sol.x, obj, sol.jac
+            best, best_obj, best_jac = x, obj, jac
     if best_jac is None:  # no start was improved on: take the Jacobian where we stand
-        best_jac = with_jacobian(np.asarray(best, dtype=float))[1]
+        h = 1e-4 * scale
+        x = np.asarray(best, dtype=float)
+        r = residuals_batch(np.vstack([x[None, :], x[None, :] + np.diag(h)]))
+        best_jac = ((r[1:] - r[0]) / h[:, None]).T
         sims += len(mean0) + 1
     try:
         cov = sigma2 * np.linalg.pinv(best_jac.T @ best_jac)

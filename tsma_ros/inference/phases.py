@@ -426,13 +426,33 @@ class PhaseStepper:
                              f"now {result.best_objective / floor:.1f}x")
             return result, param_std, evals, gens, notes
 
-        if not ce.surrogate:
+        quick, extra_sims = None, 0
+        if self.solver == "lsq" and self._warm_ok and self._last_params is not None and not with_baseline:
+            # lsq's fast path: the previous change carried forward, refined by trust-region steps
+            # on the simulation itself (a Jacobian is 4 simulations); taken when it fits to the
+            # noise, which is most phases of a track whose changes are few and isolated
+            warm = self._last_params[: template.D].copy()
+            warm[template.A] -= ph.kept
+            lower, upper = self._lsq_bounds(with_baseline, a_range)
+            x, obj, jac, n_sims, n_eval = least_squares.refine(
+                lambda P: simulated_residuals(profiles(sanitize(P))), sanitize(warm[None, :])[0], lower, upper,
+                std0, max_nfev=ce.lsq_quick_steps)
+            if obj <= ce.retry_factor * floor:
+                best = sanitize(x[None, :])[0]
+                quick = (cross_entropy.CEResult(best, obj, None, None, best, n_eval, n_sims, 1, True),
+                         sigma2 * np.linalg.pinv(jac.T @ jac), n_sims, n_eval, ["the previous change, refined"])
+            else:
+                extra_sims = n_sims
+        if quick is not None:
+            result, param_std, sims, gens, notes = quick
+        elif not ce.surrogate:
             result, param_std, sims, gens, notes = optimise(
                 objective, lambda params: simulated_residuals(profiles(sanitize(params))))
         else:
             result, param_std, sims, gens, notes = self._surrogate_loop(
                 optimise, objective, prior, profiles, lambda P: template.fitted_profiles(P, ph.fitted, base_fit),
                 sanitize, simulated_residuals, known, with_baseline, mean0, std0, sigma2)
+        sims += extra_sims
         if ce.feature_significance > 0:
             flat = result.best.copy()
             flat[template.C] = 0.0
@@ -531,10 +551,15 @@ class PhaseStepper:
         notes = notes + [f"surrogate: {linearisations} linearisation(s), {evals} model evaluations"]
         return result, param_std, sims, gens, notes
 
-    def _lsq(self, residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, start=None):
+    def _lsq_bounds(self, with_baseline: bool, a_range: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
         ph, ce = self.cfg.phases, self.cfg.ce
         lower = np.array([a_range[0], ce.B_min, -np.inf] + ([2 * ce.k_floor] if with_baseline else []))
         upper = np.array([a_range[1], 4.0 * ph.fitted, np.inf] + ([np.inf] if with_baseline else []))
+        return lower, upper
+
+    def _lsq(self, residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, start=None):
+        ph = self.cfg.phases
+        lower, upper = self._lsq_bounds(with_baseline, a_range)
         warm = None
         if start is not None:
             warm = start.copy()
