@@ -102,6 +102,7 @@ class PhaseStepper:
         self._last_params: np.ndarray | None = None  # previous phase's best, for a warm start
         self._last_s0 = -(10**9)
         self._warm_ok = True
+        self._fitted_to_noise = False
         self.known: dict[int, float] = {}
         self.baseline: float | None = None  # the template's baseline in the last phase
         self.anchor: float | None = None  # phase 1's baseline: the prior mean of every later one
@@ -193,6 +194,8 @@ class PhaseStepper:
         else:
             best_k, stddev, objective_value, gens, sims, notes, params = self._solve_template(
                 sp, s_model, known, x_local, target, mask, state, sigma2, floor)
+        # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path
+        self._fitted_to_noise = objective_value <= cfg.ce.retry_factor * floor
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
         self._carry(run.state, sp_global)
         kept = slice(ph.known, ph.known + ph.kept)
@@ -427,7 +430,8 @@ class PhaseStepper:
             return result, param_std, evals, gens, notes
 
         quick, extra_sims = None, 0
-        if self.solver == "lsq" and self._warm_ok and self._last_params is not None and not with_baseline:
+        if (self.solver == "lsq" and self._warm_ok and self._fitted_to_noise and self._last_params is not None
+                and not with_baseline):
             # lsq's fast path: the previous change carried forward, refined by trust-region steps
             # on the simulation itself (a Jacobian is 4 simulations); taken when it fits to the
             # noise, which is most phases of a track whose changes are few and isolated
