@@ -55,6 +55,14 @@ def starts(fitted: int, mean0: np.ndarray, std0: np.ndarray, warm: np.ndarray | 
     return np.array(rows)
 
 
+def _with_jacobian(residuals_batch: Callable[[np.ndarray], np.ndarray], x: np.ndarray,
+                   scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals at x and their Jacobian, from one batch of x and its d forward perturbations."""
+    h = 1e-4 * scale
+    r = residuals_batch(np.vstack([x[None, :], x[None, :] + np.diag(h)]))
+    return r[0], ((r[1:] - r[0]) / h[:, None]).T
+
+
 def refine(residuals_batch: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, lower: np.ndarray,
            upper: np.ndarray, scale: np.ndarray, max_nfev: int = 40) -> tuple[np.ndarray, float, np.ndarray, int, int]:
     """Trust-region least squares from x0; the Jacobian is one batched run of the d perturbed rows.
@@ -67,11 +75,9 @@ def refine(residuals_batch: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, 
     def with_jacobian(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = x.tobytes()
         if key not in cache:
-            h = 1e-4 * scale
-            r = residuals_batch(np.vstack([x[None, :], x[None, :] + np.diag(h)]))
             count["sims"] += x.size + 1
             cache.clear()
-            cache[key] = (r[0], ((r[1:] - r[0]) / h[:, None]).T)
+            cache[key] = _with_jacobian(residuals_batch, x, scale)
         return cache[key]
 
     x0 = np.clip(x0, lower + 1e-9 * scale, upper - 1e-9 * scale)
@@ -97,10 +103,7 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, 
         if obj < best_obj:
             best, best_obj, best_jac = x, obj, jac
     if best_jac is None:  # no start was improved on: take the Jacobian where we stand
-        h = 1e-4 * scale
-        x = np.asarray(best, dtype=float)
-        r = residuals_batch(np.vstack([x[None, :], x[None, :] + np.diag(h)]))
-        best_jac = ((r[1:] - r[0]) / h[:, None]).T
+        best_jac = _with_jacobian(residuals_batch, np.asarray(best, dtype=float), scale)[1]
         sims += len(mean0) + 1
     try:
         cov = sigma2 * np.linalg.pinv(best_jac.T @ best_jac)
