@@ -99,9 +99,10 @@ class CrossEntropy:
     max_runs: int = 5
     retry_factor: float = 3.0  # objective above this many noise floors triggers a retry
     max_retries: int = 1
-    # Score the population on the forward model linearised in each sleeper's ln k, re-centred on
-    # the simulated winner until the simulation stops improving (inference/surrogate.py): the same
-    # CE, 30 times fewer simulations. False scores every candidate by simulation, as the paper does.
+    # Score the population on the forward model linearised in each support's (k/k_ref)^(-3/4),
+    # re-centred on the simulated winner until the simulation stops improving
+    # (inference/surrogate.py): the same CE, 20-40 times fewer simulations. False scores every
+    # candidate by simulation, as the paper does.
     surrogate: bool = True
     surrogate_iterations: int = 6  # linearisations per phase at most
     # Later phases are fitted twice: on phase 1's baseline, and on a baseline that continues the

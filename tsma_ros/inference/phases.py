@@ -101,7 +101,6 @@ class PhaseStepper:
         self.solver = solver
         self._last_params: np.ndarray | None = None  # previous phase's best, for a warm start
         self._last_s0 = -(10**9)
-        self._warm_ok = True
         self._fitted_to_noise = False
         self.known: dict[int, float] = {}
         self.baseline: float | None = None  # the template's baseline in the last phase
@@ -347,7 +346,7 @@ class PhaseStepper:
         base_fit = base if tail is None else np.maximum(base + tail, 2.0 * ce.k_floor)[None, :]
         base_min = base if tail is None else float(np.min(base_fit))
         # on the continued baseline the previous change is already in place: no warm start repeats it
-        self._warm_ok = tail is None
+        warm_ok = tail is None
 
         def profiles(params: np.ndarray) -> np.ndarray:
             fit = template.fitted_profiles(params, ph.fitted, base_fit)
@@ -396,7 +395,8 @@ class PhaseStepper:
                 result = cross_entropy.minimize(obj, start, std0, ce, rng, sanitize)
                 return result, None, result.simulations, result.generations, []
             if self.solver == "lsq":
-                lsq, result = self._lsq(residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, start)
+                lsq, result = self._lsq(residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, warm_ok,
+                                        start)
                 evals, gens = lsq.simulations, lsq.iterations
                 param_std = lsq.covariance
                 if result.best_objective > ce.retry_factor * floor:  # fall back on the paper's method
@@ -430,7 +430,7 @@ class PhaseStepper:
             return result, param_std, evals, gens, notes
 
         quick, extra_sims = None, 0
-        if (self.solver == "lsq" and self._warm_ok and self._fitted_to_noise and self._last_params is not None
+        if (self.solver == "lsq" and warm_ok and self._fitted_to_noise and self._last_params is not None
                 and not with_baseline):
             # lsq's fast path: the previous change carried forward, refined by trust-region steps
             # on the simulation itself (a Jacobian is 4 simulations); taken when it fits to the
@@ -455,7 +455,7 @@ class PhaseStepper:
         else:
             result, param_std, sims, gens, notes = self._surrogate_loop(
                 optimise, objective, prior, profiles, lambda P: template.fitted_profiles(P, ph.fitted, base_fit),
-                sanitize, simulated_residuals, known, with_baseline, mean0, std0, sigma2)
+                sanitize, simulated_residuals, known, with_baseline, mean0, std0, sigma2, warm_ok)
         sims += extra_sims
         if ce.feature_significance > 0:
             flat = result.best.copy()
@@ -482,7 +482,7 @@ class PhaseStepper:
         return best_k, stddev, result.best_objective, gens, sims, notes, result.best.copy()
 
     def _surrogate_loop(self, optimise, objective, prior, profiles, fitted, sanitize, simulated_residuals, known,
-                        with_baseline, mean0, std0, sigma2):
+                        with_baseline, mean0, std0, sigma2, warm_ok):
         """The template solver on a linearised forward model, re-centred until the simulation agrees."""
         ph, ce = self.cfg.phases, self.cfg.ce
         # the supports whose stiffness the template sets: the fitted ones and, while the baseline
@@ -514,7 +514,7 @@ class PhaseStepper:
         # changes (location, width, sign; plus none, plus the previous phase's), simulated as one
         # batch: the simulation explores, the model refines.
         warm = None
-        if self._last_params is not None and not with_baseline and self._warm_ok:
+        if self._last_params is not None and not with_baseline and warm_ok:
             warm = self._last_params[: template.D].copy()
             warm[template.A] -= ph.kept  # the previous phase's change, seen from this phase
         level = float(mean0[template.D]) if with_baseline else float(self.baseline)
@@ -561,13 +561,13 @@ class PhaseStepper:
         upper = np.array([a_range[1], 4.0 * ph.fitted, np.inf] + ([np.inf] if with_baseline else []))
         return lower, upper
 
-    def _lsq(self, residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, start=None):
+    def _lsq(self, residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, warm_ok, start=None):
         ph = self.cfg.phases
         lower, upper = self._lsq_bounds(with_baseline, a_range)
         warm = None
         if start is not None:
             warm = start.copy()
-        elif self._last_params is not None and not with_baseline and self._warm_ok:
+        elif self._last_params is not None and not with_baseline and warm_ok:
             warm = self._last_params[: template.D].copy()
             warm[template.A] -= ph.kept  # the same change, seen from the next phase
         lsq = least_squares.fit(residuals, mean0, std0, lower, upper, sanitize, ph.fitted, sigma2, warm)
