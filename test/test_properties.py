@@ -109,3 +109,20 @@ def test_live_input_takes_any_sequence_of_messages(events):
     assert inp.run == 1 + jumps
     c = inp.counters
     assert c.imu + c.odom == len(events)
+
+
+def test_a_damaged_schema_or_topic_name_is_a_one_line_bag_error(tmp_path, bag_bytes):
+    """Two bags hypothesis found: a zeroed byte in the IMU schema (the ROS msg parser raised
+    NameError) and a newline in the odometry topic's name (the error named it on two lines)."""
+    schema = bag_bytes.index(b"orientation\n")
+    damaged = bytearray(bag_bytes)
+    damaged[schema + 1] = 0x20  # 'o ientation'
+    path = tmp_path / "schema.mcap"
+    path.write_bytes(bytes(damaged))
+    assert _through_the_pipeline(path) == "error"
+    # the second: the topic names are quoted from the bag, so the damage reaches the message
+    data = bag_reader.BagData(tmp_path, {"/bogie/imu": bag_reader.TopicData("sensor_msgs/msg/Imu", ""),
+                                         "/o\nom": bag_reader.TopicData("nav_msgs/msg/Odometry", "")}, [])
+    with pytest.raises(BagError) as err:
+        measurements.runs_from_bag(data, "/bogie/imu", "/odom")
+    assert "\n" not in str(err.value) and "/o\\nom" in str(err.value)

@@ -32,7 +32,12 @@ def load(bag: str | Path, cfg: Config, imu_topic: str, odom_topic: str, imu_fram
             print(f"tsma replay: warning: run {i + 1} skipped: {exc}", file=sys.stderr)
     if not grids:
         raise bag_reader.BagError("no run of the bag has usable data")
-    truth = measurements.truth_from_bag(data)
+    try:
+        truth = measurements.truth_from_bag(data)
+    except Exception as exc:  # the truth is optional: a damaged one costs the scoring, not the replay
+        truth = None
+        print(f"tsma replay: warning: /tsma/true_stiffness cannot be read, no scoring: {bag_reader.BagError(str(exc))}",
+              file=sys.stderr)
     for g in grids:
         g.truth = truth
     return data, grids

@@ -25,7 +25,14 @@ MAGIC = b"\x89MCAP0\r\n"
 
 
 class BagError(ValueError):
-    """The bag cannot be read at all (missing, not MCAP, no usable data)."""
+    """The bag cannot be read at all (missing, not MCAP, no usable data).
+
+    Its message often quotes the bag's own bytes (topic names, types, compression); a damaged
+    bag can put a newline or a control byte there, and the user's error must stay one line.
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in str(message)))
 
 
 @dataclass
@@ -215,4 +222,8 @@ def decoder(td: TopicData):
     """A function from CDR bytes to a message object for this topic's schema."""
     from mcap_ros2._dynamic import generate_dynamic
 
-    return generate_dynamic(td.msgtype, td.schema_text)[td.msgtype]
+    try:
+        return generate_dynamic(td.msgtype, td.schema_text)[td.msgtype]
+    except Exception as exc:  # a damaged schema record: the parser raises NameError, KeyError, ...
+        raise BagError(f"the schema of {td.msgtype} in the bag cannot be parsed ({exc.__class__.__name__}: "
+                       f"{exc})") from None
