@@ -56,6 +56,7 @@ tsma_node:
       carry_change: true  # also fit later phases on a baseline continuing the previous change; the better fit wins
       hanging_start: 0.75  # ce setting hanging_start (see docs/method.md)
       lsq_quick_steps: 6  # lsq: trust-region steps on the previous change before the full search
+      state_correction: true  # fit a correction of the vehicle's state at each phase's start with the template
     sleepers:
       penalty: "huber"  # regulariser on neighbouring ln k differences: huber, tv or quadratic
       huber_delta: 0.05  # Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)

@@ -95,9 +95,11 @@ def test_ce_on_the_model_is_as_accurate_as_ce_by_simulation_with_far_fewer_simul
         err[use] = metrics.relative_rms(np.interp(c, prof.chainage, prof.stiffness) * base / 60e6, k)
         sims[use] = sum(r.simulations for r in results)
         objective[use] = sum(r.objective for r in results)  # both the simulation's Eq. 7
+        floors = sum(r.noise_floor for r in results)  # the same data: the same floors both ways
     assert err[True] < 0.02
     assert err[True] <= err[False] + 0.005
-    assert objective[True] <= 1.1 * objective[False]
+    # no more than 10 % higher, or half a noise floor when both fit down to the noise
+    assert objective[True] <= max(1.1 * objective[False], objective[False] + 0.5 * floors)
     assert sims[True] * 10 < sims[False]
 
 

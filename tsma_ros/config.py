@@ -115,6 +115,10 @@ class CrossEntropy:
     # lsq first refines the previous change carried forward with this many trust-region steps on
     # the simulation; if that fits to within retry_factor noise floors the phase is done
     lsq_quick_steps: int = 6
+    # Eq. 7 is minimised over a correction of the vehicle's state at the phase's start as well
+    # (inference/initial_state.py): the carried state is the previous template fit's, and its
+    # error would otherwise be fitted as stiffness. False trusts the carried state, as the paper does.
+    state_correction: bool = True
 
 
 @dataclass(frozen=True)

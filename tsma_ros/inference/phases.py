@@ -25,7 +25,7 @@ import numpy as np
 from ..config import SOLVERS, Config, Vehicle
 from ..io.measurements import Measurements
 from ..model import simulation
-from . import cross_entropy, least_squares, metrics, sleepers, surrogate, template
+from . import cross_entropy, initial_state, least_squares, metrics, sleepers, surrogate, template
 
 # every vehicle property the model has (Table 1); the evaluation's Section 4.5 perturbs the same ones
 VEHICLE_PROPERTIES = tuple(f.name for f in dataclasses.fields(Vehicle))
@@ -187,12 +187,22 @@ class PhaseStepper:
         # a noiseless signal would give sigma ~ 0 and a target no model reaches in floating point
         sigma2 = max(sigma2, 1e-8 * float(np.mean(target[mask > 0] ** 2)))
         floor = max(n_obj * sigma2, 1e-30)
+        # The start state is corrected unless it is the one a fit to the noise carried over: then
+        # it is as good as the data can tell, and a correction would only take up some of the
+        # signal of a change near the window's start (a dip's far flank).
+        correct = (self.solver != "sleepers" and cfg.ce.state_correction
+                   and not (carried and self._fitted_to_noise))
         if self.solver == "sleepers":
             best_k, stddev, objective_value, gens, sims, notes, params = self._solve_sleepers(
                 s_model, known, x_local, target, mask, state, sigma2, n_obj)
         else:
             best_k, stddev, objective_value, gens, sims, notes, params = self._solve_template(
-                sp, s_model, known, x_local, target, mask, state, sigma2, floor)
+                sp, s_model, known, x_local, target, mask, state, sigma2, floor, correct)
+        if correct:
+            # the winner's own exact correction (the search used one G for all candidates)
+            state, objective_value, note = self._corrected_state(best_k, x_local, target, np.sqrt(mask), state)
+            notes.append(note)
+            sims += len(initial_state.MODES) + 1
         # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path
         self._fitted_to_noise = objective_value <= cfg.ce.retry_factor * floor
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
@@ -212,6 +222,29 @@ class PhaseStepper:
         res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
         res.length_m = ph.kept * cfg.track.sleeper_spacing
         res.reason = "; ".join(notes)
+
+    def _state_response(self, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None,
+                        w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The start state (the static one on k if none is carried), its acceleration, and G."""
+        st0 = simulation.static_state(k, x_local[0], self.cfg) if state is None else state
+
+        def simulate(states: np.ndarray) -> np.ndarray:
+            K = np.repeat(k[None, :], states.shape[0], axis=0)
+            return simulation.simulate_batch(K, x_local, self.cfg, states)[0]
+
+        acc0, G = initial_state.response(simulate, st0, w)
+        return st0, acc0, G
+
+    def _corrected_state(self, k, x_local, target, w, state):
+        st0, acc0, G = self._state_response(k, x_local, state, w)
+        r = (acc0 - target) * w
+        delta = initial_state.correction(G, r)
+        objective_value = float(np.sum((r + G @ delta) ** 2))
+        d = delta.reshape(-1, 2)
+        note = ("start state corrected: " + ", ".join(
+            f"{name} {1e3 * du:+.3f} mm {1e3 * dv:+.2f} mm/s"
+            for name, (du, dv) in zip(("bogie", "wheelset"), d, strict=True)))
+        return initial_state.perturbed(st0, delta), objective_value, note
 
     def _solve_sleepers(self, s_model, known, x_local, target, mask, state, sigma2, n_obj):
         cfg, ph, sl = self.cfg, self.cfg.phases, self.cfg.sleepers
@@ -300,7 +333,7 @@ class PhaseStepper:
             cols.append((acc[0] - acc0[0]) * w / h)
         return np.stack(cols, axis=1), level
 
-    def _solve_template(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor):
+    def _solve_template(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor, correct):
         """The template fit; with ce.carry_change, on two baselines, and the lower Eq. 7 wins.
 
         The baseline of a later phase is phase 1's. But the previous phase's change often reaches
@@ -312,7 +345,7 @@ class PhaseStepper:
         """
         ce = self.cfg.ce
         tail = self._carried_change(sp) if ce.carry_change else None
-        args = (sp, s_model, known, x_local, target, mask, state, sigma2, floor)
+        args = (sp, s_model, known, x_local, target, mask, state, sigma2, floor, correct)
         if tail is None:
             return self._solve_on_baseline(*args, None)
         before = self._last_params
@@ -337,7 +370,7 @@ class PhaseStepper:
         prev = self._last_params[None, : template.D]
         return template.shape(np.arange(ph.fitted, dtype=float) + ph.kept, prev)[0]
 
-    def _solve_on_baseline(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor, tail):
+    def _solve_on_baseline(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor, correct, tail):
         cfg, ph, ce = self.cfg, self.cfg.phases, self.cfg.ce
         first = self.baseline is None
         with_baseline = first or ce.baseline_drift > 0
@@ -375,9 +408,16 @@ class PhaseStepper:
                 return sigma2 * ((params[:, template.D] - self.anchor) / (ce.baseline_drift * self.anchor)) ** 2
             return np.zeros(params.shape[0])
 
+        Q, extra_sims = None, 0
+        if correct:
+            # one basis for every candidate, from the template's start (no change on this baseline)
+            _, _, G = self._state_response(profiles(sanitize(mean0[None, :]))[0], x_local, state, w)
+            Q, extra_sims = initial_state.basis(G), len(initial_state.MODES) + 1
+
         def simulated_residuals(K: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(K, x_local, cfg, state)
-            return (acc - target[None, :]) * w[None, :]
+            R = (acc - target[None, :]) * w[None, :]
+            return R if Q is None else initial_state.project_out(R, Q)
 
         def objective(params: np.ndarray) -> np.ndarray:
             r = simulated_residuals(profiles(params))
@@ -429,7 +469,7 @@ class PhaseStepper:
                              f"now {result.best_objective / floor:.1f}x")
             return result, param_std, evals, gens, notes
 
-        quick, extra_sims = None, 0
+        quick = None
         if (self.solver == "lsq" and warm_ok and self._fitted_to_noise and self._last_params is not None
                 and not with_baseline):
             # lsq's fast path: the previous change carried forward, refined by trust-region steps
@@ -446,7 +486,7 @@ class PhaseStepper:
                 quick = (cross_entropy.CEResult(best, obj, None, None, best, n_eval, n_sims, 1, True),
                          sigma2 * np.linalg.pinv(jac.T @ jac), n_sims, n_eval, ["the previous change, refined"])
             else:
-                extra_sims = n_sims
+                extra_sims += n_sims
         if quick is not None:
             result, param_std, sims, gens, notes = quick
         elif not ce.surrogate:

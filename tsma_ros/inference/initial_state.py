@@ -1,0 +1,69 @@
+"""The vehicle's state at a phase's start, corrected from the measured acceleration.
+
+A later phase starts from the state the previous best fit carried into it (Section 3.3). That fit
+is the template's, and on track whose stiffness wanders between the features the template
+cannot follow, its carriage, bogie and wheelset arrive with the wrong displacements and
+velocities (tens of micrometres, millimetres per second). Their free response then lasts the
+whole window (the bogie's modes ring for 0.2-0.5 s), and a template fitted from the wrong state
+bends its stiffness to mimic it: on field-like track the true profile scored 500 noise floors
+from the carried state, and 1.6 once the state was corrected, against 28 for the wrong change
+the fit had chosen.
+
+For a given profile and vehicle path, the coupled model is linear in its initial state, so the
+response to a correction of the six vehicle components (displacement and velocity of carriage,
+bogie and wheelset) is exactly affine: r(delta) = r0 + G delta. Minimising Eq. 7 over delta in
+closed form is a variable projection: the objective of a profile is the part of its residual
+outside the span of G. G depends on the profile only weakly, so one G per baseline serves a whole
+population, and the winner's own G gives its exact correction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+# (row of the state, DOF): displacement and velocity of bogie and wheelset
+MODES: tuple[tuple[int, int], ...] = tuple((row, dof) for dof in (1, 2) for row in (0, 1))
+# unit sizes of the columns (m, m/s): the model is linear, these only keep G's columns comparable
+_STEP = {0: 1.0e-5, 1: 1.0e-4}
+
+
+def perturbed(state: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """The state with the correction delta (one value per MODES entry, in m and m/s) added."""
+    out = np.array(state, dtype=float, copy=True)
+    for (row, dof), d in zip(MODES, delta, strict=True):
+        out[row, dof] += d
+    return out
+
+
+def response(simulate: Callable[[np.ndarray], np.ndarray], state: np.ndarray,
+             weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The acceleration from ``state`` (T,), and G (T, 6): the weighted acceleration's derivative
+    in each correction.
+
+    ``simulate`` maps a batch of start states (P, 3, n) to accelerations (P, T) on one profile;
+    the base state and the six perturbed ones run as one batch.
+    """
+    states = [state] + [perturbed(state, _STEP[row] * np.eye(len(MODES))[i]) for i, (row, _) in enumerate(MODES)]
+    acc = simulate(np.stack(states))
+    steps = np.array([_STEP[row] for row, _ in MODES])
+    return acc[0], ((acc[1:] - acc[:1]) / steps[:, None]).T * weight[:, None]
+
+
+def basis(G: np.ndarray) -> np.ndarray:
+    """An orthonormal basis of G's columns (rank-revealing: a column the window cannot see drops)."""
+    U, s, _ = np.linalg.svd(G, full_matrices=False)
+    keep = s > 1e-9 * s[0] if s.size and s[0] > 0 else np.zeros(s.size, dtype=bool)
+    return U[:, keep]
+
+
+def project_out(R: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Residual rows R (P, T) with their best state correction removed: R - R Q Q^T."""
+    return R - (R @ Q) @ Q.T
+
+
+def correction(G: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The correction that minimises |r + G delta|^2."""
+    delta, *_ = np.linalg.lstsq(G, -r, rcond=1e-9)
+    return delta
