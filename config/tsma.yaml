@@ -56,7 +56,6 @@ tsma_node:
       carry_change: true  # also fit later phases on a baseline continuing the previous change; the better fit wins
       hanging_start: 0.75  # ce setting hanging_start (see docs/method.md)
       lsq_quick_steps: 6  # lsq: trust-region steps on the previous change before the full search
-      state_correction: true  # fit a correction of the vehicle's state at each phase's start with the template
     sleepers:
       penalty: "huber"  # regulariser on neighbouring ln k differences: huber, tv or quadratic
       huber_delta: 0.05  # Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)
@@ -75,6 +74,7 @@ tsma_node:
       kept: 15  # sleepers kept per phase (the step)
       lookahead: 15  # fitted sleepers beyond the kept ones
       window_extra: 7  # look-ahead sleepers also crossed for the objective
+      state_correction: true  # correct the bogie and wheelset start state, unless carried from a fit to the noise
       max_gap_samples: 5  # longest IMU dropout (samples) inside a phase before it is skipped
       min_speed: 1.0  # no inference below this speed, m/s
       new_run_after_s: 1.0  # stamps jumping back by more than this (s) start a new run (a looped bag)

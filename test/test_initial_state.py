@@ -69,7 +69,7 @@ def carried_error(tmp_path_factory):
     out = {}
     for on in (True, False):
         s = copy.deepcopy(st)
-        s.cfg = cfg.replace(ce={"state_correction": on})
+        s.cfg = cfg.replace(phases={"state_correction": on})
         r = s.run(spec(1, s_first, meas.chainage, cfg), meas)
         assert r.status == "inferred"
         kt = np.interp(r.chainage, prof.chainage, prof.stiffness)

@@ -115,10 +115,6 @@ class CrossEntropy:
     # lsq first refines the previous change carried forward with this many trust-region steps on
     # the simulation; if that fits to within retry_factor noise floors the phase is done
     lsq_quick_steps: int = 6
-    # Eq. 7 is minimised over a correction of the vehicle's state at the phase's start as well
-    # (inference/initial_state.py): the carried state is the previous template fit's, and its
-    # error would otherwise be fitted as stiffness. False trusts the carried state, as the paper does.
-    state_correction: bool = True
 
 
 @dataclass(frozen=True)
@@ -165,6 +161,11 @@ class Phases:
     # docs/method.md): the bogie answers a change of stiffness over the next ~5 m, so a window over
     # the kept sleepers alone never sees most of the response to its own last sleepers.
     window_extra: int = 7
+    # Every solver's objective is minimised over a correction of the bogie and wheelset start state
+    # as well (inference/initial_state.py), unless the state was carried from a fit to the noise:
+    # the carried state is the previous fit's, a recording starts in motion, and an error in either
+    # would otherwise be fitted as stiffness. False trusts the start state, as the paper does.
+    state_correction: bool = True
     max_gap_samples: int = 5  # an IMU gap longer than this inside a phase skips the phase
     min_speed: float = 1.0  # m/s; below this no inference
     # Stamps that jump back by more than this (a looped bag, a restarted clock) start a new run;

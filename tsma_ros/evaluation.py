@@ -41,6 +41,10 @@ class Case:
     vehicle_uncertainty: float = 0.0
     uncertainty_seed: int = 0
     solver: str = "ce"
+    # the recording begins this far into the drive: the train already moving, not at rest
+    in_motion_m: float = 0.0
+    start_offset_m: float = 0.0  # the drive starts (at rest) this far beyond the default start
+    settings: tuple[tuple[str, str, object], ...] = ()  # (section, key, value) overrides of the config
     result: dict = field(default_factory=dict)
 
     def key(self) -> tuple:
@@ -48,7 +52,7 @@ class Case:
         pop = self.population if self.solver == "ce" else 0  # only CE has a population
         seed = self.seed if self.solver == "ce" else 0  # nor uses a random seed
         return (self.solver, self.profile.name, self.noise, pop, seed, self.vehicle_uncertainty,
-                self.uncertainty_seed)
+                self.uncertainty_seed, self.in_motion_m, self.start_offset_m, self.settings)
 
 
 def perturbed_vehicle(cfg: Config, level: float, seed: int) -> Config:
@@ -88,11 +92,16 @@ def feature_errors(prof: profiles.Profile, c: np.ndarray, k: np.ndarray,
 def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
     cfg_true = base_cfg.replace(track={"sleeper_spacing": case.profile.sleeper_spacing,
                                        "sleeper_offset": case.profile.sleeper_offset})
-    drive = synthetic.simulate_drive(case.profile, cfg_true, 120.0, case.noise, case.seed + 1000)
+    start = synthetic.default_range(case.profile)[0] + case.start_offset_m if case.start_offset_m else None
+    drive = synthetic.simulate_drive(case.profile, cfg_true, 120.0, case.noise, case.seed + 1000, start_m=start)
+    if case.in_motion_m > 0:
+        drive = synthetic.recorded_from(drive, case.in_motion_m)
     bag = work / f"{case.study}-{case.name}-{case.solver}".replace(" ", "_").replace("%", "pct")
     synthetic.write_bag(drive, case.profile, bag, cfg_true.integrator.dt)
     cfg_inf = perturbed_vehicle(cfg_true, case.vehicle_uncertainty, case.uncertainty_seed)
     cfg_inf = cfg_inf.replace(ce={"population": case.population})
+    for section, key, value in case.settings:
+        cfg_inf = cfg_inf.replace(**{section: {key: value}})
     out = bag.with_name(bag.name + "-out")
     t0 = time.perf_counter()
     summary = replay(bag, out, cfg_inf, seed=case.seed, solver=case.solver, progress=False)
@@ -140,6 +149,20 @@ def build_cases(quick: bool, track) -> list[Case]:
     for s in ([13] if quick else [13, 14, 15, 16]):
         other = profiles.field_like(track, length_m=field_len, seed=s)
         cases.append(Case("4.2b other field-like profiles", other.name, other))
+    # Where the first phase falls decides how well the level is found, and every later phase keeps
+    # that level: the same track, the drive started further on (the phases then fall elsewhere on
+    # the features too; 8.2 m is one phase).
+    for off in ([4.0] if quick else [2.0, 4.0, 6.0, 8.0]):
+        cases.append(Case("4.2c start of the drive", f"start +{off:g} m", fl, start_offset_m=off))
+    # A train's recording starts with the vehicle in motion, not in the static equilibrium the
+    # first phase assumes (the simulated drives start at rest): 1.5 m in, the start transient of
+    # the simulated drive is still ringing. With and without the start-state correction.
+    ideal = cases[0].profile
+    for prof in (ideal, fl):
+        for on in (True, False):
+            cases.append(Case("4.1b recording begins in motion",
+                              f"{prof.name}{'' if on else ', no state correction'}", prof, in_motion_m=1.5,
+                              settings=() if on else (("phases", "state_correction", False),)))
     for p in pops:
         cases.append(Case("4.3 population", f"population {p}", fl, population=p))
     for n in noises:
@@ -295,6 +318,18 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
             lines.append("- other field-like profiles, no setting chosen on them, 3% noise: relative RMS "
                          + ", ".join(f"{c.profile.name} {100 * c.result['rel_rms']:.2f}%" for c in others)
                          + f" (target <= {targets['field']}% on field-like profiles).")
+        starts = of("4.2c start of the drive", solver)
+        if starts:
+            e0 = [c for c in fc if c.seed == 0][0].result["rel_rms"]
+            es = [c.result["rel_rms"] for c in starts]
+            lines.append(f"- field-like-7 (CE seed 0) started at +0 m and {', '.join(c.name[6:] for c in starts)}: "
+                         f"relative RMS {100 * e0:.2f}%, {', '.join(f'{100 * e:.2f}%' for e in es)}; "
+                         f"{sum(e <= targets['field'] / 100 for e in [e0] + es)} of {len(es) + 1} within the "
+                         f"{targets['field']}% target.")
+        motion = of("4.1b recording begins in motion", solver)
+        if motion:
+            lines.append("- recording begins in motion (1.5 m into the drive), 3% noise: relative RMS "
+                         + ", ".join(f"{c.name} {100 * c.result['rel_rms']:.2f}%" for c in motion) + ".")
         noise10 = [c for c in of("4.4 noise", solver) if c.noise == 0.10]
         if noise10:
             lines.append(f"- 10% noise: relative RMS {100 * noise10[0].result['rel_rms']:.2f}% "

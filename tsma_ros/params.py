@@ -40,7 +40,7 @@ DESCRIPTIONS = {
     "ce.feature_significance": "objective gain (noise variances) a fitted change must bring to be kept",
     "ce.surrogate": "score CE's population on the linearised forward model, re-centred on the simulation",
     "ce.surrogate_iterations": "linearisations per phase at most (ce.surrogate)",
-    "ce.state_correction": "fit a correction of the vehicle's state at each phase's start with the template",
+    "phases.state_correction": "correct the bogie and wheelset start state, unless carried from a fit to the noise",
     "ce.carry_change": "also fit later phases on a baseline continuing the previous change; the better fit wins",
     "ce.lsq_quick_steps": "lsq: trust-region steps on the previous change before the full search",
     "ce.retry_factor": "retry a phase whose objective stays above this many noise floors",

@@ -87,6 +87,16 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
     return Drive(np.arange(T + 1) * dt, x_local + profile.sleeper_offset, v, acc, measured, force, disp)
 
 
+def recorded_from(drive: Drive, metres: float) -> Drive:
+    """The drive as a recorder started ``metres`` after it would see it: the vehicle in motion."""
+    cut = int(np.searchsorted(drive.chainage, drive.chainage[0] + metres))
+    if cut >= drive.time_s.size - 2:
+        raise ProfileError(f"the drive is shorter than {metres:g} m")
+    keep = slice(cut, None)
+    return Drive(drive.time_s[keep] - drive.time_s[cut], drive.chainage[keep], drive.speed, drive.clean_acc[keep],
+                 drive.measured_acc[keep], drive.contact_force[keep], drive.displacements[keep])
+
+
 def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
               imu_recorded: np.ndarray | None = None) -> None:
     """The drive as a rosbag2 bag folder: /bogie/imu 1 kHz, /odom 50 Hz, /tsma/true_stiffness once.

@@ -190,16 +190,15 @@ class PhaseStepper:
         # The start state is corrected unless it is the one a fit to the noise carried over: then
         # it is as good as the data can tell, and a correction would only take up some of the
         # signal of a change near the window's start (a dip's far flank).
-        correct = (self.solver != "sleepers" and cfg.ce.state_correction
-                   and not (carried and self._fitted_to_noise))
+        correct = cfg.phases.state_correction and not (carried and self._fitted_to_noise)
         if self.solver == "sleepers":
             best_k, stddev, objective_value, gens, sims, notes, params = self._solve_sleepers(
-                s_model, known, x_local, target, mask, state, sigma2, n_obj)
+                s_model, known, x_local, target, mask, state, sigma2, n_obj, correct)
         else:
             best_k, stddev, objective_value, gens, sims, notes, params = self._solve_template(
                 sp, s_model, known, x_local, target, mask, state, sigma2, floor, correct)
         if correct:
-            # the winner's own exact correction (the search used one G for all candidates)
+            # the winner's own exact correction (the search used one basis for all candidates)
             state, objective_value, note = self._corrected_state(best_k, x_local, target, np.sqrt(mask), state)
             notes.append(note)
             sims += len(initial_state.MODES) + 1
@@ -232,7 +231,7 @@ class PhaseStepper:
             K = np.repeat(k[None, :], states.shape[0], axis=0)
             return simulation.simulate_batch(K, x_local, self.cfg, states)[0]
 
-        acc0, G = initial_state.response(simulate, st0, w)
+        acc0, G = initial_state.response(simulate, st0, w, initial_state.MODES)
         return st0, acc0, G
 
     def _corrected_state(self, k, x_local, target, w, state):
@@ -240,13 +239,11 @@ class PhaseStepper:
         r = (acc0 - target) * w
         delta = initial_state.correction(G, r)
         objective_value = float(np.sum((r + G @ delta) ** 2))
-        d = delta.reshape(-1, 2)
-        note = ("start state corrected: " + ", ".join(
-            f"{name} {1e3 * du:+.3f} mm {1e3 * dv:+.2f} mm/s"
-            for name, (du, dv) in zip(("bogie", "wheelset"), d, strict=True)))
-        return initial_state.perturbed(st0, delta), objective_value, note
+        which = initial_state.MODES
+        note = "start state corrected: " + initial_state.describe(delta, which)
+        return initial_state.perturbed(st0, delta, which), objective_value, note
 
-    def _solve_sleepers(self, s_model, known, x_local, target, mask, state, sigma2, n_obj):
+    def _solve_sleepers(self, s_model, known, x_local, target, mask, state, sigma2, n_obj, correct):
         cfg, ph, sl = self.cfg, self.cfg.phases, self.cfg.sleepers
         w = np.sqrt(mask) / np.sqrt(sigma2)
         have = np.isfinite(known)
@@ -257,11 +254,17 @@ class PhaseStepper:
             kn = np.where(have[None, :], known[None, :], k_fit[:, :1])  # unknown ones follow the first fitted
             return np.concatenate([kn, k_fit], axis=1)
 
+        Q, sims = None, 0
+        if correct:  # the start-state correction, as for the template (one basis, at the start level)
+            start = np.log(known[-1]) if have[-1] else np.log(cfg.ce.D_mean)
+            _, _, G = self._state_response(profiles(np.full((1, ph.fitted), start))[0], x_local, state, w)
+            Q, sims = initial_state.basis(G), G.shape[1] + 1
+
         def residuals(u: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(profiles(u), x_local, cfg, state)
-            return (acc - target[None, :]) * w[None, :]
+            R = (acc - target[None, :]) * w[None, :]
+            return R if Q is None else initial_state.project_out(R, Q)
 
-        sims = 0
         post = self._posterior
         if post is not None and all(int(s) in post[0] for s in fitted_s[: ph.kept]):
             last = post[1][post[0][int(fitted_s[ph.kept - 1])]]
@@ -286,6 +289,9 @@ class PhaseStepper:
         var_u = sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
         if sl.vehicle_uncertainty > 0:
             J_theta, J_level = self._vehicle_jacobian(best_k, x_local, w, state, ph.known)
+            if Q is not None:  # what a start-state correction would take up is not the vehicle's
+                J_theta = initial_state.project_out(J_theta.T, Q).T
+                J_level = initial_state.project_out(J_level[None, :], Q)[0]
             S = sleepers.parameter_sensitivity(out, J_theta)
             # A wrong vehicle is wrong in every phase, and the error it put into the sleepers behind
             # comes into this phase through them (the rail they carry, the anchor): so the
@@ -412,7 +418,7 @@ class PhaseStepper:
         if correct:
             # one basis for every candidate, from the template's start (no change on this baseline)
             _, _, G = self._state_response(profiles(sanitize(mean0[None, :]))[0], x_local, state, w)
-            Q, extra_sims = initial_state.basis(G), len(initial_state.MODES) + 1
+            Q, extra_sims = initial_state.basis(G), G.shape[1] + 1
 
         def simulated_residuals(K: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(K, x_local, cfg, state)
