@@ -17,6 +17,7 @@ from .inference import metrics
 from .inference.phases import SOLVERS, PhaseResult, PhaseSpec, PhaseStepper, first_sleeper, spec
 from .io.measurements import Measurements
 from .io.outputs import OutputDir
+from .model import simulation
 
 
 @dataclass
@@ -82,6 +83,8 @@ class Pipeline:
         self._done_until_ns = rec.last_time_ns if rec is not None else None
         self._done_spans = list(rec.spans) if rec is not None else []
         self.stepper = PhaseStepper(cfg, seed, solver)
+        # before any data: the first phase must not pay for loading the compiled kernel
+        self.warm_up_s = simulation.warm_up(cfg)
         if out is not None and len(out.profile):
             c, k, _ = out.profile.arrays()
             sleeper = np.rint((c - cfg.track.sleeper_offset) / cfg.track.sleeper_spacing).astype(int)

@@ -476,23 +476,50 @@ class PhaseStepper:
             return result, param_std, evals, gens, notes
 
         quick = None
-        if (self.solver == "lsq" and warm_ok and self._fitted_to_noise and self._last_params is not None
-                and not with_baseline):
-            # lsq's fast path: the previous change carried forward, refined by trust-region steps
-            # on the simulation itself (a Jacobian is 4 simulations); taken when it fits to the
-            # noise, which is most phases of a track whose changes are few and isolated
-            warm = self._last_params[: template.D].copy()
-            warm[template.A] -= ph.kept
+        if self.solver == "lsq":
             lower, upper = self._lsq_bounds(with_baseline, a_range)
-            x, obj, jac, n_sims, n_eval = least_squares.refine(
-                lambda P: simulated_residuals(profiles(sanitize(P))), sanitize(warm[None, :])[0], lower, upper,
-                std0, max_nfev=ce.lsq_quick_steps)
-            if obj <= ce.retry_factor * floor:
+
+            def refined(start: np.ndarray, steps: int, note: str):
+                """Trust-region steps on the simulation itself (a Jacobian is 4-5 simulations);
+                the phase is done if they fit it to within retry_factor noise floors."""
+                x, obj, jac, n_sims, n_eval = least_squares.refine(
+                    lambda P: simulated_residuals(profiles(sanitize(P))), sanitize(start[None, :])[0], lower, upper,
+                    std0, max_nfev=steps)
+                if obj > ce.retry_factor * floor:
+                    return None, n_sims
                 best = sanitize(x[None, :])[0]
-                quick = (cross_entropy.CEResult(best, obj, None, None, best, n_eval, n_sims, 1, True),
-                         sigma2 * np.linalg.pinv(jac.T @ jac), n_sims, n_eval, ["the previous change, refined"])
-            else:
-                extra_sims += n_sims
+                return (cross_entropy.CEResult(best, obj, None, None, best, n_eval, n_sims, 1, True),
+                        sigma2 * np.linalg.pinv(jac.T @ jac), n_sims, n_eval, [note]), n_sims
+
+            warm = None
+            if self._last_params is not None and warm_ok and not with_baseline:
+                warm = self._last_params[: template.D].copy()
+                warm[template.A] -= ph.kept  # the previous change, seen from this phase
+            if warm is not None and self._fitted_to_noise:
+                # the fast path: the previous change carried forward, which fits most phases of a
+                # track whose changes are few and isolated
+                quick, n = refined(warm, ce.lsq_quick_steps, "the previous change, refined")
+                extra_sims += 0 if quick is not None else n
+            if quick is None:
+                # then the best of the coarse grid (one batch), refined the same way; only if that
+                # too stays far above the noise does the full search on the linearised model run
+                level = float(mean0[template.D]) if with_baseline else float(self.baseline)
+                grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm, ce.hanging_start, level))
+                grid_objective = objective(grid)
+                extra_sims += grid.shape[0]
+                # the best start, and the best of the other sign: a stiff bump beside a soft spot
+                # often scores best on the grid (and the refinement then stays on the wrong side)
+                best = int(np.argmin(grid_objective))
+                sign = np.sign(grid[:, template.C])
+                other = np.flatnonzero(sign == -sign[best]) if sign[best] != 0 else np.zeros(0, dtype=int)
+                tries = [best] + ([int(other[np.argmin(grid_objective[other])])] if other.size else [])
+                for j in tries:
+                    quick, n = refined(grid[j], 2 * ce.lsq_quick_steps, "the best of the grid, refined")
+                    if quick is not None:
+                        quick = quick[:2] + (quick[2] + extra_sims,) + quick[3:]
+                        extra_sims = 0
+                        break
+                    extra_sims += n
         if quick is not None:
             result, param_std, sims, gens, notes = quick
         elif not ce.surrogate:

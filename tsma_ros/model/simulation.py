@@ -92,6 +92,27 @@ def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None
     return Run(acc, rec[:, :4].copy(), rec[:, 4].copy(), st)
 
 
+def warm_up(cfg: Config) -> float:
+    """Load the compiled kernel (from numba's disk cache) for every signature the phases use.
+
+    Returns the seconds it took. Run once at start-up, so that the first phase is not late: the
+    first call of each signature otherwise costs a tenth of a second or more inside that phase.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    n = 45
+    k = np.full(n, cfg.ce.D_mean)
+    x = constant_speed_positions(10.0, 30.0, 3, cfg.integrator.dt)
+    state = static_state(k, x[0], cfg)
+    simulate(k, x, cfg)
+    simulate(k, x, cfg, state)
+    simulate_batch(np.stack([k, k]), x, cfg)
+    simulate_batch(np.stack([k, k]), x, cfg, state)
+    simulate_batch(np.stack([k, k]), x, cfg, np.stack([state, state]))
+    return time.perf_counter() - t0
+
+
 def simulate_batch(
     K: np.ndarray, x: np.ndarray, cfg: Config, states: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +131,9 @@ def simulate_batch(
         st = np.zeros((P, 3, n))
         static = True
     else:
-        st = np.array(np.broadcast_to(states, (P, 3, n)), dtype=float)
+        # order "C": a copy of a broadcast in numpy's default order "K" puts the population axis
+        # innermost, which strides every state access of the kernel (and compiles a second signature)
+        st = np.array(np.broadcast_to(states, (P, 3, n)), dtype=float, order="C")
         static = False
     acc = np.empty((P, x.size - 1))
     c_sup = np.full(N, cfg.track.support_damping)
