@@ -500,9 +500,11 @@ class PhaseStepper:
                 # track whose changes are few and isolated
                 quick, n = refined(warm, ce.lsq_quick_steps, "the previous change, refined")
                 extra_sims += 0 if quick is not None else n
-            if quick is None:
+            if quick is None and (self._fitted_to_noise or self._last_params is None):
                 # then the best of the coarse grid (one batch), refined the same way; only if that
-                # too stays far above the noise does the full search on the linearised model run
+                # too stays far above the noise does the full search on the linearised model run.
+                # Not after a phase the template could not fit to its noise (wandering track): the
+                # next one rarely fits either, and the attempt would only add to the full search.
                 level = float(mean0[template.D]) if with_baseline else float(self.baseline)
                 grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm, ce.hanging_start, level))
                 grid_objective = objective(grid)
