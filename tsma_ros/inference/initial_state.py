@@ -29,33 +29,33 @@ NAMES = {(0, 1): "bogie {:+.3f} mm", (1, 1): "bogie {:+.2f} mm/s", (0, 2): "whee
          (1, 2): "wheelset {:+.2f} mm/s"}
 
 
-def describe(delta: np.ndarray, which: tuple[tuple[int, int], ...]) -> str:
+def describe(delta: np.ndarray) -> str:
     """The correction in mm and mm/s, for phases.csv."""
-    return ", ".join(NAMES[m].format(1e3 * d) for m, d in zip(which, delta, strict=True))
+    return ", ".join(NAMES[m].format(1e3 * d) for m, d in zip(MODES, delta, strict=True))
 # unit sizes of the columns (m, m/s): the model is linear, these only keep G's columns comparable
 _STEP = {0: 1.0e-5, 1: 1.0e-4}
 
 
-def perturbed(state: np.ndarray, delta: np.ndarray, which: tuple[tuple[int, int], ...] = MODES) -> np.ndarray:
-    """The state with the correction delta (one value per mode, in m and m/s) added."""
+def perturbed(state: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """The state with the correction delta (one value per MODES entry, in m and m/s) added."""
     out = np.array(state, dtype=float, copy=True)
-    for (row, dof), d in zip(which, delta, strict=True):
+    for (row, dof), d in zip(MODES, delta, strict=True):
         out[row, dof] += d
     return out
 
 
-def response(simulate: Callable[[np.ndarray], np.ndarray], state: np.ndarray, weight: np.ndarray,
-             which: tuple[tuple[int, int], ...] = MODES) -> tuple[np.ndarray, np.ndarray]:
+def response(simulate: Callable[[np.ndarray], np.ndarray], state: np.ndarray,
+             weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The acceleration from ``state`` (T,), and G (T, modes): the weighted acceleration's derivative
     in each correction.
 
     ``simulate`` maps a batch of start states (P, 3, n) to accelerations (P, T) on one profile;
     the base state and the six perturbed ones run as one batch.
     """
-    unit = np.eye(len(which))
-    states = [state] + [perturbed(state, _STEP[row] * unit[i], which) for i, (row, _) in enumerate(which)]
+    unit = np.eye(len(MODES))
+    states = [state] + [perturbed(state, _STEP[row] * unit[i]) for i, (row, _) in enumerate(MODES)]
     acc = simulate(np.stack(states))
-    steps = np.array([_STEP[row] for row, _ in which])
+    steps = np.array([_STEP[row] for row, _ in MODES])
     return acc[0], ((acc[1:] - acc[:1]) / steps[:, None]).T * weight[:, None]
 
 

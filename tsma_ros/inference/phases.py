@@ -231,7 +231,7 @@ class PhaseStepper:
             K = np.repeat(k[None, :], states.shape[0], axis=0)
             return simulation.simulate_batch(K, x_local, self.cfg, states)[0]
 
-        acc0, G = initial_state.response(simulate, st0, w, initial_state.MODES)
+        acc0, G = initial_state.response(simulate, st0, w)
         return st0, acc0, G
 
     def _corrected_state(self, k, x_local, target, w, state):
@@ -239,9 +239,8 @@ class PhaseStepper:
         r = (acc0 - target) * w
         delta = initial_state.correction(G, r)
         objective_value = float(np.sum((r + G @ delta) ** 2))
-        which = initial_state.MODES
-        note = "start state corrected: " + initial_state.describe(delta, which)
-        return initial_state.perturbed(st0, delta, which), objective_value, note
+        note = "start state corrected: " + initial_state.describe(delta)
+        return initial_state.perturbed(st0, delta), objective_value, note
 
     def _solve_sleepers(self, s_model, known, x_local, target, mask, state, sigma2, n_obj, correct):
         cfg, ph, sl = self.cfg, self.cfg.phases, self.cfg.sleepers
@@ -475,6 +474,22 @@ class PhaseStepper:
                              f"now {result.best_objective / floor:.1f}x")
             return result, param_std, evals, gens, notes
 
+        warm = None
+        if self._last_params is not None and warm_ok and not with_baseline:
+            warm = self._last_params[: template.D].copy()
+            warm[template.A] -= ph.kept  # the previous change, seen from this phase
+        grid_cache: list[tuple[np.ndarray, np.ndarray]] = []
+
+        def coarse_grid() -> tuple[np.ndarray, np.ndarray, int]:
+            """The coarse grid of changes and its objectives, simulated as one batch the first time
+            it is asked for; returns the simulations it cost (0 after the first)."""
+            if grid_cache:
+                return grid_cache[0] + (0,)
+            level = float(mean0[template.D]) if with_baseline else float(self.baseline)
+            grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm, ce.hanging_start, level))
+            grid_cache.append((grid, objective(grid)))
+            return grid_cache[0] + (grid.shape[0],)
+
         quick = None
         if self.solver == "lsq":
             lower, upper = self._lsq_bounds(with_baseline, a_range)
@@ -491,10 +506,6 @@ class PhaseStepper:
                 return (cross_entropy.CEResult(best, obj, None, None, best, n_eval, n_sims, 1, True),
                         sigma2 * np.linalg.pinv(jac.T @ jac), n_sims, n_eval, [note]), n_sims
 
-            warm = None
-            if self._last_params is not None and warm_ok and not with_baseline:
-                warm = self._last_params[: template.D].copy()
-                warm[template.A] -= ph.kept  # the previous change, seen from this phase
             if warm is not None and self._fitted_to_noise:
                 # the fast path: the previous change carried forward, which fits most phases of a
                 # track whose changes are few and isolated
@@ -505,10 +516,8 @@ class PhaseStepper:
                 # too stays far above the noise does the full search on the linearised model run.
                 # Not after a phase the template could not fit to its noise (wandering track): the
                 # next one rarely fits either, and the attempt would only add to the full search.
-                level = float(mean0[template.D]) if with_baseline else float(self.baseline)
-                grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm, ce.hanging_start, level))
-                grid_objective = objective(grid)
-                extra_sims += grid.shape[0]
+                grid, grid_objective, n_grid = coarse_grid()
+                extra_sims += n_grid
                 # the best start, and the best of the other sign: a stiff bump beside a soft spot
                 # often scores best on the grid (and the refinement then stays on the wrong side)
                 best = int(np.argmin(grid_objective))
@@ -530,7 +539,7 @@ class PhaseStepper:
         else:
             result, param_std, sims, gens, notes = self._surrogate_loop(
                 optimise, objective, prior, profiles, lambda P: template.fitted_profiles(P, ph.fitted, base_fit),
-                sanitize, simulated_residuals, known, with_baseline, mean0, std0, sigma2, warm_ok)
+                sanitize, simulated_residuals, known, with_baseline, mean0, sigma2, coarse_grid)
         sims += extra_sims
         if ce.feature_significance > 0:
             flat = result.best.copy()
@@ -557,7 +566,7 @@ class PhaseStepper:
         return best_k, stddev, result.best_objective, gens, sims, notes, result.best.copy()
 
     def _surrogate_loop(self, optimise, objective, prior, profiles, fitted, sanitize, simulated_residuals, known,
-                        with_baseline, mean0, std0, sigma2, warm_ok):
+                        with_baseline, mean0, sigma2, coarse_grid):
         """The template solver on a linearised forward model, re-centred until the simulation agrees."""
         ph, ce = self.cfg.phases, self.cfg.ce
         # the supports whose stiffness the template sets: the fitted ones and, while the baseline
@@ -588,16 +597,10 @@ class PhaseStepper:
         # enough to hide the true minimum. So the first centre is the best of a coarse grid of
         # changes (location, width, sign; plus none, plus the previous phase's), simulated as one
         # batch: the simulation explores, the model refines.
-        warm = None
-        if self._last_params is not None and not with_baseline and warm_ok:
-            warm = self._last_params[: template.D].copy()
-            warm[template.A] -= ph.kept  # the previous phase's change, seen from this phase
-        level = float(mean0[template.D]) if with_baseline else float(self.baseline)
-        grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm, ce.hanging_start, level))
-        grid_objective = objective(grid)
+        grid, grid_objective, n_grid = coarse_grid()
         centre = grid[int(np.argmin(grid_objective))]
         model = surrogate.linearise(residuals_u, free(centre[None, :])[0])
-        sims = grid.shape[0] + cols.size + 1
+        sims = n_grid + cols.size + 1
         centre_objective = model.centre_objective + float(prior(centre[None, :])[0])
         best, best_true = None, np.inf
         gens = evals = 0
