@@ -303,3 +303,27 @@ def test_empty_bag_and_wrong_type_exit_2(tmp_path, capsys):
     assert main(["replay", str(tmp_path / "wrong"), "--out", str(tmp_path / "o2")]) == 2
     err = capsys.readouterr().err
     assert "expected sensor_msgs/msg/Imu" in err and len(err.strip().splitlines()) == 1
+
+
+def test_lsq_finds_a_soft_spot_from_the_grid_without_the_full_search(tmp_path):
+    """The soft spot enters after two flat phases: the previous change cannot fit it, the grid's
+    best of one sign refined on the simulation does, and the linearised full search never runs."""
+    prof, _ = make_bag(tmp_path / "bag", dip_profile(n=110, centre=62.0), noise=0.01)
+    meas = _grid(tmp_path / "bag")
+    cfg = fast_config()
+    st = PhaseStepper(cfg, seed=0, solver="lsq")
+    s_first = first_sleeper(meas.chainage[0], cfg)
+    results = [st.run(spec(i, s_first, meas.chainage, cfg), meas) for i in range(4)]
+    assert all(r.status == "inferred" for r in results), [r.reason for r in results]
+    reasons = [r.reason for r in results]
+    assert not any("surrogate" in why for why in reasons), reasons
+    # the phase the dip enters (its left flank in the kept sleepers) is found from the grid
+    assert "the best of the grid, refined" in reasons[2], reasons
+    assert results[2].params[template.C] < 0  # a dip, not the stiff bump beside it
+    assert all(r.objective <= cfg.ce.retry_factor * r.noise_floor for r in results)
+    c = np.concatenate([r.chainage for r in results])
+    k = np.concatenate([r.stiffness for r in results])
+    kt = np.interp(c, prof.chainage, prof.stiffness)
+    assert abs(c[np.argmin(k)] - c[np.argmin(kt)]) <= 0.545 + 1e-9
+    base = results[0].params[template.D]
+    assert metrics.relative_rms(kt * base / 60e6, k) < 0.02
