@@ -84,7 +84,7 @@ class Pipeline:
         self._done_spans = list(rec.spans) if rec is not None else []
         self.stepper = PhaseStepper(cfg, seed, solver)
         # before any data: the first phase must not pay for loading the compiled kernel
-        self.warm_up_s = simulation.warm_up(cfg)
+        simulation.warm_up(cfg)
         if out is not None and len(out.profile):
             c, k, _ = out.profile.arrays()
             sleeper = np.rint((c - cfg.track.sleeper_offset) / cfg.track.sleeper_spacing).astype(int)

@@ -92,25 +92,22 @@ def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None
     return Run(acc, rec[:, :4].copy(), rec[:, 4].copy(), st)
 
 
-def warm_up(cfg: Config) -> float:
-    """Load the compiled kernel (from numba's disk cache) for every signature the phases use.
+def warm_up(cfg: Config) -> None:
+    """Load the compiled kernel (from numba's disk cache) for every signature the phases use, and
+    the phase model's beam bands.
 
-    Returns the seconds it took. Run once at start-up, so that the first phase is not late: the
-    first call of each signature otherwise costs a tenth of a second or more inside that phase.
+    Run once at start-up, so that the first phase is not late: the first call of each signature
+    otherwise costs a tenth of a second or more inside that phase.
     """
-    import time
-
-    t0 = time.perf_counter()
-    n = 45
-    k = np.full(n, cfg.ce.D_mean)
+    k = np.full(cfg.phases.model_sleepers, cfg.ce.D_mean)
     x = constant_speed_positions(10.0, 30.0, 3, cfg.integrator.dt)
     state = static_state(k, x[0], cfg)
     simulate(k, x, cfg)
     simulate(k, x, cfg, state)
-    simulate_batch(np.stack([k, k]), x, cfg)
-    simulate_batch(np.stack([k, k]), x, cfg, state)
-    simulate_batch(np.stack([k, k]), x, cfg, np.stack([state, state]))
-    return time.perf_counter() - t0
+    K = np.stack([k, k])
+    simulate_batch(K, x, cfg)
+    simulate_batch(K, x, cfg, state)
+    simulate_batch(K, x, cfg, np.stack([state, state]))
 
 
 def simulate_batch(
