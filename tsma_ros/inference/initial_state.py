@@ -10,11 +10,12 @@ from the carried state, and 1.6 once the state was corrected, against 28 for the
 the fit had chosen.
 
 For a given profile and vehicle path, the coupled model is linear in its initial state, so the
-response to a correction of the six vehicle components (displacement and velocity of carriage,
-bogie and wheelset) is exactly affine: r(delta) = r0 + G delta. Minimising Eq. 7 over delta in
-closed form is a variable projection: the objective of a profile is the part of its residual
-outside the span of G. G depends on the profile only weakly, so one G per baseline serves a whole
-population, and the winner's own G gives its exact correction.
+response to a correction of the displacement and velocity of bogie and wheelset is exactly
+affine: r(delta) = r0 + G delta. Minimising Eq. 7 over delta in closed form is a variable
+projection: the objective of a profile is the part of its residual outside the span of G. G
+depends on the profile only weakly, so one G per baseline serves a whole population, and the
+winner's own G gives its exact correction. The carriage is left out: its 1 Hz free response
+looks like a wide stiffness change within one window (docs/method.md).
 """
 
 from __future__ import annotations
@@ -27,13 +28,13 @@ import numpy as np
 MODES: tuple[tuple[int, int], ...] = tuple((row, dof) for dof in (1, 2) for row in (0, 1))
 NAMES = {(0, 1): "bogie {:+.3f} mm", (1, 1): "bogie {:+.2f} mm/s", (0, 2): "wheelset {:+.3f} mm",
          (1, 2): "wheelset {:+.2f} mm/s"}
+# unit sizes of the columns (m, m/s): the model is linear, these only keep G's columns comparable
+_STEP = {0: 1.0e-5, 1: 1.0e-4}
 
 
 def describe(delta: np.ndarray) -> str:
     """The correction in mm and mm/s, for phases.csv."""
     return ", ".join(NAMES[m].format(1e3 * d) for m, d in zip(MODES, delta, strict=True))
-# unit sizes of the columns (m, m/s): the model is linear, these only keep G's columns comparable
-_STEP = {0: 1.0e-5, 1: 1.0e-4}
 
 
 def perturbed(state: np.ndarray, delta: np.ndarray) -> np.ndarray:
@@ -50,7 +51,7 @@ def response(simulate: Callable[[np.ndarray], np.ndarray], state: np.ndarray,
     in each correction.
 
     ``simulate`` maps a batch of start states (P, 3, n) to accelerations (P, T) on one profile;
-    the base state and the six perturbed ones run as one batch.
+    the base state and one perturbed state per mode run as one batch.
     """
     unit = np.eye(len(MODES))
     states = [state] + [perturbed(state, _STEP[row] * unit[i]) for i, (row, _) in enumerate(MODES)]

@@ -257,7 +257,7 @@ class PhaseStepper:
         if correct:  # the start-state correction, as for the template (one basis, at the start level)
             start = np.log(known[-1]) if have[-1] else np.log(cfg.ce.D_mean)
             _, _, G = self._state_response(profiles(np.full((1, ph.fitted), start))[0], x_local, state, w)
-            Q, sims = initial_state.basis(G), G.shape[1] + 1
+            Q, sims = initial_state.basis(G), len(initial_state.MODES) + 1
 
         def residuals(u: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(profiles(u), x_local, cfg, state)
@@ -417,7 +417,7 @@ class PhaseStepper:
         if correct:
             # one basis for every candidate, from the template's start (no change on this baseline)
             _, _, G = self._state_response(profiles(sanitize(mean0[None, :]))[0], x_local, state, w)
-            Q, extra_sims = initial_state.basis(G), G.shape[1] + 1
+            Q, extra_sims = initial_state.basis(G), len(initial_state.MODES) + 1
 
         def simulated_residuals(K: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(K, x_local, cfg, state)
