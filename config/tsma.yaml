@@ -25,9 +25,13 @@ tsma_node:
       sleeper_spacing: 0.545  # sleeper spacing Ls, m
       sleeper_offset: 0.0  # chainage of sleeper 0, m
       support_damping: 100000.0  # viscous damping per sleeper support, both rails, Ns/m
+      elements_per_bay: 2  # Euler-Bernoulli elements per sleeper bay of the inference model (1 is the paper's)
+      load_point_flexibility: true  # add the rail's clamped-span deflection under the wheel inside an element
     integrator:
-      dt: 0.001  # model time step, s (the IMU grid)
-      theta: 1.420815  # Wilson-theta parameter (>= 1.37 for unconditional stability)
+      dt: 0.001  # sample period of the model's output, s (the IMU grid)
+      substeps: 1  # integration steps per sample
+      scheme: "newmark"  # time integration: newmark (average acceleration) or wilson (Wilson-theta, the paper's)
+      theta: 1.420815  # Wilson-theta parameter (>= 1.37 for unconditional stability; wilson only)
     ce:
       population: 100  # cross-entropy population per generation
       elite: 10  # elite size that updates the sampling distribution

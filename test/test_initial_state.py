@@ -55,7 +55,8 @@ def test_the_basis_projects_out_every_state_error(cfg):
 def carried_error(tmp_path_factory):
     """Phase 1 of a dip, started from phase 0's carried state with a bogie and wheelset error."""
     d = tmp_path_factory.mktemp("carried")
-    prof, drive = make_bag(d / "bag", dip_profile(n=100, centre=52.0), noise=0.01)
+    # a matched model: this tests the correction, not the model (the drive's own state is compared)
+    prof, drive = make_bag(d / "bag", dip_profile(n=100, centre=52.0), noise=0.01, fidelity="inference")
     meas = measurements.to_grid(measurements.samples_from_bag(bag_reader.read_bag(d / "bag"), "/bogie/imu",
                                                               "/odom"), 1e-3)
     cfg = fast_config(population=40)

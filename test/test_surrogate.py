@@ -139,7 +139,11 @@ def test_ce_finds_a_hanging_sleeper(hanging_runs):
     assert metrics.relative_rms(kt, k) < 0.03
 
 
-def test_the_single_sleeper_starts_are_what_finds_it(hanging_runs):
+def test_with_or_without_the_single_sleeper_starts_ce_finds_it(hanging_runs):
+    # On a matched model the single-sleeper starts were what found it; on the converged truth both
+    # find it (measured: 1.7 % with them, 1.0 % without), so this holds each to the same bound.
     prof, out = hanging_runs
-    errs = {d: metrics.relative_rms(np.interp(c, prof.chainage, prof.stiffness), k) for d, (c, k) in out.items()}
-    assert errs[0.75] < 0.7 * errs[0.0], errs
+    for depth, (c, k) in out.items():
+        j = int(np.argmin(k))
+        assert abs(c[j] - 50 * 0.545) <= 0.545 + 1e-9, depth
+        assert metrics.relative_rms(np.interp(c, prof.chainage, prof.stiffness), k) < 0.03, depth

@@ -23,7 +23,7 @@ def test_static_deflection_matches_zimmermann(cfg, k):
     ks = np.full(n, k)
     P = cfg.vehicle.total_mass * 9.81
     state = simulation.static_state(ks, 60 * cfg.track.sleeper_spacing, cfg)
-    u_rail = state[0, 3 + 2 * 60]  # rail deflection under the load, at a sleeper
+    u_rail = state[0, 3 + rail.support_dofs(cfg.track, n)[60]]  # rail deflection under the load, at a sleeper
     u0 = rail.zimmermann_deflection(P, cfg.track.EI, k, cfg.track.sleeper_spacing)
     assert u_rail == pytest.approx(u0, rel=0.01)
     # the weight passes whole through the Hertzian spring
@@ -58,8 +58,9 @@ def test_beam_element_is_exact_for_a_cantilever(cfg):
     # tip deflection of a cantilever P L^3 / (3 EI): Hermite elements are exact for this
     n = 11
     K = rail.beam_stiffness_dense(cfg.track, n)
-    free = np.arange(2, 2 * n)
-    f = np.zeros(2 * n)
+    dofs = K.shape[0]
+    free = np.arange(2, dofs)
+    f = np.zeros(dofs)
     f[-2] = 1000.0
     u = np.linalg.solve(K[np.ix_(free, free)], f[free])
     L = (n - 1) * cfg.track.sleeper_spacing
@@ -72,6 +73,6 @@ def test_band_storage_roundtrip(cfg):
     assert np.allclose(rail.band_to_dense(M), rail.beam_mass_dense(cfg.track, 10))
     # consistent mass sums to the beam's mass (translational DOFs)
     Md = rail.beam_mass_dense(cfg.track, 10)
-    w = np.zeros(20)
+    w = np.zeros(Md.shape[0])
     w[0::2] = 1.0
     assert w @ Md @ w == pytest.approx(cfg.track.mu * 9 * cfg.track.sleeper_spacing, rel=1e-12)

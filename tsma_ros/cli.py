@@ -49,13 +49,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     _prepare_out(out, args.force)
     drive = synthetic.simulate_drive(prof, cfg, args.speed_kmh, args.noise, args.seed, args.start_m, args.end_m,
-                                     progress=not args.quiet)
+                                     progress=not args.quiet, fidelity=args.fidelity)
     synthetic.write_bag(drive, prof, out, cfg.integrator.dt)
     if args.plot:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         synthetic.plot_drive(drive, prof, args.plot)
     print(f"simulated {prof.name}: {drive.chainage[0]:.2f}-{drive.chainage[-1]:.2f} m at {args.speed_kmh:g} km/h, "
-          f"{drive.time_s.size} IMU samples, noise {args.noise:g} -> {out}")
+          f"{drive.time_s.size} IMU samples, noise {args.noise:g}, {args.fidelity} fidelity -> {out}")
     return EXIT_OK
 
 
@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--end-m", type=float, default=None)
     s.add_argument("--length-m", type=float, default=350.0, help="length of a generated field-like profile")
     s.add_argument("--plot", default=None, help="write a PNG of profile, acceleration and contact force")
+    s.add_argument("--fidelity", default="reference", choices=["reference", "inference"],
+                   help="reference: the truth from a converged model (4 elements per bay, 0.1 ms, the "
+                        "accelerometer's anti-alias filter; default); inference: exactly the inference model")
     s.add_argument("--config", default=None, help="YAML of parameter overrides")
     s.add_argument("--force", action="store_true", help="replace an existing output")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

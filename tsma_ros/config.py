@@ -47,6 +47,13 @@ class Track:
     # The paper gives no support damping; 1e5 Ns/m per sleeper (both rails) is our documented
     # choice, of the order of ballasted-track values, so the rail's own modes are damped.
     support_damping: float = 1.0e5
+    # Euler-Bernoulli elements per sleeper bay; supports stay on the sleeper nodes. The paper's
+    # one element per bay puts a hump at mid-span that the rail does not have (docs/method.md).
+    elements_per_bay: int = 2
+    # The contact includes the rail's own deflection under a point load inside an element
+    # (clamped-span flexibility), which cubic elements leave out: the static deflection under the
+    # wheel is then exact at any position. False is the paper's plain Hermite contact.
+    load_point_flexibility: bool = True
 
     @property
     def EI(self) -> float:
@@ -59,13 +66,28 @@ class Track:
     def chainage(self, sleeper: Any) -> Any:
         return self.sleeper_offset + sleeper * self.sleeper_spacing
 
+    @property
+    def element_length(self) -> float:
+        return self.sleeper_spacing / self.elements_per_bay
+
+
+INTEGRATION_SCHEMES = ("wilson", "newmark")
+
 
 @dataclass(frozen=True)
 class Integrator:
-    """Wilson-theta time integration."""
+    """Time integration: ``dt`` is the sample period of the measurements (the IMU grid); the model
+    takes ``substeps`` steps of ``scheme`` inside each sample."""
 
     dt: float = 1.0e-3
-    theta: float = 1.420815
+    substeps: int = 1
+    # wilson: Wilson-theta (the paper's); newmark: Newmark average acceleration (trapezoidal)
+    scheme: str = "newmark"
+    theta: float = 1.420815  # Wilson's theta; unused by newmark
+
+    @property
+    def step(self) -> float:
+        return self.dt / self.substeps
 
 
 @dataclass(frozen=True)
@@ -219,7 +241,8 @@ def validate(cfg: Config) -> None:
     positive = [
         ("vehicle", "mc"), ("vehicle", "mb"), ("vehicle", "mw"), ("vehicle", "kp"),
         ("vehicle", "ks"), ("vehicle", "kH"), ("track", "E"), ("track", "I_single"),
-        ("track", "mu_single"), ("track", "sleeper_spacing"), ("integrator", "dt"),
+        ("track", "mu_single"), ("track", "sleeper_spacing"), ("track", "elements_per_bay"),
+        ("integrator", "dt"), ("integrator", "substeps"),
         ("ce", "population"), ("ce", "elite"), ("ce", "A_std"), ("ce", "B_std"), ("ce", "C_std"),
         ("ce", "D_mean"), ("ce", "B_min"), ("ce", "k_floor"), ("ce", "tol"),
         ("ce", "max_generations"), ("ce", "max_runs"), ("phases", "known"), ("phases", "kept"),
@@ -254,6 +277,9 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"sleepers.vehicle_uncertainty must be in [0, 0.5), got {sl.vehicle_uncertainty}")
     if sl.lambda_max < sl.lambda_min:
         raise ConfigError("sleepers.lambda_max must be >= sleepers.lambda_min")
+    if cfg.integrator.scheme not in INTEGRATION_SCHEMES:
+        raise ConfigError(f"integrator.scheme must be one of {', '.join(INTEGRATION_SCHEMES)}, "
+                          f"got '{cfg.integrator.scheme}'")
     if not cfg.integrator.theta >= 1.37:
         raise ConfigError("integrator.theta must be >= 1.37 for unconditional stability")
 
@@ -275,6 +301,8 @@ def make_config(overrides: dict[str, dict[str, Any]] | None = None) -> Config:
             if key not in known:
                 raise ConfigError(f"unknown config key '{sec}.{key}'")
             default = getattr(obj, key)
+            if isinstance(default, bool) and not isinstance(value, bool):
+                raise ConfigError(f"{sec}.{key} must be true or false, got {value!r}")
             try:
                 value = type(default)(value)
             except (TypeError, ValueError):

@@ -1,4 +1,14 @@
-"""Synthetic drives: the vehicle crossing a known profile, recorded as a train would record it."""
+"""Synthetic drives: the vehicle crossing a known profile, recorded as a train would record it.
+
+Truth comes from a better model than the one the inference fits (``fidelity="reference"``, the
+default): a rail mesh of REFERENCE_ELEMENTS elements per sleeper bay, Newmark steps of
+REFERENCE_OVERSAMPLE per IMU sample, and the acceleration passed through the accelerometer's
+front end before it is sampled at the IMU rate. The front end is modelled as the linear-phase FIR
+anti-alias filter of a sigma-delta acquisition chain (flat to about 300 Hz, -6 dB at
+FRONT_END_CUTOFF_HZ, stop band from 500 Hz), whose constant group delay such a chain removes from
+its stamps. ``fidelity="inference"`` simulates exactly the inference model, for tests that need a
+matched model.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +23,11 @@ from .io.bag_writer import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, BagWriter
 from .model import simulation
 from .profiles import Profile, ProfileError
 
+FIDELITIES = ("reference", "inference")
+REFERENCE_ELEMENTS = 4  # per sleeper bay: within 0.1 % of 8 elements (test_convergence.py)
+REFERENCE_OVERSAMPLE = 10  # 0.1 ms steps at a 1 kHz IMU
+FRONT_END_CUTOFF_HZ = 400.0
+FRONT_END_TAPS_S = 0.02  # the filter's length in seconds (201 taps at 10 kHz)
 T0_NS = 1_767_225_600 * 1_000_000_000  # 2026-01-01T00:00:00Z: recordings carry wall-clock stamps
 IMU_TOPIC, ODOM_TOPIC, TRUTH_TOPIC = "/bogie/imu", "/odom", "/tsma/true_stiffness"
 ODOM_DECIMATION = 20  # 50 Hz odometry from the 1 kHz model grid
@@ -34,9 +49,33 @@ def default_range(profile: Profile) -> tuple[float, float]:
     return float(profile.chainage[15]), float(profile.chainage[-16])
 
 
+def reference_config(cfg: Config) -> Config:
+    """The converged model of the same vehicle and track, stepped at the oversampled rate."""
+    return cfg.replace(track={"elements_per_bay": max(REFERENCE_ELEMENTS, cfg.track.elements_per_bay),
+                              "load_point_flexibility": True},
+                       integrator={"dt": cfg.integrator.dt / REFERENCE_OVERSAMPLE, "substeps": 1,
+                                   "scheme": "newmark"})
+
+
+def front_end(acc: np.ndarray, fs_in: float, fs_out: float) -> np.ndarray:
+    """The accelerometer chain: linear-phase FIR low-pass (delay removed), then sampled at fs_out.
+
+    ``acc[0]`` is the static start (at rest before it, so the history is padded with it); the
+    end is padded with the last value. Returns samples at 0, 1/fs_out, ...
+    """
+    from scipy import signal
+
+    n = int(round(fs_in / fs_out))
+    taps = signal.firwin(int(FRONT_END_TAPS_S * fs_in) | 1, FRONT_END_CUTOFF_HZ, fs=fs_in)
+    half = taps.size // 2
+    padded = np.concatenate([np.full(half, acc[0]), acc, np.full(half, acc[-1])])
+    filtered = signal.oaconvolve(padded, taps, mode="valid")
+    return filtered[::n]
+
+
 def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float, seed: int,
                    start_m: float | None = None, end_m: float | None = None,
-                   progress: bool = False) -> Drive:
+                   progress: bool = False, fidelity: str = "reference") -> Drive:
     c0, c1 = default_range(profile)
     lo, hi = float(profile.chainage[0]), float(profile.chainage[-1])
     start = c0 if start_m is None else start_m
@@ -51,36 +90,44 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
         raise ProfileError(f"--speed-kmh must be > 0, got {speed_kmh:g}")
     if not noise >= 0:
         raise ProfileError(f"--noise must be >= 0, got {noise:g}")
+    if fidelity not in FIDELITIES:
+        raise ProfileError(f"fidelity must be one of {', '.join(FIDELITIES)}, got '{fidelity}'")
     v = speed_kmh / 3.6
     dt = cfg.integrator.dt
     T = int(np.floor((end - start) / (v * dt) + 1e-9))
     if T < 2:
         raise ProfileError("the drive is shorter than two time steps")
+    n = REFERENCE_OVERSAMPLE if fidelity == "reference" else 1
+    sim_cfg = reference_config(cfg) if fidelity == "reference" else cfg
     x_local = simulation.constant_speed_positions(start - profile.sleeper_offset, v, T, dt)
+    x_sim = simulation.constant_speed_positions(start - profile.sleeper_offset, v, T * n, dt / n)
     k = profile.stiffness
-    state = simulation.static_state(k, x_local[0], cfg)
-    acc = np.zeros(T + 1)
-    force = np.zeros(T + 1)
-    disp = np.zeros((T + 1, 4))
+    state = simulation.static_state(k, x_sim[0], sim_cfg)
+    acc = np.zeros(T * n + 1)
+    force = np.zeros(T * n + 1)
+    disp = np.zeros((T * n + 1, 4))
     force[0] = cfg.vehicle.total_mass * GRAVITY
     disp[0] = state[0, :3].tolist() + [state[0, 2] - force[0] / cfg.vehicle.kH]
-    chunk = 500
+    chunk = 500 * n
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=T, unit="step", desc="simulate", leave=False)
-    for s in range(0, T, chunk):
-        e = min(T, s + chunk)
-        run = simulation.simulate(k, x_local[s : e + 1], cfg, state)
+        bar = tqdm(total=T, unit="sample", desc=f"simulate ({fidelity})", leave=False)
+    for s in range(0, T * n, chunk):
+        e = min(T * n, s + chunk)
+        run = simulation.simulate(k, x_sim[s : e + 1], sim_cfg, state)
         state = run.state
         acc[s + 1 : e + 1] = run.bogie_acc
         force[s + 1 : e + 1] = run.contact_force
         disp[s + 1 : e + 1] = run.displacements
         if bar is not None:
-            bar.update(e - s)
+            bar.update((e - s) // n)
     if bar is not None:
         bar.close()
+    if n > 1:
+        acc = front_end(acc, n / dt, 1.0 / dt)
+        force, disp = force[::n], disp[::n]
     rng = np.random.default_rng(seed)
     sigma = noise * np.sqrt(np.mean(acc**2))
     measured = acc + rng.normal(0.0, sigma, acc.size) if sigma > 0 else acc.copy()

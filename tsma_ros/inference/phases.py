@@ -659,8 +659,8 @@ class PhaseStepper:
         shifted = np.zeros_like(state)
         nv = simulation.NV
         shifted[:, :nv] = state[:, :nv]
-        keep = 2 * (ph.model_sleepers - ph.kept)
-        shifted[:, nv : nv + keep] = state[:, nv + 2 * ph.kept :]
+        moved = ph.kept * simulation.rail_dofs_per_sleeper(self.cfg.track)
+        shifted[:, nv : state.shape[1] - moved] = state[:, nv + moved :]
         self._state = shifted
         self._state_j = sp.j_win1 - 1
         self._state_s0 = sp.s0 + ph.kept

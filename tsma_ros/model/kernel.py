@@ -1,13 +1,27 @@
-"""Compiled, population-batched Wilson-theta kernel of the coupled vehicle-track system.
+"""Compiled, population-batched time integration of the coupled vehicle-track system.
 
 Why it is fast, with the physics unchanged:
-- The only time-varying part of the coupled stiffness is the Hertzian contact spring, which is the
-  rank-1 term kH g g^T with g = e_wheelset - N(x). The rest of the effective stiffness
-  K + a0 M + a1 C is constant, block-diagonal (vehicle 3x3, rail banded, half-bandwidth 3) and is
-  Cholesky-factored once per candidate. Each step is then two banded triangular solve pairs and a
-  Sherman-Morrison correction: O(n) work and no allocation inside the time loop.
+- The only time-varying part of the coupled stiffness is the contact spring, the rank-1 term
+  kc g g^T with g = e_wheelset - N(x). The rest of the effective stiffness K + a0 M + a1 C is
+  constant, block-diagonal (vehicle 3x3, rail banded, half-bandwidth 3) and is Cholesky-factored
+  once per candidate. Each step is then two banded triangular solve pairs and a Sherman-Morrison
+  correction: O(n) work and no allocation inside the time loop.
 - Candidates of a population are independent, so ``prange`` spreads them over the cores; the
   kernel is ``nogil`` so a calling thread does not hold the GIL while it runs.
+
+The rail mesh has ``m`` Euler-Bernoulli elements per sleeper bay; the supports sit on every m-th
+node. The contact spring kc(x) is the Hertzian kH in series with the rail's own flexibility under a
+point load inside an element, which the element's cubic interpolation leaves out:
+c(xi) = Le^3 xi^3 (1 - xi)^3 / (3 EI), the deflection of a clamped-clamped span under the load
+(``cflex`` = Le^3 / (3 EI); 0 gives the plain Hermite contact of the paper). With it the static
+deflection under the wheel is exact at any load position, as the nodal values of Hermite elements
+are (tsma_ros/model/rail.py; docs/method.md, "The converged model").
+
+Two integrators, each with ``sub`` steps inside one sample period ``dt`` (positions interpolated
+linearly), the output being the state at the end of each sample:
+- scheme 0, Wilson-theta (the paper's): equilibrium at t + theta h, contact there;
+- scheme 1, Newmark average acceleration (trapezoidal, beta 1/4, gamma 1/2): equilibrium at t + h,
+  second order, no numerical damping.
 
 State layout: ``state[0] = u``, ``state[1] = v``, ``state[2] = a`` over the DOFs
 (carriage, bogie, wheelset, w0, r0, w1, r1, ...), displacements positive downwards.
@@ -23,6 +37,7 @@ BW = 3  # rail half-bandwidth
 
 # indices of the vehicle parameter vector
 P_MC, P_MB, P_MW, P_CS, P_CP, P_KS, P_KP, P_KH, P_G = range(9)
+WILSON, NEWMARK = 0, 1
 
 
 @njit(cache=True, nogil=True)
@@ -81,36 +96,44 @@ def band_solve_from(L: np.ndarray, rdiag: np.ndarray, b: np.ndarray, first: int)
 
 
 @njit(cache=True, nogil=True)
-def _shape(x: float, Ls: float, n_nodes: int, N: np.ndarray) -> int:
-    """Hermite shape functions of the contact at x; returns the first rail DOF they act on."""
-    e = int(x // Ls)
+def _shape(x: float, Le: float, n_nodes: int, N: np.ndarray) -> tuple[int, float]:
+    """Hermite shape functions of the contact at x; the first rail DOF they act on and the local
+    coordinate xi in the element."""
+    e = int(x // Le)
     if e > n_nodes - 2:
         e = n_nodes - 2
     if e < 0:
         e = 0
-    xi = x / Ls - e
+    xi = x / Le - e
     xi2 = xi * xi
     xi3 = xi2 * xi
     N[0] = 1.0 - 3.0 * xi2 + 2.0 * xi3
-    N[1] = Ls * (xi - 2.0 * xi2 + xi3)
+    N[1] = Le * (xi - 2.0 * xi2 + xi3)
     N[2] = 3.0 * xi2 - 2.0 * xi3
-    N[3] = Ls * (xi3 - xi2)
-    return 2 * e
+    N[3] = Le * (xi3 - xi2)
+    return 2 * e, xi
 
 
 @njit(cache=True, nogil=True)
-def _static_state(k: np.ndarray, Kb: np.ndarray, veh: np.ndarray, x0: float, Ls: float,
-                  u: np.ndarray) -> None:
+def _local_flex(xi: float, cflex: float) -> float:
+    """Flexibility of the rail under a point load at xi inside a clamped element, m/N."""
+    b = xi * (1.0 - xi)
+    return cflex * b * b * b
+
+
+@njit(cache=True, nogil=True)
+def _static_state(k: np.ndarray, Kb: np.ndarray, veh: np.ndarray, x0: float, Le: float, m: int,
+                  cflex: float, u: np.ndarray) -> None:
     """Static equilibrium under gravity: the vehicle's weight passes whole through the contact."""
-    n_nodes = k.shape[0]
-    nt = 2 * n_nodes
+    nt = Kb.shape[0]
+    n_nodes = nt // 2
     A = Kb.copy()
-    for i in range(n_nodes):
-        A[2 * i, 0] += k[i]
+    for i in range(k.shape[0]):
+        A[2 * i * m, 0] += k[i]
     Lc = np.zeros_like(A)
     band_cholesky(A, Lc)
     N = np.zeros(4)
-    d0 = _shape(x0, Ls, n_nodes, N)
+    d0, xi = _shape(x0, Le, n_nodes, N)
     g = veh[P_G]
     P = (veh[P_MC] + veh[P_MB] + veh[P_MW]) * g
     ut = np.zeros(nt)
@@ -119,7 +142,7 @@ def _static_state(k: np.ndarray, Kb: np.ndarray, veh: np.ndarray, x0: float, Ls:
     band_solve(Lc, ut)
     for i in range(nt):
         u[NV + i] = ut[i]
-    wr = 0.0
+    wr = P * _local_flex(xi, cflex)
     for j in range(4):
         wr += N[j] * ut[d0 + j]
     u[2] = wr + P / veh[P_KH]
@@ -129,26 +152,35 @@ def _static_state(k: np.ndarray, Kb: np.ndarray, veh: np.ndarray, x0: float, Ls:
 
 @njit(cache=True, nogil=True)
 def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, veh: np.ndarray,
-            x: np.ndarray, Ls: float, dt: float, theta: float, state: np.ndarray,
-            acc: np.ndarray, rec: np.ndarray) -> None:
-    """Step one candidate from ``state`` (updated in place) over positions x[0..T].
+            x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
+            theta: float, state: np.ndarray, acc: np.ndarray, rec: np.ndarray) -> None:
+    """Step one candidate from ``state`` (updated in place) over positions x[0..T], sample by sample.
 
-    acc[t] receives the bogie acceleration at step t+1; rec, if it has T rows, receives
-    (carriage, bogie, wheelset, rail-under-wheel displacement, contact force) at step t+1.
+    acc[t] receives the bogie acceleration at the end of sample t+1; rec, if it has T rows,
+    receives (carriage, bogie, wheelset, rail-under-wheel displacement, contact force) there.
     """
-    n_nodes = k.shape[0]
-    nt = 2 * n_nodes
+    nt = Kb.shape[0]
+    n_nodes = nt // 2
     n = NV + nt
     T = x.shape[0] - 1
     record = rec.shape[0] == T
+    h = dt / sub
 
-    th = theta * dt
-    a0 = 6.0 / (th * th)
-    a1 = 3.0 / th
-    a2 = 6.0 / th
-    a3 = th / 2.0
+    if scheme == WILSON:
+        th = theta * h
+        a0 = 6.0 / (th * th)
+        a1 = 3.0 / th
+        pa, pb = 6.0 / th, 2.0  # p = a0 u + pa v + pb a
+        qa, qb = 2.0, th / 2.0  # q = a1 u + qa v + qb a
+        tc = theta  # where in the step the contact is placed
+    else:
+        a0 = 4.0 / (h * h)
+        a1 = 2.0 / h
+        pa, pb = 4.0 / h, 1.0
+        qa, qb = 1.0, 0.0
+        tc = 1.0
     b0 = a0 / theta
-    b1 = a2 / theta
+    b1 = pa / theta
     b2 = 1.0 - 3.0 / theta
 
     mc, mb, mw = veh[P_MC], veh[P_MB], veh[P_MW]
@@ -171,8 +203,9 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, ve
     for i in range(nt):
         for d in range(BW + 1):
             At[i, d] = Kb[i, d] + a0 * Mb[i, d]
-    for i in range(n_nodes):
-        At[2 * i, 0] += k[i] + a1 * c_sup[i]
+    n_sup = k.shape[0]
+    for i in range(n_sup):
+        At[2 * i * m, 0] += k[i] + a1 * c_sup[i]
     Lt = np.zeros_like(At)
     band_cholesky(At, Lt)
     rdiag = np.empty(nt)
@@ -182,77 +215,88 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, ve
     u = state[0]
     v = state[1]
     a = state[2]
-    p = np.empty(n)  # M(a0 u + a2 v + 2a)
-    q = np.empty(n)  # C(a1 u + 2v + a3 a)
+    p = np.empty(n)  # M(a0 u + pa v + pb a)
+    q = np.empty(n)  # C(a1 u + qa v + qb a)
     y = np.empty(n)
     zt = np.zeros(nt)
     N = np.zeros(4)
-    uth = np.empty(n)
+    s = np.empty(n)
 
     for t in range(T):
-        for i in range(n):
-            p[i] = a0 * u[i] + a2 * v[i] + 2.0 * a[i]
-            q[i] = a1 * u[i] + 2.0 * v[i] + a3 * a[i]
-        # right-hand side R_hat = F + M p + C q, vehicle part
-        rv0 = mc * g + mc * p[0] + cs * (q[0] - q[1])
-        rv1 = mb * g + mb * p[1] + cs * (q[1] - q[0]) + cp * (q[1] - q[2])
-        rv2 = mw * g + mw * p[2] + cp * (q[2] - q[1])
-        for i in range(3):
-            y[i] = Avi[i, 0] * rv0 + Avi[i, 1] * rv1 + Avi[i, 2] * rv2
-        # rail part: banded consistent mass times p plus diagonal support damping times q
-        for i in range(nt):
-            s = Mb[i, 0] * p[NV + i]
-            for d in range(1, BW + 1):
-                if i - d >= 0:
-                    s += Mb[i, d] * p[NV + i - d]
-                if i + d < nt:
-                    s += Mb[i + d, d] * p[NV + i + d]
-            y[NV + i] = s
-        for i in range(n_nodes):
-            y[NV + 2 * i] += c_sup[i] * q[NV + 2 * i]
-        band_solve_from(Lt, rdiag, y[NV:], 0)
+        for r in range(sub):
+            for i in range(n):
+                p[i] = a0 * u[i] + pa * v[i] + pb * a[i]
+                q[i] = a1 * u[i] + qa * v[i] + qb * a[i]
+            # right-hand side R_hat = F + M p + C q, vehicle part
+            rv0 = mc * g + mc * p[0] + cs * (q[0] - q[1])
+            rv1 = mb * g + mb * p[1] + cs * (q[1] - q[0]) + cp * (q[1] - q[2])
+            rv2 = mw * g + mw * p[2] + cp * (q[2] - q[1])
+            for i in range(3):
+                y[i] = Avi[i, 0] * rv0 + Avi[i, 1] * rv1 + Avi[i, 2] * rv2
+            # rail part: banded consistent mass times p plus diagonal support damping times q
+            for i in range(nt):
+                sm = Mb[i, 0] * p[NV + i]
+                for d in range(1, BW + 1):
+                    if i - d >= 0:
+                        sm += Mb[i, d] * p[NV + i - d]
+                    if i + d < nt:
+                        sm += Mb[i + d, d] * p[NV + i + d]
+                y[NV + i] = sm
+            for i in range(n_sup):
+                y[NV + 2 * i * m] += c_sup[i] * q[NV + 2 * i * m]
+            band_solve_from(Lt, rdiag, y[NV:], 0)
 
-        # contact at t + theta dt, g = e_wheel - N
-        xt = x[t] + theta * (x[t + 1] - x[t])
-        d0 = _shape(xt, Ls, n_nodes, N)
-        for i in range(nt):
-            zt[i] = 0.0
-        for j in range(4):
-            zt[d0 + j] = -N[j]
-        band_solve_from(Lt, rdiag, zt, d0)
-        gy = y[2]
-        gz = Avi[2, 2]
-        for j in range(4):
-            gy -= N[j] * y[NV + d0 + j]
-            gz -= N[j] * zt[d0 + j]
-        f = kH * gy / (1.0 + kH * gz)
-        for i in range(3):
-            uth[i] = y[i] - f * Avi[i, 2]
-        for i in range(nt):
-            uth[NV + i] = y[NV + i] - f * zt[i]
+            # contact where the scheme places equilibrium, g = e_wheel - N
+            xt = x[t] + ((r + tc) / sub) * (x[t + 1] - x[t])
+            d0, xi = _shape(xt, Le, n_nodes, N)
+            kc = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
+            for i in range(nt):
+                zt[i] = 0.0
+            for j in range(4):
+                zt[d0 + j] = -N[j]
+            band_solve_from(Lt, rdiag, zt, d0)
+            gy = y[2]
+            gz = Avi[2, 2]
+            for j in range(4):
+                gy -= N[j] * y[NV + d0 + j]
+                gz -= N[j] * zt[d0 + j]
+            f = kc * gy / (1.0 + kc * gz)
+            for i in range(3):
+                s[i] = y[i] - f * Avi[i, 2]
+            for i in range(nt):
+                s[NV + i] = y[NV + i] - f * zt[i]
 
-        for i in range(n):
-            an = b0 * (uth[i] - u[i]) - b1 * v[i] + b2 * a[i]
-            u[i] += dt * v[i] + dt * dt / 6.0 * (an + 2.0 * a[i])
-            v[i] += 0.5 * dt * (an + a[i])
-            a[i] = an
+            if scheme == WILSON:
+                for i in range(n):
+                    an = b0 * (s[i] - u[i]) - b1 * v[i] + b2 * a[i]
+                    u[i] += h * v[i] + h * h / 6.0 * (an + 2.0 * a[i])
+                    v[i] += 0.5 * h * (an + a[i])
+                    a[i] = an
+            else:
+                for i in range(n):
+                    an = a0 * (s[i] - u[i]) - pa * v[i] - a[i]
+                    v[i] += 0.5 * h * (an + a[i])
+                    u[i] = s[i]
+                    a[i] = an
         acc[t] = a[1]
         if record:
-            d0 = _shape(x[t + 1], Ls, n_nodes, N)
-            wr = 0.0
+            d0, xi = _shape(x[t + 1], Le, n_nodes, N)
+            wn = 0.0
             for j in range(4):
-                wr += N[j] * u[NV + d0 + j]
+                wn += N[j] * u[NV + d0 + j]
+            kc = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
+            f = kc * (u[2] - wn)
             rec[t, 0] = u[0]
             rec[t, 1] = u[1]
             rec[t, 2] = u[2]
-            rec[t, 3] = wr
-            rec[t, 4] = kH * (u[2] - wr)
+            rec[t, 3] = wn + f * _local_flex(xi, cflex)
+            rec[t, 4] = f
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, veh: np.ndarray,
-              x: np.ndarray, Ls: float, dt: float, theta: float, states: np.ndarray,
-              static_start: bool, acc: np.ndarray) -> None:
+              x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
+              theta: float, states: np.ndarray, static_start: bool, acc: np.ndarray) -> None:
     """Run every candidate profile K[p] from states[p] (or from static equilibrium)."""
     P = K.shape[0]
     rec = np.zeros((0, 5))
@@ -261,12 +305,13 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
             for r in range(3):
                 for i in range(states.shape[2]):
                     states[p, r, i] = 0.0
-            _static_state(K[p], Kb, veh, x[0], Ls, states[p, 0])
-        run_one(K[p], c_sup, Kb, Mb, veh, x, Ls, dt, theta, states[p], acc[p], rec)
+            _static_state(K[p], Kb, veh, x[0], Le, m, cflex, states[p, 0])
+        run_one(K[p], c_sup, Kb, Mb, veh, x, Le, m, cflex, dt, sub, scheme, theta, states[p], acc[p], rec)
 
 
 @njit(cache=True, nogil=True)
-def static_state(k: np.ndarray, Kb: np.ndarray, veh: np.ndarray, x0: float, Ls: float) -> np.ndarray:
-    u = np.zeros(NV + 2 * k.shape[0])
-    _static_state(k, Kb, veh, x0, Ls, u)
+def static_state(k: np.ndarray, Kb: np.ndarray, veh: np.ndarray, x0: float, Le: float, m: int,
+                 cflex: float) -> np.ndarray:
+    u = np.zeros(NV + Kb.shape[0])
+    _static_state(k, Kb, veh, x0, Le, m, cflex, u)
     return u

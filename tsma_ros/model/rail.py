@@ -1,8 +1,13 @@
-"""The rail as an Euler-Bernoulli finite-element beam, one element per sleeper bay, free ends.
+"""The rail as an Euler-Bernoulli finite-element beam, ``track.elements_per_bay`` elements per
+sleeper bay, free ends.
 
-Each sleeper is a node with a vertical displacement and a rotation, interleaved (w0, r0, w1, r1, ...),
-so the symmetric matrices are banded with half-bandwidth 3. Banded matrices are stored as their
-lower band: ``band[i, d] = A[i, i - d]`` for d = 0..3.
+Every node has a vertical displacement and a rotation, interleaved (w0, r0, w1, r1, ...), so the
+symmetric matrices are banded with half-bandwidth 3; sleeper i sits on node i * elements_per_bay.
+Banded matrices are stored as their lower band: ``band[i, d] = A[i, i - d]`` for d = 0..3.
+
+Hermite elements give the exact nodal displacements of a statically loaded beam, but between
+nodes they interpolate a cubic: under a point load inside an element the rail deflects more, by
+the clamped-span deflection P Le^3 xi^3 (1 - xi)^3 / (3 EI). ``load_point_flexibility`` adds it.
 """
 
 from __future__ import annotations
@@ -36,21 +41,30 @@ def element_consistent_mass(mu: float, L: float) -> np.ndarray:
     )
 
 
-def _assemble_dense(ke: np.ndarray, n_sleepers: int) -> np.ndarray:
-    n = 2 * n_sleepers
+def n_nodes(track: Track, n_sleepers: int) -> int:
+    return (n_sleepers - 1) * track.elements_per_bay + 1
+
+
+def support_dofs(track: Track, n_sleepers: int) -> np.ndarray:
+    """Rail DOF index (from the first rail DOF) of each sleeper's vertical displacement."""
+    return 2 * track.elements_per_bay * np.arange(n_sleepers)
+
+
+def _assemble_dense(ke: np.ndarray, nodes: int) -> np.ndarray:
+    n = 2 * nodes
     A = np.zeros((n, n))
-    for e in range(n_sleepers - 1):
+    for e in range(nodes - 1):
         s = slice(2 * e, 2 * e + 4)
         A[s, s] += ke
     return A
 
 
 def beam_stiffness_dense(track: Track, n_sleepers: int) -> np.ndarray:
-    return _assemble_dense(element_stiffness(track.EI, track.sleeper_spacing), n_sleepers)
+    return _assemble_dense(element_stiffness(track.EI, track.element_length), n_nodes(track, n_sleepers))
 
 
 def beam_mass_dense(track: Track, n_sleepers: int) -> np.ndarray:
-    return _assemble_dense(element_consistent_mass(track.mu, track.sleeper_spacing), n_sleepers)
+    return _assemble_dense(element_consistent_mass(track.mu, track.element_length), n_nodes(track, n_sleepers))
 
 
 def dense_to_band(A: np.ndarray) -> np.ndarray:
@@ -87,12 +101,24 @@ def hermite(xi: float, L: float) -> np.ndarray:
     )
 
 
-def contact_vector(x: float, n_sleepers: int, L: float) -> np.ndarray:
-    """Location vector N(x) over all rail DOFs: the rail deflection at x is N(x) . u."""
-    e = min(int(x // L), n_sleepers - 2)
-    N = np.zeros(2 * n_sleepers)
+def contact_vector(x: float, n_sleepers: int, track: Track) -> np.ndarray:
+    """Location vector N(x) over all rail DOFs: the nodal part of the rail deflection at x is N(x) . u."""
+    L = track.element_length
+    nodes = n_nodes(track, n_sleepers)
+    e = min(max(int(x // L), 0), nodes - 2)
+    N = np.zeros(2 * nodes)
     N[2 * e : 2 * e + 4] = hermite(x / L - e, L)
     return N
+
+
+def load_point_flexibility(x: float, track: Track) -> float:
+    """The rail's deflection per newton under a point load at x beyond the Hermite interpolation:
+    that of a span clamped at both nodes of its element, Le^3 xi^3 (1 - xi)^3 / (3 EI)."""
+    if not track.load_point_flexibility:
+        return 0.0
+    L = track.element_length
+    xi = x / L - np.floor(x / L)
+    return L**3 * (xi * (1.0 - xi)) ** 3 / (3.0 * track.EI)
 
 
 def characteristic_length(EI: float, k: float, Ls: float) -> float:

@@ -1,7 +1,8 @@
 """Plain dense reference of the coupled simulation: the oracle the fast kernel is tested against.
 
-It rebuilds the full coupled stiffness K_g(x) at every step, as the paper describes, and solves the
-Wilson-theta step densely with numpy. Slow by design; it shares no solver code with the kernel.
+It rebuilds the full coupled stiffness K_g(x) at every step, as the paper describes, and solves each
+Wilson-theta or Newmark step densely with numpy, on any rail mesh. Slow by design; it shares no
+solver code with the kernel.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from . import rail, vehicle
 def coupled_matrices(k: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Global M, C and the contact-free K of vehicle plus rail."""
     N = k.size
-    n = 3 + 2 * N
+    n = 3 + 2 * rail.n_nodes(cfg.track, N)
     M = np.zeros((n, n))
     C = np.zeros((n, n))
     K = np.zeros((n, n))
@@ -24,17 +25,19 @@ def coupled_matrices(k: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray
     K[:3, :3] = vehicle.stiffness_matrix(cfg.vehicle)
     M[3:, 3:] = rail.beam_mass_dense(cfg.track, N)
     K[3:, 3:] = rail.beam_stiffness_dense(cfg.track, N)
-    w = 3 + 2 * np.arange(N)
+    w = 3 + rail.support_dofs(cfg.track, N)
     K[w, w] += k
     C[w, w] += cfg.track.support_damping
     return M, C, K
 
 
 def contact_stiffness(x: float, N: int, cfg: Config) -> np.ndarray:
-    g = np.zeros(3 + 2 * N)
+    """The contact spring kH, in series with the rail's load-point flexibility, as a full matrix."""
+    g = np.zeros(3 + 2 * rail.n_nodes(cfg.track, N))
     g[2] = 1.0
-    g[3:] = -rail.contact_vector(x, N, cfg.track.sleeper_spacing)
-    return cfg.vehicle.kH * np.outer(g, g)
+    g[3:] = -rail.contact_vector(x, N, cfg.track)
+    kc = 1.0 / (1.0 / cfg.vehicle.kH + rail.load_point_flexibility(x, cfg.track))
+    return kc * np.outer(g, g)
 
 
 def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
@@ -46,13 +49,12 @@ def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
     return state
 
 
-def step(state: np.ndarray, x0: float, x1: float, k: np.ndarray, cfg: Config) -> np.ndarray:
-    """One Wilson-theta step from positions x0 to x1, rebuilding and solving the full system."""
-    dt, th = cfg.integrator.dt, cfg.integrator.theta
+def _wilson(state, x0, x1, k, cfg, h):
+    th = cfg.integrator.theta
     M, C, K = coupled_matrices(k, cfg)
     K = K + contact_stiffness(x0 + th * (x1 - x0), k.size, cfg)
     u, v, a = state
-    tdt = th * dt
+    tdt = th * h
     F = np.zeros(K.shape[0])
     F[:3] = vehicle.gravity_load(cfg.vehicle)
     Khat = K + 6 / tdt**2 * M + 3 / tdt * C
@@ -60,15 +62,42 @@ def step(state: np.ndarray, x0: float, x1: float, k: np.ndarray, cfg: Config) ->
     u_th = np.linalg.solve(Khat, Rhat)
     a_th = 6 / tdt**2 * (u_th - u) - 6 / tdt * v - 2 * a
     a_new = a + (a_th - a) / th
-    v_new = v + dt / 2 * (a + a_new)
-    u_new = u + dt * v + dt**2 / 6 * (a_new + 2 * a)
+    v_new = v + h / 2 * (a + a_new)
+    u_new = u + h * v + h**2 / 6 * (a_new + 2 * a)
     return np.stack([u_new, v_new, a_new])
+
+
+def _newmark(state, x0, x1, k, cfg, h):
+    # average acceleration: u1 = u + h v + h^2/4 (a + a1), v1 = v + h/2 (a + a1), equilibrium at t + h
+    M, C, K = coupled_matrices(k, cfg)
+    K = K + contact_stiffness(x1, k.size, cfg)
+    u, v, a = state
+    F = np.zeros(K.shape[0])
+    F[:3] = vehicle.gravity_load(cfg.vehicle)
+    # a1 = 4/h^2 (u1 - u) - 4/h v - a ; v1 = 2/h (u1 - u) - v
+    Khat = K + 4 / h**2 * M + 2 / h * C
+    Rhat = F + M @ (4 / h**2 * u + 4 / h * v + a) + C @ (2 / h * u + v)
+    u_new = np.linalg.solve(Khat, Rhat)
+    a_new = 4 / h**2 * (u_new - u) - 4 / h * v - a
+    v_new = v + h / 2 * (a + a_new)
+    return np.stack([u_new, v_new, a_new])
+
+
+def step(state: np.ndarray, x0: float, x1: float, k: np.ndarray, cfg: Config) -> np.ndarray:
+    """One sample from positions x0 to x1: ``substeps`` steps of the configured scheme, each
+    rebuilding and solving the full system."""
+    sub = cfg.integrator.substeps
+    h = cfg.integrator.dt / sub
+    one = _newmark if cfg.integrator.scheme == "newmark" else _wilson
+    for r in range(sub):
+        state = one(state, x0 + r / sub * (x1 - x0), x0 + (r + 1) / sub * (x1 - x0), k, cfg, h)
+    return state
 
 
 def simulate(
     k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Bogie acceleration at steps 1..T and the final state."""
+    """Bogie acceleration at samples 1..T and the final state."""
     st = static_state(k, x[0], cfg) if state is None else np.array(state, dtype=float)
     acc = np.empty(x.size - 1)
     for t in range(x.size - 1):

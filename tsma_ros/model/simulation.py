@@ -39,8 +39,25 @@ def _bands(track: Track, n_sleepers: int) -> tuple[np.ndarray, np.ndarray]:
     return Kb, Mb
 
 
-def n_dofs(n_sleepers: int) -> int:
-    return NV + 2 * n_sleepers
+def n_dofs(n_sleepers: int, track: Track) -> int:
+    return NV + 2 * rail.n_nodes(track, n_sleepers)
+
+
+def rail_dofs_per_sleeper(track: Track) -> int:
+    """How far the rail's DOFs shift when the model moves on by one sleeper."""
+    return 2 * track.elements_per_bay
+
+
+def _mesh(track: Track) -> tuple[float, int, float]:
+    """(element length, elements per bay, load-point flexibility scale Le^3 / (3 EI) or 0)."""
+    Le = track.element_length
+    cflex = Le**3 / (3.0 * track.EI) if track.load_point_flexibility else 0.0
+    return Le, track.elements_per_bay, cflex
+
+
+def _scheme(cfg: Config) -> tuple[float, int, int, float]:
+    it = cfg.integrator
+    return it.dt, it.substeps, kernel.NEWMARK if it.scheme == "newmark" else kernel.WILSON, it.theta
 
 
 def constant_speed_positions(x0: float, speed: float, n_steps: int, dt: float) -> np.ndarray:
@@ -49,6 +66,8 @@ def constant_speed_positions(x0: float, speed: float, n_steps: int, dt: float) -
 
 
 def _check(k: np.ndarray, x: np.ndarray, n_sleepers: int, Ls: float) -> None:
+    if n_sleepers < 2:
+        raise SimulationError("the modelled rail needs at least two sleepers")
     if not np.all(np.isfinite(k)) or np.any(k <= 0):
         raise SimulationError("support stiffness must be finite and > 0")
     if x.size < 2 or x.min() < 0 or x.max() > (n_sleepers - 1) * Ls:
@@ -61,8 +80,8 @@ def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
     """State (u, v, a) at rest in static equilibrium with the contact at x0."""
     k = np.ascontiguousarray(k, dtype=float)
     Kb, _ = _bands(cfg.track, k.size)
-    state = np.zeros((3, n_dofs(k.size)))
-    state[0] = kernel.static_state(k, Kb, vehicle_vector(cfg.vehicle), float(x0), cfg.track.sleeper_spacing)
+    state = np.zeros((3, n_dofs(k.size, cfg.track)))
+    state[0] = kernel.static_state(k, Kb, vehicle_vector(cfg.vehicle), float(x0), *_mesh(cfg.track))
     return state
 
 
@@ -87,8 +106,8 @@ def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None
     acc = np.zeros(T)
     rec = np.zeros((T, 5))
     c_sup = np.full(k.size, cfg.track.support_damping)
-    kernel.run_one(k, c_sup, Kb, Mb, vehicle_vector(cfg.vehicle), x, cfg.track.sleeper_spacing,
-                   cfg.integrator.dt, cfg.integrator.theta, st, acc, rec)
+    kernel.run_one(k, c_sup, Kb, Mb, vehicle_vector(cfg.vehicle), x, *_mesh(cfg.track), *_scheme(cfg),
+                   st, acc, rec)
     return Run(acc, rec[:, :4].copy(), rec[:, 4].copy(), st)
 
 
@@ -123,7 +142,7 @@ def simulate_batch(
     P, N = K.shape
     _check(K, x, N, cfg.track.sleeper_spacing)
     Kb, Mb = _bands(cfg.track, N)
-    n = n_dofs(N)
+    n = n_dofs(N, cfg.track)
     if states is None:
         st = np.zeros((P, 3, n))
         static = True
@@ -134,6 +153,6 @@ def simulate_batch(
         static = False
     acc = np.empty((P, x.size - 1))
     c_sup = np.full(N, cfg.track.support_damping)
-    kernel.run_batch(K, c_sup, Kb, Mb, vehicle_vector(cfg.vehicle), x, cfg.track.sleeper_spacing,
-                     cfg.integrator.dt, cfg.integrator.theta, st, static, acc)
+    kernel.run_batch(K, c_sup, Kb, Mb, vehicle_vector(cfg.vehicle), x, *_mesh(cfg.track), *_scheme(cfg),
+                     st, static, acc)
     return acc, st
