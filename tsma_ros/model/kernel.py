@@ -4,7 +4,7 @@ Why it is fast, with the physics unchanged:
 - The only time-varying part of the coupled stiffness is the contact spring, the rank-1 term
   kc g g^T with g = e_wheelset - N(x). The rest of the effective stiffness K + a0 M + a1 C is
   constant, block-diagonal (vehicle 3x3, rail banded, half-bandwidth 3) and is Cholesky-factored
-  once per candidate. Each step is then two banded triangular solve pairs and a Sherman-Morrison
+  once per candidate. Each step is then three banded triangular passes and a Sherman-Morrison
   correction: O(n) work and no allocation inside the time loop.
 - Candidates of a population are independent, so ``prange`` spreads them over the cores; the
   kernel is ``nogil`` so a calling thread does not hold the GIL while it runs.
@@ -75,24 +75,29 @@ def band_solve(L: np.ndarray, b: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
-def band_solve_from(L: np.ndarray, rdiag: np.ndarray, b: np.ndarray, first: int) -> None:
-    """band_solve with the reciprocal diagonal given, for a b that is zero before index ``first``.
-
-    The time loop's two solves per step are most of a step; multiplying by a stored reciprocal
-    instead of dividing, and starting the forward pass where the contact's load begins, halves
-    them without changing a digit that matters (the dense reference test holds to 1e-8).
-    """
+def _forward(L: np.ndarray, rdiag: np.ndarray, b: np.ndarray, first: int) -> None:
+    """b <- L^-1 b in place, for a b that is zero before index ``first`` (so is the result)."""
     n = L.shape[0]
-    for i in range(first, n):
+    for i in range(first, min(first + BW, n)):
         s = b[i]
-        for k in range(max(first, i - BW), i):
+        for k in range(first, i):
             s -= L[i, i - k] * b[k]
         b[i] = s * rdiag[i]
-    for i in range(n - 1, -1, -1):
+    for i in range(first + BW, n):  # the band's full width, unrolled
+        b[i] = (b[i] - L[i, 1] * b[i - 1] - L[i, 2] * b[i - 2] - L[i, 3] * b[i - 3]) * rdiag[i]
+
+
+@njit(cache=True, nogil=True)
+def _backward(L: np.ndarray, rdiag: np.ndarray, b: np.ndarray) -> None:
+    """b <- L^-T b in place."""
+    n = L.shape[0]
+    for i in range(n - 1, max(n - 1 - BW, -1), -1):
         s = b[i]
-        for k in range(i + 1, min(n, i + BW + 1)):
+        for k in range(i + 1, n):
             s -= L[k, k - i] * b[k]
         b[i] = s * rdiag[i]
+    for i in range(n - 1 - BW, -1, -1):  # the band's full width, unrolled
+        b[i] = (b[i] - L[i + 1, 1] * b[i + 1] - L[i + 2, 2] * b[i + 2] - L[i + 3, 3] * b[i + 3]) * rdiag[i]
 
 
 @njit(cache=True, nogil=True)
@@ -234,37 +239,51 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, ve
             for i in range(3):
                 y[i] = Avi[i, 0] * rv0 + Avi[i, 1] * rv1 + Avi[i, 2] * rv2
             # rail part: banded consistent mass times p plus diagonal support damping times q
+            pr = p[NV:]
             for i in range(nt):
-                sm = Mb[i, 0] * p[NV + i]
-                for d in range(1, BW + 1):
-                    if i - d >= 0:
-                        sm += Mb[i, d] * p[NV + i - d]
-                    if i + d < nt:
-                        sm += Mb[i + d, d] * p[NV + i + d]
-                y[NV + i] = sm
+                if BW <= i < nt - BW:  # interior rows without bound checks: most of the product
+                    y[NV + i] = (Mb[i, 0] * pr[i] + Mb[i, 1] * pr[i - 1] + Mb[i, 2] * pr[i - 2]
+                                 + Mb[i, 3] * pr[i - 3] + Mb[i + 1, 1] * pr[i + 1] + Mb[i + 2, 2] * pr[i + 2]
+                                 + Mb[i + 3, 3] * pr[i + 3])
+                else:
+                    sm = Mb[i, 0] * pr[i]
+                    for d in range(1, BW + 1):
+                        if i - d >= 0:
+                            sm += Mb[i, d] * pr[i - d]
+                        if i + d < nt:
+                            sm += Mb[i + d, d] * pr[i + d]
+                    y[NV + i] = sm
             for i in range(n_sup):
                 y[NV + 2 * i * m] += c_sup[i] * q[NV + 2 * i * m]
-            band_solve_from(Lt, rdiag, y[NV:], 0)
+            # The rail's part in three passes of its Cholesky factor L (A = L L^T): v = L^-1 R and
+            # w = L^-1 N (from the contact's first DOF on), whose dot products give N.A^-1 R and
+            # N.A^-1 N for the Sherman-Morrison contact force f; then one backward pass of v + f w
+            # is the rail's displacement A^-1 (R + f N).
+            vr = y[NV:]
+            _forward(Lt, rdiag, vr, 0)
 
             # contact where the scheme places equilibrium, g = e_wheel - N
             xt = x[t] + ((r + tc) / sub) * (x[t + 1] - x[t])
             d0, xi = _shape(xt, Le, n_nodes, N)
             kc = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
-            for i in range(nt):
-                zt[i] = 0.0
             for j in range(4):
-                zt[d0 + j] = -N[j]
-            band_solve_from(Lt, rdiag, zt, d0)
+                zt[d0 + j] = N[j]
+            for i in range(d0 + 4, nt):
+                zt[i] = 0.0
+            _forward(Lt, rdiag, zt, d0)
             gy = y[2]
             gz = Avi[2, 2]
-            for j in range(4):
-                gy -= N[j] * y[NV + d0 + j]
-                gz -= N[j] * zt[d0 + j]
+            for i in range(d0, nt):
+                gy -= zt[i] * vr[i]
+                gz += zt[i] * zt[i]
             f = kc * gy / (1.0 + kc * gz)
             for i in range(3):
                 s[i] = y[i] - f * Avi[i, 2]
-            for i in range(nt):
-                s[NV + i] = y[NV + i] - f * zt[i]
+            for i in range(d0):
+                s[NV + i] = vr[i]
+            for i in range(d0, nt):
+                s[NV + i] = vr[i] + f * zt[i]
+            _backward(Lt, rdiag, s[NV:])
 
             if scheme == WILSON:
                 for i in range(n):
