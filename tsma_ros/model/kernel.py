@@ -312,20 +312,260 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, ve
             rec[t, 4] = f
 
 
+# Candidates stepped together in one loop: every triangular pass is a chain of dependent
+# multiply-adds, so one candidate alone waits on latency; LANES independent chains side by side
+# fill the vector units (numba vectorises the innermost loop over the lanes).
+LANES = 16  # the widest group; smaller batches use narrower ones (lanes_for)
+
+
+@njit(cache=True, nogil=True)
+def lanes_for(P: int) -> int:
+    """Lanes per group for a batch of P; 1 runs each candidate alone (run_one). Below 8 candidates
+    (a state correction, a line search) padding and the lanes' strided loops cost more than the
+    latency they hide (measured in benchmarks/bench_forward.py)."""
+    if P < 8:
+        return 1
+    w = LANES
+    while P < 2 * w:  # at least two groups, one per core
+        w //= 2
+    return w
+
+
+@njit(cache=True, nogil=True)
+def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, veh: np.ndarray,
+               x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
+               theta: float, st: np.ndarray, acc: np.ndarray) -> None:
+    """run_one for LANES candidates at once: K (LANES, N), st (3, n, LANES), acc (LANES, T).
+
+    The same operations in the same order as run_one, lane by lane."""
+    W = K.shape[0]
+    nt = Kb.shape[0]
+    n_nodes = nt // 2
+    n = NV + nt
+    T = x.shape[0] - 1
+    h = dt / sub
+    if scheme == WILSON:
+        th = theta * h
+        a0 = 6.0 / (th * th)
+        a1 = 3.0 / th
+        pa, pb = 6.0 / th, 2.0
+        qa, qb = 2.0, th / 2.0
+        tc = theta
+    else:
+        a0 = 4.0 / (h * h)
+        a1 = 2.0 / h
+        pa, pb = 4.0 / h, 1.0
+        qa, qb = 1.0, 0.0
+        tc = 1.0
+    b0 = a0 / theta
+    b1 = pa / theta
+    b2 = 1.0 - 3.0 / theta
+    mc, mb, mw = veh[P_MC], veh[P_MB], veh[P_MW]
+    cs, cp, ks, kp, kH = veh[P_CS], veh[P_CP], veh[P_KS], veh[P_KP], veh[P_KH]
+    g = veh[P_G]
+    Av = np.zeros((3, 3))
+    Av[0, 0] = ks + a0 * mc + a1 * cs
+    Av[0, 1] = -ks - a1 * cs
+    Av[1, 0] = Av[0, 1]
+    Av[1, 1] = ks + kp + a0 * mb + a1 * (cs + cp)
+    Av[1, 2] = -kp - a1 * cp
+    Av[2, 1] = Av[1, 2]
+    Av[2, 2] = kp + a0 * mw + a1 * cp
+    Avi = np.linalg.inv(Av)
+
+    n_sup = K.shape[1]
+    L = np.zeros((nt, BW + 1, W))
+    rd = np.empty((nt, W))
+    At = np.empty((nt, BW + 1))
+    Lc = np.empty((nt, BW + 1))
+    for c in range(W):
+        for i in range(nt):
+            for d in range(BW + 1):
+                At[i, d] = Kb[i, d] + a0 * Mb[i, d]
+                Lc[i, d] = 0.0
+        for i in range(n_sup):
+            At[2 * i * m, 0] += K[c, i] + a1 * c_sup[i]
+        band_cholesky(At, Lc)
+        for i in range(nt):
+            for d in range(BW + 1):
+                L[i, d, c] = Lc[i, d]
+            rd[i, c] = 1.0 / Lc[i, 0]
+
+    u = st[0]
+    v = st[1]
+    a = st[2]
+    p = np.empty((n, W))
+    q = np.empty((n, W))
+    y = np.empty((n, W))
+    sv = np.empty((n, W))
+    zt = np.zeros((nt, W))
+    N = np.zeros(4)
+    gy = np.empty(W)
+    gz = np.empty(W)
+    f = np.empty(W)
+    yr = y[NV:]
+    sr = sv[NV:]
+    pr = p[NV:]
+
+    for t in range(T):
+        for r in range(sub):
+            for i in range(n):
+                for c in range(W):
+                    p[i, c] = a0 * u[i, c] + pa * v[i, c] + pb * a[i, c]
+                    q[i, c] = a1 * u[i, c] + qa * v[i, c] + qb * a[i, c]
+            for c in range(W):
+                rv0 = mc * g + mc * p[0, c] + cs * (q[0, c] - q[1, c])
+                rv1 = mb * g + mb * p[1, c] + cs * (q[1, c] - q[0, c]) + cp * (q[1, c] - q[2, c])
+                rv2 = mw * g + mw * p[2, c] + cp * (q[2, c] - q[1, c])
+                for i in range(3):
+                    y[i, c] = Avi[i, 0] * rv0 + Avi[i, 1] * rv1 + Avi[i, 2] * rv2
+            for i in range(nt):
+                if BW <= i < nt - BW:
+                    for c in range(W):
+                        yr[i, c] = (Mb[i, 0] * pr[i, c] + Mb[i, 1] * pr[i - 1, c] + Mb[i, 2] * pr[i - 2, c]
+                                    + Mb[i, 3] * pr[i - 3, c] + Mb[i + 1, 1] * pr[i + 1, c]
+                                    + Mb[i + 2, 2] * pr[i + 2, c] + Mb[i + 3, 3] * pr[i + 3, c])
+                else:
+                    for c in range(W):
+                        sm = Mb[i, 0] * pr[i, c]
+                        for d in range(1, BW + 1):
+                            if i - d >= 0:
+                                sm += Mb[i, d] * pr[i - d, c]
+                            if i + d < nt:
+                                sm += Mb[i + d, d] * pr[i + d, c]
+                        yr[i, c] = sm
+            for i in range(n_sup):
+                j = 2 * i * m
+                for c in range(W):
+                    yr[j, c] += c_sup[i] * q[NV + j, c]
+            _forward_lanes(L, rd, yr, 0)
+
+            xt = x[t] + ((r + tc) / sub) * (x[t + 1] - x[t])
+            d0, xi = _shape(xt, Le, n_nodes, N)
+            kc = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
+            for j in range(4):
+                for c in range(W):
+                    zt[d0 + j, c] = N[j]
+            for i in range(d0 + 4, nt):
+                for c in range(W):
+                    zt[i, c] = 0.0
+            _forward_lanes(L, rd, zt, d0)
+            for c in range(W):
+                gy[c] = y[2, c]
+                gz[c] = Avi[2, 2]
+            for i in range(d0, nt):
+                for c in range(W):
+                    gy[c] -= zt[i, c] * yr[i, c]
+                    gz[c] += zt[i, c] * zt[i, c]
+            for c in range(W):
+                f[c] = kc * gy[c] / (1.0 + kc * gz[c])
+                for i in range(3):
+                    sv[i, c] = y[i, c] - f[c] * Avi[i, 2]
+            for i in range(d0):
+                for c in range(W):
+                    sr[i, c] = yr[i, c]
+            for i in range(d0, nt):
+                for c in range(W):
+                    sr[i, c] = yr[i, c] + f[c] * zt[i, c]
+            _backward_lanes(L, rd, sr)
+
+            if scheme == WILSON:
+                for i in range(n):
+                    for c in range(W):
+                        an = b0 * (sv[i, c] - u[i, c]) - b1 * v[i, c] + b2 * a[i, c]
+                        u[i, c] += h * v[i, c] + h * h / 6.0 * (an + 2.0 * a[i, c])
+                        v[i, c] += 0.5 * h * (an + a[i, c])
+                        a[i, c] = an
+            else:
+                for i in range(n):
+                    for c in range(W):
+                        an = a0 * (sv[i, c] - u[i, c]) - pa * v[i, c] - a[i, c]
+                        v[i, c] += 0.5 * h * (an + a[i, c])
+                        u[i, c] = sv[i, c]
+                        a[i, c] = an
+        for c in range(W):
+            acc[c, t] = a[1, c]
+
+
+@njit(cache=True, nogil=True)
+def _forward_lanes(L: np.ndarray, rd: np.ndarray, b: np.ndarray, first: int) -> None:
+    n = L.shape[0]
+    W = b.shape[1]
+    for i in range(first, min(first + BW, n)):
+        for c in range(W):
+            s = b[i, c]
+            for k in range(first, i):
+                s -= L[i, i - k, c] * b[k, c]
+            b[i, c] = s * rd[i, c]
+    for i in range(first + BW, n):
+        for c in range(W):
+            b[i, c] = (b[i, c] - L[i, 1, c] * b[i - 1, c] - L[i, 2, c] * b[i - 2, c]
+                       - L[i, 3, c] * b[i - 3, c]) * rd[i, c]
+
+
+@njit(cache=True, nogil=True)
+def _backward_lanes(L: np.ndarray, rd: np.ndarray, b: np.ndarray) -> None:
+    n = L.shape[0]
+    W = b.shape[1]
+    for i in range(n - 1, max(n - 1 - BW, -1), -1):
+        for c in range(W):
+            s = b[i, c]
+            for k in range(i + 1, n):
+                s -= L[k, k - i, c] * b[k, c]
+            b[i, c] = s * rd[i, c]
+    for i in range(n - 1 - BW, -1, -1):
+        for c in range(W):
+            b[i, c] = (b[i, c] - L[i + 1, 1, c] * b[i + 1, c] - L[i + 2, 2, c] * b[i + 2, c]
+                       - L[i + 3, 3, c] * b[i + 3, c]) * rd[i, c]
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, veh: np.ndarray,
               x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
               theta: float, states: np.ndarray, static_start: bool, acc: np.ndarray) -> None:
-    """Run every candidate profile K[p] from states[p] (or from static equilibrium)."""
+    """Run every candidate profile K[p] from states[p] (or from static equilibrium), LANES at a
+    time; the last group is padded with copies of the last candidate."""
     P = K.shape[0]
-    rec = np.zeros((0, 5))
-    for p in prange(P):
-        if static_start:
+    n = states.shape[2]
+    T = x.shape[0] - 1
+    W = lanes_for(P)
+    if W == 1:
+        rec = np.zeros((0, 5))
+        for idx in prange(P):
+            if static_start:
+                for r in range(3):
+                    for i in range(n):
+                        states[idx, r, i] = 0.0
+                _static_state(K[idx], Kb, veh, x[0], Le, m, cflex, states[idx, 0])
+            run_one(K[idx], c_sup, Kb, Mb, veh, x, Le, m, cflex, dt, sub, scheme, theta, states[idx], acc[idx], rec)
+        return
+    groups = (P + W - 1) // W
+    for grp in prange(groups):
+        Kg = np.empty((W, K.shape[1]))
+        st = np.empty((3, n, W))
+        ag = np.empty((W, T))
+        for c in range(W):
+            idx = min(grp * W + c, P - 1)
+            Kg[c] = K[idx]
+            if static_start and grp * W + c < P:
+                for r in range(3):
+                    for i in range(n):
+                        states[idx, r, i] = 0.0
+                _static_state(K[idx], Kb, veh, x[0], Le, m, cflex, states[idx, 0])
+        for c in range(W):
+            idx = min(grp * W + c, P - 1)
             for r in range(3):
-                for i in range(states.shape[2]):
-                    states[p, r, i] = 0.0
-            _static_state(K[p], Kb, veh, x[0], Le, m, cflex, states[p, 0])
-        run_one(K[p], c_sup, Kb, Mb, veh, x, Le, m, cflex, dt, sub, scheme, theta, states[p], acc[p], rec)
+                for i in range(n):
+                    st[r, i, c] = states[idx, r, i]
+        _run_lanes(Kg, c_sup, Kb, Mb, veh, x, Le, m, cflex, dt, sub, scheme, theta, st, ag)
+        for c in range(W):
+            idx = grp * W + c
+            if idx < P:
+                for t in range(T):
+                    acc[idx, t] = ag[c, t]
+                for r in range(3):
+                    for i in range(n):
+                        states[idx, r, i] = st[r, i, c]
 
 
 @njit(cache=True, nogil=True)
