@@ -157,19 +157,25 @@ class Sleepers:
     # Phase 1 has no profile behind it: the start level is the best of this many uniform
     # profiles, log-spaced from 0.25 to 4 times ce.D_mean, simulated as one batch.
     start_levels: int = 9
-    # The published standard deviation is the Gauss-Newton posterior's times this factor. The
-    # posterior of one phase takes the previous phase's sleepers and dynamic state as exact, and
-    # leaves out the smoothing bias, so along a line errors run 3-4 times wider than it says
-    # (docs/method.md). 3.3 is the 68 % quantile of |error| / posterior std over two held-out
-    # profiles (field-like seeds 11 and 12, 75 m, 120 km/h, 3 % noise), which are not among the
-    # evaluation cases; 1 publishes the raw posterior.
-    std_inflation: float = 3.3
+    # The published standard deviation is the Gauss-Newton posterior's (with the model error
+    # below) times this factor. The posterior of one phase takes the previous phase's sleepers and
+    # dynamic state as exact, and leaves out the smoothing bias, so along a line errors run wider
+    # than it says (docs/method.md). 2.0 puts 68 % of the true values inside +-1 sigma over two
+    # held-out profiles (field-like seeds 11 and 12, 75 m, 120 km/h, 3 % noise, converged truth),
+    # which are not among the evaluation cases (benchmarks/calibrate_std.py); 1 publishes the raw
+    # posterior.
+    std_inflation: float = 2.0
     # Relative standard deviation of each vehicle property (masses, suspension and contact
     # stiffnesses, dampings) as the inference model knows it. Its effect on each sleeper is
     # propagated linearly (du/dtheta = -H^-1 J^T J_theta, one extra simulation per property) and
     # added to the published variance, since the noise posterior knows nothing of a wrong vehicle.
     # 3 % is the smaller of the paper's Section 4.5 levels, a typical data-sheet tolerance; 0 off.
     vehicle_uncertainty: float = 0.03
+    # Relative RMS error of the inference model's bogie acceleration against the converged
+    # reference, added in quadrature to the measured noise in the published uncertainty (not in
+    # the fit). 0.01 is the inference model's worst difference at 120 km/h over the evaluation
+    # profiles (docs/method.md, "The converged model"); 0 trusts the model exactly.
+    model_error: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -273,6 +279,8 @@ def validate(cfg: Config) -> None:
                  "step_tol", "fd_step", "start_levels", "std_inflation"):
         if not getattr(sl, name) > 0:
             raise ConfigError(f"sleepers.{name} must be > 0, got {getattr(sl, name)}")
+    if not 0 <= sl.model_error < 0.5:
+        raise ConfigError(f"sleepers.model_error must be in [0, 0.5), got {sl.model_error}")
     if not 0 <= sl.vehicle_uncertainty < 0.5:
         raise ConfigError(f"sleepers.vehicle_uncertainty must be in [0, 0.5), got {sl.vehicle_uncertainty}")
     if sl.lambda_max < sl.lambda_min:

@@ -285,7 +285,13 @@ class PhaseStepper:
                            grid, sl.max_iterations, sl.step_tol, sl.fd_step)
         self._posterior = ({int(s): i for i, s in enumerate(fitted_s)}, out.u.copy(), out.cov.copy())
         best_k = profiles(out.u[None, :])[0]
-        var_u = sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
+        # The forward model itself is off the real rail by a fraction of the signal (the converged
+        # reference says how much: benchmarks/bench_model.py), an error the noise estimate cannot
+        # see. It is left out of the fit (as noise it would only smooth more: 1.0 -> 2.4 % on
+        # idealised track with a matched model) but not out of the published uncertainty: the
+        # posterior, which scales with the noise variance, is scaled to noise plus model error.
+        model_var = sl.model_error**2 * float(np.mean((target * np.sqrt(mask)) ** 2))
+        var_u = sl.std_inflation**2 * (1.0 + model_var / sigma2) * np.maximum(np.diag(out.cov), 0.0)
         if sl.vehicle_uncertainty > 0:
             J_theta, J_level = self._vehicle_jacobian(best_k, x_local, w, state, ph.known)
             if Q is not None:  # what a start-state correction would take up is not the vehicle's
