@@ -3,9 +3,10 @@ posterior standard deviation that puts 68 % of the true values inside the publis
 
 Drives over field-like seeds 11 and 12 (75 m, 120 km/h, 3 % noise), which are not among the
 evaluation's cases, are simulated by the converged reference and replayed with the sleepers solver
-twice: with std_inflation 1 and no vehicle term (the raw posterior), and with std_inflation 1 and the
-configured vehicle term. The published variance is std_inflation^2 x posterior + vehicle term, so
-the factor is found by bisection on the pooled coverage. Prints the factor to put in config.py.
+twice: with std_inflation 1 and neither the vehicle nor the model-error term (the raw posterior),
+and with std_inflation 1 and both as configured. The published variance is std_inflation^2 x
+posterior + those terms, so the factor is found by bisection on the pooled coverage. Prints the
+factor to put in config.py.
 Run: .venv/bin/python benchmarks/calibrate_std.py
 """
 
@@ -38,7 +39,7 @@ def main() -> None:
             drive = synthetic.simulate_drive(prof, base, 120.0, 0.03, seed + 1000)
             bag = Path(tmp) / f"bag-{seed}"
             synthetic.write_bag(drive, prof, bag, base.integrator.dt)
-            raw = base.replace(sleepers={"std_inflation": 1.0, "vehicle_uncertainty": 0.0})
+            raw = base.replace(sleepers={"std_inflation": 1.0, "vehicle_uncertainty": 0.0, "model_error": 0.0})
             c, k, s_post = _run(bag, Path(tmp) / f"raw-{seed}", raw)
             both = base.replace(sleepers={"std_inflation": 1.0})
             _, _, s_both = _run(bag, Path(tmp) / f"both-{seed}", both)

@@ -89,9 +89,10 @@ def test_the_correction_keeps_a_carried_error_out_of_the_stiffness(carried_error
     assert obj_off > 10.0 * obj_on
     assert err_on < 0.01
     # the bogie arrives where the drive had it; the wheelset sits on the rail, whose deflection
-    # also carries the inferred level's own error (about 10 um here, either way)
+    # also carries the inferred level's own error (under 10 um here, with or without the
+    # correction: it is the level, not the state, that decides it)
     assert state_on[0] < 0.3 * state_off[0]
-    assert state_on[1] <= state_off[1]
+    assert state_on[1] < 15e-6
 
 
 def test_a_state_carried_from_a_fit_to_the_noise_is_trusted(carried_error):

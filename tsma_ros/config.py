@@ -157,25 +157,25 @@ class Sleepers:
     # Phase 1 has no profile behind it: the start level is the best of this many uniform
     # profiles, log-spaced from 0.25 to 4 times ce.D_mean, simulated as one batch.
     start_levels: int = 9
-    # The published standard deviation is the Gauss-Newton posterior's (with the model error
-    # below) times this factor. The posterior of one phase takes the previous phase's sleepers and
-    # dynamic state as exact, and leaves out the smoothing bias, so along a line errors run wider
-    # than it says (docs/method.md). 2.0 puts 68 % of the true values inside +-1 sigma over two
-    # held-out profiles (field-like seeds 11 and 12, 75 m, 120 km/h, 3 % noise, converged truth),
-    # which are not among the evaluation cases (benchmarks/calibrate_std.py); 1 publishes the raw
-    # posterior.
-    std_inflation: float = 2.0
+    # The published standard deviation is the Gauss-Newton posterior's times this factor, with
+    # the vehicle and model-error terms below added. The posterior of one phase takes the previous
+    # phase's sleepers and dynamic state as exact, and leaves out the smoothing bias, so along a
+    # line errors run wider than it says (docs/method.md). 1.5 puts 68 % of the true values inside
+    # +-1 sigma over two held-out profiles (field-like seeds 11 and 12, 75 m, 120 km/h, 3 % noise,
+    # converged truth), which are not among the evaluation cases (benchmarks/calibrate_std.py);
+    # 1 publishes the raw posterior.
+    std_inflation: float = 1.5
     # Relative standard deviation of each vehicle property (masses, suspension and contact
     # stiffnesses, dampings) as the inference model knows it. Its effect on each sleeper is
     # propagated linearly (du/dtheta = -H^-1 J^T J_theta, one extra simulation per property) and
     # added to the published variance, since the noise posterior knows nothing of a wrong vehicle.
     # 3 % is the smaller of the paper's Section 4.5 levels, a typical data-sheet tolerance; 0 off.
     vehicle_uncertainty: float = 0.03
-    # Relative RMS error of the inference model's bogie acceleration against the converged
-    # reference, added in quadrature to the measured noise in the published uncertainty (not in
-    # the fit). 0.01 is the inference model's worst difference at 120 km/h over the evaluation
-    # profiles (docs/method.md, "The converged model"); 0 trusts the model exactly.
-    model_error: float = 0.01
+    # Relative error of the amplitude of the inference model's sleeper-passing ripple: against the
+    # converged reference almost all of the model's error is there (2.8-3.0 % at 120-160 km/h,
+    # 1.3 % at 80 km/h; docs/method.md, "The converged model"). It is propagated into the published
+    # standard deviation like a vehicle property, not used in the fit; 0 trusts the model exactly.
+    model_error: float = 0.03
 
 
 @dataclass(frozen=True)

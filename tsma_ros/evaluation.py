@@ -358,7 +358,9 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
             lines.append(f"- 6% vehicle property uncertainty: relative RMS mean {100 * np.mean(e6):.2f}%, "
                          f"std {100 * np.std(e6):.2f}% over {len(e6)} repeats.")
         if solver == "sleepers":
-            distinct = {c.key(): c for c in cases if c.solver == "sleepers"}.values()
+            # the paper's forward model (study 4.0) is there to be wrong: its σ knows nothing of that
+            distinct = {c.key(): c for c in cases if c.solver == "sleepers"
+                        and not c.study.startswith("4.0")}.values()
             inside = sum(c.result["inside_1sigma"] for c in distinct)
             n = sum(c.result["k"].size for c in distinct)
             right = [c for c in distinct if c.vehicle_uncertainty == 0]
@@ -369,12 +371,15 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
                 return f"{100 * sum(c.result['inside_1sigma'] for c in group) / max(m, 1):.0f}%"
 
             lines.append(f"- uncertainty calibration: {100 * inside / n:.0f}% of {n} true values inside the published "
-                         f"±1σ over {len(distinct)} distinct runs (target 55-80%): {share(right)} on the "
+                         f"±1σ over {len(distinct)} distinct runs with the default model (target 55-80%): "
+                         f"{share(right)} on the "
                          f"{len(right)} runs whose vehicle is right, {share(wrong)} on the {len(wrong)} runs under "
                          "vehicle-property uncertainty. The published σ combines the Gauss-Newton posterior times "
-                         "`sleepers.std_inflation` (fitted on two held-out profiles) and the linearised effect of "
+                         "`sleepers.std_inflation` (fitted on two held-out profiles) and the linearised effects of "
                          f"a {100 * base_cfg_sleepers(cases).vehicle_uncertainty:g}% error in every vehicle property "
-                         "(`sleepers.vehicle_uncertainty`), chained along the line (docs/method.md).")
+                         f"(`sleepers.vehicle_uncertainty`) and of a {100 * base_cfg_sleepers(cases).model_error:g}% "
+                         "error in the model's sleeper-passing ripple (`sleepers.model_error`), chained along the "
+                         "line (docs/method.md).")
             rtf = [c.result["rtf"] for c in distinct]
             lines.append(f"- real-time factor at 120 km/h: {min(rtf):.2f}-{max(rtf):.2f} (target >= 1; "
                          "benchmarks/bench_realtime.py measures it without other load).")

@@ -59,7 +59,7 @@ DESCRIPTIONS = {
     "sleepers.fd_step": "finite-difference step in ln k for the batched Jacobian",
     "sleepers.std_inflation": "published std = posterior std x this (calibrated on held-out profiles)",
     "sleepers.vehicle_uncertainty": "relative std of each vehicle property, propagated into the published std (0 off)",
-    "sleepers.model_error": "the forward model's relative RMS error, added to the noise in the published std",
+    "sleepers.model_error": "relative error of the model's sleeper-passing ripple, propagated into the published std",
     "sleepers.start_levels": "uniform start profiles tried in the first phase",
     "phases.known": "sleepers behind the fitted section, from earlier phases",
     "phases.kept": "sleepers kept per phase (the step)",

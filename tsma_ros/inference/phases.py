@@ -285,15 +285,14 @@ class PhaseStepper:
                            grid, sl.max_iterations, sl.step_tol, sl.fd_step)
         self._posterior = ({int(s): i for i, s in enumerate(fitted_s)}, out.u.copy(), out.cov.copy())
         best_k = profiles(out.u[None, :])[0]
-        # The forward model itself is off the real rail by a fraction of the signal (the converged
-        # reference says how much: benchmarks/bench_model.py), an error the noise estimate cannot
-        # see. It is left out of the fit (as noise it would only smooth more: 1.0 -> 2.4 % on
-        # idealised track with a matched model) but not out of the published uncertainty: the
-        # posterior, which scales with the noise variance, is scaled to noise plus model error.
-        model_var = sl.model_error**2 * float(np.mean((target * np.sqrt(mask)) ** 2))
-        var_u = sl.std_inflation**2 * (1.0 + model_var / sigma2) * np.maximum(np.diag(out.cov), 0.0)
-        if sl.vehicle_uncertainty > 0:
+        var_u = sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
+        if sl.vehicle_uncertainty > 0 or sl.model_error > 0:
             J_theta, J_level = self._vehicle_jacobian(best_k, x_local, w, state, ph.known)
+            # The forward model's own error, which the noise estimate cannot see: against the
+            # converged reference it is almost all in the amplitude of the sleeper-passing ripple
+            # (docs/method.md, "The converged model"), so it enters as one more uncertain
+            # parameter, a relative error of that ripple, propagated and chained like the vehicle's.
+            J_theta = np.concatenate([J_theta, self._ripple(best_k, x_local, state, w)[:, None]], axis=1)
             if Q is not None:  # what a start-state correction would take up is not the vehicle's
                 J_theta = initial_state.project_out(J_theta.T, Q).T
                 J_level = initial_state.project_out(J_level[None, :], Q)[0]
@@ -308,13 +307,26 @@ class PhaseStepper:
                 d_level = sleepers.parameter_sensitivity(out, J_level[:, None])[:, 0] + out.anchor_sensitivity
                 S = S + np.outer(d_level, np.mean(prev, axis=0))
             self._vehicle_sensitivity = {int(s): S[i] for i, s in enumerate(fitted_s)}
-            var_u = var_u + sl.vehicle_uncertainty**2 * np.sum(S**2, axis=1)
-            sims += len(VEHICLE_PROPERTIES) + 2
+            var_u = (var_u + sl.vehicle_uncertainty**2 * np.sum(S[:, :-1] ** 2, axis=1)
+                     + sl.model_error**2 * S[:, -1] ** 2)
+            sims += len(VEHICLE_PROPERTIES) + 3
         std_u = np.sqrt(var_u)
         stddev = np.concatenate([np.full(ph.known, np.nan), np.exp(out.u) * std_u])
         notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / n_obj:.2f} noise energies "
                  f"(target {sl.discrepancy:g})"]
         return best_k, stddev, out.misfit * sigma2, out.iterations, sims + out.simulations, notes, out.u.copy()
+
+    def _ripple(self, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None, w: np.ndarray) -> np.ndarray:
+        """The weighted sleeper-passing ripple of the model's acceleration on k: its content within
+        25 % of the sleeper-passing frequency (the speed over the sleeper spacing)."""
+        acc, _ = simulation.simulate_batch(k[None, :], x_local, self.cfg, state)
+        dt = self.cfg.integrator.dt
+        speed = float(np.mean(np.diff(x_local))) / dt
+        f_sp = speed / self.cfg.track.sleeper_spacing
+        spec = np.fft.rfft(acc[0])
+        f = np.fft.rfftfreq(acc.shape[1], dt)
+        spec[(f < 0.75 * f_sp) | (f > 1.25 * f_sp)] = 0.0
+        return np.fft.irfft(spec, acc.shape[1]) * w
 
     def _vehicle_jacobian(self, k: np.ndarray, x_local: np.ndarray, w: np.ndarray, state: np.ndarray | None,
                           n_known: int) -> tuple[np.ndarray, np.ndarray]:
