@@ -1,8 +1,10 @@
 """Forward simulation speed: the compiled batched kernel against the plain dense reference.
 
-Prints ms per 45-sleeper phase per candidate, amortised over a population batch, and the speed-up
-over tsma_ros.model.reference (rebuild the coupled system and solve it densely at every step),
-both run here in the same process on the same inputs. Also checks that they agree.
+Prints ms per 45-sleeper phase per candidate of the default inference model (2 elements per bay,
+Newmark), amortised over a population batch, and the speed-up over tsma_ros.model.reference
+(rebuild the coupled system and solve it densely at every step), both run here in the same
+process on the same inputs; also one candidate at a time, and the paper's one-element model.
+Also checks that kernel and reference agree.
 Run: .venv/bin/python benchmarks/bench_forward.py
 """
 
@@ -46,6 +48,23 @@ def main() -> None:
         print(f"kernel, {threads} thread(s): {1e3 * dt:.3f} ms per candidate per phase "
               f"({1e3 * dt * steps_kept / steps_obj:.3f} ms over the kept window alone), "
               f"{1e6 * dt / steps_obj:.2f} us per step")
+    # the same population one candidate at a time (the kernel before the lanes), and the paper's
+    # one-element Wilson model, in this process
+    t0 = time.perf_counter()
+    for p in range(20):
+        simulation.simulate(K[p], x, cfg)
+    single = (time.perf_counter() - t0) / 20
+    print(f"one candidate at a time (run_one, 1 thread): {1e3 * single:.3f} ms per candidate per phase; "
+          f"the lanes are {single / results[max(results)] / max(results):.1f}x faster per core")
+    paper = make_config({"track": {"elements_per_bay": 1, "load_point_flexibility": False},
+                         "integrator": {"scheme": "wilson"}})
+    simulation.simulate_batch(K[:2], x, paper)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        simulation.simulate_batch(K, x, paper)
+    t_paper = (time.perf_counter() - t0) / 5 / P
+    print(f"the paper's model (1 element per bay, Wilson-theta): {1e3 * t_paper:.3f} ms per candidate per phase; "
+          f"the default model costs {min(results.values()) / t_paper:.2f}x that")
     n_ref = 3
     t0 = time.perf_counter()
     for p in range(n_ref):
