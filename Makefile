@@ -38,6 +38,7 @@ evaluate: venv
 benchmark: venv
 	$(BIN)/python benchmarks/bench_forward.py
 	$(BIN)/python benchmarks/bench_realtime.py
+	$(BIN)/python benchmarks/bench_model.py
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
