@@ -7,6 +7,9 @@ tsma_node:
     solver: "ce"  # inference solver: ce (the paper's cross-entropy), lsq (least squares on the template, CE fallback) or sleepers (one stiffness per sleeper, regularised Gauss-Newton)
     seed: 0  # random seed of the CE sampling (per phase: [seed, phase])
     backlog: 4  # pending phases kept when inference falls behind; the oldest is dropped
+    degrade_backlog: 2  # pending phases at which a phase gets the cheaper solve instead of the full one (0: never)
+    profile_window_m: 2000.0  # /tsma/profile and the node's memory hold the sleepers within this many metres of the latest (the files keep all)
+    profile_record_s: 60.0  # record /tsma/profile into stiffness.mcap at most once per this many seconds (and at stop)
     soft_spot_fraction: 0.7  # a sleeper below this fraction of the local median is a soft spot
     poll_period: 0.05  # seconds between checks for a complete phase
     vehicle:

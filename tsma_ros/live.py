@@ -130,19 +130,38 @@ class LiveInput:
         return len(self._it)
 
 
+def degraded_config(cfg: Config, solver: str) -> Config:
+    """The cheaper solve a phase gets when inference falls behind: the same model (so the carried
+    state and the known sleepers stay valid), fewer iterations. CE: population 25 on at most two
+    linearisations, no restarts or retries; sleepers: at most 3 Gauss-Newton iterations over 5
+    lambdas; lsq: its quick paths and a CE fallback as cheap as CE's. Its accuracy is measured
+    beside the full solve in benchmarks/bench_degraded.py."""
+    if solver == "sleepers":
+        return cfg.replace(sleepers={"max_iterations": 3, "lambda_count": 5})
+    return cfg.replace(ce={"population": 25, "elite": 5, "surrogate_iterations": 2, "max_runs": 2,
+                           "max_retries": 0})
+
+
 class LiveInference:
-    """Queues ready phases (bounded backlog, oldest dropped with a reason) and runs them in order."""
+    """Queues ready phases and runs them in order. When the queue reaches ``degrade_at`` pending
+    phases, the next ones get the cheaper solve of ``degraded_config`` (marked in phases.csv); only
+    a phase that finds the queue full (``backlog``) is dropped, the oldest first, with a reason."""
 
     def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, backlog: int = 4, solver: str = "ce",
-                 on_result: Callable[[PhaseResult, tuple[dict, dict] | None], None] | None = None) -> None:
+                 on_result: Callable[[PhaseResult, tuple[dict, dict] | None], None] | None = None,
+                 degrade_at: int = 2, profile_window_m: float | None = None) -> None:
         self.cfg = cfg
-        self.pipeline = Pipeline(cfg, out, seed=seed, solver=solver)
+        self.pipeline = Pipeline(cfg, out, seed=seed, solver=solver, keep_results=False)
         self.backlog = backlog
+        self.degrade_at = degrade_at
+        self._degraded_cfg = degraded_config(cfg, solver)
         self.on_result = on_result
         self.dropped = 0
+        self.degraded = 0
         self.last_solve_s = float("nan")
         self.output_error: str | None = None
-        self._published = ProfileStore()  # what was published, kept even when the disk fails
+        # what was published, kept even when the disk fails; bounded like the output's
+        self._published = ProfileStore(profile_window_m)
         self._t0_ns: int | None = None
         self._run = 1  # the input run the queued phases come from
         self._worker_run = 1  # the run of the phases the worker is on
@@ -210,6 +229,8 @@ class LiveInference:
                     self._cv.wait()
                 if self._stop:  # stop() has taken the pending phases
                     return
+                # the phases still waiting behind this one: at degrade_at, this one is solved cheaply
+                behind = len(self._queue) - 1
                 run, sp, meas = self._queue.popleft()
                 self._busy = True
             try:
@@ -218,7 +239,12 @@ class LiveInference:
                     self._worker_run = run
                     self.pipeline.reset_stepper()
                     note = self._run_notes.pop(run, "")
-                r = self.pipeline.stepper.run(sp, meas)  # never raises: faults come back as 'failed'
+                cheap = self.degrade_at > 0 and behind + 1 >= self.degrade_at
+                # never raises: faults come back as 'failed'
+                r = self.pipeline.stepper.run(sp, meas, self._degraded_cfg if cheap else None)
+                if cheap:
+                    self.degraded += 1
+                    note = "; ".join(x for x in (note, f"degraded: {behind} more phase(s) waiting, cheaper solve") if x)
                 if note:
                     r.reason = "; ".join(x for x in (note, r.reason) if x)
                 self.last_solve_s = r.wall_s

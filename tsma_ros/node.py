@@ -85,12 +85,15 @@ class TsmaNode(Node):
             raise StartupError(f"solver must be one of {', '.join(SOLVERS)}, got '{solver}'")
         self.soft_fraction = float(g("soft_spot_fraction").value)
         try:
-            self.out = OutputDir(g("output_dir").value)
+            self.out = OutputDir(g("output_dir").value, profile_window_m=float(g("profile_window_m").value),
+                                 profile_every_s=float(g("profile_record_s").value))
         except OSError as exc:
             raise StartupError(f"cannot open output_dir '{g('output_dir').value}': {exc.strerror or exc}") from None
         self.input = LiveInput(g("imu_frame").value, self.cfg.phases.new_run_after_s)
         self.live = LiveInference(self.cfg, self.out, seed=int(g("seed").value), backlog=int(g("backlog").value),
-                                  solver=solver, on_result=self._on_result)
+                                  solver=solver, on_result=self._on_result,
+                                  degrade_at=int(g("degrade_backlog").value),
+                                  profile_window_m=float(g("profile_window_m").value))
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         sensor_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -139,11 +142,15 @@ class TsmaNode(Node):
                 return SetParametersResult(successful=False, reason="soft_spot_fraction must be in (0, 1]")
             if p.name == "backlog" and int(p.value) < 1:
                 return SetParametersResult(successful=False, reason="backlog must be >= 1")
+            if p.name == "degrade_backlog" and int(p.value) < 0:
+                return SetParametersResult(successful=False, reason="degrade_backlog must be >= 0")
         for p in params:
             if p.name == "soft_spot_fraction":
                 self.soft_fraction = float(p.value)
             elif p.name == "backlog":
                 self.live.backlog = int(p.value)
+            elif p.name == "degrade_backlog":
+                self.live.degrade_at = int(p.value)
         return SetParametersResult(successful=True)
 
     # -- input: append only -----------------------------------------------------------------
@@ -206,8 +213,12 @@ class TsmaNode(Node):
             inf.level, inf.message = DiagnosticStatus.ERROR, self.live.output_error
         elif self.live.dropped:
             inf.level, inf.message = DiagnosticStatus.WARN, f"{self.live.dropped} phases dropped (backlog full)"
+        elif self.live.degraded:
+            inf.level, inf.message = (DiagnosticStatus.WARN,
+                                      f"{self.live.degraded} phases got the cheaper solve (inference fell behind)")
         inf.values = kv([("phases_inferred", s.inferred), ("phases_skipped", s.skipped), ("phases_failed", s.failed),
                          ("phases_pending", self.live.pending), ("phases_dropped", self.live.dropped),
+                         ("phases_degraded", self.live.degraded),
                          ("sleepers_inferred", s.sleepers), ("last_solve_s", f"{self.live.last_solve_s:.3f}"),
                          ("real_time_factor", f"{s.rtf:.3f}"), ("runs", s.runs),
                          ("phases_already_recorded", s.already_done)])
@@ -235,7 +246,8 @@ class TsmaNode(Node):
         s = self.live.pipeline.summary
         self.get_logger().info(
             f"stopped: received {c.imu} IMU and {c.odom} odometry messages, rejected {sum(c.rejected.values())}; "
-            f"phases {s.inferred} inferred, {s.skipped} skipped ({self.live.dropped} dropped), {s.failed} failed")
+            f"phases {s.inferred} inferred ({self.live.degraded} with the cheaper solve), {s.skipped} skipped "
+            f"({self.live.dropped} dropped), {s.failed} failed")
 
 
 def main(args: list[str] | None = None) -> int:

@@ -97,6 +97,12 @@ def node_params(cfg: Config | None = None) -> list[NodeParam]:
                   max_value=2**31 - 1),
         NodeParam("backlog", 4, "pending phases kept when inference falls behind; the oldest is dropped",
                   read_only=False, min_value=1, max_value=1000),
+        NodeParam("degrade_backlog", 2, "pending phases at which a phase gets the cheaper solve instead of the full "
+                  "one (0: never)", read_only=False, min_value=0, max_value=1000),
+        NodeParam("profile_window_m", 2000.0, "/tsma/profile and the node's memory hold the sleepers within this "
+                  "many metres of the latest (the files keep all)", min_value=10.0, max_value=1.0e6),
+        NodeParam("profile_record_s", 60.0, "record /tsma/profile into stiffness.mcap at most once per this many "
+                  "seconds (and at stop)", min_value=0.0, max_value=86400.0),
         NodeParam("soft_spot_fraction", 0.7, "a sleeper below this fraction of the local median is a soft spot",
                   read_only=False, min_value=0.05, max_value=1.0),
         NodeParam("poll_period", 0.05, "seconds between checks for a complete phase", min_value=0.001,

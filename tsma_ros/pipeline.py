@@ -69,7 +69,10 @@ class Pipeline:
     and the sleepers it inferred are the known sleepers of the first new phase.
     """
 
-    def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, solver: str = "ce") -> None:
+    def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, solver: str = "ce",
+                 keep_results: bool = True) -> None:
+        """``keep_results`` keeps every PhaseResult (with its fitted acceleration) in ``results``,
+        for replay's plot; the node, which runs all day, keeps only the summary."""
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         self.cfg = cfg
@@ -77,6 +80,7 @@ class Pipeline:
         self.seed = seed
         self.solver = solver
         self.results: list[PhaseResult] = []
+        self.keep_results = keep_results
         self.summary = Summary()
         rec = out.recovered if out is not None else None
         self.number = rec.last_phase + 1 if rec is not None else 0  # the next phase's number
@@ -145,7 +149,8 @@ class Pipeline:
         if self._run_note:
             r.reason = "; ".join(x for x in (self._run_note, r.reason) if x)
             self._run_note = ""
-        self.results.append(r)
+        if self.keep_results:
+            self.results.append(r)
         s = self.summary
         s.phases += 1
         s.wall_s += r.wall_s

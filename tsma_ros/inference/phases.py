@@ -150,7 +150,15 @@ class PhaseStepper:
                              " the range the constant-speed studies validate)")
 
     # -- one phase -------------------------------------------------------------
-    def run(self, sp: PhaseSpec, meas: Measurements) -> PhaseResult:
+    def run(self, sp: PhaseSpec, meas: Measurements, cfg: Config | None = None) -> PhaseResult:
+        """Infer one phase; ``cfg`` solves it with other solver settings (the node's cheaper solve
+        when it falls behind), on the same model."""
+        if cfg is not None:
+            saved, self.cfg = self.cfg, cfg
+            try:
+                return self.run(sp, meas)
+            finally:
+                self.cfg = saved
         ph, tr = self.cfg.phases, self.cfg.track
         t_start = time.perf_counter()
         kept_s = np.arange(sp.s0 + ph.known, sp.s0 + ph.known + ph.kept)
@@ -209,6 +217,10 @@ class PhaseStepper:
         kept = slice(ph.known, ph.known + ph.kept)
         for s, k in zip(s_model[kept], best_k[kept], strict=True):
             self.known[int(s)] = float(k)
+        # later phases start further on, and read only the sleepers from their own start: a day's
+        # worth of sleepers must not pile up here (the files and the profile keep them)
+        for s in [s for s in self.known if s < sp.s0]:
+            del self.known[s]
         res.chainage = cfg.track.chainage(s_model[kept])
         res.stiffness = best_k[kept].copy()
         res.stddev = stddev[kept]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,17 +27,28 @@ STIFFNESS_TOPIC, PROFILE_TOPIC = "/tsma/stiffness", "/tsma/profile"
 
 
 class ProfileStore:
-    """Every sleeper inferred so far, by chainage."""
+    """The sleepers inferred so far, by chainage: all of them, or with ``window_m`` only those
+    within that many metres of the latest one added (the node's bound on memory; the files keep
+    every sleeper)."""
 
-    def __init__(self) -> None:
+    def __init__(self, window_m: float | None = None) -> None:
         self._rows: dict[float, tuple[float, float]] = {}
+        self.window_m = window_m
+        self._order: deque[float] = deque()  # keys in the order they were added, for the window
 
     def add(self, r: PhaseResult) -> None:
         for c, k, s in zip(r.chainage, r.stiffness, r.stddev, strict=True):
             self.add_row(c, k, s)
 
     def add_row(self, chainage: float, stiffness: float, stddev: float) -> None:
-        self._rows[round(float(chainage), 6)] = (float(stiffness), float(stddev))
+        key = round(float(chainage), 6)
+        if key not in self._rows:
+            self._order.append(key)
+        self._rows[key] = (float(stiffness), float(stddev))
+        if self.window_m is not None:
+            # the oldest first: on a line run in one direction they are also the farthest
+            while self._order and abs(self._order[0] - key) > self.window_m:
+                self._rows.pop(self._order.popleft(), None)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         keys = sorted(self._rows)
@@ -107,14 +119,23 @@ class _CsvAppender:
 class OutputDir:
     """The output folder of a replay or of the node."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, profile_window_m: float | None = None,
+                 profile_every_s: float | None = None) -> None:
         """Open the folder, new or not. What it already holds is kept and appended to: a node
         restarted after a crash (or a resumed replay) continues the same files, the phase numbers
         go on from the last one, and ``recovered.last_time_ns`` tells the pipeline which data are
-        done, so no phase is recorded twice."""
+        done, so no phase is recorded twice.
+
+        ``profile_window_m`` bounds the profile kept in memory (and published) to the sleepers
+        within that distance of the latest; ``profile_every_s`` records /tsma/profile into
+        stiffness.mcap at most once per that many seconds of stamps (and at close), instead of
+        after every phase. Both are the node's, for a day of service; replay keeps everything."""
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
-        self.profile = ProfileStore()
+        self.profile = ProfileStore(profile_window_m)
+        self._profile_every_ns = None if profile_every_s is None else int(profile_every_s * 1e9)
+        self._profile_last_ns: int | None = None
+        self._profile_pending: tuple[dict, int] | None = None
         self.recovered = self._recover()
         self._profile_csv = _CsvAppender(self.path / "profile.csv", PROFILE_COLUMNS)
         self._phases_csv = _CsvAppender(self.path / "phases.csv", PHASE_COLUMNS)
@@ -196,13 +217,21 @@ class OutputDir:
         stiff = messages.stiffness_array(r.chainage, r.stiffness, r.stddev)
         prof = messages.stiffness_array(*self.profile.arrays())
         self._bag.write(STIFFNESS_TOPIC, stiff, time_ns)
-        self._bag.write(PROFILE_TOPIC, prof, time_ns)
+        every = self._profile_every_ns
+        if every is None or self._profile_last_ns is None or time_ns - self._profile_last_ns >= every:
+            self._bag.write(PROFILE_TOPIC, prof, time_ns)
+            self._profile_last_ns, self._profile_pending = time_ns, None
+        else:
+            self._profile_pending = (prof, time_ns)
         self._bag.flush()
         return stiff, prof
 
     def close(self) -> None:
         self._profile_csv.close()
         self._phases_csv.close()
+        if self._profile_pending is not None:  # the last profile is always recorded
+            self._bag.write(PROFILE_TOPIC, *self._profile_pending)
+            self._profile_pending = None
         self._bag.close()
 
 
