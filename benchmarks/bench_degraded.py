@@ -9,8 +9,8 @@ Run: .venv/bin/python benchmarks/bench_degraded.py
 
 from __future__ import annotations
 
+import csv
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,16 +36,15 @@ def main() -> None:
                 row = []
                 for c in (cfg, degraded_config(cfg, solver)):
                     out = Path(tmp) / f"{prof.name}-{solver}-{len(row)}"
-                    t0 = time.perf_counter()
                     s = replay(bag, out, c, solver=solver, progress=False)
-                    wall = time.perf_counter() - t0
-                    row.append((s.rel_rms, wall / max(s.phases, 1)))
+                    with open(out / "phases.csv") as fh:  # the solves' own time, as the worker spends it
+                        walls = [float(r["wall_s"]) for r in csv.DictReader(fh)]
+                    row.append((s.rel_rms, float(np.mean(walls))))
                 (e_full, t_full), (e_cheap, t_cheap) = row
                 print(f"{solver:9s}{prof.name:16s}{100 * e_full:14.2f}%{t_full:9.3f}{100 * e_cheap:15.2f}%"
                       f"{t_cheap:9.3f}{t_full / t_cheap:9.1f}x")
-    print(f"(budget per phase at 120 km/h: {15 * cfg.track.sleeper_spacing / (120 / 3.6):.3f} s; replay wall time "
-          "includes reading the bag and writing the outputs)")
-    np.seterr(all="ignore")
+    print(f"(seconds per phase: the mean of phases.csv's wall_s; the budget at 120 km/h is "
+          f"{15 * cfg.track.sleeper_spacing / (120 / 3.6):.3f} s)")
 
 
 if __name__ == "__main__":

@@ -132,12 +132,14 @@ class LiveInput:
 
 def degraded_config(cfg: Config, solver: str) -> Config:
     """The cheaper solve a phase gets when inference falls behind: the same model (so the carried
-    state and the known sleepers stay valid), fewer iterations. CE: population 25 on at most two
-    linearisations, no restarts or retries; sleepers: at most 3 Gauss-Newton iterations over 5
-    lambdas; lsq: its quick paths and a CE fallback as cheap as CE's. Its accuracy is measured
-    beside the full solve in benchmarks/bench_degraded.py."""
+    state and the known sleepers stay valid) and the same uncertainty terms, less search. Sleepers:
+    at most 2 Gauss-Newton iterations over 5 lambdas (about twice as fast, as accurate). CE and
+    lsq: population 25, at most two linearisations, two runs, no retries (1.1-1.5 times as fast:
+    most of CE's time is the grid and the linearisations, which it keeps; fitting one baseline
+    only, or no single-sleeper starts, cost 10-30 points). Measured beside the full solve in
+    benchmarks/bench_degraded.py."""
     if solver == "sleepers":
-        return cfg.replace(sleepers={"max_iterations": 3, "lambda_count": 5})
+        return cfg.replace(sleepers={"max_iterations": 2, "lambda_count": 5})
     return cfg.replace(ce={"population": 25, "elite": 5, "surrogate_iterations": 2, "max_runs": 2,
                            "max_retries": 0})
 
