@@ -10,7 +10,14 @@ runs in its own process with its own ROS_DOMAIN_ID. Reported:
 - phases accounted for: rows in phases.csv against the phases the drive contains;
 - the node's peak RSS, and its growth (a line fitted to the RSS over the second half of the run).
 
+Accelerated (``--accelerated --phases 10000``): no ROS transport; the same repeated drive is fed
+into the node's core (LiveInput, LiveInference, the pipeline and the output folder, with the
+node's bounds) in this process as fast as the worker takes it, so hours of drive pass in
+minutes. The feed waits while two phases are pending, so every phase gets the full solve. The
+process's RSS is sampled every 100 phases; the growth per phase is the slope over the second half.
+
 Run: .venv/bin/python benchmarks/soak_node.py [--minutes 10] [--solver sleepers]
+     .venv/bin/python benchmarks/soak_node.py --accelerated [--phases 10000] [--solver ce]
 """
 
 from __future__ import annotations
@@ -39,12 +46,84 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def accelerated(n_phases: int, solver: str) -> int:
+    from tsma_ros import profiles, synthetic
+    from tsma_ros.config import GRAVITY, make_config
+    from tsma_ros.inference.phases import first_sleeper, spec
+    from tsma_ros.io.outputs import OutputDir
+    from tsma_ros.live import LiveInference, LiveInput
+    from tsma_ros.params import node_params
+
+    defaults = {p.name: p.default for p in node_params()}
+    cfg = make_config()
+    prof = profiles.idealised_140m(cfg.track)
+    drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 0)
+    lap = drive.measured_acc
+    dt = cfg.integrator.dt
+    step_ns = int(round(dt * 1e9))
+    metres = n_phases * cfg.phases.kept * cfg.track.sleeper_spacing + 40.0
+    n_total = int(metres / (drive.speed * dt))
+    out = Path(tempfile.mkdtemp(prefix="tsma-soak-acc-"))
+    odir = OutputDir(out, profile_window_m=defaults["profile_window_m"], profile_every_s=defaults["profile_record_s"])
+    live = LiveInference(cfg, odir, solver=solver, backlog=defaults["backlog"], degrade_at=defaults["degrade_backlog"],
+                         profile_window_m=defaults["profile_window_m"])
+    inp = LiveInput(new_run_after_s=cfg.phases.new_run_after_s)
+    x0 = float(drive.chainage[0])
+    s_first = first_sleeper(x0, cfg)
+    print(f"accelerated soak: {n_phases} phases, {metres / 1000:.1f} km ({n_total * dt / 3600:.2f} h of drive at "
+          f"120 km/h), solver {solver}, output {out}", flush=True)
+    samples: list[tuple[int, float]] = []
+    t0 = time.monotonic()
+    chunk = 100  # 0.1 s of drive per feed: at most one phase completes between two polls
+    done = 0
+    for i0 in range(0, n_total, chunk):
+        for i in range(i0, min(i0 + chunk, n_total)):
+            t_ns = synthetic.T0_NS + i * step_ns
+            inp.add_imu(t_ns, GRAVITY - float(lap[i % lap.size]))
+            if i % 20 == 0:
+                inp.add_odom(t_ns, x0 + drive.speed * dt * i, drive.speed)
+        live.poll(inp)
+        while live.pending >= 2:  # the full solve for every phase: wait for the worker
+            time.sleep(0.005)
+        done = live.pipeline.summary.phases
+        if not samples or done - samples[-1][0] >= 100:
+            samples.append((done, rss_mb(os.getpid())))
+            if len(samples) % 10 == 1:
+                print(f"  {done} phases, RSS {samples[-1][1]:.1f} MB, {time.monotonic() - t0:.0f} s", flush=True)
+        if done >= n_phases:
+            break
+    live.wait_idle(600)
+    live.stop()
+    odir.close()
+    samples.append((live.pipeline.summary.phases, rss_mb(os.getpid())))
+    s = live.pipeline.summary
+    expected = 0
+    while spec(expected, s_first, x0 + drive.speed * dt * np.arange(min(n_total, i0 + chunk)), cfg) is not None:
+        expected += 1
+    ph = np.array([a for a, _ in samples], float)
+    mb = np.array([b for _, b in samples])
+    half = ph >= ph[-1] / 2
+    slope_kb = np.polyfit(ph[half], mb[half], 1)[0] * 1024 if half.sum() >= 2 else float("nan")
+    wall = time.monotonic() - t0
+    print()
+    print(f"phases: {s.phases} recorded of {expected} in the data fed ({s.inferred} inferred, {live.degraded} of them "
+          f"with the cheaper solve, {s.skipped} skipped, {live.dropped} dropped, {s.failed} failed)")
+    print(f"RSS: first sample {mb[0]:.1f} MB, peak {mb.max():.1f} MB, end {mb[-1]:.1f} MB; growth over the second "
+          f"half {slope_kb:+.2f} KB per phase")
+    print(f"wall {wall:.0f} s for {n_total * dt:.0f} s of drive: {n_total * dt / wall:.1f}x real time")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--solver", default="sleepers")
     ap.add_argument("--domain", type=int, default=90 + os.getpid() % 10)
+    ap.add_argument("--accelerated", action="store_true", help="feed the node's core in-process, as fast as it goes")
+    ap.add_argument("--phases", type=int, default=10_000, help="phases of the accelerated soak")
     args = ap.parse_args()
+    if args.accelerated:
+        return accelerated(args.phases, args.solver)
 
     import rclpy
     from nav_msgs.msg import Odometry

@@ -112,3 +112,49 @@ def test_the_cheaper_solve_is_cheaper_on_the_same_model():
         assert cheap != cfg
     assert degraded_config(cfg, "ce").ce.population < cfg.ce.population
     assert degraded_config(cfg, "sleepers").sleepers.max_iterations < cfg.sleepers.max_iterations
+
+
+def test_a_long_standstill_with_the_imu_running_holds_bounded_memory_and_loses_no_phase(long_drive):
+    """The train stands for minutes (odometry says speed 0, the IMU runs on), then drives on."""
+    imu, odom = long_drive
+
+    def st(m):
+        return m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+
+    stop_at = len(imu) // 3
+    t_stop = st(imu[stop_at])
+    x_stop = float(np.interp(t_stop, [st(m) for m in odom], [m.pose.pose.position.x for m in odom]))
+    stand_ns = 200 * 10**9  # 200 s in the station
+    got = []
+    live = LiveInference(make_config(), None, solver="sleepers", backlog=100, on_result=lambda r, m: got.append(r))
+    inp = LiveInput(max_buffer_s=30.0)
+    events = [(st(m), 0, m.linear_acceleration.z, 0.0, 0.0) for m in imu[:stop_at]]
+    events += [(st(m), 1, 0.0, m.pose.pose.position.x, m.twist.twist.linear.x) for m in odom if st(m) < t_stop]
+    step = 1_000_000
+    for i in range(stand_ns // step):  # the station: 1 kHz IMU, 50 Hz odometry at a standstill
+        t = t_stop + i * step
+        events.append((t, 0, 9.81, 0.0, 0.0))
+        if i % 20 == 0:
+            events.append((t, 1, 0.0, x_stop, 0.0))
+    events += [(st(m) + stand_ns, 0, m.linear_acceleration.z, 0.0, 0.0) for m in imu[stop_at:]]
+    events += [(st(m) + stand_ns, 1, 0.0, m.pose.pose.position.x, m.twist.twist.linear.x)
+               for m in odom if st(m) >= t_stop]
+    peak = 0
+    for n, (t, kind, fz, x, v) in enumerate(sorted(events, key=lambda e: (e[0], e[1]))):
+        if kind == 0:
+            inp.add_imu(t, fz)
+        else:
+            inp.add_odom(t, x, v)
+        if n % 2000 == 0:
+            live.poll(inp)
+            peak = max(peak, len(inp))
+    live.poll(inp)
+    assert live.wait_idle(300)
+    live.stop()
+    assert peak <= 31_000 + 1024  # 30 s of samples and one check's worth, not 200 s
+    assert inp.counters.trimmed > 150_000
+    # every phase accounted for: the one across the stop skipped with its reason, the rest inferred
+    assert [r.index for r in got] == list(range(len(got))) and len(got) >= 6
+    skipped = [r for r in got if r.status != "inferred"]
+    assert 1 <= len(skipped) <= 2 and all(r.reason for r in skipped), [(r.status, r.reason) for r in got]
+    assert got[0].status == "inferred" and got[-1].status == "inferred"

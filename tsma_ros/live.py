@@ -8,6 +8,7 @@ kernel releases the GIL, so a thread is enough and the executor keeps receiving 
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 import time
@@ -30,6 +31,7 @@ from .pipeline import Pipeline
 class InputCounters:
     imu: int = 0
     odom: int = 0
+    trimmed: int = 0  # IMU samples forgotten because no phase could use them (a long standstill)
     rejected: dict[str, int] = field(default_factory=lambda: {"non_finite": 0, "absurd": 0, "wrong_frame": 0,
                                                               "duplicate_stamp": 0})
 
@@ -37,9 +39,14 @@ class InputCounters:
 class LiveInput:
     """IMU and odometry samples by header stamp, appended in O(1), trimmed as phases are taken."""
 
-    def __init__(self, imu_frame: str = "", new_run_after_s: float = 1.0) -> None:
+    def __init__(self, imu_frame: str = "", new_run_after_s: float = 1.0, max_buffer_s: float = 120.0) -> None:
+        """``max_buffer_s`` bounds what is buffered while no phase completes (a train standing in a
+        station with the IMU running): older samples are forgotten and counted. A phase needs its
+        ~20 m window; at the lowest speed inferred (``phases.min_speed``, 1 m/s) that is 20 s, so
+        120 s loses no phase that could be inferred."""
         self.imu_frame = imu_frame
         self.new_run_after_ns = int(new_run_after_s * 1e9)
+        self.max_buffer_ns = int(max_buffer_s * 1e9)
         self.run = 1  # bumped when the stamps jump back: a looped bag, a restarted clock
         self.run_note = ""
         self._latest = -(2**62)  # latest stamp of this run, over both topics
@@ -77,6 +84,19 @@ class LiveInput:
             self._recent_set.add(t_ns)
             self._it.append(t_ns)
             self._if.append(fz)
+            if len(self._it) % 1024 == 0:  # checked now and then: a delete from the front is O(n)
+                self._bound(t_ns)
+
+    def _bound(self, t_ns: int) -> None:
+        """Forget samples older than max_buffer_s behind t_ns (the lock is held)."""
+        cut_ns = t_ns - self.max_buffer_ns
+        if self._it and self._it[0] < cut_ns:
+            k = bisect.bisect_left(self._it, cut_ns)
+            del self._it[:k], self._if[:k]
+            self.counters.trimmed += k
+        if self._ot and self._ot[0] < cut_ns:
+            k = max(0, bisect.bisect_left(self._ot, cut_ns) - 1)  # one before, to interpolate from
+            del self._ot[:k], self._ox[:k], self._ov[:k]
 
     def add_odom(self, t_ns: int, x: float, v: float) -> None:
         self.counters.odom += 1
@@ -89,6 +109,8 @@ class LiveInput:
             self._ox.append(x)
             self._ov.append(v)
             self.max_odom_x = max(self.max_odom_x, x)
+            if len(self._ot) % 1024 == 0:  # odometry running on while the IMU is silent
+                self._bound(t_ns)
 
     def _check_run(self, t_ns: int) -> None:
         """A stamp far behind the latest one starts a new run: the buffers start again (the

@@ -166,7 +166,11 @@ class PhaseStepper:
         carried = self._state is not None and self._state_j == sp.j_win0 - 1 and self._state_s0 == sp.s0
         j_state = sp.j_win0 - 1 if carried else sp.j_win0
         if j_state < meas.j_base:
-            raise ValueError("measurements do not reach back to the phase's start")
+            # the node forgot the start of this phase's data (a standstill longer than its buffer)
+            res.reason = "the phase's first samples are no longer buffered (a long standstill within it)"
+            self._state = None
+            res.wall_s = time.perf_counter() - t_start
+            return res
         try:
             self._check(sp, meas, j_state)
             self._fit(sp, meas, j_state, carried, res)
