@@ -21,6 +21,10 @@ tsma_node:
       kp: 610000.0  # primary suspension stiffness, N/m
       ks: 1050000.0  # secondary suspension stiffness, N/m
       kH: 1400000000.0  # constant Hertzian contact stiffness, N/m
+      model: "half_bogie"  # half_bogie (the paper's: one wheelset) or bogie (two wheelsets under a pitching frame)
+      wheelbase: 3.0  # bogie: distance between its wheelsets, m
+      frame_pitch_inertia: 2400.0  # bogie: pitch inertia of the frame, kg m^2
+      sensor_x: 0.0  # bogie: accelerometer position from the frame centre, m, positive toward the leading wheelset
     track:
       E: 205900000000.0  # rail Young's modulus, N/m^2 (Table 2)
       I_single: 3.217e-05  # second moment of area of one rail, m^4 (doubled for the planar model)

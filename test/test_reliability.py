@@ -122,7 +122,8 @@ def test_live_input_starts_a_new_run_when_stamps_jump_back(tmp_path, drive_bag):
     _, imu, odom = _decoded(drive_bag)
     out = OutputDir(tmp_path / "out")
     got = []
-    live = LiveInference(SLEEPERS, out, solver="sleepers", on_result=lambda r, m: got.append(r))
+    # every phase gets the full solve (degrade_at 0): the runs are compared phase for phase
+    live = LiveInference(SLEEPERS, out, solver="sleepers", on_result=lambda r, m: got.append(r), degrade_at=0)
     inp = LiveInput(new_run_after_s=0.25)
     _feed(inp, imu, odom)
     n1 = live.poll(inp)

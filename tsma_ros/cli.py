@@ -44,6 +44,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from . import profiles, synthetic
 
     cfg = load_config(args.config)
+    vehicle = {}
+    if args.vehicle is not None:
+        vehicle["model"] = args.vehicle
+    if args.sensor_x is not None:
+        vehicle["sensor_x"] = args.sensor_x
+    if vehicle:
+        cfg = cfg.replace(vehicle=vehicle)
+        validate(cfg)
     prof = profiles.resolve(args.profile, cfg.track, seed=args.seed, length_m=args.length_m)
     cfg = cfg.replace(track={"sleeper_spacing": prof.sleeper_spacing, "sleeper_offset": prof.sleeper_offset})
     out = Path(args.out)
@@ -107,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fidelity", default="reference", choices=["reference", "inference"],
                    help="reference: the truth from a converged model (4 elements per bay, 0.1 ms, the "
                         "accelerometer's anti-alias filter; default); inference: exactly the inference model")
+    s.add_argument("--vehicle", default=None, choices=["half_bogie", "bogie"],
+                   help="half_bogie: the paper's (default); bogie: two wheelsets under a pitching frame")
+    s.add_argument("--sensor-x", type=float, default=None,
+                   help="bogie: the accelerometer's distance from the frame centre, m, positive toward the leading "
+                        "wheelset (default 0)")
     s.add_argument("--config", default=None, help="YAML of parameter overrides")
     s.add_argument("--force", action="store_true", help="replace an existing output")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

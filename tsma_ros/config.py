@@ -17,9 +17,16 @@ GRAVITY = 9.81
 SOLVERS = ("ce", "lsq", "sleepers")
 
 
+VEHICLE_MODELS = ("half_bogie", "bogie")
+
+
 @dataclass(frozen=True)
 class Vehicle:
-    """Half-bogie vehicle (Table 1): quarter carriage, half bogie frame, one wheelset."""
+    """The vehicle (Table 1's values). ``half_bogie`` (the paper's): quarter carriage, half bogie
+    frame, one wheelset. ``bogie``: one bogie under its share of the carriage, built from the same
+    values: carriage 2 mc on 2 ks, 2 cs; the frame 2 mb bouncing and pitching (inertia
+    ``frame_pitch_inertia``); two wheelsets mw ``wheelbase`` apart, each on its own kp, cp and kH;
+    the accelerometer ``sensor_x`` from the frame centre, positive toward the leading wheelset."""
 
     mc: float = 13_400.0  # quarter of the carriage body, kg
     mb: float = 1_600.0  # half the bogie frame, kg
@@ -29,10 +36,22 @@ class Vehicle:
     kp: float = 0.61e6  # primary stiffness, N/m
     ks: float = 1.05e6  # secondary stiffness, N/m
     kH: float = 1.4e9  # constant Hertzian contact stiffness, N/m
+    model: str = "half_bogie"
+    wheelbase: float = 3.0  # m, between the bogie's wheelsets (TGV-family bogies)
+    # Frame pitch inertia, kg m^2: our choice, the frame (2 mb = 3,200 kg) as a uniform bar over the
+    # 3 m wheelbase, 2 mb wb^2 / 12 = 2,400 (published bogie frames lie around 1,500-3,000).
+    frame_pitch_inertia: float = 2_400.0
+    sensor_x: float = 0.0  # m from the frame centre, positive toward the leading wheelset
 
     @property
     def total_mass(self) -> float:
+        """The mass on one wheelset (its static wheel load over g), for either model."""
         return self.mc + self.mb + self.mw
+
+
+# The vehicle's physical properties (the uncertain ones): what calibration and the uncertainty
+# terms perturb; the model, the geometry and the sensor position are not among them.
+VEHICLE_PROPERTIES = ("mc", "mb", "mw", "cp", "cs", "kp", "ks", "kH")
 
 
 @dataclass(frozen=True)
@@ -285,6 +304,21 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"sleepers.vehicle_uncertainty must be in [0, 0.5), got {sl.vehicle_uncertainty}")
     if sl.lambda_max < sl.lambda_min:
         raise ConfigError("sleepers.lambda_max must be >= sleepers.lambda_min")
+    v = cfg.vehicle
+    if v.model not in VEHICLE_MODELS:
+        raise ConfigError(f"vehicle.model must be one of {', '.join(VEHICLE_MODELS)}, got '{v.model}'")
+    if v.model == "bogie":
+        if not v.wheelbase > 0:
+            raise ConfigError(f"vehicle.wheelbase must be > 0, got {v.wheelbase:g}")
+        known_m = cfg.phases.known * cfg.track.sleeper_spacing
+        if v.wheelbase >= known_m - 1.0:
+            raise ConfigError(f"vehicle.wheelbase {v.wheelbase:g} m leaves the trailing wheelset off the phase's "
+                              f"known section ({known_m:g} m of rail behind the leading one, 1 m kept clear)")
+        if abs(v.sensor_x) > v.wheelbase / 2 + 0.5:
+            raise ConfigError(f"vehicle.sensor_x {v.sensor_x:g} m is outside the bogie frame "
+                              f"(|x| <= wheelbase/2 + 0.5 = {v.wheelbase / 2 + 0.5:g} m)")
+        if not v.frame_pitch_inertia > 0:
+            raise ConfigError(f"vehicle.frame_pitch_inertia must be > 0, got {v.frame_pitch_inertia:g}")
     if cfg.integrator.scheme not in INTEGRATION_SCHEMES:
         raise ConfigError(f"integrator.scheme must be one of {', '.join(INTEGRATION_SCHEMES)}, "
                           f"got '{cfg.integrator.scheme}'")

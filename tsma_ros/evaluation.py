@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import profiles, synthetic
-from .config import Config, make_config
+from .config import VEHICLE_PROPERTIES, Config, make_config
 from .inference import metrics
 from .replay import replay
 
@@ -51,6 +51,7 @@ class Case:
     in_motion_m: float = 0.0
     start_offset_m: float = 0.0  # the drive starts (at rest) this far beyond the default start
     settings: tuple[tuple[str, str, object], ...] = ()  # (section, key, value) overrides of the config
+    truth: tuple[tuple[str, str, object], ...] = ()  # overrides of the simulated truth (and the inference's)
     result: dict = field(default_factory=dict)
 
     def key(self) -> tuple:
@@ -58,7 +59,7 @@ class Case:
         pop = self.population if self.solver == "ce" else 0  # only CE has a population
         seed = self.seed if self.solver == "ce" else 0  # nor uses a random seed
         return (self.solver, self.profile.name, self.noise, pop, seed, self.vehicle_uncertainty,
-                self.uncertainty_seed, self.in_motion_m, self.start_offset_m, self.settings)
+                self.uncertainty_seed, self.in_motion_m, self.start_offset_m, self.settings, self.truth)
 
 
 def perturbed_vehicle(cfg: Config, level: float, seed: int) -> Config:
@@ -66,9 +67,9 @@ def perturbed_vehicle(cfg: Config, level: float, seed: int) -> Config:
     if level <= 0:
         return cfg
     rng = np.random.default_rng([seed, 4242])
-    v = dataclasses.asdict(cfg.vehicle)
-    for key in v:
-        v[key] = float(v[key] * max(0.5, 1.0 + level * rng.standard_normal()))
+    v = {}
+    for key in VEHICLE_PROPERTIES:
+        v[key] = float(getattr(cfg.vehicle, key) * max(0.5, 1.0 + level * rng.standard_normal()))
     return cfg.replace(vehicle=v)
 
 
@@ -98,6 +99,8 @@ def feature_errors(prof: profiles.Profile, c: np.ndarray, k: np.ndarray,
 def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
     cfg_true = base_cfg.replace(track={"sleeper_spacing": case.profile.sleeper_spacing,
                                        "sleeper_offset": case.profile.sleeper_offset})
+    for section, key, value in case.truth:
+        cfg_true = cfg_true.replace(**{section: {key: value}})
     start = synthetic.default_range(case.profile)[0] + case.start_offset_m if case.start_offset_m else None
     drive = synthetic.simulate_drive(case.profile, cfg_true, 120.0, case.noise, case.seed + 1000, start_m=start)
     if case.in_motion_m > 0:
@@ -171,6 +174,16 @@ def build_cases(quick: bool, track) -> list[Case]:
             cases.append(Case("4.1b recording begins in motion",
                               f"{prof.name}{'' if on else ', no state correction'}", prof, in_motion_m=1.5,
                               settings=() if on else (("phases", "state_correction", False),)))
+    # A real bogie (issue 14): two wheelsets 2.5 m apart under a pitching frame, the sensor at the
+    # frame centre or above the leading axle; inferred with the bogie model and, to show what the
+    # mismatch costs, with the paper's half-bogie.
+    for prof in [fl] + [profiles.field_like(track, length_m=field_len, seed=s) for s in ([] if quick else [13, 14])]:
+        for sx, where in ((0.0, "centre"), (1.25, "above the leading axle")):
+            truth = (("vehicle", "model", "bogie"), ("vehicle", "wheelbase", 2.5), ("vehicle", "sensor_x", sx))
+            cases.append(Case("4.6 vehicle", f"{prof.name}, sensor at the {where}, bogie model", prof, truth=truth))
+            if prof is fl:
+                cases.append(Case("4.6 vehicle", f"{prof.name}, sensor at the {where}, half-bogie model", prof,
+                                  truth=truth, settings=(("vehicle", "model", "half_bogie"),)))
     for p in pops:
         cases.append(Case("4.3 population", f"population {p}", fl, population=p))
     for n in noises:
@@ -340,6 +353,12 @@ def _markdown(cases: list[Case], studies: dict[str, list[Case]], quick: bool, to
                          f"relative RMS {100 * e0:.2f}%, {', '.join(f'{100 * e:.2f}%' for e in es)}; "
                          f"{sum(e <= targets['field'] / 100 for e in [e0] + es)} of {len(es) + 1} within the "
                          f"{targets['field']}% target.")
+        veh = of("4.6 vehicle", solver)
+        if veh:
+            lines.append("- a bogie (wheelbase 2.5 m) as the truth, 3% noise (study 4.6): "
+                         + "; ".join(f"{c.name} {100 * c.result['rel_rms']:.2f}% (features "
+                                     + ", ".join(f"{e:.0f}" for _, _, e, _ in c.result["features"])
+                                     + f" sleepers off; RTF {c.result['rtf']:.2f})" for c in veh) + ".")
         paper = of("4.0 the paper's forward model", solver)
         if paper:
             lines.append("- the paper's forward model on the same converged truth: relative RMS "

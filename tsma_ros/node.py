@@ -205,7 +205,8 @@ class TsmaNode(Node):
             inp.level = DiagnosticStatus.WARN
         inp.values = kv([("imu_rate_hz", f"{imu_rate:.1f}"), ("odom_rate_hz", f"{odom_rate:.1f}"),
                          ("imu_received", c.imu), ("odom_received", c.odom),
-                         ("rejected_samples", sum(c.rejected.values()))]
+                         ("rejected_samples", sum(c.rejected.values())),
+                         ("imu_trimmed_standstill", c.trimmed)]
                         + [(f"rejected_{k}", v) for k, v in c.rejected.items()])
         inf = DiagnosticStatus(level=DiagnosticStatus.OK, name="tsma_node: inference", hardware_id="tsma",
                                message=f"{s.inferred} phases inferred")

@@ -12,7 +12,7 @@ from typing import Any
 from .config import Config
 
 SECTIONS = ("vehicle", "track", "integrator", "ce", "sleepers", "phases")
-SIGNED = {"track.sleeper_offset", "ce.A_mean", "ce.C_mean"}
+SIGNED = {"track.sleeper_offset", "ce.A_mean", "ce.C_mean", "vehicle.sensor_x"}
 
 DESCRIPTIONS = {
     "vehicle.mc": "quarter of the carriage body mass, kg (Table 1)",
@@ -23,6 +23,10 @@ DESCRIPTIONS = {
     "vehicle.kp": "primary suspension stiffness, N/m",
     "vehicle.ks": "secondary suspension stiffness, N/m",
     "vehicle.kH": "constant Hertzian contact stiffness, N/m",
+    "vehicle.model": "half_bogie (the paper's: one wheelset) or bogie (two wheelsets under a pitching frame)",
+    "vehicle.wheelbase": "bogie: distance between its wheelsets, m",
+    "vehicle.frame_pitch_inertia": "bogie: pitch inertia of the frame, kg m^2",
+    "vehicle.sensor_x": "bogie: accelerometer position from the frame centre, m, positive toward the leading wheelset",
     "track.E": "rail Young's modulus, N/m^2 (Table 2)",
     "track.I_single": "second moment of area of one rail, m^4 (doubled for the planar model)",
     "track.mu_single": "mass per length of one rail, kg/m (doubled for the planar model)",

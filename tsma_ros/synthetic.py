@@ -20,7 +20,7 @@ import numpy as np
 from .config import GRAVITY, Config
 from .io import messages
 from .io.bag_writer import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, BagWriter
-from .model import simulation
+from .model import simulation, vehicle
 from .profiles import Profile, ProfileError
 
 FIDELITIES = ("reference", "inference")
@@ -107,7 +107,8 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
     force = np.zeros(T * n + 1)
     disp = np.zeros((T * n + 1, 4))
     force[0] = cfg.vehicle.total_mass * GRAVITY
-    disp[0] = state[0, :3].tolist() + [state[0, 2] - force[0] / cfg.vehicle.kH]
+    lead = int(vehicle.model(cfg.vehicle).wheels[0])
+    disp[0] = [state[0, 0], state[0, 1], state[0, lead], state[0, lead] - force[0] / cfg.vehicle.kH]
     chunk = 500 * n
     bar = None
     if progress:

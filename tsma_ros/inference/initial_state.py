@@ -24,39 +24,53 @@ from collections.abc import Callable
 
 import numpy as np
 
-# (row of the state, DOF): displacement and velocity of bogie and wheelset
+from ..config import Vehicle
+
+# (row of the state, DOF): displacement and velocity of bogie and wheelset (the half-bogie's)
 MODES: tuple[tuple[int, int], ...] = tuple((row, dof) for dof in (1, 2) for row in (0, 1))
-NAMES = {(0, 1): "bogie {:+.3f} mm", (1, 1): "bogie {:+.2f} mm/s", (0, 2): "wheelset {:+.3f} mm",
-         (1, 2): "wheelset {:+.2f} mm/s"}
+# the full bogie's: frame bounce and pitch, and both wheelsets
+BOGIE_MODES: tuple[tuple[int, int], ...] = tuple((row, dof) for dof in (1, 2, 3, 4) for row in (0, 1))
+_NAMES = {"half_bogie": {1: "bogie", 2: "wheelset"},
+          "bogie": {1: "frame", 2: "pitch", 3: "leading wheelset", 4: "trailing wheelset"}}
 # unit sizes of the columns (m, m/s): the model is linear, these only keep G's columns comparable
 _STEP = {0: 1.0e-5, 1: 1.0e-4}
 
 
-def describe(delta: np.ndarray) -> str:
-    """The correction in mm and mm/s, for phases.csv."""
-    return ", ".join(NAMES[m].format(1e3 * d) for m, d in zip(MODES, delta, strict=True))
+def modes_for(vehicle: Vehicle) -> tuple[tuple[int, int], ...]:
+    """The corrected DOFs of a vehicle model: every DOF but the carriage, displacement and velocity."""
+    return BOGIE_MODES if vehicle.model == "bogie" else MODES
 
 
-def perturbed(state: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """The state with the correction delta (one value per MODES entry, in m and m/s) added."""
+def describe(delta: np.ndarray, modes: tuple[tuple[int, int], ...] = MODES) -> str:
+    """The correction in mm and mm/s (mrad and mrad/s for pitch), for phases.csv."""
+    names = _NAMES["bogie" if modes == BOGIE_MODES else "half_bogie"]
+    out = []
+    for (row, dof), d in zip(modes, delta, strict=True):
+        unit = ("mrad" if names[dof] == "pitch" else "mm") + ("/s" if row == 1 else "")
+        out.append(f"{names[dof]} {1e3 * d:+.{3 if row == 0 else 2}f} {unit}")
+    return ", ".join(out)
+
+
+def perturbed(state: np.ndarray, delta: np.ndarray, modes: tuple[tuple[int, int], ...] = MODES) -> np.ndarray:
+    """The state with the correction delta (one value per mode, in m and m/s) added."""
     out = np.array(state, dtype=float, copy=True)
-    for (row, dof), d in zip(MODES, delta, strict=True):
+    for (row, dof), d in zip(modes, delta, strict=True):
         out[row, dof] += d
     return out
 
 
 def response(simulate: Callable[[np.ndarray], np.ndarray], state: np.ndarray,
-             weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+             weight: np.ndarray, modes: tuple[tuple[int, int], ...] = MODES) -> tuple[np.ndarray, np.ndarray]:
     """The acceleration from ``state`` (T,), and G (T, modes): the weighted acceleration's derivative
     in each correction.
 
     ``simulate`` maps a batch of start states (P, 3, n) to accelerations (P, T) on one profile;
     the base state and one perturbed state per mode run as one batch.
     """
-    unit = np.eye(len(MODES))
-    states = [state] + [perturbed(state, _STEP[row] * unit[i]) for i, (row, _) in enumerate(MODES)]
+    unit = np.eye(len(modes))
+    states = [state] + [perturbed(state, _STEP[row] * unit[i], modes) for i, (row, _) in enumerate(modes)]
     acc = simulate(np.stack(states))
-    steps = np.array([_STEP[row] for row, _ in MODES])
+    steps = np.array([_STEP[row] for row, _ in modes])
     return acc[0], ((acc[1:] - acc[:1]) / steps[:, None]).T * weight[:, None]
 
 

@@ -15,20 +15,19 @@ from static equilibrium on their candidate profile instead.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import SOLVERS, Config, Vehicle
+from ..config import SOLVERS, VEHICLE_PROPERTIES, Config
 from ..io.measurements import Measurements
 from ..model import simulation
 from . import cross_entropy, initial_state, least_squares, metrics, sleepers, surrogate, template
 
 # every vehicle property the model has (Table 1); the evaluation's Section 4.5 perturbs the same ones
-VEHICLE_PROPERTIES = tuple(f.name for f in dataclasses.fields(Vehicle))
+
 
 __all__ = ["SOLVERS", "PhaseResult", "PhaseSpec", "PhaseStepper"]
 
@@ -213,7 +212,7 @@ class PhaseStepper:
             # the winner's own exact correction (the search used one basis for all candidates)
             state, objective_value, note = self._corrected_state(best_k, x_local, target, np.sqrt(mask), state)
             notes.append(note)
-            sims += len(initial_state.MODES) + 1
+            sims += len(initial_state.modes_for(self.cfg.vehicle)) + 1
         # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path
         self._fitted_to_noise = objective_value <= cfg.ce.retry_factor * floor
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
@@ -247,7 +246,7 @@ class PhaseStepper:
             K = np.repeat(k[None, :], states.shape[0], axis=0)
             return simulation.simulate_batch(K, x_local, self.cfg, states)[0]
 
-        acc0, G = initial_state.response(simulate, st0, w)
+        acc0, G = initial_state.response(simulate, st0, w, initial_state.modes_for(self.cfg.vehicle))
         return st0, acc0, G
 
     def _corrected_state(self, k, x_local, target, w, state):
@@ -255,8 +254,9 @@ class PhaseStepper:
         r = (acc0 - target) * w
         delta = initial_state.correction(G, r)
         objective_value = float(np.sum((r + G @ delta) ** 2))
-        note = "start state corrected: " + initial_state.describe(delta)
-        return initial_state.perturbed(st0, delta), objective_value, note
+        modes = initial_state.modes_for(self.cfg.vehicle)
+        note = "start state corrected: " + initial_state.describe(delta, modes)
+        return initial_state.perturbed(st0, delta, modes), objective_value, note
 
     def _solve_sleepers(self, s_model, known, x_local, target, mask, state, sigma2, n_obj, correct):
         cfg, ph, sl = self.cfg, self.cfg.phases, self.cfg.sleepers
@@ -273,7 +273,7 @@ class PhaseStepper:
         if correct:  # the start-state correction, as for the template (one basis, at the start level)
             start = np.log(known[-1]) if have[-1] else np.log(cfg.ce.D_mean)
             _, _, G = self._state_response(profiles(np.full((1, ph.fitted), start))[0], x_local, state, w)
-            Q, sims = initial_state.basis(G), len(initial_state.MODES) + 1
+            Q, sims = initial_state.basis(G), len(initial_state.modes_for(self.cfg.vehicle)) + 1
 
         def residuals(u: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(profiles(u), x_local, cfg, state)
@@ -451,7 +451,7 @@ class PhaseStepper:
         if correct:
             # one basis for every candidate, from the template's start (no change on this baseline)
             _, _, G = self._state_response(profiles(sanitize(mean0[None, :]))[0], x_local, state, w)
-            Q, extra_sims = initial_state.basis(G), len(initial_state.MODES) + 1
+            Q, extra_sims = initial_state.basis(G), len(initial_state.modes_for(self.cfg.vehicle)) + 1
 
         def simulated_residuals(K: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(K, x_local, cfg, state)
@@ -691,7 +691,7 @@ class PhaseStepper:
     def _carry(self, state: np.ndarray, sp: PhaseSpec) -> None:
         ph = self.cfg.phases
         shifted = np.zeros_like(state)
-        nv = simulation.NV
+        nv = simulation.vehicle_dofs(self.cfg.vehicle)
         shifted[:, :nv] = state[:, :nv]
         moved = ph.kept * simulation.rail_dofs_per_sleeper(self.cfg.track)
         shifted[:, nv : state.shape[1] - moved] = state[:, nv + moved :]

@@ -1,11 +1,12 @@
 """Compiled, population-batched time integration of the coupled vehicle-track system.
 
 Why it is fast, with the physics unchanged:
-- The only time-varying part of the coupled stiffness is the contact spring, the rank-1 term
-  kc g g^T with g = e_wheelset - N(x). The rest of the effective stiffness K + a0 M + a1 C is
-  constant, block-diagonal (vehicle 3x3, rail banded, half-bandwidth 3) and is Cholesky-factored
-  once per candidate. Each step is then three banded triangular passes and a Sherman-Morrison
-  correction: O(n) work and no allocation inside the time loop.
+- The only time-varying part of the coupled stiffness is the contact springs, one rank-1 term
+  kc g g^T per wheelset with g = e_wheelset - N(x). The rest of the effective stiffness
+  K + a0 M + a1 C is constant, block-diagonal (the vehicle's small dense block, the rail banded
+  with half-bandwidth 3) and is factored once per candidate. Each step is then a forward pass of
+  the rail's right-hand side, one partial forward pass per contact, a Woodbury correction of rank
+  1 (half-bogie) or 2 (bogie) and one backward pass: O(n) work and no allocation in the time loop.
 - Candidates of a population are independent, so ``prange`` spreads them over the cores; the
   kernel is ``nogil`` so a calling thread does not hold the GIL while it runs.
 
@@ -23,8 +24,12 @@ linearly), the output being the state at the end of each sample:
 - scheme 1, Newmark average acceleration (trapezoidal, beta 1/4, gamma 1/2): equilibrium at t + h,
   second order, no numerical damping.
 
+The vehicle comes as arrays (tsma_ros/model/vehicle.py): diagonal mass Mv, suspension Kv and Cv,
+gravity Fv, the DOF of each wheelset on the rail with its offset behind the leading one, the
+static wheel loads, the sensor vector (measured acceleration = sensor . a) and kH.
+
 State layout: ``state[0] = u``, ``state[1] = v``, ``state[2] = a`` over the DOFs
-(carriage, bogie, wheelset, w0, r0, w1, r1, ...), displacements positive downwards.
+(the vehicle's nv, then the rail's w0, r0, w1, r1, ...), displacements positive downwards.
 """
 
 from __future__ import annotations
@@ -32,12 +37,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-NV = 3  # vehicle DOFs
 BW = 3  # rail half-bandwidth
-
-# indices of the vehicle parameter vector
-P_MC, P_MB, P_MW, P_CS, P_CP, P_KS, P_KP, P_KH, P_G = range(9)
 WILSON, NEWMARK = 0, 1
+MAX_CONTACTS = 4
 
 
 @njit(cache=True, nogil=True)
@@ -127,81 +129,120 @@ def _local_flex(xi: float, cflex: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def _static_state(k: np.ndarray, Kb: np.ndarray, veh: np.ndarray, x0: float, Le: float, m: int,
-                  cflex: float, u: np.ndarray) -> None:
-    """Static equilibrium under gravity: the vehicle's weight passes whole through the contact."""
+def _static_state(k: np.ndarray, Kb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray, Fv: np.ndarray,
+                  wheels: np.ndarray, offsets: np.ndarray, loads: np.ndarray, kH: float, x0: float,
+                  Le: float, m: int, cflex: float, u: np.ndarray) -> None:
+    """Static equilibrium under gravity. The wheel loads are statically determinate (given); the
+    rail deflects under them, each wheelset sits on its Hertzian spring, and the sprung DOFs follow
+    from the suspension's equilibrium with the wheelsets held there."""
+    nv = Mv.shape[0]
     nt = Kb.shape[0]
     n_nodes = nt // 2
+    nc = wheels.shape[0]
     A = Kb.copy()
     for i in range(k.shape[0]):
         A[2 * i * m, 0] += k[i]
     Lc = np.zeros_like(A)
     band_cholesky(A, Lc)
-    N = np.zeros(4)
-    d0, xi = _shape(x0, Le, n_nodes, N)
-    g = veh[P_G]
-    P = (veh[P_MC] + veh[P_MB] + veh[P_MW]) * g
+    N = np.zeros((nc, 4))
+    d0 = np.zeros(nc, dtype=np.int64)
+    xi = np.zeros(nc)
     ut = np.zeros(nt)
-    for j in range(4):
-        ut[d0 + j] = P * N[j]
+    for c in range(nc):
+        d0[c], xi[c] = _shape(x0 - offsets[c], Le, n_nodes, N[c])
+        for j in range(4):
+            ut[d0[c] + j] += loads[c] * N[c, j]
     band_solve(Lc, ut)
     for i in range(nt):
-        u[NV + i] = ut[i]
-    wr = P * _local_flex(xi, cflex)
-    for j in range(4):
-        wr += N[j] * ut[d0 + j]
-    u[2] = wr + P / veh[P_KH]
-    u[1] = u[2] + (veh[P_MC] + veh[P_MB]) * g / veh[P_KP]
-    u[0] = u[1] + veh[P_MC] * g / veh[P_KS]
+        u[nv + i] = ut[i]
+    is_wheel = np.zeros(nv, dtype=np.bool_)
+    for c in range(nc):
+        wr = loads[c] * _local_flex(xi[c], cflex)
+        for j in range(4):
+            wr += N[c, j] * ut[d0[c] + j]
+        u[wheels[c]] = wr + loads[c] / kH
+        is_wheel[wheels[c]] = True
+    free = np.flatnonzero(~is_wheel)
+    nf = free.shape[0]
+    Kf = np.empty((nf, nf))
+    rhs = np.empty(nf)
+    for a in range(nf):
+        rhs[a] = Fv[free[a]]
+        for c in range(nc):
+            rhs[a] -= Kv[free[a], wheels[c]] * u[wheels[c]]
+        for b in range(nf):
+            Kf[a, b] = Kv[free[a], free[b]]
+    sol = np.linalg.solve(Kf, rhs)
+    for a in range(nf):
+        u[free[a]] = sol[a]
 
 
 @njit(cache=True, nogil=True)
-def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, veh: np.ndarray,
-            x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
-            theta: float, state: np.ndarray, acc: np.ndarray, rec: np.ndarray) -> None:
-    """Step one candidate from ``state`` (updated in place) over positions x[0..T], sample by sample.
-
-    acc[t] receives the bogie acceleration at the end of sample t+1; rec, if it has T rows,
-    receives (carriage, bogie, wheelset, rail-under-wheel displacement, contact force) there.
-    """
-    nt = Kb.shape[0]
-    n_nodes = nt // 2
-    n = NV + nt
-    T = x.shape[0] - 1
-    record = rec.shape[0] == T
+def _coefficients(dt: float, sub: int, scheme: int, theta: float) -> tuple:
+    """(h, a0, a1, pa, pb, qa, qb, tc, b0, b1, b2) of the scheme: p = a0 u + pa v + pb a and
+    q = a1 u + qa v + qb a build the right-hand side; tc places the contact in the step."""
     h = dt / sub
-
     if scheme == WILSON:
         th = theta * h
         a0 = 6.0 / (th * th)
         a1 = 3.0 / th
-        pa, pb = 6.0 / th, 2.0  # p = a0 u + pa v + pb a
-        qa, qb = 2.0, th / 2.0  # q = a1 u + qa v + qb a
-        tc = theta  # where in the step the contact is placed
+        pa, pb = 6.0 / th, 2.0
+        qa, qb = 2.0, th / 2.0
+        tc = theta
     else:
         a0 = 4.0 / (h * h)
         a1 = 2.0 / h
         pa, pb = 4.0 / h, 1.0
         qa, qb = 1.0, 0.0
         tc = 1.0
-    b0 = a0 / theta
-    b1 = pa / theta
-    b2 = 1.0 - 3.0 / theta
+    return h, a0, a1, pa, pb, qa, qb, tc, a0 / theta, pa / theta, 1.0 - 3.0 / theta
 
-    mc, mb, mw = veh[P_MC], veh[P_MB], veh[P_MW]
-    cs, cp, ks, kp, kH = veh[P_CS], veh[P_CP], veh[P_KS], veh[P_KP], veh[P_KH]
-    g = veh[P_G]
 
-    # vehicle block of the effective stiffness, inverted once (3x3)
-    Av = np.zeros((3, 3))
-    Av[0, 0] = ks + a0 * mc + a1 * cs
-    Av[0, 1] = -ks - a1 * cs
-    Av[1, 0] = Av[0, 1]
-    Av[1, 1] = ks + kp + a0 * mb + a1 * (cs + cp)
-    Av[1, 2] = -kp - a1 * cp
-    Av[2, 1] = Av[1, 2]
-    Av[2, 2] = kp + a0 * mw + a1 * cp
-    Avi = np.linalg.inv(Av)
+@njit(cache=True, nogil=True)
+def _vehicle_inverse(Mv: np.ndarray, Kv: np.ndarray, Cv: np.ndarray, a0: float, a1: float) -> np.ndarray:
+    nv = Mv.shape[0]
+    Av = Kv + a1 * Cv
+    for i in range(nv):
+        Av[i, i] += a0 * Mv[i]
+    return np.linalg.inv(Av)
+
+
+@njit(cache=True, nogil=True)
+def _solve_small(A: np.ndarray, b: np.ndarray, n: int) -> None:
+    """Solve A[:n, :n] x = b[:n] in place in b (Gaussian elimination; n <= MAX_CONTACTS, A SPD)."""
+    for i in range(n):
+        for r in range(i + 1, n):
+            f = A[r, i] / A[i, i]
+            for c in range(i, n):
+                A[r, c] -= f * A[i, c]
+            b[r] -= f * b[i]
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for c in range(i + 1, n):
+            s -= A[i, c] * b[c]
+        b[i] = s / A[i, i]
+
+
+@njit(cache=True, nogil=True)
+def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray,
+            Cv: np.ndarray, Fv: np.ndarray, wheels: np.ndarray, offsets: np.ndarray, sensor: np.ndarray,
+            kH: float, x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
+            theta: float, state: np.ndarray, acc: np.ndarray, rec: np.ndarray) -> None:
+    """Step one candidate from ``state`` (updated in place) over positions x[0..T] of the leading
+    wheelset, sample by sample.
+
+    acc[t] receives the sensor's acceleration at the end of sample t+1; rec, if it has T rows,
+    receives (u[0], u[1], leading wheelset, rail under it, its contact force) there.
+    """
+    nv = Mv.shape[0]
+    nt = Kb.shape[0]
+    n_nodes = nt // 2
+    n = nv + nt
+    nc = wheels.shape[0]
+    T = x.shape[0] - 1
+    record = rec.shape[0] == T
+    h, a0, a1, pa, pb, qa, qb, tc, b0, b1, b2 = _coefficients(dt, sub, scheme, theta)
+    Avi = _vehicle_inverse(Mv, Kv, Cv, a0, a1)
 
     # rail block of the effective stiffness, factored once
     At = np.empty((nt, BW + 1))
@@ -220,31 +261,42 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, ve
     u = state[0]
     v = state[1]
     a = state[2]
-    p = np.empty(n)  # M(a0 u + pa v + pb a)
-    q = np.empty(n)  # C(a1 u + qa v + qb a)
+    p = np.empty(n)
+    q = np.empty(n)
     y = np.empty(n)
-    zt = np.zeros(nt)
-    N = np.zeros(4)
+    rv = np.empty(nv)
     s = np.empty(n)
+    W = np.zeros((nc, nt))
+    N = np.zeros((nc, 4))
+    d0 = np.zeros(nc, dtype=np.int64)
+    kc = np.empty(nc)
+    S = np.empty((MAX_CONTACTS, MAX_CONTACTS))
+    f = np.empty(MAX_CONTACTS)
 
     for t in range(T):
         for r in range(sub):
             for i in range(n):
                 p[i] = a0 * u[i] + pa * v[i] + pb * a[i]
                 q[i] = a1 * u[i] + qa * v[i] + qb * a[i]
-            # right-hand side R_hat = F + M p + C q, vehicle part
-            rv0 = mc * g + mc * p[0] + cs * (q[0] - q[1])
-            rv1 = mb * g + mb * p[1] + cs * (q[1] - q[0]) + cp * (q[1] - q[2])
-            rv2 = mw * g + mw * p[2] + cp * (q[2] - q[1])
-            for i in range(3):
-                y[i] = Avi[i, 0] * rv0 + Avi[i, 1] * rv1 + Avi[i, 2] * rv2
-            # rail part: banded consistent mass times p plus diagonal support damping times q
-            pr = p[NV:]
+            # vehicle: R = F + M p + C q, then y = Av^-1 R
+            for i in range(nv):
+                sm = Fv[i] + Mv[i] * p[i]
+                for j in range(nv):
+                    sm += Cv[i, j] * q[j]
+                rv[i] = sm
+            for i in range(nv):
+                sm = 0.0
+                for j in range(nv):
+                    sm += Avi[i, j] * rv[j]
+                y[i] = sm
+            # rail: banded consistent mass times p plus diagonal support damping times q
+            pr = p[nv:]
+            yr = y[nv:]
             for i in range(nt):
                 if BW <= i < nt - BW:  # interior rows without bound checks: most of the product
-                    y[NV + i] = (Mb[i, 0] * pr[i] + Mb[i, 1] * pr[i - 1] + Mb[i, 2] * pr[i - 2]
-                                 + Mb[i, 3] * pr[i - 3] + Mb[i + 1, 1] * pr[i + 1] + Mb[i + 2, 2] * pr[i + 2]
-                                 + Mb[i + 3, 3] * pr[i + 3])
+                    yr[i] = (Mb[i, 0] * pr[i] + Mb[i, 1] * pr[i - 1] + Mb[i, 2] * pr[i - 2]
+                             + Mb[i, 3] * pr[i - 3] + Mb[i + 1, 1] * pr[i + 1] + Mb[i + 2, 2] * pr[i + 2]
+                             + Mb[i + 3, 3] * pr[i + 3])
                 else:
                     sm = Mb[i, 0] * pr[i]
                     for d in range(1, BW + 1):
@@ -252,38 +304,48 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, ve
                             sm += Mb[i, d] * pr[i - d]
                         if i + d < nt:
                             sm += Mb[i + d, d] * pr[i + d]
-                    y[NV + i] = sm
+                    yr[i] = sm
             for i in range(n_sup):
-                y[NV + 2 * i * m] += c_sup[i] * q[NV + 2 * i * m]
-            # The rail's part in three passes of its Cholesky factor L (A = L L^T): v = L^-1 R and
-            # w = L^-1 N (from the contact's first DOF on), whose dot products give N.A^-1 R and
-            # N.A^-1 N for the Sherman-Morrison contact force f; then one backward pass of v + f w
-            # is the rail's displacement A^-1 (R + f N).
-            vr = y[NV:]
-            _forward(Lt, rdiag, vr, 0)
-
-            # contact where the scheme places equilibrium, g = e_wheel - N
+                yr[2 * i * m] += c_sup[i] * q[nv + 2 * i * m]
+            # The rail's part in passes of its Cholesky factor L (A = L L^T): v = L^-1 R and, per
+            # contact, w = L^-1 N (from the contact's first DOF on), whose dot products give
+            # N.A^-1 R and N.A^-1 N' for the contact forces f (a Woodbury correction); then one
+            # backward pass of v + sum f w is the rail's displacement A^-1 (R + sum f N).
+            _forward(Lt, rdiag, yr, 0)
             xt = x[t] + ((r + tc) / sub) * (x[t + 1] - x[t])
-            d0, xi = _shape(xt, Le, n_nodes, N)
-            kc = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
-            for j in range(4):
-                zt[d0 + j] = N[j]
-            for i in range(d0 + 4, nt):
-                zt[i] = 0.0
-            _forward(Lt, rdiag, zt, d0)
-            gy = y[2]
-            gz = Avi[2, 2]
-            for i in range(d0, nt):
-                gy -= zt[i] * vr[i]
-                gz += zt[i] * zt[i]
-            f = kc * gy / (1.0 + kc * gz)
-            for i in range(3):
-                s[i] = y[i] - f * Avi[i, 2]
-            for i in range(d0):
-                s[NV + i] = vr[i]
-            for i in range(d0, nt):
-                s[NV + i] = vr[i] + f * zt[i]
-            _backward(Lt, rdiag, s[NV:])
+            for c in range(nc):
+                d0[c], xi = _shape(xt - offsets[c], Le, n_nodes, N[c])
+                kc[c] = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
+                for j in range(4):
+                    W[c, d0[c] + j] = N[c, j]
+                for i in range(d0[c] + 4, nt):
+                    W[c, i] = 0.0
+                _forward(Lt, rdiag, W[c], d0[c])
+            for c in range(nc):
+                g = y[wheels[c]]
+                for i in range(d0[c], nt):
+                    g -= W[c, i] * yr[i]
+                f[c] = g
+                for e in range(c, nc):
+                    sm = Avi[wheels[c], wheels[e]]
+                    for i in range(max(d0[c], d0[e]), nt):
+                        sm += W[c, i] * W[e, i]
+                    S[c, e] = sm
+                    S[e, c] = sm
+                S[c, c] += 1.0 / kc[c]
+            _solve_small(S, f, nc)
+            for i in range(nv):
+                sm = y[i]
+                for c in range(nc):
+                    sm -= f[c] * Avi[i, wheels[c]]
+                s[i] = sm
+            sr = s[nv:]
+            for i in range(nt):
+                sr[i] = yr[i]
+            for c in range(nc):
+                for i in range(d0[c], nt):
+                    sr[i] += f[c] * W[c, i]
+            _backward(Lt, rdiag, sr)
 
             if scheme == WILSON:
                 for i in range(n):
@@ -297,24 +359,27 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, ve
                     v[i] += 0.5 * h * (an + a[i])
                     u[i] = s[i]
                     a[i] = an
-        acc[t] = a[1]
+        sm = 0.0
+        for i in range(nv):
+            sm += sensor[i] * a[i]
+        acc[t] = sm
         if record:
-            d0, xi = _shape(x[t + 1], Le, n_nodes, N)
+            dd, xi = _shape(x[t + 1] - offsets[0], Le, n_nodes, N[0])
             wn = 0.0
             for j in range(4):
-                wn += N[j] * u[NV + d0 + j]
-            kc = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
-            f = kc * (u[2] - wn)
+                wn += N[0, j] * u[nv + dd + j]
+            kk = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
+            fc = kk * (u[wheels[0]] - wn)
             rec[t, 0] = u[0]
             rec[t, 1] = u[1]
-            rec[t, 2] = u[2]
-            rec[t, 3] = wn + f * _local_flex(xi, cflex)
-            rec[t, 4] = f
+            rec[t, 2] = u[wheels[0]]
+            rec[t, 3] = wn + fc * _local_flex(xi, cflex)
+            rec[t, 4] = fc
 
 
 # Candidates stepped together in one loop: every triangular pass is a chain of dependent
-# multiply-adds, so one candidate alone waits on latency; LANES independent chains side by side
-# fill the vector units (numba vectorises the innermost loop over the lanes).
+# multiply-adds, so one candidate alone waits on latency; W independent chains side by side fill
+# the vector units (numba vectorises the innermost loop over the lanes).
 LANES = 16  # the widest group; smaller batches use narrower ones (lanes_for)
 
 
@@ -332,46 +397,21 @@ def lanes_for(P: int) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, veh: np.ndarray,
-               x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
+def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray,
+               Cv: np.ndarray, Fv: np.ndarray, wheels: np.ndarray, offsets: np.ndarray, sensor: np.ndarray,
+               kH: float, x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
                theta: float, st: np.ndarray, acc: np.ndarray) -> None:
-    """run_one for LANES candidates at once: K (LANES, N), st (3, n, LANES), acc (LANES, T).
-
-    The same operations in the same order as run_one, lane by lane."""
+    """run_one for W candidates at once: K (W, N), st (3, n, W), acc (W, T); the same operations in
+    the same order as run_one, lane by lane."""
     W = K.shape[0]
+    nv = Mv.shape[0]
     nt = Kb.shape[0]
     n_nodes = nt // 2
-    n = NV + nt
+    n = nv + nt
+    nc = wheels.shape[0]
     T = x.shape[0] - 1
-    h = dt / sub
-    if scheme == WILSON:
-        th = theta * h
-        a0 = 6.0 / (th * th)
-        a1 = 3.0 / th
-        pa, pb = 6.0 / th, 2.0
-        qa, qb = 2.0, th / 2.0
-        tc = theta
-    else:
-        a0 = 4.0 / (h * h)
-        a1 = 2.0 / h
-        pa, pb = 4.0 / h, 1.0
-        qa, qb = 1.0, 0.0
-        tc = 1.0
-    b0 = a0 / theta
-    b1 = pa / theta
-    b2 = 1.0 - 3.0 / theta
-    mc, mb, mw = veh[P_MC], veh[P_MB], veh[P_MW]
-    cs, cp, ks, kp, kH = veh[P_CS], veh[P_CP], veh[P_KS], veh[P_KP], veh[P_KH]
-    g = veh[P_G]
-    Av = np.zeros((3, 3))
-    Av[0, 0] = ks + a0 * mc + a1 * cs
-    Av[0, 1] = -ks - a1 * cs
-    Av[1, 0] = Av[0, 1]
-    Av[1, 1] = ks + kp + a0 * mb + a1 * (cs + cp)
-    Av[1, 2] = -kp - a1 * cp
-    Av[2, 1] = Av[1, 2]
-    Av[2, 2] = kp + a0 * mw + a1 * cp
-    Avi = np.linalg.inv(Av)
+    h, a0, a1, pa, pb, qa, qb, tc, b0, b1, b2 = _coefficients(dt, sub, scheme, theta)
+    Avi = _vehicle_inverse(Mv, Kv, Cv, a0, a1)
 
     n_sup = K.shape[1]
     L = np.zeros((nt, BW + 1, W))
@@ -398,14 +438,16 @@ def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray,
     q = np.empty((n, W))
     y = np.empty((n, W))
     sv = np.empty((n, W))
-    zt = np.zeros((nt, W))
-    N = np.zeros(4)
-    gy = np.empty(W)
-    gz = np.empty(W)
-    f = np.empty(W)
-    yr = y[NV:]
-    sr = sv[NV:]
-    pr = p[NV:]
+    rv = np.empty((nv, W))
+    Wc = np.zeros((nc, nt, W))
+    N = np.zeros((nc, 4))
+    d0 = np.zeros(nc, dtype=np.int64)
+    kc = np.empty(nc)
+    S = np.empty((W, MAX_CONTACTS, MAX_CONTACTS))
+    f = np.empty((W, MAX_CONTACTS))
+    yr = y[nv:]
+    sr = sv[nv:]
+    pr = p[nv:]
 
     for t in range(T):
         for r in range(sub):
@@ -413,12 +455,21 @@ def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray,
                 for c in range(W):
                     p[i, c] = a0 * u[i, c] + pa * v[i, c] + pb * a[i, c]
                     q[i, c] = a1 * u[i, c] + qa * v[i, c] + qb * a[i, c]
-            for c in range(W):
-                rv0 = mc * g + mc * p[0, c] + cs * (q[0, c] - q[1, c])
-                rv1 = mb * g + mb * p[1, c] + cs * (q[1, c] - q[0, c]) + cp * (q[1, c] - q[2, c])
-                rv2 = mw * g + mw * p[2, c] + cp * (q[2, c] - q[1, c])
-                for i in range(3):
-                    y[i, c] = Avi[i, 0] * rv0 + Avi[i, 1] * rv1 + Avi[i, 2] * rv2
+            for i in range(nv):
+                for c in range(W):
+                    rv[i, c] = Fv[i] + Mv[i] * p[i, c]
+                for j in range(nv):
+                    cij = Cv[i, j]
+                    if cij != 0.0:
+                        for c in range(W):
+                            rv[i, c] += cij * q[j, c]
+            for i in range(nv):
+                for c in range(W):
+                    y[i, c] = 0.0
+                for j in range(nv):
+                    aij = Avi[i, j]
+                    for c in range(W):
+                        y[i, c] += aij * rv[j, c]
             for i in range(nt):
                 if BW <= i < nt - BW:
                     for c in range(W):
@@ -437,36 +488,53 @@ def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray,
             for i in range(n_sup):
                 j = 2 * i * m
                 for c in range(W):
-                    yr[j, c] += c_sup[i] * q[NV + j, c]
+                    yr[j, c] += c_sup[i] * q[nv + j, c]
             _forward_lanes(L, rd, yr, 0)
 
             xt = x[t] + ((r + tc) / sub) * (x[t + 1] - x[t])
-            d0, xi = _shape(xt, Le, n_nodes, N)
-            kc = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
-            for j in range(4):
+            for e in range(nc):
+                d0[e], xi = _shape(xt - offsets[e], Le, n_nodes, N[e])
+                kc[e] = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
+                we = Wc[e]
+                for j in range(4):
+                    for c in range(W):
+                        we[d0[e] + j, c] = N[e, j]
+                for i in range(d0[e] + 4, nt):
+                    for c in range(W):
+                        we[i, c] = 0.0
+                _forward_lanes(L, rd, we, d0[e])
+            for e in range(nc):
                 for c in range(W):
-                    zt[d0 + j, c] = N[j]
-            for i in range(d0 + 4, nt):
+                    f[c, e] = y[wheels[e], c]
+                for i in range(d0[e], nt):
+                    for c in range(W):
+                        f[c, e] -= Wc[e, i, c] * yr[i, c]
+                for g in range(e, nc):
+                    base = Avi[wheels[e], wheels[g]]
+                    for c in range(W):
+                        S[c, e, g] = base
+                    for i in range(max(d0[e], d0[g]), nt):
+                        for c in range(W):
+                            S[c, e, g] += Wc[e, i, c] * Wc[g, i, c]
+                    for c in range(W):
+                        S[c, g, e] = S[c, e, g]
                 for c in range(W):
-                    zt[i, c] = 0.0
-            _forward_lanes(L, rd, zt, d0)
+                    S[c, e, e] += 1.0 / kc[e]
             for c in range(W):
-                gy[c] = y[2, c]
-                gz[c] = Avi[2, 2]
-            for i in range(d0, nt):
+                _solve_small(S[c], f[c], nc)
+            for i in range(nv):
                 for c in range(W):
-                    gy[c] -= zt[i, c] * yr[i, c]
-                    gz[c] += zt[i, c] * zt[i, c]
-            for c in range(W):
-                f[c] = kc * gy[c] / (1.0 + kc * gz[c])
-                for i in range(3):
-                    sv[i, c] = y[i, c] - f[c] * Avi[i, 2]
-            for i in range(d0):
+                    sm = y[i, c]
+                    for e in range(nc):
+                        sm -= f[c, e] * Avi[i, wheels[e]]
+                    sv[i, c] = sm
+            for i in range(nt):
                 for c in range(W):
                     sr[i, c] = yr[i, c]
-            for i in range(d0, nt):
-                for c in range(W):
-                    sr[i, c] = yr[i, c] + f[c] * zt[i, c]
+            for e in range(nc):
+                for i in range(d0[e], nt):
+                    for c in range(W):
+                        sr[i, c] += f[c, e] * Wc[e, i, c]
             _backward_lanes(L, rd, sr)
 
             if scheme == WILSON:
@@ -484,7 +552,10 @@ def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray,
                         u[i, c] = sv[i, c]
                         a[i, c] = an
         for c in range(W):
-            acc[c, t] = a[1, c]
+            sm = 0.0
+            for i in range(nv):
+                sm += sensor[i] * a[i, c]
+            acc[c, t] = sm
 
 
 @njit(cache=True, nogil=True)
@@ -520,11 +591,13 @@ def _backward_lanes(L: np.ndarray, rd: np.ndarray, b: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, veh: np.ndarray,
-              x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
-              theta: float, states: np.ndarray, static_start: bool, acc: np.ndarray) -> None:
-    """Run every candidate profile K[p] from states[p] (or from static equilibrium), LANES at a
-    time; the last group is padded with copies of the last candidate."""
+def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray,
+              Cv: np.ndarray, Fv: np.ndarray, wheels: np.ndarray, offsets: np.ndarray, loads: np.ndarray,
+              sensor: np.ndarray, kH: float, x: np.ndarray, Le: float, m: int, cflex: float, dt: float,
+              sub: int, scheme: int, theta: float, states: np.ndarray, static_start: bool,
+              acc: np.ndarray) -> None:
+    """Run every candidate profile K[p] from states[p] (or from static equilibrium), in groups of
+    lanes_for(P); the last group is padded with copies of the last candidate."""
     P = K.shape[0]
     n = states.shape[2]
     T = x.shape[0] - 1
@@ -536,8 +609,10 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
                 for r in range(3):
                     for i in range(n):
                         states[idx, r, i] = 0.0
-                _static_state(K[idx], Kb, veh, x[0], Le, m, cflex, states[idx, 0])
-            run_one(K[idx], c_sup, Kb, Mb, veh, x, Le, m, cflex, dt, sub, scheme, theta, states[idx], acc[idx], rec)
+                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex,
+                              states[idx, 0])
+            run_one(K[idx], c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, dt, sub,
+                    scheme, theta, states[idx], acc[idx], rec)
         return
     groups = (P + W - 1) // W
     for grp in prange(groups):
@@ -551,13 +626,15 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
                 for r in range(3):
                     for i in range(n):
                         states[idx, r, i] = 0.0
-                _static_state(K[idx], Kb, veh, x[0], Le, m, cflex, states[idx, 0])
+                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex,
+                              states[idx, 0])
         for c in range(W):
             idx = min(grp * W + c, P - 1)
             for r in range(3):
                 for i in range(n):
                     st[r, i, c] = states[idx, r, i]
-        _run_lanes(Kg, c_sup, Kb, Mb, veh, x, Le, m, cflex, dt, sub, scheme, theta, st, ag)
+        _run_lanes(Kg, c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, dt, sub,
+                   scheme, theta, st, ag)
         for c in range(W):
             idx = grp * W + c
             if idx < P:
@@ -569,8 +646,9 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
 
 
 @njit(cache=True, nogil=True)
-def static_state(k: np.ndarray, Kb: np.ndarray, veh: np.ndarray, x0: float, Le: float, m: int,
-                 cflex: float) -> np.ndarray:
-    u = np.zeros(NV + Kb.shape[0])
-    _static_state(k, Kb, veh, x0, Le, m, cflex, u)
+def static_state(k: np.ndarray, Kb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray, Fv: np.ndarray,
+                 wheels: np.ndarray, offsets: np.ndarray, loads: np.ndarray, kH: float, x0: float, Le: float,
+                 m: int, cflex: float) -> np.ndarray:
+    u = np.zeros(Mv.shape[0] + Kb.shape[0])
+    _static_state(k, Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x0, Le, m, cflex, u)
     return u

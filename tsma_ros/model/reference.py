@@ -15,35 +15,49 @@ from . import rail, vehicle
 
 def coupled_matrices(k: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Global M, C and the contact-free K of vehicle plus rail."""
+    vm = vehicle.model(cfg.vehicle)
     N = k.size
-    n = 3 + 2 * rail.n_nodes(cfg.track, N)
+    nv = vm.nv
+    n = nv + 2 * rail.n_nodes(cfg.track, N)
     M = np.zeros((n, n))
     C = np.zeros((n, n))
     K = np.zeros((n, n))
-    M[:3, :3] = vehicle.mass_matrix(cfg.vehicle)
-    C[:3, :3] = vehicle.damping_matrix(cfg.vehicle)
-    K[:3, :3] = vehicle.stiffness_matrix(cfg.vehicle)
-    M[3:, 3:] = rail.beam_mass_dense(cfg.track, N)
-    K[3:, 3:] = rail.beam_stiffness_dense(cfg.track, N)
-    w = 3 + rail.support_dofs(cfg.track, N)
+    M[:nv, :nv] = np.diag(vm.M)
+    C[:nv, :nv] = vm.C
+    K[:nv, :nv] = vm.K
+    M[nv:, nv:] = rail.beam_mass_dense(cfg.track, N)
+    K[nv:, nv:] = rail.beam_stiffness_dense(cfg.track, N)
+    w = nv + rail.support_dofs(cfg.track, N)
     K[w, w] += k
     C[w, w] += cfg.track.support_damping
     return M, C, K
 
 
 def contact_stiffness(x: float, N: int, cfg: Config) -> np.ndarray:
-    """The contact spring kH, in series with the rail's load-point flexibility, as a full matrix."""
-    g = np.zeros(3 + 2 * rail.n_nodes(cfg.track, N))
-    g[2] = 1.0
-    g[3:] = -rail.contact_vector(x, N, cfg.track)
-    kc = 1.0 / (1.0 / cfg.vehicle.kH + rail.load_point_flexibility(x, cfg.track))
-    return kc * np.outer(g, g)
+    """Every wheelset's contact spring kH, in series with the rail's load-point flexibility, as a
+    full matrix; x is the leading wheelset's position."""
+    vm = vehicle.model(cfg.vehicle)
+    n = vm.nv + 2 * rail.n_nodes(cfg.track, N)
+    out = np.zeros((n, n))
+    for w, off in zip(vm.wheels, vm.offsets, strict=True):
+        g = np.zeros(n)
+        g[w] = 1.0
+        g[vm.nv:] = -rail.contact_vector(x - off, N, cfg.track)
+        kc = 1.0 / (1.0 / vm.kH + rail.load_point_flexibility(x - off, cfg.track))
+        out += kc * np.outer(g, g)
+    return out
+
+
+def _gravity(cfg: Config, n: int) -> np.ndarray:
+    vm = vehicle.model(cfg.vehicle)
+    F = np.zeros(n)
+    F[: vm.nv] = vm.F
+    return F
 
 
 def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
     _, _, K = coupled_matrices(k, cfg)
-    F = np.zeros(K.shape[0])
-    F[:3] = vehicle.gravity_load(cfg.vehicle)
+    F = _gravity(cfg, K.shape[0])
     state = np.zeros((3, K.shape[0]))
     state[0] = np.linalg.solve(K + contact_stiffness(x0, k.size, cfg), F)
     return state
@@ -55,8 +69,7 @@ def _wilson(state, x0, x1, k, cfg, h):
     K = K + contact_stiffness(x0 + th * (x1 - x0), k.size, cfg)
     u, v, a = state
     tdt = th * h
-    F = np.zeros(K.shape[0])
-    F[:3] = vehicle.gravity_load(cfg.vehicle)
+    F = _gravity(cfg, K.shape[0])
     Khat = K + 6 / tdt**2 * M + 3 / tdt * C
     Rhat = F + M @ (6 / tdt**2 * u + 6 / tdt * v + 2 * a) + C @ (3 / tdt * u + 2 * v + tdt / 2 * a)
     u_th = np.linalg.solve(Khat, Rhat)
@@ -72,8 +85,7 @@ def _newmark(state, x0, x1, k, cfg, h):
     M, C, K = coupled_matrices(k, cfg)
     K = K + contact_stiffness(x1, k.size, cfg)
     u, v, a = state
-    F = np.zeros(K.shape[0])
-    F[:3] = vehicle.gravity_load(cfg.vehicle)
+    F = _gravity(cfg, K.shape[0])
     # a1 = 4/h^2 (u1 - u) - 4/h v - a ; v1 = 2/h (u1 - u) - v
     Khat = K + 4 / h**2 * M + 2 / h * C
     Rhat = F + M @ (4 / h**2 * u + 4 / h * v + a) + C @ (2 / h * u + v)
@@ -97,10 +109,11 @@ def step(state: np.ndarray, x0: float, x1: float, k: np.ndarray, cfg: Config) ->
 def simulate(
     k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Bogie acceleration at samples 1..T and the final state."""
+    """The sensor's acceleration at samples 1..T and the final state."""
+    sensor = vehicle.model(cfg.vehicle).sensor
     st = static_state(k, x[0], cfg) if state is None else np.array(state, dtype=float)
     acc = np.empty(x.size - 1)
     for t in range(x.size - 1):
         st = step(st, x[t], x[t + 1], k, cfg)
-        acc[t] = st[2, 1]
+        acc[t] = float(sensor @ st[2, : sensor.size])
     return acc, st

@@ -1,8 +1,9 @@
 """Coupled vehicle-track interaction (Section 2.3): the Python face of the compiled kernel.
 
-Positions are local to the modelled beam (0 at its first sleeper) and given per time step, so the
-vehicle can be driven by any position-time history; ``constant_speed_positions`` makes the
-constant-speed one the paper uses.
+Positions are those of the leading (measuring) wheelset, local to the modelled beam (0 at its first
+sleeper) and given per time step, so the vehicle can be driven by any position-time history;
+``constant_speed_positions`` makes the constant-speed one the paper uses. A bogie's trailing
+wheelset runs ``vehicle.wheelbase`` behind.
 """
 
 from __future__ import annotations
@@ -12,23 +13,29 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..config import GRAVITY, Config, Track, Vehicle
-from . import kernel, rail
-
-NV = kernel.NV
+from ..config import Config, Track, Vehicle
+from . import kernel, rail, vehicle
 
 
 class SimulationError(RuntimeError):
     """The simulation was asked for something outside the model (vehicle off the beam, bad k)."""
 
 
-def vehicle_vector(v: Vehicle) -> np.ndarray:
-    vec = np.empty(9)
-    vec[kernel.P_MC], vec[kernel.P_MB], vec[kernel.P_MW] = v.mc, v.mb, v.mw
-    vec[kernel.P_CS], vec[kernel.P_CP] = v.cs, v.cp
-    vec[kernel.P_KS], vec[kernel.P_KP], vec[kernel.P_KH] = v.ks, v.kp, v.kH
-    vec[kernel.P_G] = GRAVITY
-    return vec
+@lru_cache(maxsize=32)
+def _vehicle(v: Vehicle) -> vehicle.VehicleModel:
+    vm = vehicle.model(v)
+    for arr in (vm.M, vm.K, vm.C, vm.F, vm.wheels, vm.offsets, vm.wheel_loads, vm.sensor):
+        arr.setflags(write=False)
+    return vm
+
+
+def vehicle_dofs(v: Vehicle) -> int:
+    return _vehicle(v).nv
+
+
+def _veh_args(v: Vehicle) -> tuple:
+    vm = _vehicle(v)
+    return vm.M, vm.K, vm.C, vm.F, vm.wheels.astype(np.int64), vm.offsets
 
 
 @lru_cache(maxsize=32)
@@ -39,8 +46,8 @@ def _bands(track: Track, n_sleepers: int) -> tuple[np.ndarray, np.ndarray]:
     return Kb, Mb
 
 
-def n_dofs(n_sleepers: int, track: Track) -> int:
-    return NV + 2 * rail.n_nodes(track, n_sleepers)
+def n_dofs(n_sleepers: int, cfg: Config) -> int:
+    return vehicle_dofs(cfg.vehicle) + 2 * rail.n_nodes(cfg.track, n_sleepers)
 
 
 def rail_dofs_per_sleeper(track: Track) -> int:
@@ -65,23 +72,27 @@ def constant_speed_positions(x0: float, speed: float, n_steps: int, dt: float) -
     return x0 + speed * dt * np.arange(n_steps + 1)
 
 
-def _check(k: np.ndarray, x: np.ndarray, n_sleepers: int, Ls: float) -> None:
+def _check(k: np.ndarray, x: np.ndarray, n_sleepers: int, cfg: Config) -> None:
+    Ls = cfg.track.sleeper_spacing
     if n_sleepers < 2:
         raise SimulationError("the modelled rail needs at least two sleepers")
     if not np.all(np.isfinite(k)) or np.any(k <= 0):
         raise SimulationError("support stiffness must be finite and > 0")
-    if x.size < 2 or x.min() < 0 or x.max() > (n_sleepers - 1) * Ls:
+    behind = float(np.max(_vehicle(cfg.vehicle).offsets))
+    if x.size < 2 or x.min() - behind < 0 or x.max() > (n_sleepers - 1) * Ls:
         raise SimulationError(
-            f"vehicle positions {x.min():.3f}..{x.max():.3f} m leave the beam (0..{(n_sleepers - 1) * Ls:.3f} m)"
-        )
+            f"vehicle positions {x.min() - behind:.3f}..{x.max():.3f} m leave the beam "
+            f"(0..{(n_sleepers - 1) * Ls:.3f} m)")
 
 
 def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
     """State (u, v, a) at rest in static equilibrium with the contact at x0."""
     k = np.ascontiguousarray(k, dtype=float)
     Kb, _ = _bands(cfg.track, k.size)
-    state = np.zeros((3, n_dofs(k.size, cfg.track)))
-    state[0] = kernel.static_state(k, Kb, vehicle_vector(cfg.vehicle), float(x0), *_mesh(cfg.track))
+    vm = _vehicle(cfg.vehicle)
+    state = np.zeros((3, n_dofs(k.size, cfg)))
+    state[0] = kernel.static_state(k, Kb, vm.M, vm.K, vm.F, vm.wheels.astype(np.int64), vm.offsets, vm.wheel_loads,
+                                   vm.kH, float(x0), *_mesh(cfg.track))
     return state
 
 
@@ -89,9 +100,9 @@ def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
 class Run:
     """One simulated crossing: outputs at steps 1..T and the state after the last step."""
 
-    bogie_acc: np.ndarray  # (T,) downward bogie acceleration, m/s^2
-    displacements: np.ndarray  # (T, 4) carriage, bogie, wheelset, rail under the wheel, m
-    contact_force: np.ndarray  # (T,) N, compression positive
+    bogie_acc: np.ndarray  # (T,) downward acceleration at the sensor, m/s^2
+    displacements: np.ndarray  # (T, 4) carriage, bogie frame, leading wheelset, rail under it, m
+    contact_force: np.ndarray  # (T,) N at the leading wheelset, compression positive
     state: np.ndarray  # (3, n) final u, v, a
 
 
@@ -99,14 +110,15 @@ def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None
     """Simulate one profile k (N/m per sleeper) over positions x[0..T]; static start if no state."""
     k = np.ascontiguousarray(k, dtype=float)
     x = np.ascontiguousarray(x, dtype=float)
-    _check(k, x, k.size, cfg.track.sleeper_spacing)
+    _check(k, x, k.size, cfg)
     Kb, Mb = _bands(cfg.track, k.size)
     st = static_state(k, x[0], cfg) if state is None else np.array(state, dtype=float, copy=True)
     T = x.size - 1
     acc = np.zeros(T)
     rec = np.zeros((T, 5))
     c_sup = np.full(k.size, cfg.track.support_damping)
-    kernel.run_one(k, c_sup, Kb, Mb, vehicle_vector(cfg.vehicle), x, *_mesh(cfg.track), *_scheme(cfg),
+    vm = _vehicle(cfg.vehicle)
+    kernel.run_one(k, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.sensor, vm.kH, x, *_mesh(cfg.track), *_scheme(cfg),
                    st, acc, rec)
     return Run(acc, rec[:, :4].copy(), rec[:, 4].copy(), st)
 
@@ -140,9 +152,9 @@ def simulate_batch(
     K = np.ascontiguousarray(K, dtype=float)
     x = np.ascontiguousarray(x, dtype=float)
     P, N = K.shape
-    _check(K, x, N, cfg.track.sleeper_spacing)
+    _check(K, x, N, cfg)
     Kb, Mb = _bands(cfg.track, N)
-    n = n_dofs(N, cfg.track)
+    n = n_dofs(N, cfg)
     if states is None:
         st = np.zeros((P, 3, n))
         static = True
@@ -153,6 +165,7 @@ def simulate_batch(
         static = False
     acc = np.empty((P, x.size - 1))
     c_sup = np.full(N, cfg.track.support_damping)
-    kernel.run_batch(K, c_sup, Kb, Mb, vehicle_vector(cfg.vehicle), x, *_mesh(cfg.track), *_scheme(cfg),
-                     st, static, acc)
+    vm = _vehicle(cfg.vehicle)
+    kernel.run_batch(K, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.wheel_loads, vm.sensor, vm.kH, x,
+                     *_mesh(cfg.track), *_scheme(cfg), st, static, acc)
     return acc, st
