@@ -74,11 +74,37 @@ def response(simulate: Callable[[np.ndarray], np.ndarray], state: np.ndarray,
     return acc[0], ((acc[1:] - acc[:1]) / steps[:, None]).T * weight[:, None]
 
 
-def basis(G: np.ndarray) -> np.ndarray:
-    """An orthonormal basis of G's columns (rank-revealing: a column the window cannot see drops)."""
-    U, s, _ = np.linalg.svd(G, full_matrices=False)
-    keep = s > 1e-9 * s[0] if s.size and s[0] > 0 else np.zeros(s.size, dtype=bool)
-    return U[:, keep]
+# What a state error can plausibly be, per mode row: tens of micrometres and about a millimetre
+# per second (what a template fit on wandering track carried over, docs/method.md); for the frame's
+# pitch the same over a 1 m lever (rad, rad/s). A direction of the correction that the window
+# determines no better than this is left alone: fitting it would only take up signal.
+PRIOR = {0: 30e-6, 1: 1e-3}
+
+
+def prior_scale(modes: tuple[tuple[int, int], ...] = MODES) -> np.ndarray:
+    return np.array([PRIOR[row] for row, _ in modes])
+
+
+def _kept(G: np.ndarray, scale: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """SVD of G with its columns in prior units (G scale, in noise units), the directions the data
+    determine better than the prior: singular value above 1 (a scale of None keeps every direction
+    the window can see at all)."""
+    Gs = G if scale is None else G * scale[None, :]
+    U, s, Vt = np.linalg.svd(Gs, full_matrices=False)
+    if not s.size or s[0] <= 0:
+        keep = np.zeros(s.size, dtype=bool)
+    elif scale is None:
+        keep = s > 1e-9 * s[0]
+    else:
+        keep = s > 1.0
+    return U[:, keep], s[keep], Vt[keep]
+
+
+def basis(G: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+    """An orthonormal basis of the correctable part of G's columns (rank-revealing: a direction the
+    window cannot see, or with ``scale`` (prior std over noise std per column) one it sees no better
+    than the prior, drops)."""
+    return _kept(G, scale)[0]
 
 
 def project_out(R: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -86,7 +112,10 @@ def project_out(R: np.ndarray, Q: np.ndarray) -> np.ndarray:
     return R - (R @ Q) @ Q.T
 
 
-def correction(G: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """The correction that minimises |r + G delta|^2."""
-    delta, *_ = np.linalg.lstsq(G, -r, rcond=1e-9)
-    return delta
+def correction(G: np.ndarray, r: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+    """The correction that minimises |r + G delta|^2 over the directions ``basis`` keeps."""
+    if scale is None:
+        delta, *_ = np.linalg.lstsq(G, -r, rcond=1e-9)
+        return delta
+    U, s, Vt = _kept(G, scale)
+    return scale * (Vt.T @ ((U.T @ -r) / s))

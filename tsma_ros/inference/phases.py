@@ -210,7 +210,8 @@ class PhaseStepper:
                 sp, s_model, known, x_local, target, mask, state, sigma2, floor, correct)
         if correct:
             # the winner's own exact correction (the search used one basis for all candidates)
-            state, objective_value, note = self._corrected_state(best_k, x_local, target, np.sqrt(mask), state)
+            state, objective_value, note = self._corrected_state(best_k, x_local, target, np.sqrt(mask), state,
+                                                                 float(np.sqrt(sigma2)))
             notes.append(note)
             sims += len(initial_state.modes_for(self.cfg.vehicle)) + 1
         # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path
@@ -249,10 +250,15 @@ class PhaseStepper:
         acc0, G = initial_state.response(simulate, st0, w, initial_state.modes_for(self.cfg.vehicle))
         return st0, acc0, G
 
-    def _corrected_state(self, k, x_local, target, w, state):
+    def _scale(self, noise_sd: float) -> np.ndarray:
+        """The prior of each corrected mode over the noise, in the units of a G weighted by
+        sqrt(mask) / noise_sd."""
+        return initial_state.prior_scale(initial_state.modes_for(self.cfg.vehicle)) / noise_sd
+
+    def _corrected_state(self, k, x_local, target, w, state, noise_sd):
         st0, acc0, G = self._state_response(k, x_local, state, w)
         r = (acc0 - target) * w
-        delta = initial_state.correction(G, r)
+        delta = initial_state.correction(G, r, self._scale(noise_sd))
         objective_value = float(np.sum((r + G @ delta) ** 2))
         modes = initial_state.modes_for(self.cfg.vehicle)
         note = "start state corrected: " + initial_state.describe(delta, modes)
@@ -273,7 +279,7 @@ class PhaseStepper:
         if correct:  # the start-state correction, as for the template (one basis, at the start level)
             start = np.log(known[-1]) if have[-1] else np.log(cfg.ce.D_mean)
             _, _, G = self._state_response(profiles(np.full((1, ph.fitted), start))[0], x_local, state, w)
-            Q, sims = initial_state.basis(G), len(initial_state.modes_for(self.cfg.vehicle)) + 1
+            Q, sims = initial_state.basis(G, self._scale(1.0)), len(initial_state.modes_for(self.cfg.vehicle)) + 1
 
         def residuals(u: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(profiles(u), x_local, cfg, state)
@@ -451,7 +457,8 @@ class PhaseStepper:
         if correct:
             # one basis for every candidate, from the template's start (no change on this baseline)
             _, _, G = self._state_response(profiles(sanitize(mean0[None, :]))[0], x_local, state, w)
-            Q, extra_sims = initial_state.basis(G), len(initial_state.modes_for(self.cfg.vehicle)) + 1
+            Q, extra_sims = (initial_state.basis(G, self._scale(float(np.sqrt(sigma2)))),
+                             len(initial_state.modes_for(self.cfg.vehicle)) + 1)
 
         def simulated_residuals(K: np.ndarray) -> np.ndarray:
             acc, _ = simulation.simulate_batch(K, x_local, cfg, state)
