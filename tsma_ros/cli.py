@@ -13,6 +13,7 @@ from pathlib import Path
 from .config import SOLVERS, ConfigError, load_config, validate
 from .io.bag_reader import BagError
 from .profiles import ProfileError
+from .trackmap.store import StoreError
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 
@@ -21,7 +22,7 @@ class UsageError(ValueError):
     """A command-line mistake: reported in one line, exit status 2."""
 
 
-USER_ERRORS = (UsageError, ProfileError, BagError, ConfigError)
+USER_ERRORS = (UsageError, ProfileError, BagError, ConfigError, StoreError)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -80,8 +81,38 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.force and args.resume:
         raise UsageError("--force starts again and --resume continues: give one of them")
     summary = replay(args.bag, out, cfg, seed=args.seed, imu_topic=args.imu_topic, odom_topic=args.odom_topic,
-                     solver=args.solver, progress=not args.quiet, resume=args.resume, imu_frame=args.imu_frame)
+                     solver=args.solver, progress=not args.quiet, resume=args.resume, imu_frame=args.imu_frame,
+                     map_db=args.map, track_id=args.track_id, vehicle_id=args.vehicle_id)
     print(summary.line())
+    return EXIT_OK
+
+
+def cmd_map(args: argparse.Namespace) -> int:
+    from .config import Track
+    from .trackmap import service
+    from .trackmap.store import PASS_COLUMNS, MapStore
+
+    store = MapStore(args.db, create=False)
+    try:
+        store.require_track(args.track_id)
+        spacing = Track().sleeper_spacing
+        if args.what == "passes":
+            rows = [[getattr(p, c) for c in PASS_COLUMNS] for p in store.passes(args.track_id)]
+            service.write_csv(args.out, PASS_COLUMNS, rows)
+        elif args.what == "export":
+            f = service.fused(store, args.track_id, spacing, since=args.since, until=args.until)
+            ok = f.passes > 0
+            service.write_csv(args.out, ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m", "passes"],
+                              [[f"{c:.6g}", f"{k:.9g}", f"{s:.6g}", int(n)] for c, k, s, n in
+                               zip(f.chainage[ok], f.stiffness[ok], f.stddev[ok], f.passes[ok], strict=True)])
+        else:
+            alerts = service.refresh_alerts(store, args.track_id, spacing)
+            cols = ["chainage_m", "start_m", "end_m", "kind", "change_fraction", "z", "first_seen_utc",
+                    "last_seen_utc"]
+            service.write_csv(args.out, cols, [[a[c] for c in cols] for a in alerts])
+        print(f"tsma map {args.what}: {args.track_id} -> {args.out}")
+    finally:
+        store.close()
     return EXIT_OK
 
 
@@ -141,7 +172,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", action="store_true",
                    help="continue an output folder an interrupted replay left: its phases are not recorded again")
     r.add_argument("--quiet", action="store_true")
+    r.add_argument("--map", default=None, help="ingest the pass into this track map (SQLite, e.g. tsma_map.sqlite)")
+    r.add_argument("--track-id", default=None, help="the track the pass belongs to (with --map)")
+    r.add_argument("--vehicle-id", default="", help="the vehicle that recorded the pass (with --map)")
     r.set_defaults(func=cmd_replay)
+
+    mp = sub.add_parser("map", help="read the track map: passes, the fused profile, alerts")
+    mp.add_argument("what", choices=["passes", "export", "alerts"])
+    mp.add_argument("db")
+    mp.add_argument("--track-id", required=True)
+    mp.add_argument("--out", required=True)
+    mp.add_argument("--since", default=None, help="export: passes from this UTC time (ISO 8601)")
+    mp.add_argument("--until", default=None, help="export: passes up to this UTC time (ISO 8601)")
+    mp.set_defaults(func=cmd_map)
 
     e = sub.add_parser("evaluate", help="the paper's Section 4 studies -> docs/evaluation.md")
     e.add_argument("--quick", action="store_true", help="shorter tracks and fewer repeats")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .config import Config
 from .io import bag_reader, measurements
 from .io.outputs import OutputDir, plot_profile
@@ -45,9 +47,19 @@ def load(bag: str | Path, cfg: Config, imu_topic: str, odom_topic: str, imu_fram
 
 def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_topic: str = "/bogie/imu",
            odom_topic: str = "/odom", solver: str = "ce", progress: bool = True, resume: bool = False,
-           imu_frame: str | None = None) -> Summary:
+           imu_frame: str | None = None, map_db: str | Path | None = None, track_id: str | None = None,
+           vehicle_id: str = "") -> Summary:
     """Infer a bag into ``out``. With ``resume`` an output folder left by an interrupted replay
-    of the same bag is continued: phases it holds are not recorded again."""
+    of the same bag is continued: phases it holds are not recorded again. With ``map_db`` the
+    pass is ingested into the track map under ``track_id`` when the replay ends (one transaction:
+    the pass is the bag)."""
+    store = None
+    if map_db is not None:
+        from .trackmap.store import MapStore, StoreError
+
+        if not track_id:
+            raise StoreError("--map needs --track-id")
+        store = MapStore(map_db)  # a newer schema or a file that is no store fails here, before the work
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not resume:
         raise bag_reader.BagError(f"output folder '{out}' is not empty (use --force to start again, "
@@ -95,6 +107,19 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
                 if r.fit_t is not None]
         plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
                      f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}")
+    if store is not None:
+        from .trackmap import service
+        from .trackmap.store import content_hash
+
+        c, k, sd = od.profile.arrays()
+        speed = float(np.mean(np.concatenate([m.speed for m in runs]))) if runs else None
+        pid, al = service.ingest(store, track_id, content_hash(bag), str(bag), vehicle_id, runs[0].t0_ns, speed,
+                                 solver, cfg, c, k, sd)
+        if pid is None:
+            print(f"tsma replay: {bag} is already in track '{track_id}' of {map_db}: nothing added", file=sys.stderr)
+        elif not al.ok:
+            print(f"tsma replay: warning: pass stored but not fused: {al.reason}", file=sys.stderr)
+        store.close()
     return pipe.summary
 
 

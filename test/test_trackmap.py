@@ -1,0 +1,140 @@
+"""Issue 16 (the map's core): the store, alignment, robust fusion, change alerts, the commands."""
+
+import csv
+import sqlite3
+
+import numpy as np
+import pytest
+from helpers import dip_profile, make_bag
+
+from tsma_ros import profiles
+from tsma_ros.cli import main
+from tsma_ros.config import make_config
+from tsma_ros.trackmap import fusion, service
+from tsma_ros.trackmap.store import SCHEMA_VERSION, MapStore, StoreError
+
+LS = 0.545
+DAY_NS = 86_400 * 10**9
+T0 = 1_767_225_600 * 10**9
+
+
+@pytest.fixture(scope="module")
+def truth():
+    cfg = make_config()
+    prof = profiles.field_like(cfg.track, length_m=150.0, seed=3)
+    return prof.chainage, prof.stiffness
+
+
+def _pass(truth, rng, shift=0.0, scale=1.0, rel_sd=0.02, lo=10.0, hi=130.0, change=None):
+    """A pass's estimates: the truth on its own (shifted, scaled) odometry, with its noise."""
+    c_true, k_true = truth
+    c_true = c_true[(c_true >= lo) & (c_true <= hi)]
+    k = np.interp(c_true, *truth)
+    if change is not None:
+        k = k * change(c_true)
+    k = k * np.exp(rel_sd * rng.standard_normal(k.size))
+    c_pass = (c_true - shift) / scale  # what its odometry said
+    return c_pass, k, np.full(k.size, rel_sd) * k
+
+
+def _ingest(store, truth, rng, i, day, **kw):
+    c, k, sd = _pass(truth, rng, **kw)
+    return service.ingest(store, "line-1", f"src-{i}", f"bag-{i}", "unit-7", T0 + int(day * DAY_NS), 33.3, "sleepers",
+                          make_config(), c, k, sd)
+
+
+def test_store_schema_and_one_transaction_per_pass(tmp_path, truth):
+    db = tmp_path / "m.sqlite"
+    s = MapStore(db)
+    assert s.conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    rng = np.random.default_rng(0)
+    pid, _ = _ingest(s, truth, rng, 0, 0)
+    assert pid is not None
+    again, _ = _ingest(s, truth, rng, 0, 1)  # the same source: nothing added
+    assert again is None and len(s.passes("line-1")) == 1
+    n_est = s.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0]
+    with pytest.raises(sqlite3.Error):  # a pass that fails mid-write leaves nothing behind
+        s.add_pass({**vars(s.passes("line-1")[0]), "source_hash": "broken"}, [(1.0, 2.0, 3.0, 4.0), (1.0, 2.0)])
+    assert len(s.passes("line-1")) == 1 and s.conn.execute("SELECT COUNT(*) FROM estimates").fetchone()[0] == n_est
+    with pytest.raises(StoreError, match="known: line-1"):
+        s.require_track("line-9")
+    s.conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION + 1),))
+    s.close()
+    with pytest.raises(StoreError, match="newer"):
+        MapStore(db)
+
+
+def test_alignment_recovers_offset_and_scale_within_a_sleeper(truth):
+    rng = np.random.default_rng(1)
+    c0, k0, _ = _pass(truth, rng, rel_sd=0.01)
+    for shift, scale in ((2.7, 1.004), (-3.0, 0.995), (0.4, 1.0)):
+        c, k, _ = _pass(truth, rng, shift=shift, scale=scale, rel_sd=0.02)
+        al = fusion.align(c, k, c0, k0, LS)
+        assert al.ok
+        # where the pass's sleepers land against where they truly are
+        err = np.abs(al.scale * c + al.shift_m - (scale * c + shift))
+        assert np.max(err) < LS, (shift, scale, al)
+
+
+def test_fusion_beats_one_pass_and_one_bad_pass_does_not_pull_it(tmp_path, truth):
+    s = MapStore(tmp_path / "m.sqlite")
+    rng = np.random.default_rng(2)
+    shifts = [0.0, 1.8, -2.4, 0.9, -1.1, 2.2]
+    for i, sh in enumerate(shifts):
+        _ingest(s, truth, rng, i, i, shift=sh, scale=1.0 + 0.001 * (i % 3 - 1))
+    assert all(p.fused for p in s.passes("line-1"))
+    f = service.fused(s, "line-1", LS)
+    ok = f.passes == len(shifts)
+    kt = np.interp(f.chainage[ok], *truth)
+    fused_err = np.sqrt(np.mean((f.stiffness[ok] / kt - 1) ** 2))
+    assert fused_err < 0.6 * 0.02  # six passes of 2 % each: about 2 / sqrt(6) %
+    # a badly fitted pass, 40 % too stiff over 20 m
+    _ingest(s, truth, rng, 99, 7, change=lambda c: np.where((c > 60) & (c < 80), 1.4, 1.0))
+    g = service.fused(s, "line-1", LS)
+    zone = (g.chainage > 62) & (g.chainage < 78)
+    assert np.max(np.abs(g.stiffness[zone] / np.interp(g.chainage[zone], *truth) - 1)) < 0.05
+
+
+def test_a_new_loss_is_one_alert_zone_and_noise_raises_none(tmp_path, truth):
+    s = MapStore(tmp_path / "m.sqlite")
+    rng = np.random.default_rng(3)
+    for i in range(3):  # first epoch
+        _ingest(s, truth, rng, i, i, shift=0.5 * i)
+    assert [a for a in service.refresh_alerts(s, "line-1", LS) if a["kind"] != "soft_spot"] == []
+    for i in range(3, 6):  # 60 days later, noise only
+        _ingest(s, truth, rng, i, 60 + i, shift=-0.4 * (i - 3))
+    assert [a for a in service.refresh_alerts(s, "line-1", LS) if a["kind"] != "soft_spot"] == []
+    at = 70.0
+
+    def void(c):  # a 35 % loss over about three sleepers
+        return np.where(np.abs(c - at) <= 1.5 * LS, 0.65, 1.0)
+
+    for i in range(6, 9):  # and 60 days after that, the void
+        _ingest(s, truth, rng, i, 120 + i, shift=0.3 * (i - 6), change=void)
+    alerts = [a for a in s.alerts("line-1") if a["kind"] != "soft_spot"]
+    assert len(alerts) == 1, alerts
+    a = alerts[0]
+    assert a["kind"] == "stiffness_loss" and abs(a["chainage_m"] - at) <= 2 * LS
+    assert a["change_fraction"] == pytest.approx(-0.35, abs=0.1) and a["z"] < -4
+
+
+def test_replay_ingests_into_the_map_and_the_commands_read_it(tmp_path, capsys):
+    bag = tmp_path / "bag"
+    make_bag(bag, dip_profile(n=110, centre=55.0), noise=0.02)
+    db = tmp_path / "map.sqlite"
+    args = ["replay", str(bag), "--solver", "sleepers", "--quiet", "--map", str(db), "--track-id", "T1",
+            "--vehicle-id", "unit-3"]
+    assert main(args + ["--out", str(tmp_path / "o1")]) == 0
+    assert main(args + ["--out", str(tmp_path / "o2")]) == 0  # the same bag again: nothing added
+    assert "nothing added" in capsys.readouterr().err
+    assert main(["map", "passes", str(db), "--track-id", "T1", "--out", str(tmp_path / "p.csv")]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "p.csv")))
+    assert len(rows) == 1 and rows[0]["vehicle_id"] == "unit-3" and rows[0]["start_utc"].startswith("2026-01-01")
+    assert main(["map", "export", str(db), "--track-id", "T1", "--out", str(tmp_path / "e.csv")]) == 0
+    ex = list(csv.DictReader(open(tmp_path / "e.csv")))
+    assert list(ex[0]) == ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m", "passes"] and len(ex) >= 30
+    assert main(["map", "alerts", str(db), "--track-id", "T1", "--out", str(tmp_path / "a.csv")]) == 0
+    assert main(["map", "export", str(db), "--track-id", "nope", "--out", str(tmp_path / "x.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown track id 'nope'" in err and "T1" in err and "Traceback" not in err
+    assert main(["map", "export", str(tmp_path / "none.sqlite"), "--track-id", "T1", "--out", "x.csv"]) == 2

@@ -1,0 +1,1 @@
+"""The track map: many passes fused by chainage, and the change over time (issue 16)."""

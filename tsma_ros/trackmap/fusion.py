@@ -1,0 +1,178 @@
+"""Passes onto one chainage, fused per sleeper, and the changes between time windows.
+
+- **Alignment.** Two passes' odometry disagree by metres of offset and tenths of a percent of
+  scale. A pass's chainage c is mapped onto the track's frame as ``scale * c + shift``, the pair
+  found by maximising the correlation of its detrended ln k with the map's over a grid (shift in
+  steps of a tenth of a sleeper over +-``max_shift_m``, scale in steps of 0.05 % over
+  +-``max_scale``), refined to the best neighbour. The first pass of a track defines its frame. A
+  pass whose best correlation is below ``min_correlation``, or that overlaps the map by fewer than
+  ``min_overlap`` sleepers, is not fused (stored, with the reason).
+- **Fusion.** Per sleeper of the map's grid, the aligned passes' ln k are combined with weights
+  1/sigma_ln² (sigma_ln = sigma/k), robustly: Huber iterations with a corner at 2 sigma, so one
+  badly fitted pass does not pull the map. The fused sigma is the weighted mean's, scaled up by
+  the spread when the passes disagree more than their sigmas say (Birge ratio above 1).
+- **Change.** The latest window (``window_days`` before the newest pass) against every pass
+  before it: a loss or gain is alerted where the change is both significant (|z| >= ``z_min``
+  from the two fused sigmas) and large (at least ``min_change``, 15 %), grouped into zones of
+  neighbouring sleepers of one kind; a zone reports its extent and its worst sleeper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Alignment:
+    shift_m: float
+    scale: float
+    correlation: float
+    overlap: int
+    ok: bool
+    reason: str = ""
+
+
+def _detrended(y: np.ndarray, width: int = 41) -> np.ndarray:
+    """ln k less its running median: the local structure that passes share, not the level."""
+    pad = width // 2
+    yp = np.pad(y, pad, mode="edge")
+    med = np.array([np.median(yp[i : i + width]) for i in range(y.size)])
+    return y - med
+
+
+def align(c: np.ndarray, k: np.ndarray, map_c: np.ndarray, map_k: np.ndarray, spacing: float,
+          max_shift_m: float = 5.0, max_scale: float = 0.01, min_correlation: float = 0.5,
+          min_overlap: int = 40) -> Alignment:
+    """The (shift, scale) that puts the pass (c, k) onto the map (map_c, map_k)."""
+    if c.size < min_overlap:
+        return Alignment(0.0, 1.0, float("nan"), int(c.size), False, f"only {c.size} sleepers in the pass")
+    y_map = _detrended(np.log(map_k))
+    y = _detrended(np.log(k))
+    c0 = float(np.mean(c))  # scale about the pass's centre, so shift and scale are nearly independent
+
+    def score(shift: float, scale: float) -> tuple[float, int]:
+        cm = c0 + scale * (c - c0) + shift
+        inside = (cm >= map_c[0]) & (cm <= map_c[-1])
+        if inside.sum() < min_overlap:
+            return -np.inf, int(inside.sum())
+        a = y[inside]
+        b = np.interp(cm[inside], map_c, y_map)
+        a, b = a - a.mean(), b - b.mean()
+        den = np.sqrt(np.sum(a * a) * np.sum(b * b))
+        return (float(np.sum(a * b) / den) if den > 0 else -np.inf), int(inside.sum())
+
+    shifts = np.arange(-max_shift_m, max_shift_m + 1e-9, spacing / 10)
+    scales = 1.0 + np.arange(-max_scale, max_scale + 1e-12, 5e-4)
+    best = (-np.inf, 0.0, 1.0, 0)
+    for sc in scales:
+        for sh in shifts:
+            r, n = score(sh, sc)
+            if r > best[0]:
+                best = (r, sh, sc, n)
+    r, sh, sc, n = best
+    for _ in range(3):  # refine on a finer grid around the best
+        for dsh in np.linspace(-spacing / 10, spacing / 10, 5):
+            for dsc in np.linspace(-5e-4, 5e-4, 5):
+                rr, nn = score(sh + dsh, sc + dsc)
+                if rr > r:
+                    r, sh, sc, n = rr, sh + dsh, sc + dsc, nn
+    # report the shift of the pass's chainage 0 (c_map = scale c + shift)
+    shift0 = float(sh + c0 - sc * c0)
+    if not np.isfinite(r) or n < min_overlap:
+        return Alignment(shift0, float(sc), float(r), n, False, f"overlaps the map by {n} sleepers")
+    if r < min_correlation:
+        return Alignment(shift0, float(sc), float(r), n, False,
+                         f"cannot be aligned: best correlation {r:.2f} < {min_correlation:g}")
+    return Alignment(shift0, float(sc), float(r), n, True)
+
+
+@dataclass
+class Fused:
+    chainage: np.ndarray
+    stiffness: np.ndarray
+    stddev: np.ndarray
+    passes: np.ndarray  # (N,) int: passes with an estimate at the sleeper
+
+
+def fuse(grid: np.ndarray, aligned: list[tuple[np.ndarray, np.ndarray, np.ndarray]], spacing: float,
+         huber: float = 2.0, iterations: int = 10) -> Fused:
+    """Robust precision-weighted ln k per sleeper of ``grid`` from passes (c_map, k, sigma)."""
+    P, N = len(aligned), grid.size
+    Y = np.full((P, N), np.nan)
+    S = np.full((P, N), np.nan)
+    for p, (c, k, s) in enumerate(aligned):
+        idx = np.rint((c - grid[0]) / spacing).astype(int)
+        ok = (idx >= 0) & (idx < N) & np.isfinite(k) & (k > 0)
+        Y[p, idx[ok]] = np.log(k[ok])
+        sig = np.where(np.isfinite(s[ok]) & (s[ok] > 0), s[ok] / k[ok], 0.05)
+        S[p, idx[ok]] = np.maximum(sig, 1e-4)
+    have = np.isfinite(Y)
+    n = have.sum(axis=0)
+    w0 = np.where(have, 1.0 / np.where(have, S, 1.0) ** 2, 0.0)
+    Yz = np.where(have, Y, 0.0)
+    mu = np.sum(w0 * Yz, axis=0) / np.maximum(w0.sum(axis=0), 1e-300)
+    # start from the median, where there are several passes: one outlier must not set the start
+    med = np.where(n > 0, np.nanmedian(np.where(have, Y, np.nan), axis=0) if P else mu, mu)
+    mu = np.where(n >= 3, med, mu)
+    w = w0
+    for _ in range(iterations):
+        r = np.where(have, (Yz - mu[None, :]) / np.where(have, S, 1.0), 0.0)
+        w = w0 * np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-300))
+        mu = np.sum(w * Yz, axis=0) / np.maximum(w.sum(axis=0), 1e-300)
+    sig = 1.0 / np.sqrt(np.maximum(w.sum(axis=0), 1e-300))
+    r = np.where(have, (Yz - mu[None, :]) / np.where(have, S, 1.0), 0.0)
+    dof = np.maximum(n - 1, 1)
+    birge = np.sqrt(np.sum(np.where(have, (w / np.maximum(w0, 1e-300)) * r**2, 0.0), axis=0) / dof)
+    sig = sig * np.where(n >= 2, np.maximum(birge, 1.0), 1.0)
+    k = np.exp(mu)
+    return Fused(grid, np.where(n > 0, k, np.nan), np.where(n > 0, k * sig, np.nan), n.astype(int))
+
+
+def zones(flags: np.ndarray) -> list[tuple[int, int]]:
+    """Runs of True as (first, last) index pairs."""
+    out, start = [], None
+    for i, f in enumerate(list(flags) + [False]):
+        if f and start is None:
+            start = i
+        elif not f and start is not None:
+            out.append((start, i - 1))
+            start = None
+    return out
+
+
+def change_alerts(before: Fused, after: Fused, first_seen: str, last_seen: str, z_min: float = 4.0,
+                  min_change: float = 0.15) -> list[dict]:
+    """Zones where the later window lost or gained stiffness, significantly and by min_change."""
+    ok = np.isfinite(before.stiffness) & np.isfinite(after.stiffness)
+    frac = np.where(ok, after.stiffness / np.where(ok, before.stiffness, 1.0) - 1.0, 0.0)
+    s_ln = np.sqrt((before.stddev / before.stiffness) ** 2 + (after.stddev / after.stiffness) ** 2)
+    z = np.where(ok, np.log1p(frac) / np.where(ok, s_ln, 1.0), 0.0)
+    out = []
+    for kind, flag in (("stiffness_loss", ok & (z <= -z_min) & (frac <= -min_change)),
+                       ("stiffness_gain", ok & (z >= z_min) & (frac >= min_change))):
+        for a, b in zones(flag):
+            j = a + int(np.argmax(np.abs(frac[a : b + 1])))
+            out.append({"chainage_m": float(after.chainage[j]), "start_m": float(after.chainage[a]),
+                        "end_m": float(after.chainage[b]), "kind": kind, "change_fraction": float(frac[j]),
+                        "z": float(z[j]), "first_seen_utc": first_seen, "last_seen_utc": last_seen})
+    return out
+
+
+def soft_spot_alerts(f: Fused, fraction: float, first_seen: str, last_seen: str, half_window: int = 15) -> list[dict]:
+    """Zones of sleepers below ``fraction`` of the median of the sleepers around them (the node's
+    soft-spot rule), one alert per zone at its softest sleeper."""
+    k = f.stiffness
+    ok = np.isfinite(k)
+    ratio = np.full(k.size, np.nan)
+    for i in np.flatnonzero(ok):
+        lo, hi = max(0, i - half_window), min(k.size, i + half_window + 1)
+        ratio[i] = k[i] / np.nanmedian(k[lo:hi])
+    out = []
+    for a, b in zones(ok & (ratio < fraction)):
+        j = a + int(np.nanargmin(ratio[a : b + 1]))
+        out.append({"chainage_m": float(f.chainage[j]), "start_m": float(f.chainage[a]), "end_m": float(f.chainage[b]),
+                    "kind": "soft_spot", "change_fraction": float(ratio[j] - 1.0), "z": float("nan"),
+                    "first_seen_utc": first_seen, "last_seen_utc": last_seen})
+    return out

@@ -1,0 +1,118 @@
+"""The track map's operations over the store: ingest a pass, the fused profile, the alerts.
+
+One module for what the command line (``tsma replay --map``, ``tsma map ...``) and, later, the node
+and a batch on a cluster call, so they never disagree.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..config import Config
+from . import fusion
+from .store import MapStore, PassRecord
+
+WINDOW_DAYS = 30.0  # the latest window of the change analysis
+SOFT_SPOT_FRACTION = 0.7  # as the node's soft_spot_fraction
+
+
+def utc(t_ns: int) -> str:
+    return dt.datetime.fromtimestamp(t_ns / 1e9, tz=dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def config_hash(cfg: Config) -> str:
+    return hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _grid(store: MapStore, track_id: str, spacing: float) -> tuple[np.ndarray, list[tuple[PassRecord, tuple]]]:
+    """The track's sleeper grid (the first fused pass's frame) and each fused pass on it."""
+    aligned = []
+    for p in store.passes(track_id):
+        if not p.fused:
+            continue
+        rows = np.array(store.estimates(p.id), dtype=float).reshape(-1, 4)
+        c = p.scale * rows[:, 0] + p.shift_m
+        aligned.append((p, (c, rows[:, 1], rows[:, 2])))
+    if not aligned:
+        return np.zeros(0), []
+    lo = min(float(a[1][0].min()) for a in aligned)
+    hi = max(float(a[1][0].max()) for a in aligned)
+    ref = float(aligned[0][1][0][0])  # sleepers of the track's frame sit where the first pass's do
+    i0 = int(np.floor((lo - ref) / spacing + 0.5))
+    i1 = int(np.floor((hi - ref) / spacing + 0.5))
+    return ref + spacing * np.arange(i0, i1 + 1), aligned
+
+
+def fused(store: MapStore, track_id: str, spacing: float, since: str | None = None,
+          until: str | None = None) -> fusion.Fused:
+    grid, aligned = _grid(store, track_id, spacing)
+    keep = [a for p, a in aligned
+            if (since is None or p.start_utc >= since) and (until is None or p.start_utc <= until)]
+    return fusion.fuse(grid, keep, spacing)
+
+
+def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicle_id: str, start_ns: int,
+           mean_speed: float | None, solver: str, cfg: Config, chainage: np.ndarray, k: np.ndarray,
+           sd: np.ndarray) -> tuple[int | None, fusion.Alignment | None]:
+    """Align the pass to the map, write it in one transaction, refresh the track's alerts.
+
+    Returns (pass id, alignment); (None, None) when the source was already in the track."""
+    if store.has_pass(track_id, source_hash):
+        return None, None
+    spacing = cfg.track.sleeper_spacing
+    have = store.passes(track_id)
+    if not any(p.fused for p in have):
+        al = fusion.Alignment(0.0, 1.0, 1.0, int(chainage.size), True, "defines the track's frame")
+    else:
+        m = fused(store, track_id, spacing)
+        ok = np.isfinite(m.stiffness)
+        al = fusion.align(chainage, k, m.chainage[ok], m.stiffness[ok], spacing)
+    rec = {"track_id": track_id, "source_hash": source_hash, "source": str(source), "vehicle_id": vehicle_id,
+           "start_utc": utc(start_ns), "mean_speed_m_s": mean_speed, "solver": solver,
+           "config_hash": config_hash(cfg), "software": f"tsma_ros {__version__}", "shift_m": al.shift_m,
+           "scale": al.scale, "fused": int(al.ok), "reason": "" if al.ok and not al.reason else al.reason,
+           "ingested_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+    quality = np.full(chainage.size, al.correlation if np.isfinite(al.correlation) else np.nan)
+    pid = store.add_pass(rec, [tuple(map(float, r)) for r in zip(chainage, k, sd, quality, strict=True)])
+    if pid is not None:
+        refresh_alerts(store, track_id, spacing)
+    return pid, al
+
+
+def refresh_alerts(store: MapStore, track_id: str, spacing: float, window_days: float = WINDOW_DAYS) -> list[dict]:
+    """Changes of the latest window against the passes before it, and soft spots of the whole map."""
+    passes = [p for p in store.passes(track_id) if p.fused]
+    alerts: list[dict] = []
+    if passes:
+        last = dt.datetime.fromisoformat(passes[-1].start_utc)
+        cut = (last - dt.timedelta(days=window_days)).isoformat(timespec="seconds")
+        first_seen, last_seen = passes[0].start_utc, passes[-1].start_utc
+        recent = [p for p in passes if p.start_utc > cut]
+        earlier = [p for p in passes if p.start_utc <= cut]
+        if recent and earlier:
+            before = fused(store, track_id, spacing, until=cut)
+            after = fused(store, track_id, spacing, since=cut)
+            first_seen = recent[0].start_utc
+            alerts += fusion.change_alerts(before, after, first_seen, last_seen)
+        alerts += fusion.soft_spot_alerts(fused(store, track_id, spacing), SOFT_SPOT_FRACTION, passes[0].start_utc,
+                                          last_seen)
+    store.replace_alerts(track_id, alerts)
+    return alerts
+
+
+def write_csv(path: str | Path, columns: list[str], rows: list[list]) -> None:
+    import csv
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with p.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(columns)
+        w.writerows(rows)

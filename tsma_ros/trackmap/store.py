@@ -1,0 +1,208 @@
+"""The track map's store: SQLite from the standard library, WAL mode, one transaction per pass.
+
+Tables: ``meta`` (the schema version), ``passes`` (one row per ingested pass: where it came from,
+which vehicle, when, how fast, which solver and settings, the chainage shift and scale that
+aligned it, whether it is fused and why not), ``estimates`` (the pass's sleepers: chainage in the
+pass's own odometry, stiffness, sigma, quality) and ``alerts``. A pass is written in one
+transaction, so a crash mid-ingest leaves no partial pass; the same source ingested twice into the
+same track adds nothing (a unique content hash). WAL lets a reader read while another process
+writes (the node and a batch at once).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+SCHEMA_VERSION = 1
+DEFAULT_DB = "tsma_map.sqlite"
+
+
+class StoreError(ValueError):
+    """A store the user pointed at is unusable (newer schema, unknown track): exit status 2."""
+
+
+_SCHEMA_V1 = """
+CREATE TABLE passes (
+    id INTEGER PRIMARY KEY,
+    track_id TEXT NOT NULL,
+    source_hash TEXT NOT NULL,
+    source TEXT NOT NULL,
+    vehicle_id TEXT NOT NULL,
+    start_utc TEXT NOT NULL,
+    mean_speed_m_s REAL,
+    solver TEXT NOT NULL,
+    config_hash TEXT NOT NULL,
+    software TEXT NOT NULL,
+    shift_m REAL,
+    scale REAL,
+    fused INTEGER NOT NULL,
+    reason TEXT NOT NULL DEFAULT '',
+    ingested_utc TEXT NOT NULL,
+    UNIQUE (track_id, source_hash)
+);
+CREATE TABLE estimates (
+    pass_id INTEGER NOT NULL REFERENCES passes(id) ON DELETE CASCADE,
+    chainage_m REAL NOT NULL,
+    stiffness_n_per_m REAL NOT NULL,
+    stddev_n_per_m REAL,
+    quality REAL
+);
+CREATE INDEX estimates_pass ON estimates(pass_id);
+CREATE TABLE alerts (
+    track_id TEXT NOT NULL,
+    chainage_m REAL NOT NULL,
+    start_m REAL NOT NULL,
+    end_m REAL NOT NULL,
+    kind TEXT NOT NULL,
+    change_fraction REAL,
+    z REAL,
+    first_seen_utc TEXT NOT NULL,
+    last_seen_utc TEXT NOT NULL
+);
+CREATE INDEX alerts_track ON alerts(track_id);
+"""
+
+# version -> the SQL that takes a store from the version before to it
+MIGRATIONS = {1: _SCHEMA_V1}
+
+
+@dataclass
+class PassRecord:
+    id: int
+    track_id: str
+    source_hash: str
+    source: str
+    vehicle_id: str
+    start_utc: str
+    mean_speed_m_s: float | None
+    solver: str
+    config_hash: str
+    software: str
+    shift_m: float | None
+    scale: float | None
+    fused: bool
+    reason: str
+    ingested_utc: str
+
+
+PASS_COLUMNS = [f for f in PassRecord.__dataclass_fields__]
+
+
+def content_hash(path: str | Path) -> str:
+    """SHA-256 of a bag's content: its .mcap file(s) in name order (a bag folder) or the file."""
+    p = Path(path)
+    files = sorted(p.glob("*.mcap")) if p.is_dir() else [p]
+    h = hashlib.sha256()
+    for f in files:
+        with f.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+class MapStore:
+    def __init__(self, path: str | Path, create: bool = True) -> None:
+        self.path = Path(path)
+        if not create and not self.path.exists():
+            raise StoreError(f"track map '{self.path}' does not exist")
+        try:
+            self.conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
+            self.conn.execute("PRAGMA journal_mode=WAL")
+            self.conn.execute("PRAGMA foreign_keys=ON")
+            self._migrate()
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"'{self.path}' is not a usable track map: {exc}") from None
+
+    def _version(self) -> int:
+        has_meta = self.conn.execute("SELECT name FROM sqlite_master WHERE type='table' AND name='meta'").fetchone()
+        if not has_meta:
+            return 0
+        row = self.conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        return int(row[0]) if row else 0
+
+    def _migrate(self) -> None:
+        version = self._version()
+        if version > SCHEMA_VERSION:
+            raise StoreError(f"track map '{self.path}' has schema version {version}, newer than this tsma_ros "
+                             f"({SCHEMA_VERSION}): upgrade tsma_ros to read it")
+        while version < SCHEMA_VERSION:
+            version += 1
+            self.conn.execute("BEGIN IMMEDIATE")
+            try:
+                if version == 1:
+                    self.conn.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT)")
+                for statement in MIGRATIONS[version].split(";"):  # executescript would commit first
+                    if statement.strip():
+                        self.conn.execute(statement)
+                self.conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(version),))
+                self.conn.execute("COMMIT")
+            except BaseException:
+                self.conn.execute("ROLLBACK")
+                raise
+
+    def close(self) -> None:
+        self.conn.close()
+
+    # -- writing -----------------------------------------------------------------------------
+    def has_pass(self, track_id: str, source_hash: str) -> bool:
+        return self.conn.execute("SELECT 1 FROM passes WHERE track_id=? AND source_hash=?",
+                                 (track_id, source_hash)).fetchone() is not None
+
+    def add_pass(self, rec: dict, rows: list[tuple[float, float, float, float]]) -> int | None:
+        """Write one pass and its sleepers in one transaction; None if this source is already in
+        the track (nothing is added)."""
+        cols = [c for c in PASS_COLUMNS if c != "id"]
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            if self.has_pass(rec["track_id"], rec["source_hash"]):
+                self.conn.execute("ROLLBACK")
+                return None
+            cur = self.conn.execute(f"INSERT INTO passes ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+                                    [rec[c] for c in cols])
+            pid = int(cur.lastrowid)
+            self.conn.executemany("INSERT INTO estimates VALUES (?, ?, ?, ?, ?)", [(pid, *r) for r in rows])
+            self.conn.execute("COMMIT")
+            return pid
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+
+    def replace_alerts(self, track_id: str, alerts: list[dict]) -> None:
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            self.conn.execute("DELETE FROM alerts WHERE track_id=?", (track_id,))
+            self.conn.executemany(
+                "INSERT INTO alerts VALUES (:track_id, :chainage_m, :start_m, :end_m, :kind, :change_fraction, :z, "
+                ":first_seen_utc, :last_seen_utc)", [dict(a, track_id=track_id) for a in alerts])
+            self.conn.execute("COMMIT")
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+
+    # -- reading -----------------------------------------------------------------------------
+    def tracks(self) -> list[str]:
+        return [r[0] for r in self.conn.execute("SELECT DISTINCT track_id FROM passes ORDER BY track_id")]
+
+    def require_track(self, track_id: str) -> None:
+        known = self.tracks()
+        if track_id not in known:
+            raise StoreError(f"unknown track id '{track_id}' in '{self.path}' (known: "
+                             f"{', '.join(known) if known else 'none'})")
+
+    def passes(self, track_id: str) -> list[PassRecord]:
+        rows = self.conn.execute(f"SELECT {', '.join(PASS_COLUMNS)} FROM passes WHERE track_id=? "
+                                 "ORDER BY start_utc, id", (track_id,)).fetchall()
+        return [PassRecord(*r[:12], bool(r[12]), *r[13:]) for r in rows]
+
+    def estimates(self, pass_id: int) -> list[tuple[float, float, float, float]]:
+        return self.conn.execute("SELECT chainage_m, stiffness_n_per_m, stddev_n_per_m, quality FROM estimates "
+                                 "WHERE pass_id=? ORDER BY chainage_m", (pass_id,)).fetchall()
+
+    def alerts(self, track_id: str) -> list[dict]:
+        cur = self.conn.execute("SELECT chainage_m, start_m, end_m, kind, change_fraction, z, first_seen_utc, "
+                                "last_seen_utc FROM alerts WHERE track_id=? ORDER BY start_m", (track_id,))
+        names = [d[0] for d in cur.description]
+        return [dict(zip(names, r, strict=True)) for r in cur.fetchall()]
