@@ -138,3 +138,64 @@ def test_replay_ingests_into_the_map_and_the_commands_read_it(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "unknown track id 'nope'" in err and "T1" in err and "Traceback" not in err
     assert main(["map", "export", str(tmp_path / "none.sqlite"), "--track-id", "T1", "--out", "x.csv"]) == 2
+
+
+@pytest.fixture(scope="module")
+def three_bags(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fleet")
+    for i in range(3):
+        make_bag(d / f"pass-{i}", dip_profile(n=110, centre=55.0), noise=0.02, seed=i)
+    (d / "broken.mcap").write_bytes(b"not a bag at all")
+    return d
+
+
+def test_batch_on_a_local_cluster_ingests_each_bag_once_and_records_a_failure(three_bags, tmp_path, capsys):
+    db = tmp_path / "map.sqlite"
+    args = ["batch", str(three_bags), "--map", str(db), "--track-id", "T", "--workers", "2", "--quiet",
+            "--out", str(tmp_path / "outs")]
+    assert main(args) == 1  # the broken bag failed; the others are in
+    out = capsys.readouterr()
+    assert "3 ingested" in out.out and "1 failed" in out.out and "broken.mcap" in out.err
+    s = MapStore(db)
+    assert len(s.passes("T")) == 3
+    s.close()
+    assert (tmp_path / "outs" / "batch_failures.csv").exists()
+    assert main(args) == 1  # again: nothing added twice
+    assert "0 ingested" in capsys.readouterr().out
+    s = MapStore(db)
+    assert len(s.passes("T")) == 3
+
+
+def test_batch_runs_on_an_external_scheduler(three_bags, tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    dask = str(Path(sys.executable).with_name("dask"))
+    env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
+    sched = subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                              "--dashboard-address", ":0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             env=env)
+    worker = subprocess.Popen([dask, "worker", f"tcp://127.0.0.1:{port}", "--nworkers", "1", "--nthreads", "1",
+                               "--dashboard-address", ":0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              env=env)
+    try:
+        time.sleep(3.0)
+        db = tmp_path / "map.sqlite"
+        bags = [str(three_bags / "pass-0"), str(three_bags / "pass-1")]
+        code = main(["batch", *bags, "--map", str(db), "--track-id", "T", "--scheduler", f"tcp://127.0.0.1:{port}",
+                     "--quiet"])
+        assert code == 0
+        s = MapStore(db)
+        assert len(s.passes("T")) == 2
+    finally:
+        worker.terminate()
+        sched.terminate()
+        worker.wait(30)
+        sched.wait(30)

@@ -116,6 +116,20 @@ def cmd_map(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    from .trackmap import batch
+
+    if args.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    try:
+        res, total = batch.run(args.bags, args.map, args.track_id, args.vehicle_id, args.solver, args.workers,
+                               args.scheduler, args.out, args.config, args.seed, progress=not args.quiet)
+    except FileNotFoundError as exc:
+        raise UsageError(str(exc)) from None
+    print(res.line(total))
+    return EXIT_INTERNAL if res.failed else EXIT_OK
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluation import evaluate
 
@@ -176,6 +190,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--track-id", default=None, help="the track the pass belongs to (with --map)")
     r.add_argument("--vehicle-id", default="", help="the vehicle that recorded the pass (with --map)")
     r.set_defaults(func=cmd_replay)
+
+    b = sub.add_parser("batch", help="many bags as tasks on dask.distributed, into the track map")
+    b.add_argument("bags", nargs="+", help="bag folders, .mcap files, or folders of them")
+    b.add_argument("--map", required=True, help="the track map (SQLite)")
+    b.add_argument("--track-id", required=True)
+    b.add_argument("--vehicle-id", default="")
+    b.add_argument("--solver", default="sleepers", choices=list(SOLVERS))
+    b.add_argument("--workers", type=int, default=2, help="worker processes of the LocalCluster")
+    b.add_argument("--scheduler", default=None, help="an existing cluster's scheduler, tcp://HOST:PORT")
+    b.add_argument("--out", default=None, help="keep each bag's replay outputs here")
+    b.add_argument("--config", default=None)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=cmd_batch)
 
     mp = sub.add_parser("map", help="read the track map: passes, the fused profile, alerts")
     mp.add_argument("what", choices=["passes", "export", "alerts"])
