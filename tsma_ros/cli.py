@@ -92,6 +92,8 @@ def cmd_map(args: argparse.Namespace) -> int:
     from .trackmap import service
     from .trackmap.store import PASS_COLUMNS, MapStore
 
+    if args.what != "report" and not args.out:
+        raise UsageError(f"tsma map {args.what} needs --out CSV")
     store = MapStore(args.db, create=False)
     try:
         store.require_track(args.track_id)
@@ -105,6 +107,13 @@ def cmd_map(args: argparse.Namespace) -> int:
             service.write_csv(args.out, ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m", "passes"],
                               [[f"{c:.6g}", f"{k:.9g}", f"{s:.6g}", int(n)] for c, k, s, n in
                                zip(f.chainage[ok], f.stiffness[ok], f.stddev[ok], f.passes[ok], strict=True)])
+        elif args.what == "report":
+            from .trackmap import report
+
+            if not args.html:
+                raise UsageError("tsma map report needs --html FILE")
+            report.write(store, args.track_id, spacing, args.html)
+            args.out = args.html
         else:
             alerts = service.refresh_alerts(store, args.track_id, spacing)
             cols = ["chainage_m", "start_m", "end_m", "kind", "change_fraction", "z", "first_seen_utc",
@@ -206,10 +215,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_batch)
 
     mp = sub.add_parser("map", help="read the track map: passes, the fused profile, alerts")
-    mp.add_argument("what", choices=["passes", "export", "alerts"])
+    mp.add_argument("what", choices=["passes", "export", "alerts", "report"])
     mp.add_argument("db")
     mp.add_argument("--track-id", required=True)
-    mp.add_argument("--out", required=True)
+    mp.add_argument("--out", default=None, help="the CSV (passes, export, alerts)")
+    mp.add_argument("--html", default=None, help="report: the page to write")
     mp.add_argument("--since", default=None, help="export: passes from this UTC time (ISO 8601)")
     mp.add_argument("--until", default=None, help="export: passes up to this UTC time (ISO 8601)")
     mp.set_defaults(func=cmd_map)

@@ -1,0 +1,130 @@
+"""`tsma map report`: one self-contained HTML page of a track, for a maintenance engineer.
+
+No network and no library: the data are embedded as JSON and drawn by a few lines of script into
+SVG when the page opens (the fused stiffness with its sigma band and every pass faint behind it, a
+chainage x time picture of each pass's change against the fused map, and the alerts as a table).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import service
+from .store import MapStore
+
+_PAGE = """<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>tsma_ros track map: __TITLE__</title>
+<style>
+body { font-family: sans-serif; margin: 1.5em; color: #222; }
+h1 { font-size: 1.3em; } h2 { font-size: 1.05em; margin-top: 1.5em; }
+table { border-collapse: collapse; font-size: 0.9em; } td, th { border: 1px solid #bbb; padding: 2px 8px; }
+svg { border: 1px solid #ddd; background: #fff; }
+.note { color: #666; font-size: 0.85em; }
+</style></head><body>
+<h1>Track __TITLE__</h1>
+<p class="note">__SUMMARY__</p>
+<h2>Fused stiffness along the track (MN/m): &plusmn;1&sigma; band, each pass faint behind it</h2>
+<svg id="profile" width="1000" height="320"></svg>
+<h2>Change of each pass against the fused map (chainage &times; time)</h2>
+<svg id="change" width="1000" height="__CH__"></svg>
+<p class="note">Blue: stiffer than the map, red: softer (&plusmn;30 % at full colour).</p>
+<h2>Alerts</h2>
+<table id="alerts"><tr><th>kind</th><th>worst at (m)</th><th>from (m)</th><th>to (m)</th><th>change</th><th>z</th>
+<th>first seen (UTC)</th><th>last seen (UTC)</th></tr></table>
+<script id="data" type="application/json">__DATA__</script>
+<script>
+const D = JSON.parse(document.getElementById("data").textContent);
+const NS = "http://www.w3.org/2000/svg";
+function el(parent, name, attrs) {
+  const e = document.createElementNS(NS, name);
+  for (const k in attrs) e.setAttribute(k, attrs[k]);
+  parent.appendChild(e); return e;
+}
+function path(xs, ys, sx, sy) {
+  let d = "", pen = false;
+  for (let i = 0; i < xs.length; i++) {
+    if (ys[i] === null) { pen = false; continue; }
+    d += (pen ? "L" : "M") + sx(xs[i]).toFixed(1) + "," + sy(ys[i]).toFixed(1); pen = true;
+  }
+  return d;
+}
+const W = 1000, H = 320, L = 60, R = 10, T = 10, B = 30;
+const c = D.fused.chainage, lo = D.fused.lo, hi = D.fused.hi, k = D.fused.k;
+const all = k.concat(lo, hi).filter(v => v !== null);
+const ymin = Math.min(...all) * 0.95, ymax = Math.max(...all) * 1.05;
+const sx = x => L + (x - c[0]) / (c[c.length - 1] - c[0]) * (W - L - R);
+const sy = y => T + (ymax - y) / (ymax - ymin) * (H - T - B);
+const svg = document.getElementById("profile");
+let band = "";
+for (let i = 0; i < c.length; i++) if (hi[i] !== null) band += (band ? "L" : "M") + sx(c[i]) + "," + sy(hi[i]);
+for (let i = c.length - 1; i >= 0; i--) if (lo[i] !== null) band += "L" + sx(c[i]) + "," + sy(lo[i]);
+el(svg, "path", {d: band + "Z", fill: "#f4a460", "fill-opacity": 0.35, stroke: "none", class: "band"});
+for (const p of D.passes) el(svg, "path", {d: path(p.c, p.k, sx, sy), fill: "none", stroke: "#888",
+                                           "stroke-opacity": 0.35, "stroke-width": 0.8, class: "pass"});
+el(svg, "path", {d: path(c, k, sx, sy), fill: "none", stroke: "#c0392b", "stroke-width": 1.6, class: "fused"});
+for (let t = 0; t <= 5; t++) {
+  const y = ymin + t * (ymax - ymin) / 5;
+  el(svg, "text", {x: 5, y: sy(y) + 4, "font-size": 11}).textContent = y.toFixed(0);
+  const x = c[0] + t * (c[c.length - 1] - c[0]) / 5;
+  el(svg, "text", {x: sx(x) - 15, y: H - 8, "font-size": 11}).textContent = x.toFixed(0) + " m";
+}
+const ch = document.getElementById("change"), rowH = 14;
+D.passes.forEach((p, j) => {
+  el(ch, "text", {x: 2, y: j * rowH + 11, "font-size": 10}).textContent = p.start.slice(0, 10);
+  for (let i = 0; i < p.c.length; i++) {
+    if (p.rel[i] === null) continue;
+    const v = Math.max(-1, Math.min(1, p.rel[i] / 0.3));
+    const col = v < 0 ? `rgb(255,${Math.round(255 * (1 + v))},${Math.round(255 * (1 + v))})`
+                      : `rgb(${Math.round(255 * (1 - v))},${Math.round(255 * (1 - v))},255)`;
+    el(ch, "rect", {x: sx(p.c[i]), y: j * rowH, width: Math.max(1, sx(p.c[i] + D.spacing) - sx(p.c[i])),
+                    height: rowH - 1, fill: col, class: "cell"});
+  }
+});
+const tab = document.getElementById("alerts");
+for (const a of D.alerts) {
+  const tr = document.createElement("tr");
+  for (const v of [a.kind, a.chainage_m.toFixed(2), a.start_m.toFixed(2), a.end_m.toFixed(2),
+                   (100 * a.change_fraction).toFixed(0) + " %", a.z === null ? "" : a.z.toFixed(1),
+                   a.first_seen_utc, a.last_seen_utc]) {
+    const td = document.createElement("td"); td.textContent = v; tr.appendChild(td);
+  }
+  tab.appendChild(tr);
+}
+document.body.setAttribute("data-drawn", String(document.querySelectorAll("path.fused").length));
+</script></body></html>
+"""
+
+
+def _list(a: np.ndarray, scale: float = 1.0) -> list:
+    return [None if not np.isfinite(v) else round(float(v) * scale, 4) for v in a]
+
+
+def write(store: MapStore, track_id: str, spacing: float, path: str | Path) -> Path:
+    f = service.fused(store, track_id, spacing)
+    alerts = service.refresh_alerts(store, track_id, spacing)
+    passes = []
+    for p in store.passes(track_id):
+        if not p.fused:
+            continue
+        rows = np.array(store.estimates(p.id), dtype=float).reshape(-1, 4)
+        c = p.scale * rows[:, 0] + p.shift_m
+        ref = np.interp(c, f.chainage, np.where(np.isfinite(f.stiffness), f.stiffness, np.nan))
+        passes.append({"start": p.start_utc, "c": _list(c), "k": _list(rows[:, 1], 1e-6),
+                       "rel": _list(rows[:, 1] / ref - 1.0)})
+    data = {"spacing": spacing, "passes": passes, "alerts": [{k: (None if isinstance(v, float) and not np.isfinite(v)
+                                                                 else v) for k, v in a.items()} for a in alerts],
+            "fused": {"chainage": _list(f.chainage), "k": _list(f.stiffness, 1e-6),
+                      "lo": _list(f.stiffness - f.stddev, 1e-6), "hi": _list(f.stiffness + f.stddev, 1e-6)}}
+    summary = (f"{len(passes)} fused passes of {len(store.passes(track_id))}, {int(np.sum(f.passes > 0))} sleepers, "
+               f"{len(alerts)} alerts; generated by tsma_ros from {store.path.name}")
+    page = (_PAGE.replace("__TITLE__", html.escape(track_id)).replace("__SUMMARY__", html.escape(summary))
+            .replace("__CH__", str(max(40, 14 * len(passes) + 4)))
+            .replace("__DATA__", json.dumps(data).replace("</", "<\\/")))
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page)
+    return out
