@@ -118,7 +118,7 @@ def run(bags: list[str], map_db: str, track_id: str, vehicle_id: str = "", solve
                 if "error" in r:
                     raise RuntimeError(r["error"])
                 pid, al = service.ingest(store, track_id, h, str(p), vehicle_id, r["start_ns"], r["speed"], solver,
-                                         cfg, r["chainage"], r["k"], r["sd"])
+                                         cfg, r["chainage"], r["k"], r["sd"], refresh=False)
                 if pid is None:
                     res.already += 1
                 else:
@@ -133,6 +133,8 @@ def run(bags: list[str], map_db: str, track_id: str, vehicle_id: str = "", solve
                 bar.update(1)
         if bar is not None:
             bar.close()
+        if res.ingested:
+            service.refresh_alerts(store, track_id, cfg.track.sleeper_spacing)
     finally:
         client.close()
         if cluster is not None:

@@ -2,9 +2,10 @@
 
 - **Alignment.** Two passes' odometry disagree by metres of offset and tenths of a percent of
   scale. A pass's chainage c is mapped onto the track's frame as ``scale * c + shift``, the pair
-  found by maximising the correlation of its detrended ln k with the map's over a grid (shift in
-  steps of a tenth of a sleeper over +-``max_shift_m``, scale in steps of 0.05 % over
-  +-``max_scale``), refined to the best neighbour. The first pass of a track defines its frame. A
+  found by maximising the correlation of its detrended ln k with the map's: the scale pivots on
+  the pass's first sleeper (an odometry's scale error grows from where it was set), whole-sleeper
+  lags over +-``max_shift_m`` for every scale over +-``max_scale`` in steps that move the far end
+  by a quarter sleeper, then a continuous refinement. The first pass of a track defines its frame. A
   pass whose best correlation is below ``min_correlation``, or that overlaps the map by fewer than
   ``min_overlap`` sleepers, is not fused (stored, with the reason).
 - **Fusion.** Per sleeper of the map's grid, the aligned passes' ln k are combined with weights
@@ -45,41 +46,73 @@ def _detrended(y: np.ndarray, width: int = 41) -> np.ndarray:
 def align(c: np.ndarray, k: np.ndarray, map_c: np.ndarray, map_k: np.ndarray, spacing: float,
           max_shift_m: float = 5.0, max_scale: float = 0.01, min_correlation: float = 0.5,
           min_overlap: int = 40) -> Alignment:
-    """The (shift, scale) that puts the pass (c, k) onto the map (map_c, map_k)."""
+    """The (shift, scale) that puts the pass (c, k) onto the map (map_c, map_k: the map's uniform
+    sleeper grid): ``c_map = scale * c + shift``.
+
+    An odometry's scale error grows from where it was last set, so the scale pivots on the pass's
+    first sleeper, where the offset is at most ``max_shift_m``. Coarse: for each scale (steps that
+    move the pass's far end by a quarter sleeper) the pass is resampled onto the map's grid and
+    correlated at whole-sleeper lags; fine: the best pair is refined continuously."""
     if c.size < min_overlap:
         return Alignment(0.0, 1.0, float("nan"), int(c.size), False, f"only {c.size} sleepers in the pass")
+    order = np.argsort(c)
+    c, k = c[order], k[order]
     y_map = _detrended(np.log(map_k))
     y = _detrended(np.log(k))
-    c0 = float(np.mean(c))  # scale about the pass's centre, so shift and scale are nearly independent
+    pivot = float(c[0])
+    length = max(float(c[-1] - c[0]), spacing)
 
     def score(shift: float, scale: float) -> tuple[float, int]:
-        cm = c0 + scale * (c - c0) + shift
+        cm = pivot + scale * (c - pivot) + shift
         inside = (cm >= map_c[0]) & (cm <= map_c[-1])
-        if inside.sum() < min_overlap:
-            return -np.inf, int(inside.sum())
-        a = y[inside]
-        b = np.interp(cm[inside], map_c, y_map)
-        a, b = a - a.mean(), b - b.mean()
-        den = np.sqrt(np.sum(a * a) * np.sum(b * b))
-        return (float(np.sum(a * b) / den) if den > 0 else -np.inf), int(inside.sum())
+        n = int(inside.sum())
+        if n < min_overlap:
+            return -np.inf, n
+        a_ = y[inside] - y[inside].mean()
+        b_ = np.interp(cm[inside], map_c, y_map)
+        b_ = b_ - b_.mean()
+        den = np.sqrt(np.sum(a_ * a_) * np.sum(b_ * b_))
+        return (float(np.sum(a_ * b_) / den) if den > 0 else -np.inf), n
 
-    shifts = np.arange(-max_shift_m, max_shift_m + 1e-9, spacing / 10)
-    scales = 1.0 + np.arange(-max_scale, max_scale + 1e-12, 5e-4)
-    best = (-np.inf, 0.0, 1.0, 0)
+    step = min(5e-4, 0.25 * spacing / length)
+    scales = 1.0 + np.arange(-max_scale, max_scale + 1e-12, step)
+    n_lag = int(np.ceil(max_shift_m / spacing))
+    coarse: list[tuple[float, float, float]] = []
     for sc in scales:
-        for sh in shifts:
-            r, n = score(sh, sc)
-            if r > best[0]:
-                best = (r, sh, sc, n)
-    r, sh, sc, n = best
-    for _ in range(3):  # refine on a finer grid around the best
-        for dsh in np.linspace(-spacing / 10, spacing / 10, 5):
-            for dsc in np.linspace(-5e-4, 5e-4, 5):
-                rr, nn = score(sh + dsh, sc + dsc)
-                if rr > r:
-                    r, sh, sc, n = rr, sh + dsh, sc + dsc, nn
-    # report the shift of the pass's chainage 0 (c_map = scale c + shift)
-    shift0 = float(sh + c0 - sc * c0)
+        cm = pivot + sc * (c - pivot)
+        yg = np.interp(map_c, cm, y, left=np.nan, right=np.nan)  # the pass on the map's grid, unshifted
+        for lag in range(-n_lag, n_lag + 1):
+            # the pass's value at grid node g lies on the map at node g + lag
+            lo, hi = max(0, -lag), min(map_c.size, map_c.size - lag)
+            a_ = yg[lo:hi]
+            b_ = y_map[lo + lag : hi + lag]
+            ok = np.isfinite(a_)
+            if ok.sum() < min_overlap:
+                continue
+            a_, b_ = a_[ok] - a_[ok].mean(), b_[ok] - b_[ok].mean()
+            den = np.sqrt(np.sum(a_ * a_) * np.sum(b_ * b_))
+            r = float(np.sum(a_ * b_) / den) if den > 0 else -np.inf
+            # ranked by the match's significance, r sqrt(n): a high correlation over a small
+            # overlap (the pass pushed half off the map) must not beat a good one over all of it
+            coarse.append((r * np.sqrt(ok.sum()), lag * spacing, float(sc)))
+    if not coarse:
+        return Alignment(0.0, 1.0, float("nan"), 0, False, "does not overlap the map")
+    # whole-sleeper lags can miss the truth by half a sleeper, enough to lose the short-wave
+    # match: the best few coarse pairs are each refined continuously, and the best refined wins
+    found = (-np.inf, 0.0, 1.0, -np.inf, 0)
+    for _, sh0, sc0 in sorted(coarse, reverse=True)[:8]:
+        sh, sc = sh0, sc0
+        r, n = score(sh, sc)
+        for width in (spacing, spacing / 4, spacing / 16):
+            for dsh in np.linspace(-width, width, 9):
+                for dsc in np.linspace(-step, step, 5) * (width / spacing):
+                    rr, nn = score(sh + dsh, sc + dsc)
+                    if rr * np.sqrt(max(nn, 0)) > r * np.sqrt(max(n, 0)):
+                        r, n, sh, sc = rr, nn, sh + dsh, sc + dsc
+        if r * np.sqrt(max(n, 0)) > found[0]:
+            found = (r * np.sqrt(max(n, 0)), sh, sc, r, n)
+    _, sh, sc, r, n = found
+    shift0 = float(pivot + sh - sc * pivot)  # c_map = sc c + shift0
     if not np.isfinite(r) or n < min_overlap:
         return Alignment(shift0, float(sc), float(r), n, False, f"overlaps the map by {n} sleepers")
     if r < min_correlation:
@@ -114,8 +147,10 @@ def fuse(grid: np.ndarray, aligned: list[tuple[np.ndarray, np.ndarray, np.ndarra
     Yz = np.where(have, Y, 0.0)
     mu = np.sum(w0 * Yz, axis=0) / np.maximum(w0.sum(axis=0), 1e-300)
     # start from the median, where there are several passes: one outlier must not set the start
-    med = np.where(n > 0, np.nanmedian(np.where(have, Y, np.nan), axis=0) if P else mu, mu)
-    mu = np.where(n >= 3, med, mu)
+    if P:
+        with np.errstate(all="ignore"):
+            med = np.nanmedian(np.where(have, Y, np.nan), axis=0) if np.any(n > 0) else mu
+        mu = np.where(n >= 3, med, mu)
     w = w0
     for _ in range(iterations):
         r = np.where(have, (Yz - mu[None, :]) / np.where(have, S, 1.0), 0.0)

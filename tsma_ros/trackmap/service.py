@@ -31,12 +31,19 @@ def config_hash(cfg: Config) -> str:
     return hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _grid(store: MapStore, track_id: str, spacing: float) -> tuple[np.ndarray, list[tuple[PassRecord, tuple]]]:
-    """The track's sleeper grid (the first fused pass's frame) and each fused pass on it."""
+REFERENCE_PASSES = 20  # a new pass is aligned to the map of the latest this many passes
+
+
+def _grid(store: MapStore, track_id: str, spacing: float,
+          last: int | None = None) -> tuple[np.ndarray, list[tuple[PassRecord, tuple]]]:
+    """The track's sleeper grid (the first fused pass's frame) and each fused pass on it (the
+    latest ``last`` only, if given)."""
     aligned = []
-    for p in store.passes(track_id):
-        if not p.fused:
-            continue
+    fused_passes = [p for p in store.passes(track_id) if p.fused]
+    first = fused_passes[:1]
+    if last is not None:
+        fused_passes = first + [p for p in fused_passes[-last:] if p not in first]
+    for p in fused_passes:
         rows = np.array(store.estimates(p.id), dtype=float).reshape(-1, 4)
         c = p.scale * rows[:, 0] + p.shift_m
         aligned.append((p, (c, rows[:, 1], rows[:, 2])))
@@ -51,8 +58,8 @@ def _grid(store: MapStore, track_id: str, spacing: float) -> tuple[np.ndarray, l
 
 
 def fused(store: MapStore, track_id: str, spacing: float, since: str | None = None,
-          until: str | None = None) -> fusion.Fused:
-    grid, aligned = _grid(store, track_id, spacing)
+          until: str | None = None, last: int | None = None) -> fusion.Fused:
+    grid, aligned = _grid(store, track_id, spacing, last)
     keep = [a for p, a in aligned
             if (since is None or p.start_utc >= since) and (until is None or p.start_utc <= until)]
     return fusion.fuse(grid, keep, spacing)
@@ -60,8 +67,10 @@ def fused(store: MapStore, track_id: str, spacing: float, since: str | None = No
 
 def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicle_id: str, start_ns: int,
            mean_speed: float | None, solver: str, cfg: Config, chainage: np.ndarray, k: np.ndarray,
-           sd: np.ndarray) -> tuple[int | None, fusion.Alignment | None]:
-    """Align the pass to the map, write it in one transaction, refresh the track's alerts.
+           sd: np.ndarray, refresh: bool = True) -> tuple[int | None, fusion.Alignment | None]:
+    """Align the pass to the map (of the latest REFERENCE_PASSES passes, so a pass costs the same
+    however long the track's history), write it in one transaction, and refresh the track's
+    alerts unless ``refresh`` is False (a batch refreshes once at its end).
 
     Returns (pass id, alignment); (None, None) when the source was already in the track."""
     if store.has_pass(track_id, source_hash):
@@ -71,7 +80,7 @@ def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicl
     if not any(p.fused for p in have):
         al = fusion.Alignment(0.0, 1.0, 1.0, int(chainage.size), True, "defines the track's frame")
     else:
-        m = fused(store, track_id, spacing)
+        m = fused(store, track_id, spacing, last=REFERENCE_PASSES)
         ok = np.isfinite(m.stiffness)
         al = fusion.align(chainage, k, m.chainage[ok], m.stiffness[ok], spacing)
     rec = {"track_id": track_id, "source_hash": source_hash, "source": str(source), "vehicle_id": vehicle_id,
@@ -81,7 +90,7 @@ def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicl
            "ingested_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
     quality = np.full(chainage.size, al.correlation if np.isfinite(al.correlation) else np.nan)
     pid = store.add_pass(rec, [tuple(map(float, r)) for r in zip(chainage, k, sd, quality, strict=True)])
-    if pid is not None:
+    if pid is not None and refresh:
         refresh_alerts(store, track_id, spacing)
     return pid, al
 
