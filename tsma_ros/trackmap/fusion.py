@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -148,7 +149,8 @@ def fuse(grid: np.ndarray, aligned: list[tuple[np.ndarray, np.ndarray, np.ndarra
     mu = np.sum(w0 * Yz, axis=0) / np.maximum(w0.sum(axis=0), 1e-300)
     # start from the median, where there are several passes: one outlier must not set the start
     if P:
-        with np.errstate(all="ignore"):
+        with warnings.catch_warnings():  # sleepers no pass covers have no median: they stay NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
             med = np.nanmedian(np.where(have, Y, np.nan), axis=0) if np.any(n > 0) else mu
         mu = np.where(n >= 3, med, mu)
     w = w0
