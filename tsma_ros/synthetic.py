@@ -146,11 +146,16 @@ def recorded_from(drive: Drive, metres: float) -> Drive:
 
 
 def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
-              imu_recorded: np.ndarray | None = None) -> None:
+              imu_recorded: np.ndarray | None = None, t0_ns: int = T0_NS,
+              odometry: tuple[float, float] = (0.0, 1.0)) -> None:
     """The drive as a rosbag2 bag folder: /bogie/imu 1 kHz, /odom 50 Hz, /tsma/true_stiffness once.
 
-    ``imu_recorded`` (bool per sample) leaves out IMU samples, to record a sensor dropout.
+    ``imu_recorded`` (bool per sample) leaves out IMU samples, to record a sensor dropout;
+    ``t0_ns`` is the recording's first stamp; ``odometry`` (offset m, scale) is the odometer's
+    error: it reports (chainage - offset) / scale, and the speed divided by the scale.
     """
+    T0_NS = t0_ns  # noqa: N806  (the stamps of this recording)
+    offset, scale = odometry
     with BagWriter(out) as bag:
         bag.add_topic(IMU_TOPIC, "sensor_msgs/msg/Imu", SENSOR_QOS)
         bag.add_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry", RELIABLE_QOS)
@@ -161,7 +166,8 @@ def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
         for i in range(drive.time_s.size):
             t_ns = T0_NS + i * step_ns
             if i % ODOM_DECIMATION == 0 or i == drive.time_s.size - 1:
-                bag.write(ODOM_TOPIC, messages.odometry(t_ns, drive.chainage[i], drive.speed), t_ns)
+                bag.write(ODOM_TOPIC, messages.odometry(t_ns, (drive.chainage[i] - offset) / scale,
+                                                        drive.speed / scale), t_ns)
             if imu_recorded is None or imu_recorded[i]:
                 bag.write(IMU_TOPIC, messages.imu(t_ns, GRAVITY - drive.measured_acc[i]), t_ns)
 
