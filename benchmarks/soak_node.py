@@ -98,7 +98,8 @@ def accelerated(n_phases: int, solver: str) -> int:
     samples.append((live.pipeline.summary.phases, rss_mb(os.getpid())))
     s = live.pipeline.summary
     expected = 0
-    while spec(expected, s_first, x0 + drive.speed * dt * np.arange(min(n_total, i0 + chunk)), cfg) is not None:
+    fed = x0 + drive.speed * dt * np.arange(0, min(n_total, i0 + chunk), 10)  # every 10th sample: 3 cm
+    while spec(expected, s_first, fed, cfg) is not None:
         expected += 1
     ph = np.array([a for a, _ in samples], float)
     mb = np.array([b for _, b in samples])
