@@ -139,3 +139,35 @@ def test_fast_kernel_matches_the_dense_solve_on_every_mesh(m, scheme, substeps):
     st_fast = simulation.static_state(k, x[0], cfg)[0]
     st_dense = reference.static_state(k, x[0], cfg)[0]
     assert np.max(np.abs(st_fast - st_dense)) < 1e-10 * np.max(np.abs(st_dense))
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.12, -0.25])
+def test_the_sleeper_grid_is_found_from_the_ripple_when_the_odometry_is_off(offset, tmp_path):
+    """The odometer puts the wheelset `offset` m behind where it is (a fraction of a sleeper):
+    the phases find the sleepers from the sleeper-passing ripple, and the stiffness stays right."""
+    from tsma_ros.replay import replay
+
+    cfg = make_config()
+    prof = profiles.field_like(cfg.track, length_m=60.0, seed=7)
+    drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.02, 11)
+    bag = tmp_path / "bag"
+    synthetic.write_bag(drive, prof, bag, cfg.integrator.dt, odometry=(offset, 1.0))
+    errs = {}
+    for on in (True, False):
+        out = tmp_path / f"out-{on}"
+        replay(bag, out, cfg.replace(phases={"sleeper_phase": on}), solver="sleepers", progress=False)
+        d = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
+        # found, the model's sleepers are the real ones (the offset is under half a sleeper here);
+        # trusted, each sleeper is where the odometry put it, `offset` from the real one
+        c_true = d["chainage_m"] + (0.0 if on else offset)
+        k_true = np.interp(c_true, prof.chainage, prof.stiffness)
+        errs[on] = float(np.sqrt(np.mean((d["stiffness_n_per_m"] / k_true - 1) ** 2)))
+        if on:
+            import csv
+
+            shifts = [float(r["reason"].split("sleepers ")[1].split(" mm")[0]) / 1e3
+                      for r in csv.DictReader(open(out / "phases.csv"))]
+            assert np.max(np.abs(np.array(shifts) + offset)) < 0.02  # within 2 cm of the truth
+    assert errs[True] < 0.04
+    if abs(offset) > 0.1:
+        assert errs[False] > 3 * errs[True]  # what trusting the odometry costs

@@ -213,6 +213,10 @@ class Phases:
     # the carried state is the previous fit's, a recording starts in motion, and an error in either
     # would otherwise be fitted as stiffness. False trusts the start state, as the paper does.
     state_correction: bool = True
+    # Each phase estimates where the sleepers are against the odometry (to a fraction of a
+    # sleeper) from the phase of the sleeper-passing ripple, and moves the model's positions by it
+    # (inference/phases.py, _sleeper_phase). False trusts the odometry to know the sleepers.
+    sleeper_phase: bool = True
     max_gap_samples: int = 5  # an IMU gap longer than this inside a phase skips the phase
     min_speed: float = 1.0  # m/s; below this no inference
     # Stamps that jump back by more than this (a looped bag, a restarted clock) start a new run;

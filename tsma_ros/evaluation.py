@@ -188,25 +188,34 @@ def passes_study(work: Path, base_cfg: Config, odometry: str = "realistic") -> d
         k = prof.stiffness if epoch == 0 else loss(0.35)
         bag, (off, sc) = drive(f"pass-{odometry}-{i}", k, 60.0 * epoch + i, speeds[i], 500 + i)
         c, kk, sd = infer(bag)
-        if epoch == 0:
-            single_errs.append(metrics.relative_rms(np.interp(sc * c + off, prof.chainage, prof.stiffness), kk))
+        if epoch == 0:  # where its sleepers truly are: the pass aligned to the truth itself
+            t = fusion.align(c, kk, prof.chainage, prof.stiffness, track.sleeper_spacing)
+            single_errs.append(metrics.relative_rms(np.interp(t.scale * c + t.shift_m, prof.chainage,
+                                                              prof.stiffness), kk))
         pid, al = service.ingest(store, "field-like-7", content_hash(bag), str(bag), "sim", synthetic.T0_NS
                                  + int((60.0 * epoch + i) * day_ns), speeds[i] / 3.6, "sleepers", base_cfg, c, kk, sd)
-        # how far the alignment puts the pass's sleepers from where they are, relative to the first pass
-        first_off, first_sc = res["align"][0][2] if res["align"] else (off, sc)
-        true_map = (sc * c + off - first_off) / first_sc  # the first pass's odometry defines the frame
-        got = al.scale * c + al.shift_m
-        res["align"].append((i, float(np.max(np.abs(got - true_map)) / track.sleeper_spacing), (off, sc), al.ok))
+        # How far the map's alignment puts the pass's sleepers from where they are. A pass's own
+        # frame is its odometry's, moved by the sleeper grid it found: where each of its sleepers
+        # truly is comes from aligning it to the truth itself (T_i), and the map's frame is the first
+        # pass's (T_0): the error is |T_0(A_i(c)) - T_i(c)|.
+        to_truth = fusion.align(c, kk, prof.chainage, prof.stiffness, track.sleeper_spacing)
+        if not res["align"]:
+            res["t0"] = to_truth
+        t0 = res["t0"]
+        got = t0.scale * (al.scale * c + al.shift_m) + t0.shift_m
+        want = to_truth.scale * c + to_truth.shift_m
+        res["align"].append((i, float(np.max(np.abs(got - want)) / track.sleeper_spacing), (off, sc), al.ok))
     f1 = service.fused(store, "field-like-7", track.sleeper_spacing,
                        until=service.utc(synthetic.T0_NS + int(30 * day_ns)))
-    off0, sc0 = res["align"][0][2]
+    t0 = res.pop("t0")
     ok = f1.passes == 3
-    kt = np.interp(sc0 * f1.chainage[ok] + off0, prof.chainage, prof.stiffness)
+    kt = np.interp(t0.scale * f1.chainage[ok] + t0.shift_m, prof.chainage, prof.stiffness)
     res["fused_epoch1"] = metrics.relative_rms(kt, f1.stiffness[ok])
     res["single"] = single_errs
     alerts = service.refresh_alerts(store, "field-like-7", track.sleeper_spacing)
     changes = [a for a in alerts if a["kind"] != "soft_spot"]
-    res["alerts"] = [(a["kind"], (sc0 * a["chainage_m"] + off0), a["change_fraction"], a["z"]) for a in changes]
+    res["alerts"] = [(a["kind"], (t0.scale * a["chainage_m"] + t0.shift_m), a["change_fraction"], a["z"])
+                     for a in changes]
     store.close()
     # error against the number of passes: 8 passes of the unchanged track, fused 1, 2, 4 and 8 at a time
     s2 = MapStore(work / f"count-{odometry}.sqlite")

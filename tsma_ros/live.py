@@ -168,8 +168,10 @@ def degraded_config(cfg: Config, solver: str) -> Config:
 
 class LiveInference:
     """Queues ready phases and runs them in order. When the queue reaches ``degrade_at`` pending
-    phases, the next ones get the cheaper solve of ``degraded_config`` (marked in phases.csv); only
-    a phase that finds the queue full (``backlog``) is dropped, the oldest first, with a reason."""
+    phases, the next ones get the cheaper solve of ``degraded_config``; one more pending, and they
+    get the cheapest: the sleepers solver's cheaper solve (about 0.05 s a phase at 120 km/h, as
+    accurate as its full one), whatever the node's solver. Both are marked in phases.csv. Only a
+    phase that finds the queue full (``backlog``) is dropped, the oldest first, with a reason."""
 
     def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, backlog: int = 4, solver: str = "ce",
                  on_result: Callable[[PhaseResult, tuple[dict, dict] | None], None] | None = None,
@@ -179,6 +181,7 @@ class LiveInference:
         self.backlog = backlog
         self.degrade_at = degrade_at
         self._degraded_cfg = degraded_config(cfg, solver)
+        self._cheapest_cfg = degraded_config(cfg, "sleepers")
         self.on_result = on_result
         self.dropped = 0
         self.degraded = 0
@@ -264,11 +267,16 @@ class LiveInference:
                     self.pipeline.reset_stepper()
                     note = self._run_notes.pop(run, "")
                 cheap = self.degrade_at > 0 and behind + 1 >= self.degrade_at
+                cheapest = cheap and behind >= self.degrade_at
                 # never raises: faults come back as 'failed'
-                r = self.pipeline.stepper.run(sp, meas, self._degraded_cfg if cheap else None)
+                if cheapest:
+                    r = self.pipeline.stepper.run(sp, meas, self._cheapest_cfg, "sleepers")
+                else:
+                    r = self.pipeline.stepper.run(sp, meas, self._degraded_cfg if cheap else None)
                 if cheap:
                     self.degraded += 1
-                    note = "; ".join(x for x in (note, f"degraded: {behind} more phase(s) waiting, cheaper solve") if x)
+                    how = "the sleepers solver's cheaper solve" if cheapest else "cheaper solve"
+                    note = "; ".join(x for x in (note, f"degraded: {behind} more phase(s) waiting, {how}") if x)
                 if note:
                     r.reason = "; ".join(x for x in (note, r.reason) if x)
                 self.last_solve_s = r.wall_s

@@ -48,6 +48,7 @@ DESCRIPTIONS = {
     "ce.feature_significance": "objective gain (noise variances) a fitted change must bring to be kept",
     "ce.surrogate": "score CE's population on the linearised forward model, re-centred on the simulation",
     "ce.surrogate_iterations": "linearisations per phase at most (ce.surrogate)",
+    "phases.sleeper_phase": "estimate where the sleepers are against the odometry from the sleeper-passing ripple",
     "phases.state_correction": "correct the bogie and wheelset start state, unless carried from a fit to the noise",
     "ce.carry_change": "also fit later phases on a baseline continuing the previous change; the better fit wins",
     "ce.lsq_quick_steps": "lsq: trust-region steps on the previous change before the full search",

@@ -102,6 +102,7 @@ class PhaseStepper:
         self._last_s0 = -(10**9)
         self._fitted_to_noise = False
         self.known: dict[int, float] = {}
+        self._grid_history: list[tuple[float, float]] = []  # (phase start sleeper, sleeper offset, m)
         self.baseline: float | None = None  # the template's baseline in the last phase
         self.anchor: float | None = None  # phase 1's baseline: the prior mean of every later one
         self._state: np.ndarray | None = None  # (3, n) at grid sample _state_j, for model start _state_s0
@@ -149,15 +150,19 @@ class PhaseStepper:
                              " the range the constant-speed studies validate)")
 
     # -- one phase -------------------------------------------------------------
-    def run(self, sp: PhaseSpec, meas: Measurements, cfg: Config | None = None) -> PhaseResult:
-        """Infer one phase; ``cfg`` solves it with other solver settings (the node's cheaper solve
-        when it falls behind), on the same model."""
-        if cfg is not None:
-            saved, self.cfg = self.cfg, cfg
+    def run(self, sp: PhaseSpec, meas: Measurements, cfg: Config | None = None,
+            solver: str | None = None) -> PhaseResult:
+        """Infer one phase; ``cfg`` and ``solver`` solve it with other solver settings, or another
+        solver, on the same model (the node's cheaper solves when it falls behind). The solvers
+        share the known sleepers and the carried state; each keeps its own warm starts, which it
+        only uses when they belong to the phase just before."""
+        if cfg is not None or solver is not None:
+            saved = self.cfg, self.solver
+            self.cfg, self.solver = cfg or self.cfg, solver or self.solver
             try:
                 return self.run(sp, meas)
             finally:
-                self.cfg = saved
+                self.cfg, self.solver = saved
         ph, tr = self.cfg.phases, self.cfg.track
         t_start = time.perf_counter()
         kept_s = np.arange(sp.s0 + ph.known, sp.s0 + ph.known + ph.kept)
@@ -198,6 +203,13 @@ class PhaseStepper:
         # a noiseless signal would give sigma ~ 0 and a target no model reaches in floating point
         sigma2 = max(sigma2, 1e-8 * float(np.mean(target[mask > 0] ** 2)))
         floor = max(n_obj * sigma2, 1e-30)
+        grid_note = None
+        if ph.sleeper_phase:
+            raw = self._sleeper_phase(x_local, target, mask, known, state)
+            shift = self._grid_track(sp.s0, raw)
+            x_local = x_local - shift
+            grid_note = (f"sleepers {1e3 * shift:+.0f} mm from where the odometry puts them "
+                         f"(this phase alone: {1e3 * raw:+.0f} mm)")
         # The start state is corrected unless it is the one a fit to the noise carried over: then
         # it is as good as the data can tell, and a correction would only take up some of the
         # signal of a change near the window's start (a dip's far flank).
@@ -214,6 +226,8 @@ class PhaseStepper:
                                                                  float(np.sqrt(sigma2)))
             notes.append(note)
             sims += len(initial_state.modes_for(self.cfg.vehicle)) + 1
+        if grid_note is not None:
+            notes.append(grid_note)
         # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path
         self._fitted_to_noise = objective_value <= cfg.ce.retry_factor * floor
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
@@ -237,6 +251,48 @@ class PhaseStepper:
         res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
         res.length_m = ph.kept * cfg.track.sleeper_spacing
         res.reason = "; ".join(notes)
+
+    def _grid_track(self, s0: int, raw: float) -> float:
+        """The sleeper grid's offset at this phase from every estimate of the run so far: a robust
+        straight line in the sleeper number (an odometer's offset is constant and its scale error
+        makes it drift linearly), so one phase's estimate, which a uniform-track ripple model
+        biases where the stiffness changes, does not move the grid alone."""
+        Ls = self.cfg.track.sleeper_spacing
+        hist = self._grid_history
+        if hist:  # the estimate is modulo one sleeper: take the one nearest the last
+            last = hist[-1][1]
+            raw = last + (raw - last + Ls / 2) % Ls - Ls / 2
+        hist.append((float(s0), raw))
+        del hist[:-12]  # the last dozen phases (100 m): enough to average, short enough to follow
+        x = np.array([h[0] for h in hist])
+        y = np.array([h[1] for h in hist])
+        if y.size < 6:  # too few for a slope that one bad estimate cannot tilt: the median
+            return float(np.median(y))
+        # Theil-Sen: the median of the pairwise slopes, and the median intercept
+        i, j = np.triu_indices(y.size, 1)
+        slope = float(np.median((y[j] - y[i]) / (x[j] - x[i])))
+        return float(np.median(y - slope * x) + slope * s0)
+
+    def _sleeper_phase(self, x_local: np.ndarray, target: np.ndarray, mask: np.ndarray, known: np.ndarray,
+                       state: np.ndarray | None) -> float:
+        """Where the sleepers are against the odometry, from the sleeper-passing ripple.
+
+        An odometer knows the chainage to metres, but the model must know where each sleeper is
+        to a few centimetres: the stiffness is read from the ripple the sleepers excite, and a
+        fraction of a sleeper's offset puts it out of phase (80-90 % error at a 0.47-sleeper
+        offset). The ripple's phase against the odometry's chainage, measured and simulated on a
+        uniform track at the known level, gives the offset modulo one sleeper: the model's
+        positions are moved by it. Returns the shift (m) to subtract from the positions."""
+        Ls = self.cfg.track.sleeper_spacing
+        level = float(np.nanmedian(known)) if np.isfinite(known).any() else self.cfg.ce.D_mean
+        k = np.full(self.cfg.phases.model_sleepers, level)
+        acc = simulation.simulate_batch(k[None, :], x_local, self.cfg, state)[0][0]
+        ph = np.exp(-2j * np.pi * x_local[1:] / Ls) * mask
+        zm = np.sum((acc - np.mean(acc)) * ph)
+        zd = np.sum((target - np.sum(target * mask) / max(mask.sum(), 1.0)) * ph)
+        if abs(zm) == 0 or abs(zd) == 0:
+            return 0.0
+        return float(-np.angle(zd / zm) * Ls / (2 * np.pi))
 
     def _state_response(self, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None,
                         w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
