@@ -40,7 +40,9 @@ def store_bench(n_passes: int, km: float) -> None:
         t0 = time.perf_counter()
         align_s = 0.0
         for i in range(n_passes):
-            shift, scale = rng.uniform(-3, 3), 1 + rng.uniform(-0.005, 0.005)
+            # the first pass defines the track's frame: here it is the truth's, so the fused
+            # profile can be scored on it directly
+            shift, scale = (0.0, 1.0) if i == 0 else (rng.uniform(-3, 3), 1 + rng.uniform(-0.005, 0.005))
             k = k_true * np.exp(0.02 * rng.standard_normal(k_true.size))
             c = (c_true - shift) / scale
             a = time.perf_counter()
