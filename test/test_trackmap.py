@@ -225,3 +225,71 @@ def test_the_report_is_one_page_that_a_real_browser_draws(tmp_path, truth):
     assert dom.count('class="pass"') == 3 and dom.count('class="cell"') > 100
     fused_d = dom.split('class="fused"')[0].rsplit("<path", 1)[1]
     assert fused_d.count("L") > 100  # the fused line has its points
+
+
+def _writer(db, n):
+    rng = np.random.default_rng(9)
+    cfg = make_config()
+    prof = profiles.field_like(cfg.track, length_m=150.0, seed=3)
+    s = MapStore(db)
+    for i in range(n):
+        c, k, sd = _pass((prof.chainage, prof.stiffness), rng, shift=0.1 * i)
+        service.ingest(s, "line-1", f"w{i}", f"w{i}", "u", T0 + i * DAY_NS, 30.0, "sleepers", cfg, c, k, sd,
+                       refresh=False)
+    s.close()
+
+
+def test_a_reader_sees_whole_passes_while_another_process_writes(tmp_path, truth):
+    import multiprocessing as mp
+
+    db = tmp_path / "m.sqlite"
+    MapStore(db).close()
+    proc = mp.get_context("spawn").Process(target=_writer, args=(str(db), 25))
+    proc.start()
+    reader = MapStore(db)
+    whole = _pass(truth, np.random.default_rng(0))[0].size  # the sleepers a pass has
+    seen = set()
+    while proc.is_alive() or len(seen) < 25:
+        for p in reader.passes("line-1") if "line-1" in reader.tracks() else []:
+            rows = reader.estimates(p.id)
+            assert len(rows) == whole, (p.id, len(rows))  # a pass is there whole, or not at all
+            seen.add(p.id)
+        if not proc.is_alive() and len(seen) < 25:
+            break
+    proc.join(60)
+    assert proc.exitcode == 0 and len(seen) == 25
+
+
+def test_a_batch_killed_midway_loses_no_finished_pass_and_a_rerun_duplicates_none(three_bags, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    db = tmp_path / "map.sqlite"
+    cmd = [sys.executable, "-m", "tsma_ros.cli", "batch", str(three_bags), "--map", str(db), "--track-id", "T",
+           "--workers", "1", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    end = time.monotonic() + 240
+    n = 0
+    while time.monotonic() < end and n < 1:
+        time.sleep(0.5)
+        if db.exists():
+            try:
+                s = MapStore(db)
+                n = len(s.passes("T")) if "T" in s.tracks() else 0
+                s.close()
+            except StoreError:
+                n = 0
+    assert n >= 1, "no pass was ingested before the deadline"
+    os.killpg(proc.pid, signal.SIGKILL)  # the client and its cluster, mid-batch
+    proc.wait(30)
+    s = MapStore(db)
+    before = {p.source_hash: len(s.estimates(p.id)) for p in s.passes("T")}
+    s.close()
+    assert before and all(v > 0 for v in before.values())
+    assert subprocess.run(cmd, capture_output=True, text=True, timeout=300).returncode == 1  # the broken bag
+    s = MapStore(db)
+    after = [p.source_hash for p in s.passes("T")]
+    assert len(after) == len(set(after)) == 3 and set(before) <= set(after)
