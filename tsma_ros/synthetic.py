@@ -154,17 +154,16 @@ def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
     ``t0_ns`` is the recording's first stamp; ``odometry`` (offset m, scale) is the odometer's
     error: it reports (chainage - offset) / scale, and the speed divided by the scale.
     """
-    T0_NS = t0_ns  # noqa: N806  (the stamps of this recording)
     offset, scale = odometry
     with BagWriter(out) as bag:
         bag.add_topic(IMU_TOPIC, "sensor_msgs/msg/Imu", SENSOR_QOS)
         bag.add_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry", RELIABLE_QOS)
         bag.add_topic(TRUTH_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
         bag.write(TRUTH_TOPIC, messages.stiffness_array(profile.chainage, profile.stiffness,
-                                                        np.zeros(profile.n_sleepers)), T0_NS)
+                                                        np.zeros(profile.n_sleepers)), t0_ns)
         step_ns = int(round(dt * 1e9))
         for i in range(drive.time_s.size):
-            t_ns = T0_NS + i * step_ns
+            t_ns = t0_ns + i * step_ns
             if i % ODOM_DECIMATION == 0 or i == drive.time_s.size - 1:
                 bag.write(ODOM_TOPIC, messages.odometry(t_ns, (drive.chainage[i] - offset) / scale,
                                                         drive.speed / scale), t_ns)
