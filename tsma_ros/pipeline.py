@@ -36,6 +36,8 @@ class Summary:
     warnings: list[str] = field(default_factory=list)
     runs: int = 1
     already_done: int = 0  # phases an earlier process had recorded in the same output folder
+    start_ns: int | None = None  # the recording's first stamp
+    mean_speed: float | None = None  # m/s over the recording
 
     @property
     def rtf(self) -> float:

@@ -75,6 +75,8 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
             if v:
                 pipe.summary.rejected[k] = pipe.summary.rejected.get(k, 0) + v
     pipe.summary.warnings = list(data.warnings)
+    pipe.summary.start_ns = int(runs[0].t0_ns)
+    pipe.summary.mean_speed = float(np.mean(np.concatenate([m.speed for m in runs])))
     bar = None
     n_total = sum(_count_phases(pipe, meas) for meas in runs)
     if progress:
@@ -112,8 +114,8 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         from .trackmap.store import content_hash
 
         c, k, sd = od.profile.arrays()
-        speed = float(np.mean(np.concatenate([m.speed for m in runs]))) if runs else None
-        pid, al = service.ingest(store, track_id, content_hash(bag), str(bag), vehicle_id, runs[0].t0_ns, speed,
+        s = pipe.summary
+        pid, al = service.ingest(store, track_id, content_hash(bag), str(bag), vehicle_id, s.start_ns, s.mean_speed,
                                  solver, cfg, c, k, sd)
         if pid is None:
             print(f"tsma replay: {bag} is already in track '{track_id}' of {map_db}: nothing added", file=sys.stderr)

@@ -77,23 +77,6 @@ def model(v: Vehicle) -> VehicleModel:
                         v.kH)
 
 
-def mass_matrix(v: Vehicle) -> np.ndarray:
-    return np.diag(model(v).M)
-
-
-def stiffness_matrix(v: Vehicle) -> np.ndarray:
-    """Suspension stiffness only; the Hertzian springs couple to the rail and are added there."""
-    return model(v).K
-
-
-def damping_matrix(v: Vehicle) -> np.ndarray:
-    return model(v).C
-
-
-def gravity_load(v: Vehicle) -> np.ndarray:
-    return model(v).F
-
-
 def natural_frequencies_wheelset_held(v: Vehicle) -> np.ndarray:
     """Undamped natural frequencies (Hz) of the sprung DOFs with the wheelsets fixed."""
     m = model(v)

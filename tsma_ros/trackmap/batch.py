@@ -64,7 +64,7 @@ def _infer(bag: str, cfg: Config, solver: str, seed: int, out_dir: str | None) -
     import numba
     import numpy as np
 
-    from ..replay import load, replay
+    from ..replay import replay
 
     numba.set_num_threads(1)  # one worker per core: the kernel's own threads would oversubscribe
     with tempfile.TemporaryDirectory(prefix="tsma-batch-") as tmp:
@@ -75,11 +75,9 @@ def _infer(bag: str, cfg: Config, solver: str, seed: int, out_dir: str | None) -
             shutil.rmtree(out)
         summary = replay(bag, out, cfg, seed=seed, solver=solver, progress=False)
         data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
-        _, runs = load(bag, cfg, "/bogie/imu", "/odom")
-        speed = float(np.mean(np.concatenate([m.speed for m in runs])))
         return {"chainage": np.atleast_1d(data["chainage_m"]), "k": np.atleast_1d(data["stiffness_n_per_m"]),
-                "sd": np.atleast_1d(data["stddev_n_per_m"]), "start_ns": int(runs[0].t0_ns), "speed": speed,
-                "line": summary.line()}
+                "sd": np.atleast_1d(data["stddev_n_per_m"]), "start_ns": summary.start_ns,
+                "speed": summary.mean_speed, "line": summary.line()}
 
 
 def run(bags: list[str], map_db: str, track_id: str, vehicle_id: str = "", solver: str = "sleepers",
