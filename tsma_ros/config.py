@@ -42,6 +42,9 @@ class Vehicle:
     # 3 m wheelbase, 2 mb wb^2 / 12 = 2,400 (published bogie frames lie around 1,500-3,000).
     frame_pitch_inertia: float = 2_400.0
     sensor_x: float = 0.0  # m from the frame centre, positive toward the leading wheelset
+    # Which calibration these values come from (`tsma calibrate` writes its id); '' is Table 1's.
+    # Recorded with every phase and pass (phases.csv, stiffness.mcap, the track map).
+    calibration: str = ""
 
     @property
     def total_mass(self) -> float:

@@ -72,9 +72,11 @@ class Pipeline:
     """
 
     def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, solver: str = "ce",
-                 keep_results: bool = True) -> None:
+                 keep_results: bool = True, collect_vehicle: bool = False) -> None:
         """``keep_results`` keeps every PhaseResult (with its fitted acceleration) in ``results``,
-        for replay's plot; the node, which runs all day, keeps only the summary."""
+        for replay's plot; the node, which runs all day, keeps only the summary. ``collect_vehicle``
+        has every sleepers phase give its vehicle evidence (calibration) even when the vehicle's
+        uncertainty terms are off."""
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         self.cfg = cfg
@@ -88,7 +90,8 @@ class Pipeline:
         self.number = rec.last_phase + 1 if rec is not None else 0  # the next phase's number
         self._done_until_ns = rec.last_time_ns if rec is not None else None
         self._done_spans = list(rec.spans) if rec is not None else []
-        self.stepper = PhaseStepper(cfg, seed, solver)
+        self.collect_vehicle = collect_vehicle
+        self.reset_stepper()
         # before any data: the first phase must not pay for loading the compiled kernel
         simulation.warm_up(cfg)
         if out is not None and len(out.profile):
@@ -113,6 +116,7 @@ class Pipeline:
 
     def reset_stepper(self) -> None:
         self.stepper = PhaseStepper(self.cfg, self.seed, self.solver)
+        self.stepper.collect_vehicle = self.collect_vehicle
 
     def ready(self, meas: Measurements) -> PhaseSpec | None:
         """The next phase if the measurements reach the end of its window, else None."""

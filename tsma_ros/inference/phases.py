@@ -25,6 +25,7 @@ from ..config import SOLVERS, VEHICLE_PROPERTIES, Config
 from ..io.measurements import Measurements
 from ..model import simulation
 from . import cross_entropy, initial_state, least_squares, metrics, sleepers, surrogate, template
+from .calibration import VehicleEvidence
 
 # every vehicle property the model has (Table 1); the evaluation's Section 4.5 perturbs the same ones
 
@@ -61,6 +62,8 @@ class PhaseResult:
     fit_acc: np.ndarray | None = None
     speed: float = float("nan")
     length_m: float = 0.0
+    # sleepers solver: what the phase says about the vehicle (inference/calibration.py)
+    vehicle_evidence: VehicleEvidence | None = None
 
 
 class PhaseError(RuntimeError):
@@ -113,6 +116,9 @@ class PhaseStepper:
         self._posterior: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
         # d ln k / d(relative vehicle property) of the last sleepers phase's fitted sleepers
         self._vehicle_sensitivity: dict[int, np.ndarray] = {}
+        # sleepers: also compute each phase's vehicle evidence when the vehicle terms are off (calibration)
+        self.collect_vehicle = False
+        self._evidence: VehicleEvidence | None = None
 
     # -- checks before fitting -------------------------------------------------
     def _check(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> None:
@@ -205,7 +211,7 @@ class PhaseStepper:
         floor = max(n_obj * sigma2, 1e-30)
         grid_note = None
         if ph.sleeper_phase:
-            raw = self._sleeper_phase(x_local, target, mask, known, state)
+            raw = self._sleeper_phase(x_local, target, mask, known, state, s_model)
             shift = self._grid_track(sp.s0, raw)
             x_local = x_local - shift
             grid_note = (f"sleepers {1e3 * shift:+.0f} mm from where the odometry puts them "
@@ -214,6 +220,7 @@ class PhaseStepper:
         # it is as good as the data can tell, and a correction would only take up some of the
         # signal of a change near the window's start (a dip's far flank).
         correct = cfg.phases.state_correction and not (carried and self._fitted_to_noise)
+        self._evidence = None
         if self.solver == "sleepers":
             best_k, stddev, objective_value, gens, sims, notes, params = self._solve_sleepers(
                 s_model, known, x_local, target, mask, state, sigma2, n_obj, correct)
@@ -251,6 +258,7 @@ class PhaseStepper:
         res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
         res.length_m = ph.kept * cfg.track.sleeper_spacing
         res.reason = "; ".join(notes)
+        res.vehicle_evidence = self._evidence
 
     def _grid_track(self, s0: int, raw: float) -> float:
         """The sleeper grid's offset at this phase from every estimate of the run so far: a robust
@@ -274,7 +282,7 @@ class PhaseStepper:
         return float(np.median(y - slope * x) + slope * s0)
 
     def _sleeper_phase(self, x_local: np.ndarray, target: np.ndarray, mask: np.ndarray, known: np.ndarray,
-                       state: np.ndarray | None) -> float:
+                       state: np.ndarray | None, s_model: np.ndarray | None = None) -> float:
         """Where the sleepers are against the odometry, from the sleeper-passing ripple.
 
         An odometer knows the chainage to metres, but the model must know where each sleeper is
@@ -286,6 +294,18 @@ class PhaseStepper:
         Ls = self.cfg.track.sleeper_spacing
         level = float(np.nanmedian(known)) if np.isfinite(known).any() else self.cfg.ce.D_mean
         k = np.full(self.cfg.phases.model_sleepers, level)
+        nk = self.cfg.phases.known
+        k[:nk] = np.where(np.isfinite(known), known, level)
+        post = self._posterior
+        if post is not None and s_model is not None:
+            # the sleepers ahead as the previous phase's fit saw them (its look-ahead is this phase's
+            # kept section): a feature there would otherwise pull the ripple's phase toward it
+            ahead = [post[1][post[0][int(s)]] if int(s) in post[0] else np.nan for s in s_model[nk:]]
+            ahead = np.exp(np.array(ahead))
+            last = k[nk - 1]
+            for i, a in enumerate(ahead):
+                last = a if np.isfinite(a) else last
+                k[nk + i] = last
         acc = simulation.simulate_batch(k[None, :], x_local, self.cfg, state)[0][0]
         ph = np.exp(-2j * np.pi * x_local[1:] / Ls) * mask
         zm = np.sum((acc - np.mean(acc)) * ph)
@@ -364,7 +384,8 @@ class PhaseStepper:
         self._posterior = ({int(s): i for i, s in enumerate(fitted_s)}, out.u.copy(), out.cov.copy())
         best_k = profiles(out.u[None, :])[0]
         var_u = sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
-        if sl.vehicle_uncertainty > 0 or sl.model_error > 0:
+        evidence = None
+        if sl.vehicle_uncertainty > 0 or sl.model_error > 0 or self.collect_vehicle:
             J_theta, J_level = self._vehicle_jacobian(best_k, x_local, w, state, ph.known)
             # The forward model's own error, which the noise estimate cannot see: against the
             # converged reference it is almost all in the amplitude of the sleeper-passing ripple
@@ -375,6 +396,12 @@ class PhaseStepper:
                 J_theta = initial_state.project_out(J_theta.T, Q).T
                 J_level = initial_state.project_out(J_level[None, :], Q)[0]
             S = sleepers.parameter_sensitivity(out, J_theta)
+            # the vehicle's normal equations with this phase's sleepers eliminated (Schur
+            # complement of the joint Gauss-Newton system; the gradient is J_theta^T r alone, since
+            # the fit's own gradient vanishes at its solution); the sleepers behind are held
+            evidence = VehicleEvidence(J_theta.T @ J_theta + J_theta.T @ (out.jac @ S), J_theta.T @ out.residual,
+                                       float(out.residual @ out.residual), n_obj,
+                                       float(ph.window_extra + ph.kept) / ph.kept)
             # A wrong vehicle is wrong in every phase, and the error it put into the sleepers behind
             # comes into this phase through them (the rail they carry, the anchor): so the
             # sensitivities are chained along the line. The known sleepers' own sensitivities are
@@ -392,6 +419,7 @@ class PhaseStepper:
         stddev = np.concatenate([np.full(ph.known, np.nan), np.exp(out.u) * std_u])
         notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / n_obj:.2f} noise energies "
                  f"(target {sl.discrepancy:g})"]
+        self._evidence = evidence
         return best_k, stddev, out.misfit * sigma2, out.iterations, sims + out.simulations, notes, out.u.copy()
 
     def _ripple(self, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None, w: np.ndarray) -> np.ndarray:

@@ -49,6 +49,7 @@ class SleeperFit:
     jac: np.ndarray  # (T, n) of the residuals at u
     precision: np.ndarray  # H = J^T J + lam D^T W D at u, before the anchor's variance
     anchor_sensitivity: np.ndarray  # du*/d(anchor) (n,); zeros without an anchor
+    residual: np.ndarray  # (T,) the residuals at u, over sigma
 
 
 def parameter_sensitivity(fit: SleeperFit, jac_theta: np.ndarray) -> np.ndarray:
@@ -186,4 +187,4 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         sens = cov @ (lam * Dm.T @ (w * e0))
         if anchor_var > 0:
             cov = cov + anchor_var * np.outer(sens, sens)
-    return SleeperFit(u, cov, float(r @ r), target, lam, lam_relative, iterations, sims, J, H, sens)
+    return SleeperFit(u, cov, float(r @ r), target, lam, lam_relative, iterations, sims, J, H, sens, r)
