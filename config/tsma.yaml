@@ -11,6 +11,7 @@ tsma_node:
     profile_window_m: 2000.0  # /tsma/profile and the node's memory hold the sleepers within this many metres of the latest (the files keep all)
     profile_record_s: 60.0  # record /tsma/profile into stiffness.mcap at most once per this many seconds (and at stop)
     soft_spot_fraction: 0.7  # a sleeper below this fraction of the local median is a soft spot
+    vehicle_file: ""  # a YAML with a vehicle section (what `tsma calibrate` writes); its values take the place of the vehicle.* parameters ('' uses them)
     poll_period: 0.05  # seconds between checks for a complete phase
     vehicle:
       mc: 13400.0  # quarter of the carriage body mass, kg (Table 1)
@@ -25,6 +26,7 @@ tsma_node:
       wheelbase: 3.0  # bogie: distance between its wheelsets, m
       frame_pitch_inertia: 2400.0  # bogie: pitch inertia of the frame, kg m^2
       sensor_x: 0.0  # bogie: accelerometer position from the frame centre, m, positive toward the leading wheelset
+      calibration: ""  # id of the calibration the vehicle values come from ('' for Table 1's), recorded per phase
     track:
       E: 205900000000.0  # rail Young's modulus, N/m^2 (Table 2)
       I_single: 3.217e-05  # second moment of area of one rail, m^4 (doubled for the planar model)

@@ -28,12 +28,20 @@ from .inference.calibration import VehicleEvidence
 # frame's and the wheelset's masses are steel, and the Hertz contact stiffness is the wheel and rail
 # profiles'; freeing them lets the model's own error (in the sleeper-passing ripple) leak into them.
 DEFAULT_FREE = ("mc", "cp", "cs", "kp", "ks")
+# (a parameter the passes do not pin down is left as it was, below: in practice the secondary damping)
 DEFAULT_PRIOR_STD = 0.10  # relative: data-sheet values of an in-service vehicle, loads and ageing included
-MAX_ITERATIONS = 6
+MAX_ITERATIONS = 12  # replay rounds after the first (each: every pass once, on one trial vehicle)
 CONVERGED = 0.1  # stop when every free parameter moves by less than this many of its stds
-# A pass whose phases hold less information on a parameter than this fraction of the prior's
-# says nothing about it on its own (recorded per pass).
-PASS_INFORMATION = 0.25
+# A parameter the passes know, on their own, no better than this fraction of its prior std is left
+# as it was: the data cannot move it for a reason, and a Gauss-Newton step on it follows whatever
+# else the model gets wrong (measured: the secondary damping, known to 6 % from three 100 m passes,
+# ran to -45 % when left free; its effect on the stiffness is below 0.1 % per 5 %).
+IDENTIFIABLE = 0.5
+# The inference model's own error (1 ms Newmark, 2 elements per bay, against the converged
+# reference) moves a calibration started from the true vehicle by up to 3.3 % (passes at 100, 120
+# and 140 km/h, docs/method.md); that much systematic uncertainty, relative, is added in
+# quadrature to each calibrated parameter's std.
+MODEL_ERROR = 0.02
 
 
 @dataclass
@@ -45,6 +53,7 @@ class PassEvidence:
     reason: str = ""
     chainage: np.ndarray = field(default_factory=lambda: np.zeros(0))
     stiffness: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    scores: np.ndarray = field(default_factory=lambda: np.zeros((0, len(VEHICLE_PROPERTIES) + 1)))  # b of each phase
 
 
 @dataclass
@@ -94,7 +103,7 @@ def pass_evidence(bag: str, overrides: dict, seed: int = 0) -> PassEvidence:
         return PassEvidence(bag, VehicleEvidence.zero(), reason=str(exc))
     pipe = Pipeline(cfg, None, seed=seed, solver="sleepers", keep_results=False, collect_vehicle=True)
     ev = VehicleEvidence.zero()
-    c, k = [], []
+    c, k, scores = [], [], []
     for i, meas in enumerate(runs):
         if i:
             pipe.new_run("stamps jumped back")
@@ -102,12 +111,14 @@ def pass_evidence(bag: str, overrides: dict, seed: int = 0) -> PassEvidence:
             r = pipe.run(sp, meas)
             if r.vehicle_evidence is not None:
                 ev = ev + r.vehicle_evidence
+                scores.append(r.vehicle_evidence.b)
                 c.append(r.chainage)
                 k.append(r.stiffness)
     s = pipe.summary
     reason = "" if s.inferred else "no phase could be inferred"
     return PassEvidence(bag, ev, s.phases, s.inferred, reason,
-                        np.concatenate(c) if c else np.zeros(0), np.concatenate(k) if k else np.zeros(0))
+                        np.concatenate(c) if c else np.zeros(0), np.concatenate(k) if k else np.zeros(0),
+                        np.array(scores).reshape(-1, len(VEHICLE_PROPERTIES) + 1))
 
 
 def _overrides(cfg: Config) -> dict:
@@ -119,91 +130,108 @@ def _with_theta(cfg: Config, start: Config, theta: np.ndarray) -> Config:
                                 for i, n in enumerate(VEHICLE_PROPERTIES)})
 
 
+def calibration_config(cfg: Config) -> Config:
+    """The replays of the calibration: one fixed smoothing weight for every phase and vehicle, so
+    that the objective (misfit plus the sleepers' regulariser) compares vehicles on equal terms;
+    the discrepancy principle would choose a different weight for each, and the smoother fit a
+    wrong vehicle gets would make it look better. No uncertainty terms (not needed here)."""
+    return cfg.replace(sleepers={"lambda_min": calibration.EVIDENCE_LAMBDA, "lambda_max": calibration.EVIDENCE_LAMBDA,
+                                 "lambda_count": 1, "vehicle_uncertainty": 0.0})
+
+
 def calibrate(bags: list[str], cfg: Config, free: tuple[str, ...] = DEFAULT_FREE,
               prior_std: float = DEFAULT_PRIOR_STD, workers: int = 2, progress: bool = True,
               seed: int = 0, max_iterations: int = MAX_ITERATIONS) -> Calibration:
-    """Gauss-Newton on the free vehicle parameters over all phases of all passes."""
+    """Levenberg-Marquardt on the free vehicle parameters over all phases of all passes: each
+    trial vehicle is replayed (one round of the passes) and kept only if it lowers the objective."""
     for n in free:
         if n not in VEHICLE_PROPERTIES:
             raise ConfigError(f"--free: '{n}' is not a vehicle property (known: {', '.join(VEHICLE_PROPERTIES)})")
-    free_idx = [VEHICLE_PROPERTIES.index(n) for n in free]
-    # the calibration's own replays: no uncertainty terms (the evidence is collected regardless)
+    if not free:
+        raise ConfigError("--free names no parameter")
+    free_idx = [VEHICLE_PROPERTIES.index(n) for n in dict.fromkeys(free)]
     start = cfg
-    theta = np.zeros(len(VEHICLE_PROPERTIES))
+    names = list(VEHICLE_PROPERTIES)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=max_iterations * len(bags), unit="pass", desc="calibrate", leave=False)
+        bar = tqdm(total=max_iterations + 1, unit="round", desc="calibrate", leave=False)
     # spawn: the kernel's threading layer must not be forked mid-use
     pool = (ProcessPoolExecutor(max_workers=max(1, min(workers, len(bags))),
                                 mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None)
-    passes: list[PassEvidence] = []
-    st = None
+
+    def round_of(theta: np.ndarray) -> tuple[list[PassEvidence], VehicleEvidence]:
+        ov = _overrides(calibration_config(_with_theta(cfg, start, theta)))
+        if pool is not None:
+            passes = list(pool.map(pass_evidence, bags, [ov] * len(bags), [seed] * len(bags)))
+        else:
+            passes = [pass_evidence(b, ov, seed) for b in bags]
+        total = VehicleEvidence.zero()
+        for p in passes:
+            if p.inferred:
+                total = total + p.evidence
+        if bar is not None:
+            bar.update(1)
+        return passes, total
+
     status: dict[str, str] = {}
-    active = list(free_idx)
-    iterations = 0
-    history: list[tuple[np.ndarray, float, float]] = []  # (theta, chi2, n) of each iteration
+    history: list[tuple[np.ndarray, float, float]] = []
+    theta = np.zeros(len(names))
+    rounds = 0
     try:
-        for it in range(max_iterations):
-            iterations = it + 1
-            ov = _overrides(_with_theta(cfg, start, theta))
-            if pool is not None:
-                futs = [pool.submit(pass_evidence, b, ov, seed) for b in bags]
-                passes = []
-                for f in futs:
-                    passes.append(f.result())
-                    if bar is not None:
-                        bar.update(1)
+        passes, total = round_of(theta)
+        rounds = 1
+        for p in passes:
+            if p.reason:
+                print(f"tsma calibrate: warning: {p.bag}: {p.reason}", file=sys.stderr)
+        if total.n == 0:
+            raise ConfigError("no pass gave a phase to calibrate on")
+        # a parameter the passes together say (almost) nothing about stays as it was
+        active = []
+        for i in free_idx:
+            alone = math.sqrt(total.overlap / max(total.A[i, i], 1e-300))  # the data's std, the rest known
+            if alone > IDENTIFIABLE * prior_std:
+                status[names[i]] = (f"kept as it was: the passes know it only to +-{100 * alone:.1f}% "
+                                    f"(prior +-{100 * prior_std:g}%)")
             else:
-                passes = []
-                for b in bags:
-                    passes.append(pass_evidence(b, ov, seed))
-                    if bar is not None:
-                        bar.update(1)
-            for p in passes:
-                if p.reason and bar is None:
-                    print(f"tsma calibrate: warning: {p.bag}: {p.reason}", file=sys.stderr)
-            total = VehicleEvidence.zero()
-            for p in passes:
-                if p.inferred:
-                    total = total + p.evidence
-            if total.n == 0:
-                raise ConfigError("no pass gave a phase to calibrate on")
-            if it == 0:
-                # a parameter the passes together say (almost) nothing about stays as it was
-                active = []
-                for i in free_idx:
-                    info = total.A[i, i] / total.overlap
-                    if info * prior_std**2 < PASS_INFORMATION:
-                        status[VEHICLE_PROPERTIES[i]] = (f"kept: the passes hold too little information on it "
-                                                         f"(alone they would know it to "
-                                                         f"+-{100 / math.sqrt(max(info, 1e-300)):.0f}%)")
-                    else:
-                        active.append(i)
-                if not active:
-                    break
-            st = calibration.step(total, theta, active, prior_std, cfg.sleepers.model_error)
-            history.append((theta.copy(), total.chi2, total.n))
-            theta = theta + st.delta
-            if bar is not None:
-                worst = max(abs(st.delta[i]) / st.std[i] for i in active)
-                bar.set_postfix_str(f"iteration {it + 1}: largest step {worst:.2f} sigma")
+                active.append(i)
+        objective = total.objective + calibration.prior_value(theta, prior_std)
+        history.append((theta.copy(), total.chi2, total.n))
+        damping = 0.0
+        st = calibration.step(total, theta, active, prior_std, cfg.sleepers.model_error) if active else None
+        while active and rounds <= max_iterations:
+            st = calibration.step(total, theta, active, prior_std, cfg.sleepers.model_error, damping=damping)
             if all(abs(st.delta[i]) < CONVERGED * st.std[i] for i in active):
                 break
+            trial = theta + st.delta
+            passes_t, total_t = round_of(trial)
+            rounds += 1
+            objective_t = total_t.objective + calibration.prior_value(trial, prior_std)
+            if bar is not None:
+                bar.set_postfix_str(f"objective {objective_t / max(total_t.n, 1):.4f}/sample "
+                                    f"({'kept' if objective_t < objective else 'rejected'})")
+            if total_t.n > 0 and objective_t < objective:
+                theta, passes, total, objective = trial, passes_t, total_t, objective_t
+                history.append((theta.copy(), total.chi2, total.n))
+                damping = damping / 4.0 if damping > 1e-3 else 0.0
+            else:  # the linearisation overshot: a shorter, steeper step from the same point
+                damping = max(4.0 * damping, 0.1)
+        if active:  # the std at the solution, at least what the phases' disagreement says
+            st = calibration.step(total, theta, active, prior_std, cfg.sleepers.model_error,
+                                  scores=[p.scores for p in passes if p.inferred])
     finally:
         if bar is not None:
             bar.close()
         if pool is not None:
             pool.shutdown()
     final = _with_theta(cfg, start, theta)
-    names = list(VEHICLE_PROPERTIES)
     value = {n: float(getattr(final.vehicle, n)) for n in names}
     std: dict[str, float] = {}
     weakest = None
     if st is not None:
         for i in active:
-            std[names[i]] = float(value[names[i]] * st.std[i])
+            std[names[i]] = float(value[names[i]] * math.hypot(st.std[i], MODEL_ERROR))
             status.setdefault(names[i], calibration.identification(st.std[i], prior_std))
         if len(active) > 1:
             weakest = calibration.weakest_direction(total, active)
@@ -213,7 +241,7 @@ def calibrate(bags: list[str], cfg: Config, free: tuple[str, ...] = DEFAULT_FREE
     cid = f"calibration-{digest}"
     final = final.replace(vehicle={"calibration": cid})
     return Calibration(final, {n: float(getattr(start.vehicle, n)) for n in names}, value, std, status, passes,
-                       iterations, cid, weakest, history)
+                       rounds, cid, weakest, history)
 
 
 def write_yaml(cal: Calibration, path: str | Path) -> None:

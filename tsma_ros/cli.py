@@ -1,4 +1,4 @@
-"""`tsma`: the offline command line (simulate, replay, play, evaluate).
+"""`tsma`: the offline command line (simulate, replay, batch, map, calibrate, play, evaluate).
 
 User mistakes end with one line on stderr and exit status 2; internal errors with status 1.
 """
@@ -59,7 +59,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     _prepare_out(out, args.force)
     drive = synthetic.simulate_drive(prof, cfg, args.speed_kmh, args.noise, args.seed, args.start_m, args.end_m,
                                      progress=not args.quiet, fidelity=args.fidelity)
-    synthetic.write_bag(drive, prof, out, cfg.integrator.dt)
+    synthetic.write_bag(drive, prof, out, cfg.integrator.dt, vehicle_id=args.vehicle_id)
     if args.plot:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         synthetic.plot_drive(drive, prof, args.plot)
@@ -139,6 +139,39 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return EXIT_INTERNAL if res.failed else EXIT_OK
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from . import calibrate
+    from .trackmap.batch import bags_in
+
+    cfg = load_config(args.config)
+    try:
+        bags = [str(b) for b in bags_in(args.bags)]
+    except FileNotFoundError as exc:
+        raise UsageError(str(exc)) from None
+    if not bags:
+        raise UsageError("no bag found in " + " ".join(args.bags))
+    if not 0 < args.prior_std < 1:
+        raise UsageError(f"--prior-std must be in (0, 1), got {args.prior_std:g}")
+    ids = {b: calibrate.vehicle_id(b) for b in bags}
+    named = sorted({v for v in ids.values() if v})
+    if len(named) > 1 and not args.mixed:
+        raise UsageError("the bags come from different vehicles (" + ", ".join(named) + "); calibrate one "
+                         "vehicle at a time, or give --mixed if one set of parameters is meant for all")
+    free = tuple(n.strip() for n in args.free.split(",") if n.strip()) if args.free else calibrate.DEFAULT_FREE
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise UsageError(f"output '{out}' exists (use --force to replace it)")
+    cal = calibrate.calibrate(bags, cfg, free=free, prior_std=args.prior_std, workers=args.workers,
+                              progress=not args.quiet, seed=args.seed)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    calibrate.write_yaml(cal, out)
+    for n, why in cal.status.items():
+        if why.startswith("kept"):
+            print(f"tsma calibrate: {n} {why}", file=sys.stderr)
+    print(cal.line() + f" -> {out}")
+    return EXIT_OK
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluation import evaluate
 
@@ -174,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sensor-x", type=float, default=None,
                    help="bogie: the accelerometer's distance from the frame centre, m, positive toward the leading "
                         "wheelset (default 0)")
-    s.add_argument("--config", default=None, help="YAML of parameter overrides")
+    s.add_argument("--vehicle-id", default="", help="record this vehicle id in the bag (its custom data)")
+    s.add_argument("--config", default=None, help="YAML of parameter overrides (the simulated truth)")
     s.add_argument("--force", action="store_true", help="replace an existing output")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
@@ -213,6 +247,22 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=cmd_batch)
+
+    c = sub.add_parser("calibrate", help="the vehicle's parameters from its own passes, as a config file")
+    c.add_argument("bags", nargs="+", help="bag folders, .mcap files, or folders of them (one vehicle)")
+    c.add_argument("--out", required=True, help="the YAML to write (a vehicle section, std as comments)")
+    c.add_argument("--config", default=None, help="the start values and every other setting")
+    c.add_argument("--free", default=None,
+                   help="comma-separated vehicle properties to estimate (default mc,cp,cs,kp,ks; of "
+                        "mc,mb,mw,cp,cs,kp,ks,kH); the rest stay at their configured values")
+    c.add_argument("--prior-std", type=float, default=0.10,
+                   help="relative std of the configured values (a Gaussian prior around them), default 0.10")
+    c.add_argument("--mixed", action="store_true", help="accept bags of different vehicle ids")
+    c.add_argument("--workers", type=int, default=2, help="passes replayed in parallel")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--force", action="store_true", help="replace an existing output")
+    c.add_argument("--quiet", action="store_true")
+    c.set_defaults(func=cmd_calibrate)
 
     mp = sub.add_parser("map", help="read the track map: passes, the fused profile, alerts")
     mp.add_argument("what", choices=["passes", "export", "alerts", "report"])

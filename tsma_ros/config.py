@@ -52,6 +52,19 @@ class Vehicle:
         return self.mc + self.mb + self.mw
 
 
+def vehicle_label(v: Vehicle) -> str:
+    """Which vehicle parameters a result used: the calibration's id, ``table1`` for the paper's
+    values, else ``configured-`` and a hash of the physical values (set by hand)."""
+    if v.calibration:
+        return v.calibration
+    values = tuple(float(getattr(v, n)) for n in VEHICLE_PROPERTIES)
+    if values == tuple(float(getattr(Vehicle(), n)) for n in VEHICLE_PROPERTIES):
+        return "table1"
+    import hashlib
+
+    return "configured-" + hashlib.sha256(repr(values).encode()).hexdigest()[:10]
+
+
 # The vehicle's physical properties (the uncertain ones): what calibration and the uncertainty
 # terms perturb; the model, the geometry and the sensor position are not among them.
 VEHICLE_PROPERTIES = ("mc", "mb", "mw", "cp", "cs", "kp", "ks", "kH")
@@ -378,3 +391,20 @@ def load_config(path: str | Path | None) -> Config:
     if not isinstance(data, dict):
         raise ConfigError(f"config file {p} must hold a mapping of sections")
     return make_config(data)
+
+
+def vehicle_section(path: str | Path) -> dict[str, Any]:
+    """The ``vehicle`` section of a YAML config file (what `tsma calibrate` writes), checked."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"vehicle file not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"vehicle file {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("vehicle"), dict):
+        raise ConfigError(f"vehicle file {p} has no 'vehicle' section")
+    make_config({"vehicle": data["vehicle"]})  # its values must be valid on their own
+    return dict(data["vehicle"])

@@ -22,7 +22,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import Imu
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from .config import ConfigError, make_config
+from .config import ConfigError, make_config, vehicle_section
 from .inference.phases import PhaseResult
 from .io import messages
 from .io.outputs import OutputDir
@@ -86,7 +86,7 @@ class TsmaNode(Node):
         self.soft_fraction = float(g("soft_spot_fraction").value)
         try:
             self.out = OutputDir(g("output_dir").value, profile_window_m=float(g("profile_window_m").value),
-                                 profile_every_s=float(g("profile_record_s").value))
+                                 profile_every_s=float(g("profile_record_s").value), vehicle=self.cfg.vehicle)
         except OSError as exc:
             raise StartupError(f"cannot open output_dir '{g('output_dir').value}': {exc.strerror or exc}") from None
         self.input = LiveInput(g("imu_frame").value, self.cfg.phases.new_run_after_s)
@@ -132,6 +132,9 @@ class TsmaNode(Node):
                 sec, key = name.split(".", 1)
                 sections.setdefault(sec, {})[key] = self.get_parameter(name).value
         try:
+            vf = self.get_parameter("vehicle_file").value
+            if vf:
+                sections["vehicle"].update(vehicle_section(vf))
             return make_config(sections)
         except ConfigError as exc:
             raise StartupError(str(exc)) from None

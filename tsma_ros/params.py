@@ -27,6 +27,7 @@ DESCRIPTIONS = {
     "vehicle.wheelbase": "bogie: distance between its wheelsets, m",
     "vehicle.frame_pitch_inertia": "bogie: pitch inertia of the frame, kg m^2",
     "vehicle.sensor_x": "bogie: accelerometer position from the frame centre, m, positive toward the leading wheelset",
+    "vehicle.calibration": "id of the calibration the vehicle values come from ('' for Table 1's), recorded per phase",
     "track.E": "rail Young's modulus, N/m^2 (Table 2)",
     "track.I_single": "second moment of area of one rail, m^4 (doubled for the planar model)",
     "track.mu_single": "mass per length of one rail, kg/m (doubled for the planar model)",
@@ -110,6 +111,8 @@ def node_params(cfg: Config | None = None) -> list[NodeParam]:
                   "seconds (and at stop)", min_value=0.0, max_value=86400.0),
         NodeParam("soft_spot_fraction", 0.7, "a sleeper below this fraction of the local median is a soft spot",
                   read_only=False, min_value=0.05, max_value=1.0),
+        NodeParam("vehicle_file", "", "a YAML with a vehicle section (what `tsma calibrate` writes); its values "
+                  "take the place of the vehicle.* parameters ('' uses them)"),
         NodeParam("poll_period", 0.05, "seconds between checks for a complete phase", min_value=0.001,
                   max_value=10.0),
     ]

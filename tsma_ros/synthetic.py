@@ -147,15 +147,18 @@ def recorded_from(drive: Drive, metres: float) -> Drive:
 
 def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
               imu_recorded: np.ndarray | None = None, t0_ns: int = T0_NS,
-              odometry: tuple[float, float] = (0.0, 1.0)) -> None:
+              odometry: tuple[float, float] = (0.0, 1.0), vehicle_id: str = "") -> None:
     """The drive as a rosbag2 bag folder: /bogie/imu 1 kHz, /odom 50 Hz, /tsma/true_stiffness once.
 
     ``imu_recorded`` (bool per sample) leaves out IMU samples, to record a sensor dropout;
     ``t0_ns`` is the recording's first stamp; ``odometry`` (offset m, scale) is the odometer's
     error: it reports (chainage - offset) / scale, and the speed divided by the scale.
+    ``vehicle_id`` is recorded in the bag's custom data.
     """
     offset, scale = odometry
     with BagWriter(out) as bag:
+        if vehicle_id:
+            bag.set_custom_data({"vehicle_id": vehicle_id})
         bag.add_topic(IMU_TOPIC, "sensor_msgs/msg/Imu", SENSOR_QOS)
         bag.add_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry", RELIABLE_QOS)
         bag.add_topic(TRUTH_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)

@@ -29,6 +29,15 @@ NOT_IDENTIFIED = 0.9  # posterior std over prior std
 WEAKLY = 0.5
 
 
+# The sleepers' smoothing weight every phase's evidence is taken at (relative to mean diag(J^T J)):
+# one weight for all phases and vehicles, so that evidence and objective compare vehicles on equal
+# terms (the discrepancy principle picks a different weight for each vehicle, and the smoother
+# fit a wrong vehicle gets then looks better: measured, the objective at the chosen weights put a
+# vehicle 6 % off below the true one). Light, so the stiffness takes up what it can and the
+# vehicle answers only for the rest.
+EVIDENCE_LAMBDA = 1.0e-3
+
+
 @dataclass
 class VehicleEvidence:
     """The normal equations of one phase in the vehicle's log-parameters (VEHICLE_PROPERTIES, then
@@ -39,11 +48,18 @@ class VehicleEvidence:
     chi2: float  # r^T r
     n: float  # samples in the objective
     overlap: float = 1.0  # samples counted in this many phases (windows overlap by window_extra)
+    penalty: float = 0.0  # the sleepers' regulariser at the fit: chi2 + penalty is the objective
+    lam_relative: float = 0.0  # the fit's smoothing weight, relative to mean diag(J^T J) (summed)
 
     def __add__(self, other: VehicleEvidence) -> VehicleEvidence:
         n = self.n + other.n
         ov = (self.overlap * self.n + other.overlap * other.n) / max(n, 1e-300)
-        return VehicleEvidence(self.A + other.A, self.b + other.b, self.chi2 + other.chi2, n, ov)
+        return VehicleEvidence(self.A + other.A, self.b + other.b, self.chi2 + other.chi2, n, ov,
+                               self.penalty + other.penalty, self.lam_relative + other.lam_relative)
+
+    @property
+    def objective(self) -> float:
+        return self.chi2 + self.penalty
 
     @staticmethod
     def zero() -> VehicleEvidence:
@@ -62,14 +78,62 @@ class Step:
     free: list[int] = field(default_factory=list)
 
 
+def phase_evidence(fit, J_theta: np.ndarray, n: float, overlap: float) -> VehicleEvidence:
+    """One phase's evidence from its sleepers fit (inference/sleepers.py) and J_theta (T, m+1), at
+    the smoothing weight EVIDENCE_LAMBDA whatever weight the fit chose: the fit is moved to that
+    weight by one Newton step (its residuals and Jacobian are at hand, no simulation), then the
+    sleepers are eliminated (the Schur complement of the joint Gauss-Newton system; the gradient
+    is J_theta^T r alone, the fit's own gradient vanishing at its solution)."""
+    J, r = fit.jac, fit.residual
+    JtJ = J.T @ J
+    lam = EVIDENCE_LAMBDA * max(float(np.mean(np.diag(JtJ))), 1e-300)
+    Hc = JtJ + lam * fit.reg_hessian
+    Hi = np.linalg.pinv(Hc)
+    du = -Hi @ (J.T @ r + lam * fit.reg_gradient)
+    rc = r + J @ du
+    S = -Hi @ (J.T @ J_theta)
+    A = J_theta.T @ J_theta + J_theta.T @ (J @ S)
+    # the regulariser at the new weight (exact when the fit already used it, as calibration's do)
+    penalty = fit.penalty * lam / fit.lam if fit.lam > 0 else 0.0
+    return VehicleEvidence(A, J_theta.T @ rc, float(rc @ rc), n, overlap, penalty, EVIDENCE_LAMBDA)
+
+
+def prior_value(theta: np.ndarray, prior_std: float) -> float:
+    """The prior's part of the objective, in the same units (noise energies)."""
+    return float(np.sum(theta**2)) / prior_std**2
+
+
+def score_covariance(scores: list[np.ndarray]) -> np.ndarray:
+    """The spread of the phases' gradients (the "meat" of a sandwich covariance): sum b_i b_i^T
+    within each pass, plus half the products of neighbouring phases (Bartlett weights: their
+    windows overlap, so their gradients are correlated). ``scores``: one (phases, m+1) array per
+    pass."""
+    m = len(VEHICLE_PROPERTIES) + 1
+    S = np.zeros((m, m))
+    for B in scores:
+        if B.size == 0:
+            continue
+        S += B.T @ B
+        if B.shape[0] > 1:
+            C = B[:-1].T @ B[1:]
+            S += 0.5 * (C + C.T)
+    return S
+
+
 def step(ev: VehicleEvidence, theta: np.ndarray, free: list[int], prior_std: float, model_error: float,
-         max_step: float = 0.1) -> Step:
+         max_step: float = 0.1, damping: float = 0.0, scores: list[np.ndarray] | None = None) -> Step:
     """The Gauss-Newton step from ``theta`` (ln of parameter over its configured value), with a
-    Gaussian prior of relative std ``prior_std`` around the configured values.
+    Gaussian prior of relative std ``prior_std`` around the configured values; ``damping`` is
+    Levenberg-Marquardt's (the step solves (H + damping diag H) d = -g).
 
     The covariance is (A + prior)^-1, times the windows' overlap (each sample enters that many
     phases' normal equations), times the misfit's excess over the noise when there is one, plus the
-    model's ripple error propagated."""
+    model's ripple error propagated. With ``scores`` (each phase's gradient, per pass) each std is at
+    least the sandwich estimate's, H^-1 (sum b_i b_i^T) H^-1: where the model is wrong in ways the
+    noise does not explain (a finer rail, a smaller step than the inference model's), the phases
+    disagree about the vehicle by more than their noise says, and the sandwich sees it (Huber 1967;
+    White 1982)."""
+    """"""
     m = len(VEHICLE_PROPERTIES)
     F = np.array(free, dtype=int)
     A = ev.A[np.ix_(F, F)]
@@ -77,7 +141,7 @@ def step(ev: VehicleEvidence, theta: np.ndarray, free: list[int], prior_std: flo
     lam = 1.0 / prior_std**2
     H = A + lam * np.eye(F.size)
     g = ev.b[F] + lam * theta[F]
-    d = -np.linalg.solve(H, g)
+    d = -np.linalg.solve(H + damping * np.diag(np.diag(H)), g)
     big = float(np.max(np.abs(d))) if d.size else 0.0
     if big > max_step:  # one linearisation is trusted over a 10 % change at most
         d *= max_step / big
@@ -88,7 +152,11 @@ def step(ev: VehicleEvidence, theta: np.ndarray, free: list[int], prior_std: flo
     delta = np.zeros(m)
     delta[F] = d
     std = np.full(m, np.nan)
-    std[F] = np.sqrt(np.diag(cov))
+    var = np.diag(cov)
+    if scores is not None:
+        S = score_covariance(scores)[np.ix_(F, F)]
+        var = np.maximum(var, np.diag(Hi @ S @ Hi))
+    std[F] = np.sqrt(var)
     data_std = np.full(m, np.inf)
     diag = np.diag(A)
     with np.errstate(divide="ignore"):
@@ -116,3 +184,60 @@ def weakest_direction(ev: VehicleEvidence, free: list[int]) -> tuple[float, dict
     order = np.argsort(-np.abs(v))
     return (float(1.0 / np.sqrt(max(w[0], 1e-300))),
             {names[i]: float(v[i]) for i in order if abs(v[i]) >= 0.1})
+
+
+class DriftMonitor:
+    """On the train: does the vehicle still match its parameters? Over the last ``window`` phases,
+    the vehicle evidence says how much better the data would fit after one Gauss-Newton step of
+    the calibration (the score test: g^T H^-1 g, in noise energies per sample) and which way the
+    parameters would go. Without evidence (solvers other than sleepers) the running median of the
+    phases' misfit over their noise floor stands in: it rises when the vehicle drifts, but also with
+    features the template cannot follow.
+
+    ``recalibrate`` when the predicted gain reaches ``gain`` and some parameter would move by more
+    than ``change``: measured on the evaluation's passes (docs/method.md), a vehicle 6 % off
+    predicts 0.1-0.3 noise energies per sample, the right one below 0.02."""
+
+    def __init__(self, window: int = 30, free: tuple[str, ...] = ("mc", "cp", "kp", "ks"),
+                 prior_std: float = 0.10, gain: float = 0.05, change: float = 0.03, misfit: float = 1.5) -> None:
+        from collections import deque
+
+        self.window = window
+        self.free = [VEHICLE_PROPERTIES.index(n) for n in free]
+        self.prior_std, self.gain_limit, self.change_limit, self.misfit_limit = prior_std, gain, change, misfit
+        self._ev: deque[VehicleEvidence] = deque(maxlen=window)
+        self._misfit: deque[float] = deque(maxlen=window)
+
+    def add(self, objective: float, noise_floor: float, evidence: VehicleEvidence | None) -> None:
+        if math.isfinite(objective) and noise_floor > 0:
+            self._misfit.append(objective / noise_floor)
+        if evidence is not None:
+            self._ev.append(evidence)
+
+    def state(self) -> dict:
+        """misfit_ratio, and with evidence predicted_gain and the implied change of each free
+        parameter; ``recalibrate`` (bool) and a one-line ``message``."""
+        out: dict = {"phases": len(self._misfit), "misfit_ratio": float(np.median(self._misfit)) if self._misfit
+                     else float("nan"), "recalibrate": False, "message": "vehicle matches its parameters"}
+        if len(self._ev) >= 5:
+            total = VehicleEvidence.zero()
+            for e in self._ev:
+                total = total + e
+            F = np.array(self.free)
+            H = total.A[np.ix_(F, F)] + np.eye(F.size) / self.prior_std**2
+            g = total.b[F]
+            d = -np.linalg.solve(H, g)
+            gain = float(g @ -d) / max(total.n, 1.0)
+            out["predicted_gain"] = gain
+            out["change"] = {VEHICLE_PROPERTIES[i]: float(math.expm1(d[j])) for j, i in enumerate(F)}
+            big = max(out["change"].items(), key=lambda kv: abs(kv[1]))
+            if gain >= self.gain_limit and abs(big[1]) >= self.change_limit:
+                out["recalibrate"] = True
+                out["message"] = (f"recalibrate: the last {len(self._ev)} phases would fit "
+                                  f"{gain:.2f} noise energies per sample better with "
+                                  + ", ".join(f"{n} {100 * c:+.0f}%" for n, c in out["change"].items()))
+        elif self._misfit and out["misfit_ratio"] >= self.misfit_limit and len(self._misfit) >= 5:
+            out["recalibrate"] = True
+            out["message"] = (f"recalibrate: phases fit {out['misfit_ratio']:.2f} times their noise floor "
+                              f"(median of the last {len(self._misfit)})")
+        return out

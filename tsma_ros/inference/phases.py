@@ -24,8 +24,7 @@ import numpy as np
 from ..config import SOLVERS, VEHICLE_PROPERTIES, Config
 from ..io.measurements import Measurements
 from ..model import simulation
-from . import cross_entropy, initial_state, least_squares, metrics, sleepers, surrogate, template
-from .calibration import VehicleEvidence
+from . import calibration, cross_entropy, initial_state, least_squares, metrics, sleepers, surrogate, template
 
 # every vehicle property the model has (Table 1); the evaluation's Section 4.5 perturbs the same ones
 
@@ -63,7 +62,7 @@ class PhaseResult:
     speed: float = float("nan")
     length_m: float = 0.0
     # sleepers solver: what the phase says about the vehicle (inference/calibration.py)
-    vehicle_evidence: VehicleEvidence | None = None
+    vehicle_evidence: calibration.VehicleEvidence | None = None
 
 
 class PhaseError(RuntimeError):
@@ -118,7 +117,7 @@ class PhaseStepper:
         self._vehicle_sensitivity: dict[int, np.ndarray] = {}
         # sleepers: also compute each phase's vehicle evidence when the vehicle terms are off (calibration)
         self.collect_vehicle = False
-        self._evidence: VehicleEvidence | None = None
+        self._evidence: calibration.VehicleEvidence | None = None
 
     # -- checks before fitting -------------------------------------------------
     def _check(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> None:
@@ -396,12 +395,8 @@ class PhaseStepper:
                 J_theta = initial_state.project_out(J_theta.T, Q).T
                 J_level = initial_state.project_out(J_level[None, :], Q)[0]
             S = sleepers.parameter_sensitivity(out, J_theta)
-            # the vehicle's normal equations with this phase's sleepers eliminated (Schur
-            # complement of the joint Gauss-Newton system; the gradient is J_theta^T r alone, since
-            # the fit's own gradient vanishes at its solution); the sleepers behind are held
-            evidence = VehicleEvidence(J_theta.T @ J_theta + J_theta.T @ (out.jac @ S), J_theta.T @ out.residual,
-                                       float(out.residual @ out.residual), n_obj,
-                                       float(ph.window_extra + ph.kept) / ph.kept)
+            # what the phase says about the vehicle, its sleepers eliminated; the sleepers behind are held
+            evidence = calibration.phase_evidence(out, J_theta, n_obj, float(ph.window_extra + ph.kept) / ph.kept)
             # A wrong vehicle is wrong in every phase, and the error it put into the sleepers behind
             # comes into this phase through them (the rail they carry, the anchor): so the
             # sensitivities are chained along the line. The known sleepers' own sensitivities are

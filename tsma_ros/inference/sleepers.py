@@ -50,6 +50,9 @@ class SleeperFit:
     precision: np.ndarray  # H = J^T J + lam D^T W D at u, before the anchor's variance
     anchor_sensitivity: np.ndarray  # du*/d(anchor) (n,); zeros without an anchor
     residual: np.ndarray  # (T,) the residuals at u, over sigma
+    penalty: float = 0.0  # lam * sum rho(d) at u: the regulariser's part of the objective
+    reg_hessian: np.ndarray | None = None  # D^T W D at u (IRLS weights), without lam
+    reg_gradient: np.ndarray | None = None  # D^T W (D u - c) at u, without lam
 
 
 def parameter_sensitivity(fit: SleeperFit, jac_theta: np.ndarray) -> np.ndarray:
@@ -187,4 +190,7 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         sens = cov @ (lam * Dm.T @ (w * e0))
         if anchor_var > 0:
             cov = cov + anchor_var * np.outer(sens, sens)
-    return SleeperFit(u, cov, float(r @ r), target, lam, lam_relative, iterations, sims, J, H, sens, r)
+    pen = lam * penalty_value(Dm @ u - c, penalty, delta)
+    d = Dm @ u - c
+    return SleeperFit(u, cov, float(r @ r), target, lam, lam_relative, iterations, sims, J, H, sens, r, pen,
+                      Dm.T @ (w[:, None] * Dm), Dm.T @ (w * d))

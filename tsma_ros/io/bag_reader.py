@@ -75,6 +75,33 @@ def find_mcap(path: str | Path) -> Path:
     return found[0]
 
 
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The recording's key-value data (``vehicle_id``...): metadata.yaml's ``custom_data`` for a bag
+    folder, else the MCAP metadata record ``tsma``; {} when it has none."""
+    p = Path(path)
+    meta = p / "metadata.yaml"
+    if p.is_dir() and meta.is_file():
+        try:
+            info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+            custom = info.get("custom_data") or {}
+            if isinstance(custom, dict) and custom:
+                return {str(k): str(v) for k, v in custom.items()}
+        except (yaml.YAMLError, KeyError, TypeError):
+            pass
+    from mcap.reader import make_reader
+
+    try:
+        with open(find_mcap(p), "rb") as f:
+            for m in make_reader(f).iter_metadata():
+                if m.name == "tsma":
+                    return dict(m.metadata)
+    except BagError:
+        raise
+    except Exception:  # a damaged or summary-less file: no metadata, the messages may still be read
+        return {}
+    return {}
+
+
 def _string(buf: bytes, pos: int) -> tuple[str, int]:
     (n,) = struct.unpack_from("<I", buf, pos)
     return buf[pos + 4 : pos + 4 + n].decode("utf-8"), pos + 4 + n

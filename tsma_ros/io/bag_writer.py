@@ -77,6 +77,13 @@ class BagWriter:
         self._t_min: int | None = None
         self._t_max: int | None = None
         self._closed = False
+        self._custom: dict[str, str] = {}
+
+    def set_custom_data(self, values: dict[str, str]) -> None:
+        """Key-value strings about the recording (``vehicle_id``): in metadata.yaml's ``custom_data``,
+        as rosbag2 keeps them, and in an MCAP metadata record ``tsma``, so a lone .mcap has them too."""
+        self._custom.update({str(k): str(v) for k, v in values.items()})
+        self._writer.add_metadata("tsma", dict(self._custom))
 
     def add_topic(self, topic: str, msgtype: str, qos: Qos) -> None:
         if msgtype not in self._schemas:
@@ -152,7 +159,7 @@ class BagWriter:
                         "message_count": total,
                     }
                 ],
-                "custom_data": {},
+                "custom_data": dict(self._custom),
                 "ros_distro": "jazzy",
             }
         }

@@ -7,6 +7,7 @@ so DIR is also a rosbag2 bag of what the node publishes) and, at the end, DIR/pr
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 from collections import deque
@@ -15,14 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import VEHICLE_PROPERTIES, Vehicle, vehicle_label
 from ..inference.phases import PhaseResult
 from . import messages
 from .bag_reader import BagError, read_bag
 from .bag_writer import LATCHED_QOS, RELIABLE_QOS, BagWriter
 
 PROFILE_COLUMNS = ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m"]
+# CONVENTIONS.md's columns, then the provenance: which vehicle parameters the phase used
 PHASE_COLUMNS = ["phase", "start_m", "end_m", "status", "reason", "objective", "generations", "simulations",
-                 "wall_s"]
+                 "wall_s", "vehicle_calibration"]
 STIFFNESS_TOPIC, PROFILE_TOPIC = "/tsma/stiffness", "/tsma/profile"
 
 
@@ -98,6 +101,12 @@ class Recovered:
 class _CsvAppender:
     def __init__(self, path: Path, columns: list[str]) -> None:
         new = not path.exists() or path.stat().st_size == 0
+        self._keep = len(columns)
+        if not new:  # a file an older version began keeps its own columns (a prefix of ours)
+            with path.open(newline="") as fh:
+                header = next(csv.reader(fh), [])
+            if header == columns[: len(header)]:
+                self._keep = len(header)
         self._fh = path.open("a", newline="")
         self._w = csv.writer(self._fh)
         if new:
@@ -105,7 +114,7 @@ class _CsvAppender:
             self.flush()
 
     def rows(self, rows: list[list]) -> None:
-        self._w.writerows(rows)
+        self._w.writerows([r[: self._keep] for r in rows])
         self.flush()
 
     def flush(self) -> None:
@@ -120,7 +129,7 @@ class OutputDir:
     """The output folder of a replay or of the node."""
 
     def __init__(self, path: str | Path, profile_window_m: float | None = None,
-                 profile_every_s: float | None = None) -> None:
+                 profile_every_s: float | None = None, vehicle: Vehicle | None = None) -> None:
         """Open the folder, new or not. What it already holds is kept and appended to: a node
         restarted after a crash (or a resumed replay) continues the same files, the phase numbers
         go on from the last one, and ``recovered.last_time_ns`` tells the pipeline which data are
@@ -129,7 +138,9 @@ class OutputDir:
         ``profile_window_m`` bounds the profile kept in memory (and published) to the sleepers
         within that distance of the latest; ``profile_every_s`` records /tsma/profile into
         stiffness.mcap at most once per that many seconds of stamps (and at close), instead of
-        after every phase. Both are the node's, for a day of service; replay keeps everything."""
+        after every phase. Both are the node's, for a day of service; replay keeps everything.
+        ``vehicle`` is recorded as provenance: its calibration id in every phases.csv row, and its
+        id and values in stiffness.mcap's custom data."""
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.profile = ProfileStore(profile_window_m)
@@ -141,6 +152,10 @@ class OutputDir:
         self._phases_csv = _CsvAppender(self.path / "phases.csv", PHASE_COLUMNS)
         old = self._old_messages()
         self._bag = BagWriter(self.path, atomic=False, chunk_size=64 * 1024, file_name="stiffness.mcap")
+        self.vehicle_calibration = vehicle_label(vehicle or Vehicle())
+        if vehicle is not None:
+            self._bag.set_custom_data({"vehicle_calibration": self.vehicle_calibration,
+                                       "vehicle": json.dumps({n: getattr(vehicle, n) for n in VEHICLE_PROPERTIES})})
         self._bag.add_topic(STIFFNESS_TOPIC, "std_msgs/msg/Float64MultiArray", RELIABLE_QOS)
         self._bag.add_topic(PROFILE_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
         if old is not None:
@@ -208,7 +223,7 @@ class OutputDir:
     def phase_done(self, r: PhaseResult, time_ns: int) -> tuple[dict, dict] | None:
         """Record a finished phase; returns the (stiffness, profile) messages if it was inferred."""
         self._phases_csv.rows([[r.index, _fmt(r.start_m), _fmt(r.end_m), r.status, r.reason, _fmt(r.objective),
-                                r.generations, r.simulations, f"{r.wall_s:.3f}"]])
+                                r.generations, r.simulations, f"{r.wall_s:.3f}", self.vehicle_calibration]])
         if r.status != "inferred":
             return None
         self.profile.add(r)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..config import Config
+from ..config import Config, vehicle_label
 from . import fusion
 from .store import MapStore, PassRecord
 
@@ -87,7 +87,8 @@ def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicl
            "start_utc": utc(start_ns), "mean_speed_m_s": mean_speed, "solver": solver,
            "config_hash": config_hash(cfg), "software": f"tsma_ros {__version__}", "shift_m": al.shift_m,
            "scale": al.scale, "fused": int(al.ok), "reason": "" if al.ok and not al.reason else al.reason,
-           "ingested_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+           "ingested_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+           "vehicle_calibration": vehicle_label(cfg.vehicle)}
     quality = np.full(chainage.size, al.correlation if np.isfinite(al.correlation) else np.nan)
     pid = store.add_pass(rec, [tuple(map(float, r)) for r in zip(chainage, k, sd, quality, strict=True)])
     if pid is not None and refresh:

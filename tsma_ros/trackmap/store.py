@@ -16,7 +16,7 @@ import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 DEFAULT_DB = "tsma_map.sqlite"
 
 
@@ -65,8 +65,14 @@ CREATE TABLE alerts (
 CREATE INDEX alerts_track ON alerts(track_id);
 """
 
+# Version 2: which vehicle calibration each pass was inferred with (issue 18's provenance); the
+# passes a version-1 store holds were inferred before calibrations existed, with unknown values.
+_V1_TO_V2 = """
+ALTER TABLE passes ADD COLUMN vehicle_calibration TEXT NOT NULL DEFAULT 'unknown'
+"""
+
 # version -> the SQL that takes a store from the version before to it
-MIGRATIONS = {1: _SCHEMA_V1}
+MIGRATIONS = {1: _SCHEMA_V1, 2: _V1_TO_V2}
 
 
 @dataclass
@@ -86,6 +92,7 @@ class PassRecord:
     fused: bool
     reason: str
     ingested_utc: str
+    vehicle_calibration: str = "unknown"
 
 
 PASS_COLUMNS = [f for f in PassRecord.__dataclass_fields__]
