@@ -1,10 +1,12 @@
 """TSMA inference: template, cross-entropy, phase stepping, replay and its bad input."""
 
 import csv
+import json
 import shutil
 
 import numpy as np
 import pytest
+import yaml
 from helpers import dip_profile, fast_config, make_bag
 
 from tsma_ros.cli import main
@@ -138,8 +140,12 @@ def test_replay_output_files_and_columns(replayed):
     assert rows[0] == ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m"]
     with open(out / "phases.csv") as fh:
         ph = list(csv.DictReader(fh))
+    # CONVENTIONS.md's columns, then the vehicle's provenance (Table 1's values here)
     assert list(ph[0]) == ["phase", "start_m", "end_m", "status", "reason", "objective", "generations",
-                           "simulations", "wall_s"]
+                           "simulations", "wall_s", "vehicle_calibration"]
+    assert {p["vehicle_calibration"] for p in ph} == {"table1"}
+    meta = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["custom_data"]
+    assert meta["vehicle_calibration"] == "table1" and json.loads(meta["vehicle"])["mc"] == 13_400.0
     assert len(rows) - 1 == 15 * sum(p["status"] == "inferred" for p in ph)
     from rosbags.highlevel import AnyReader
 

@@ -226,7 +226,14 @@ class TsmaNode(Node):
                          ("sleepers_inferred", s.sleepers), ("last_solve_s", f"{self.live.last_solve_s:.3f}"),
                          ("real_time_factor", f"{s.rtf:.3f}"), ("runs", s.runs),
                          ("phases_already_recorded", s.already_done)])
-        arr.status = [inp, inf]
+        d = self.live.pipeline.drift.state()
+        veh = DiagnosticStatus(level=DiagnosticStatus.WARN if d["recalibrate"] else DiagnosticStatus.OK,
+                               name="tsma_node: vehicle", hardware_id="vehicle", message=d["message"])
+        veh.values = kv([("vehicle_calibration", self.out.vehicle_calibration), ("phases", d["phases"]),
+                         ("misfit_ratio", f"{d['misfit_ratio']:.3f}"),
+                         ("predicted_gain", f"{d.get('predicted_gain', float('nan')):.4f}")]
+                        + [(f"change_{n}", f"{c:+.4f}") for n, c in d.get("change", {}).items()])
+        arr.status = [inp, inf, veh]
         for ch, k, med in self._spots:
             st = DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"tsma_node: soft spot at {ch:.2f} m",
                                   hardware_id="track",

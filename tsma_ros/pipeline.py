@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import Config
-from .inference import metrics
+from .inference import calibration, metrics
 from .inference.phases import SOLVERS, PhaseResult, PhaseSpec, PhaseStepper, first_sleeper, spec
 from .io.measurements import Measurements
 from .io.outputs import OutputDir
@@ -38,6 +38,7 @@ class Summary:
     already_done: int = 0  # phases an earlier process had recorded in the same output folder
     start_ns: int | None = None  # the recording's first stamp
     mean_speed: float | None = None  # m/s over the recording
+    vehicle: str = ""  # the drift monitor's word when the vehicle no longer matches its parameters
 
     @property
     def rtf(self) -> float:
@@ -55,6 +56,8 @@ class Summary:
             parts.append(f"{self.runs} runs (stamps jumped back)")
         if self.already_done:
             parts.append(f"resumed: {self.already_done} phases were already recorded")
+        if self.vehicle:
+            parts.append(self.vehicle)
         rej = sum(self.rejected.values())
         if rej:
             parts.append("rejected samples " + ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v))
@@ -91,6 +94,8 @@ class Pipeline:
         self._done_until_ns = rec.last_time_ns if rec is not None else None
         self._done_spans = list(rec.spans) if rec is not None else []
         self.collect_vehicle = collect_vehicle
+        # does the vehicle still match its parameters (the node's /diagnostics, replay's summary)
+        self.drift = calibration.DriftMonitor()
         self.reset_stepper()
         # before any data: the first phase must not pay for loading the compiled kernel
         simulation.warm_up(cfg)
@@ -157,6 +162,8 @@ class Pipeline:
             self._run_note = ""
         if self.keep_results:
             self.results.append(r)
+        if r.status == "inferred":
+            self.drift.add(r.objective, r.noise_floor, r.vehicle_evidence)
         s = self.summary
         s.phases += 1
         s.wall_s += r.wall_s

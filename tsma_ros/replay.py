@@ -104,6 +104,9 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
             bar.close()
         od.close()
         pipe.score(runs[0].truth)
+        drift = pipe.drift.state()
+        if drift["recalibrate"]:
+            pipe.summary.vehicle = drift["message"]
         last = runs[-1]
         fits = [(last.chainage[r.fit_t - last.j_base], r.fit_acc) for r in pipe.results[last_run_first:]
                 if r.fit_t is not None]

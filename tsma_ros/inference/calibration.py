@@ -17,6 +17,7 @@ parameter's standard deviation, as it is into the stiffness's.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,35 +127,36 @@ def step(ev: VehicleEvidence, theta: np.ndarray, free: list[int], prior_std: flo
     Gaussian prior of relative std ``prior_std`` around the configured values; ``damping`` is
     Levenberg-Marquardt's (the step solves (H + damping diag H) d = -g).
 
-    The covariance is (A + prior)^-1, times the windows' overlap (each sample enters that many
-    phases' normal equations), times the misfit's excess over the noise when there is one, plus the
-    model's ripple error propagated. With ``scores`` (each phase's gradient, per pass) each std is at
-    least the sandwich estimate's, H^-1 (sum b_i b_i^T) H^-1: where the model is wrong in ways the
-    noise does not explain (a finer rail, a smaller step than the inference model's), the phases
-    disagree about the vehicle by more than their noise says, and the sandwich sees it (Huber 1967;
-    White 1982)."""
-    """"""
+    The data's normal equations are divided by the windows' overlap (each sample enters that many
+    phases') and by the misfit's excess over the noise when there is one; the covariance is then
+    (A + prior)^-1 plus the model's ripple error propagated. With ``scores`` (each phase's
+    gradient, per pass) each std is at least the sandwich estimate's, H^-1 (sum b_i b_i^T) H^-1:
+    where the model is wrong in ways the noise does not explain (a finer rail, a smaller step
+    than the inference model's), the phases disagree about the vehicle by more than their noise
+    says, and the sandwich sees it (Huber 1967; White 1982)."""
     m = len(VEHICLE_PROPERTIES)
     F = np.array(free, dtype=int)
-    A = ev.A[np.ix_(F, F)]
-    Ag = ev.A[F, m]
+    # the data's weight: each sample enters `overlap` phases, and a misfit above the noise says
+    # the noise is larger than estimated
+    scale = ev.overlap * max(1.0, ev.chi2 / max(ev.n, 1.0))
+    A = ev.A[np.ix_(F, F)] / scale
+    Ag = ev.A[F, m] / scale
     lam = 1.0 / prior_std**2
     H = A + lam * np.eye(F.size)
-    g = ev.b[F] + lam * theta[F]
+    g = ev.b[F] / scale + lam * theta[F]
     d = -np.linalg.solve(H + damping * np.diag(np.diag(H)), g)
     big = float(np.max(np.abs(d))) if d.size else 0.0
     if big > max_step:  # one linearisation is trusted over a 10 % change at most
         d *= max_step / big
-    scale = ev.overlap * max(1.0, ev.chi2 / max(ev.n, 1.0))
     Hi = np.linalg.inv(H)
     dtheta_dg = -Hi @ Ag
-    cov = scale * Hi + model_error**2 * np.outer(dtheta_dg, dtheta_dg)
+    cov = Hi + model_error**2 * np.outer(dtheta_dg, dtheta_dg)
     delta = np.zeros(m)
     delta[F] = d
     std = np.full(m, np.nan)
     var = np.diag(cov)
     if scores is not None:
-        S = score_covariance(scores)[np.ix_(F, F)]
+        S = score_covariance(scores)[np.ix_(F, F)] / scale**2
         var = np.maximum(var, np.diag(Hi @ S @ Hi))
     std[F] = np.sqrt(var)
     data_std = np.full(m, np.inf)
@@ -190,38 +192,45 @@ class DriftMonitor:
     """On the train: does the vehicle still match its parameters? Over the last ``window`` phases,
     the vehicle evidence says how much better the data would fit after one Gauss-Newton step of
     the calibration (the score test: g^T H^-1 g, in noise energies per sample) and which way the
-    parameters would go. Without evidence (solvers other than sleepers) the running median of the
-    phases' misfit over their noise floor stands in: it rises when the vehicle drifts, but also with
-    features the template cannot follow.
+    parameters would go. Only the sleepers solver gives evidence. The running median of the phases'
+    misfit over their noise floor is reported beside it, but decides nothing: measured, the
+    template solvers' misfit on converged truth is 7-74 noise floors with the right vehicle and the
+    wrong one alike (the template cannot follow the track), and the sleepers solver's is held near 1
+    by its discrepancy principle.
 
     ``recalibrate`` when the predicted gain reaches ``gain`` and some parameter would move by more
-    than ``change``: measured on the evaluation's passes (docs/method.md), a vehicle 6 % off
-    predicts 0.1-0.3 noise energies per sample, the right one below 0.02."""
+    than ``change``. Measured on 100 m passes at 100-140 km/h (docs/method.md): a vehicle 6 % off
+    predicts 0.03-0.17 noise energies per sample, the right one 0.01-0.02, and 0.15 at 140 km/h,
+    where the inference model's own error is largest: a window of one 100 m pass is short."""
 
     def __init__(self, window: int = 30, free: tuple[str, ...] = ("mc", "cp", "kp", "ks"),
-                 prior_std: float = 0.10, gain: float = 0.05, change: float = 0.03, misfit: float = 1.5) -> None:
+                 prior_std: float = 0.10, gain: float = 0.05, change: float = 0.03) -> None:
         from collections import deque
 
         self.window = window
         self.free = [VEHICLE_PROPERTIES.index(n) for n in free]
-        self.prior_std, self.gain_limit, self.change_limit, self.misfit_limit = prior_std, gain, change, misfit
+        self.prior_std, self.gain_limit, self.change_limit = prior_std, gain, change
         self._ev: deque[VehicleEvidence] = deque(maxlen=window)
         self._misfit: deque[float] = deque(maxlen=window)
+        self._lock = threading.Lock()  # the node's worker adds while its diagnostics timer reads
 
     def add(self, objective: float, noise_floor: float, evidence: VehicleEvidence | None) -> None:
-        if math.isfinite(objective) and noise_floor > 0:
-            self._misfit.append(objective / noise_floor)
-        if evidence is not None:
-            self._ev.append(evidence)
+        with self._lock:
+            if math.isfinite(objective) and noise_floor > 0:
+                self._misfit.append(objective / noise_floor)
+            if evidence is not None:
+                self._ev.append(evidence)
 
     def state(self) -> dict:
         """misfit_ratio, and with evidence predicted_gain and the implied change of each free
         parameter; ``recalibrate`` (bool) and a one-line ``message``."""
-        out: dict = {"phases": len(self._misfit), "misfit_ratio": float(np.median(self._misfit)) if self._misfit
+        with self._lock:
+            evs, misfits = list(self._ev), list(self._misfit)
+        out: dict = {"phases": len(misfits), "misfit_ratio": float(np.median(misfits)) if misfits
                      else float("nan"), "recalibrate": False, "message": "vehicle matches its parameters"}
-        if len(self._ev) >= 5:
+        if len(evs) >= 5:
             total = VehicleEvidence.zero()
-            for e in self._ev:
+            for e in evs:
                 total = total + e
             F = np.array(self.free)
             H = total.A[np.ix_(F, F)] + np.eye(F.size) / self.prior_std**2
@@ -233,11 +242,9 @@ class DriftMonitor:
             big = max(out["change"].items(), key=lambda kv: abs(kv[1]))
             if gain >= self.gain_limit and abs(big[1]) >= self.change_limit:
                 out["recalibrate"] = True
-                out["message"] = (f"recalibrate: the last {len(self._ev)} phases would fit "
+                out["message"] = (f"recalibrate: the last {len(evs)} phases would fit "
                                   f"{gain:.2f} noise energies per sample better with "
                                   + ", ".join(f"{n} {100 * c:+.0f}%" for n, c in out["change"].items()))
-        elif self._misfit and out["misfit_ratio"] >= self.misfit_limit and len(self._misfit) >= 5:
-            out["recalibrate"] = True
-            out["message"] = (f"recalibrate: phases fit {out['misfit_ratio']:.2f} times their noise floor "
-                              f"(median of the last {len(self._misfit)})")
+        elif misfits and not evs:
+            out["message"] = "no vehicle evidence from this solver (the sleepers solver gives it): misfit only"
         return out
