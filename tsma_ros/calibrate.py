@@ -24,11 +24,14 @@ from .config import VEHICLE_PROPERTIES, Config, ConfigError, make_config
 from .inference import calibration
 from .inference.calibration import VehicleEvidence
 
-# What changes in service: the carriage's load (passengers) and the suspension as it ages. The
-# frame's and the wheelset's masses are steel, and the Hertz contact stiffness is the wheel and rail
-# profiles'; freeing them lets the model's own error (in the sleeper-passing ripple) leak into them.
-DEFAULT_FREE = ("mc", "cp", "cs", "kp", "ks")
-# (a parameter the passes do not pin down is left as it was, below: in practice the secondary damping)
+# The masses (the carriage's load, and the frame's and wheelsets' data-sheet values) and the
+# primary and secondary stiffnesses and the primary damping: the stiffness answers to them (5 % on
+# mc, cp, mb or mw moves a profile's error by 2-4 points). The secondary damping and the Hertz
+# stiffness stay as configured unless named: the data barely see them (the secondary acts at the
+# carriage's 1 Hz; kH only above 100 Hz), the inference model's own error leaks into them when they
+# are free (measured: cs ran to -33 ... -45 %, kH to +62 ... +189 %, the other parameters with them),
+# and 5 % on either moves the stiffness by less than 0.6 points (docs/method.md).
+DEFAULT_FREE = ("mc", "mb", "mw", "cp", "kp", "ks")
 DEFAULT_PRIOR_STD = 0.10  # relative: data-sheet values of an in-service vehicle, loads and ageing included
 MAX_ITERATIONS = 12  # replay rounds after the first (each: every pass once, on one trial vehicle)
 CONVERGED = 0.1  # stop when every free parameter moves by less than this many of its stds
@@ -38,8 +41,8 @@ CONVERGED = 0.1  # stop when every free parameter moves by less than this many o
 # ran to -45 % when left free; its effect on the stiffness is below 0.1 % per 5 %).
 IDENTIFIABLE = 0.5
 # The inference model's own error (1 ms Newmark, 2 elements per bay, against the converged
-# reference) moves a calibration started from the true vehicle by up to 3.3 % (passes at 100, 120
-# and 140 km/h, docs/method.md); that much systematic uncertainty, relative, is added in
+# reference) moves a calibration started from the true vehicle by up to 2.0 % (mw; passes at 100,
+# 120 and 140 km/h, docs/method.md): that much systematic uncertainty, relative, is added in
 # quadrature to each calibrated parameter's std.
 MODEL_ERROR = 0.02
 

@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="the YAML to write (a vehicle section, std as comments)")
     c.add_argument("--config", default=None, help="the start values and every other setting")
     c.add_argument("--free", default=None,
-                   help="comma-separated vehicle properties to estimate (default mc,cp,cs,kp,ks; of "
+                   help="comma-separated vehicle properties to estimate (default mc,mb,mw,cp,kp,ks; of "
                         "mc,mb,mw,cp,cs,kp,ks,kH); the rest stay at their configured values")
     c.add_argument("--prior-std", type=float, default=0.10,
                    help="relative std of the configured values (a Gaussian prior around them), default 0.10")

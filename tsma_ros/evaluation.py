@@ -239,6 +239,133 @@ def passes_study(work: Path, base_cfg: Config, odometry: str = "realistic") -> d
     return res
 
 
+# Issue 18's loaded and aged vehicle: carriage +6 %, secondary stiffer (+6 %) and less damped (-6 %),
+# primary softer (-6 %) and more damped (+6 %)
+LOADED_AGED = {"mc": 1.06, "ks": 1.06, "cs": 0.94, "kp": 0.94, "cp": 1.06}
+
+
+def calibration_study(work: Path, base_cfg: Config, quick: bool = False) -> dict:
+    """Study 4.8 (issue 18): the vehicle calibrated from its own passes.
+
+    Calibration passes: 100 m of other field-like track (seeds 21-25) at 100, 120, 140, 110 and
+    130 km/h, 3 % noise, truth from the reference fidelity, the first three unless said. The pass
+    scored is study 4.5's (field-like-7, 75 m, 120 km/h), replayed with the sleepers solver.
+    - Study 4.5 again: the inference vehicle with 3 % and 6 % Gaussian errors on every property,
+      without and with a calibration (from the erroneous values, `tsma calibrate`'s defaults).
+    - The loaded and aged vehicle (LOADED_AGED) against Table 1's values: replayed as configured,
+      with the true values, and calibrated from 1, 2, 3 and 5 passes; and calibration started from
+      the true values, which should move no parameter by more than its own 2 sigma.
+    """
+    from .calibrate import calibrate
+
+    track = base_cfg.track
+    scored = profiles.field_like(track, length_m=75.0, seed=7)
+    speeds = [100.0, 120.0, 140.0, 110.0, 130.0]
+
+    def bag_of(prof: profiles.Profile, cfg: Config, speed: float, seed: int, name: str) -> str:
+        bag = work / name
+        if not bag.exists():
+            d = synthetic.simulate_drive(prof, cfg, speed, 0.03, seed)
+            synthetic.write_bag(d, prof, bag, cfg.integrator.dt)
+        return str(bag)
+
+    def passes(cfg: Config, tag: str, n: int) -> list[str]:
+        return [bag_of(profiles.field_like(track, length_m=100.0, seed=21 + i), cfg, speeds[i], 2100 + i,
+                       f"cal-{tag}-{i}") for i in range(n)]
+
+    def score(bag: str, cfg: Config, name: str) -> dict:
+        out = work / f"{name}-out"
+        summary = replay(bag, out, cfg, solver="sleepers", progress=False, resume=False) if not out.exists() else None
+        data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
+        c, k = np.atleast_1d(data["chainage_m"]), np.atleast_1d(data["stiffness_n_per_m"])
+        kt = np.interp(c, scored.chainage, scored.stiffness)
+        return {"rel_rms": metrics.relative_rms(kt, k), "features": feature_errors(scored, c, k),
+                "vehicle": summary.vehicle if summary is not None else ""}
+
+    def calibrated(bags: list[str], start: Config) -> tuple[Config, dict, float]:
+        t0 = time.perf_counter()
+        cal = calibrate(bags, start, progress=False)
+        return cal.cfg, {"value": cal.value, "std": cal.std, "start": cal.start, "status": cal.status,
+                         "rounds": cal.iterations}, time.perf_counter() - t0
+
+    res: dict = {"uncertainty": [], "count": {}}
+    table1 = base_cfg
+    test = bag_of(scored, table1, 120.0, 1000, "cal-scored-table1")
+    res["known"] = score(test, table1, "known")
+    cal_bags = passes(table1, "table1", 3)
+    for level in (0.03, 0.06):
+        for r in range(1 if quick else 5):
+            pv = perturbed_vehicle(table1, level, r)
+            without = score(test, pv, f"unc-{level}-{r}")
+            cfg, info, wall = calibrated(cal_bags, pv)
+            res["uncertainty"].append((level, r, without, score(test, cfg, f"unc-{level}-{r}-cal"), info, wall))
+    truth = table1.replace(vehicle={k: getattr(table1.vehicle, k) * f for k, f in LOADED_AGED.items()})
+    test_l = bag_of(scored, truth, 120.0, 1000, "cal-scored-loaded")
+    res["loaded_nominal"] = score(test_l, table1, "loaded-nominal")
+    res["loaded_true"] = score(test_l, truth, "loaded-true")
+    lbags = passes(truth, "loaded", 5)
+    for n in ((3,) if quick else (1, 2, 3, 5)):
+        cfg, info, wall = calibrated(lbags[:n], table1)
+        res["count"][n] = (score(test_l, cfg, f"loaded-cal{n}"), info, wall)
+    _, info, wall = calibrated(lbags[:3], truth)
+    res["from_truth"] = (info, wall, {k: getattr(truth.vehicle, k) for k in VEHICLE_PROPERTIES})
+    res["truth_vehicle"] = {k: getattr(truth.vehicle, k) for k in VEHICLE_PROPERTIES}
+    return res
+
+
+def _calibration_markdown(r: dict) -> str:
+    if not r:
+        return ""
+
+    def feats(x: dict) -> str:
+        f = x["features"]
+        if not f:
+            return "-"
+        return ", ".join(f"{k.replace('_', ' ')} {e:.0f}" + ("" if ok else " (missed)") for k, _, e, ok in f)
+
+    lines = ["", "## Study 4.8: the vehicle calibrated from its own passes (issue 18)", "",
+             "Calibration (`tsma calibrate`, its defaults: mc, mb, mw, cp, kp, ks free, a 10% prior) from 100 m "
+             "passes of other field-like track (seeds 21-25) at 100, 120, 140, 110 and 130 km/h (the first three "
+             "unless said), 3% noise, truth from the reference fidelity. Scored: study 4.5's pass (field-like-7, "
+             "75 m, 120 km/h), `--solver sleepers`.", "",
+             f"Known vehicle (Table 1, the truth): {100 * r['known']['rel_rms']:.2f}%.", "",
+             "| vehicle error | repeat | without calibration | with calibration | within 1 point of the known "
+             "vehicle | calibration wall (s) |", "|---|---|---|---|---|---|"]
+    for level, rep, wo, wi, _info, wall in r["uncertainty"]:
+        ok = abs(wi["rel_rms"] - r["known"]["rel_rms"]) <= 0.01
+        lines.append(f"| {100 * level:g}% | {rep + 1} | {100 * wo['rel_rms']:.2f}% | {100 * wi['rel_rms']:.2f}% | "
+                     f"{'yes' if ok else 'no'} | {wall:.0f} |")
+    lines += ["", "The loaded and aged vehicle (carriage +6%, ks +6%, cs -6%, kp -6%, cp +6%) replayed with Table 1's "
+              f"values: {100 * r['loaded_nominal']['rel_rms']:.2f}% (features, location error in sleepers: "
+              f"{feats(r['loaded_nominal'])}); with the true values: {100 * r['loaded_true']['rel_rms']:.2f}% "
+              f"({feats(r['loaded_true'])}). Calibrated from n passes:", "",
+              "| passes | relative RMS | features (sleepers off) | wall (s) | " + " | ".join(
+                  f"{n} (true {100 * (r['truth_vehicle'][n] / _table1()[n] - 1):+.0f}%)"
+                  for n in ("mc", "mb", "mw", "cp", "kp", "ks")) + " |",
+              "|---|---|---|---|" + "---|" * 6]
+    for n, (sc, info, wall) in r["count"].items():
+        cells = []
+        for p in ("mc", "mb", "mw", "cp", "kp", "ks"):
+            v, sd = info["value"][p], info["std"].get(p, float("nan"))
+            cells.append(f"{100 * (v / info['start'][p] - 1):+.1f} ± {100 * sd / v:.1f}%")
+        lines.append(f"| {n} | {100 * sc['rel_rms']:.2f}% | {feats(sc)} | {wall:.0f} | " + " | ".join(cells) + " |")
+    info, wall, tv = r["from_truth"]
+    moves = []
+    for p in ("mc", "mb", "mw", "cp", "kp", "ks"):
+        v, sd = info["value"][p], info["std"].get(p, float("nan"))
+        moves.append(f"{p} {100 * (v / tv[p] - 1):+.1f}% ({abs(v - tv[p]) / sd:.1f}σ)")
+    lines += ["", f"Started from the true values (3 passes, {wall:.0f} s), calibration moves them by: "
+              + ", ".join(moves) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _table1() -> dict:
+    from .config import Vehicle
+
+    v = Vehicle()
+    return {k: getattr(v, k) for k in VEHICLE_PROPERTIES}
+
+
 def base_cfg_sleepers(cases: list[Case]):
     """The sleepers settings the evaluation ran with (the same for every case)."""
     return next(c.result["sleepers_cfg"] for c in cases if c.result)
@@ -338,7 +465,7 @@ def _plot(cases: list[Case], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def evaluate(quick: bool = False, out: Path = Path("docs")) -> Path:
+def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bool = False) -> Path:
     from tqdm import tqdm
 
     base = make_config()
@@ -361,6 +488,7 @@ def evaluate(quick: bool = False, out: Path = Path("docs")) -> Path:
                 raise EvaluationError(f"case '{case.study} / {case.name}' ({case.solver}) failed: "
                                       f"{exc.__class__.__name__}: {exc}") from exc
         passes = {} if quick else {odo: passes_study(Path(tmp), base, odo) for odo in ("whole_sleepers", "realistic")}
+        calib = {} if skip_calibration else calibration_study(Path(tmp), base, quick)
     total = time.perf_counter() - t_all
     studies: dict[str, list[Case]] = {}
     for cs in cases:
@@ -371,7 +499,7 @@ def evaluate(quick: bool = False, out: Path = Path("docs")) -> Path:
             if mine:
                 _plot(mine, figs / f"eval-{study.split()[0]}{'' if solver == 'ce' else '-sleepers'}.png",
                       f"{study} ({solver})")
-    md = _markdown(cases, studies, quick, total) + _passes_markdown(passes)
+    md = _markdown(cases, studies, quick, total) + _passes_markdown(passes) + _calibration_markdown(calib)
     path = out / "evaluation.md"
     path.write_text(md)
     print(f"wrote {path} ({len(cases)} cases, {total / 60:.1f} min)")

@@ -203,7 +203,7 @@ class DriftMonitor:
     predicts 0.03-0.17 noise energies per sample, the right one 0.01-0.02, and 0.15 at 140 km/h,
     where the inference model's own error is largest: a window of one 100 m pass is short."""
 
-    def __init__(self, window: int = 30, free: tuple[str, ...] = ("mc", "cp", "kp", "ks"),
+    def __init__(self, window: int = 30, free: tuple[str, ...] = ("mc", "mb", "mw", "cp", "kp", "ks"),
                  prior_std: float = 0.10, gain: float = 0.05, change: float = 0.03) -> None:
         from collections import deque
 
