@@ -81,7 +81,8 @@ def test_yaml_holds_every_declared_default():
 
 @pytest.mark.parametrize("arg, needle", [("ce.population:=-5", "ce.population"),
                                          ("ce.elite:=500", "ce.elite"),
-                                         ("solver:=magic", "solver")])
+                                         ("solver:=magic", "solver"),
+                                         ("vehicle_file:=/no/such/vehicle.yaml", "vehicle file not found")])
 def test_invalid_parameter_stops_startup(tmp_path, arg, needle):
     r = subprocess.run([sys.executable, "-m", "tsma_ros.node", "--ros-args", "-p", f"output_dir:={tmp_path}",
                         "-p", arg], env=_env(next(_domains)), capture_output=True, text=True, timeout=60)
@@ -114,12 +115,17 @@ def test_in_process_round_trip(tmp_path, bag, solver):
     from tsma_ros.io.bag_reader import read_bag
     from tsma_ros.node import TsmaNode
 
+    # the sleepers run takes its vehicle from a calibration's file (the node's vehicle_file)
+    vf = tmp_path / "vehicle.yaml"
+    vf.write_text('vehicle:\n  mc: 13500.0  # std 300\n  calibration: "calibration-test"\n')
+    extra = [Parameter("vehicle_file", value=str(vf))] if solver == "sleepers" else []
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=next(_domains))
     try:
         node = TsmaNode(context=ctx, parameter_overrides=[
             Parameter("output_dir", value=str(tmp_path / "out")), Parameter("ce.population", value=int(POP)),
-            Parameter("ce.max_retries", value=0), Parameter("solver", value=solver)])
+            Parameter("ce.max_retries", value=0), Parameter("solver", value=solver)] + extra)
+        assert node.cfg.vehicle.mc == (13500.0 if extra else 13400.0)
         feeder = rclpy.create_node("feeder", context=ctx)
         listener = rclpy.create_node("listener", context=ctx)
         got = {"stiffness": [], "profile": [], "diag": []}
@@ -162,7 +168,11 @@ def test_in_process_round_trip(tmp_path, bag, solver):
         assert np.all(rows[:, 2] > 0)  # every sleeper has its standard deviation, from either solver
         assert got["profile"][-1].layout.dim[0].size == 30
         names = {s.name for d in got["diag"] for s in d.status}
-        assert {"tsma_node: input", "tsma_node: inference"} <= names
+        assert {"tsma_node: input", "tsma_node: inference", "tsma_node: vehicle"} <= names
+        label = "calibration-test" if extra else "table1"
+        veh = [s for d in got["diag"] for s in d.status if s.name == "tsma_node: vehicle"][-1]
+        assert {v.key: v.value for v in veh.values}["vehicle_calibration"] == label
+        assert {p["vehicle_calibration"] for p in _phases(tmp_path / "out")} == {label}
         node.shutdown()
         ex.shutdown()
         for n in (node, feeder, listener):
