@@ -11,6 +11,9 @@ tsma_node:
     profile_window_m: 2000.0  # /tsma/profile and the node's memory hold the sleepers within this many metres of the latest (the files keep all)
     profile_record_s: 60.0  # record /tsma/profile into stiffness.mcap at most once per this many seconds (and at stop)
     soft_spot_fraction: 0.7  # a sleeper below this fraction of the local median is a soft spot
+    map_db: ""  # ingest each inferred phase into this track map (SQLite: tsma_map.sqlite; '' off)
+    track_id: ""  # the track the node's passes belong to (with map_db)
+    vehicle_id: ""  # this vehicle's id, recorded with its passes in the track map
     vehicle_file: ""  # a YAML with a vehicle section (what `tsma calibrate` writes); its values take the place of the vehicle.* parameters ('' uses them)
     poll_period: 0.05  # seconds between checks for a complete phase
     vehicle:

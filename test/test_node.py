@@ -119,12 +119,19 @@ def test_in_process_round_trip(tmp_path, bag, solver):
     vf = tmp_path / "vehicle.yaml"
     vf.write_text('vehicle:\n  mc: 13500.0  # std 300\n  calibration: "calibration-test"\n')
     extra = [Parameter("vehicle_file", value=str(vf))] if solver == "sleepers" else []
+    # ... and ingests its phases into a track map as they end; the ce run's map is no database: an
+    # ERROR on /diagnostics, and the node keeps inferring and keeps its files
+    db = tmp_path / "map.sqlite"
+    if solver == "ce":
+        db.write_text("not a database\n")
+    maps = [Parameter("map_db", value=str(db)), Parameter("track_id", value="line-1"),
+            Parameter("vehicle_id", value="unit-7")]
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=next(_domains))
     try:
         node = TsmaNode(context=ctx, parameter_overrides=[
             Parameter("output_dir", value=str(tmp_path / "out")), Parameter("ce.population", value=int(POP)),
-            Parameter("ce.max_retries", value=0), Parameter("solver", value=solver)] + extra)
+            Parameter("ce.max_retries", value=0), Parameter("solver", value=solver)] + extra + maps)
         assert node.cfg.vehicle.mc == (13500.0 if extra else 13400.0)
         feeder = rclpy.create_node("feeder", context=ctx)
         listener = rclpy.create_node("listener", context=ctx)
@@ -173,7 +180,22 @@ def test_in_process_round_trip(tmp_path, bag, solver):
         veh = [s for d in got["diag"] for s in d.status if s.name == "tsma_node: vehicle"][-1]
         assert {v.key: v.value for v in veh.values}["vehicle_calibration"] == label
         assert {p["vehicle_calibration"] for p in _phases(tmp_path / "out")} == {label}
+        tm = [s for d in got["diag"] for s in d.status if s.name == "tsma_node: track map"][-1]
         node.shutdown()
+        if solver == "ce":
+            assert tm.level == tm.ERROR and "cannot be written" in tm.message
+            assert len(_phases(tmp_path / "out")) == 2  # inferred and recorded all the same
+            assert node.map.pending and len(node.map.pending) == 2  # kept for a store that comes back
+        else:
+            from tsma_ros.trackmap.store import MapStore
+
+            assert tm.level == tm.OK
+            store = MapStore(db, create=False)
+            (p,) = store.passes("line-1")
+            assert p.fused and p.vehicle_id == "unit-7" and p.vehicle_calibration == "calibration-test"
+            est = np.array(store.estimates(p.id))
+            assert est.shape[0] == 30 and np.allclose(np.diff(est[:, 0]), 0.545)
+            store.close()
         ex.shutdown()
         for n in (node, feeder, listener):
             n.destroy_node()

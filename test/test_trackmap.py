@@ -293,3 +293,37 @@ def test_a_batch_killed_midway_loses_no_finished_pass_and_a_rerun_duplicates_non
     s = MapStore(db)
     after = [p.source_hash for p in s.passes("T")]
     assert len(after) == len(set(after)) == 3 and set(before) <= set(after)
+
+
+def test_the_nodes_pass_is_ingested_phase_by_phase_and_aligned_when_it_can_be(tmp_path, truth):
+    """LiveIngest (the node's map_db): the first pass defines the frame at its first phase; a later
+    pass, 2.2 m and 0.3 % off, is stored at once and fused with its offset found once it has
+    enough sleepers; each phase is its own transaction, so a reader sees whole phases."""
+    db = tmp_path / "live.sqlite"
+    rng = np.random.default_rng(5)
+    cfg = make_config()
+
+    def drive(shift, scale, start_ns):
+        live = service.LiveIngest(db, "line-1", "unit-7", "sleepers", cfg, align_after=60)
+        c, k, sd = _pass(truth, rng, shift=shift, scale=scale)
+        for i in range(0, c.size - 14, 15):  # phases of 15 sleepers
+            live.add(c[i:i + 15], k[i:i + 15], sd[i:i + 15], start_ns, 33.0)
+            yield live, i + 15
+        live.close()
+
+    for live, n in drive(0.0, 1.0, T0):
+        assert live.fused and live.error == ""  # the track's first pass: its frame at once
+    steps = []
+    for live, n in drive(2.2, 1.003, T0 + DAY_NS):
+        steps.append((n, live.fused))
+        reader = MapStore(db)
+        assert len(reader.estimates(live.pass_id)) == n  # whole phases only
+        reader.close()
+    assert not steps[0][1] and steps[-1][1]  # stored, then fused once it had enough sleepers
+    assert min(n for n, f in steps if f) >= 60
+    s = MapStore(db)
+    p1, p2 = s.passes("line-1")
+    assert p2.fused and p2.source == "tsma_node" and p2.vehicle_calibration == "table1"
+    c2 = np.array(s.estimates(p2.id))[:, 0]
+    assert np.max(np.abs(p2.scale * c2 + p2.shift_m - (1.003 * c2 + 2.2))) < LS
+    s.close()

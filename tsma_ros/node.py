@@ -89,6 +89,14 @@ class TsmaNode(Node):
                                  profile_every_s=float(g("profile_record_s").value), vehicle=self.cfg.vehicle)
         except OSError as exc:
             raise StartupError(f"cannot open output_dir '{g('output_dir').value}': {exc.strerror or exc}") from None
+        self.map = None
+        self._first_ns: int | None = None
+        if g("map_db").value:
+            if not g("track_id").value:
+                raise StartupError("map_db needs track_id (the track the passes belong to)")
+            from .trackmap.service import LiveIngest
+
+            self.map = LiveIngest(g("map_db").value, g("track_id").value, g("vehicle_id").value, solver, self.cfg)
         self.input = LiveInput(g("imu_frame").value, self.cfg.phases.new_run_after_s)
         self.live = LiveInference(self.cfg, self.out, seed=int(g("seed").value), backlog=int(g("backlog").value),
                                   solver=solver, on_result=self._on_result,
@@ -159,6 +167,8 @@ class TsmaNode(Node):
     # -- input: append only -----------------------------------------------------------------
     def _on_imu(self, msg: Imu) -> None:
         st = msg.header.stamp
+        if self._first_ns is None:  # the pass's start in the track map
+            self._first_ns = st.sec * 1_000_000_000 + st.nanosec
         self.input.add_imu(st.sec * 1_000_000_000 + st.nanosec, msg.linear_acceleration.z, msg.header.frame_id)
 
     def _on_odom(self, msg: Odometry) -> None:
@@ -174,6 +184,10 @@ class TsmaNode(Node):
         if r.status != "inferred":
             self.get_logger().warning(f"phase {r.index} ({r.start_m:.1f}-{r.end_m:.1f} m) {r.status}: {r.reason}")
             return
+        if self.map is not None:  # the files have the phase already; the map may fail on its own
+            self.map.add(r.chainage, r.stiffness, r.stddev, self._first_ns or 0, r.speed)
+            if self.map.error:
+                self.get_logger().error(self.map.error)
         if msgs is not None:
             stiff, prof = msgs
             rows = np.asarray(prof["data"]).reshape(-1, 3)
@@ -234,6 +248,15 @@ class TsmaNode(Node):
                          ("predicted_gain", f"{d.get('predicted_gain', float('nan')):.4f}")]
                         + [(f"change_{n}", f"{c:+.4f}") for n, c in d.get("change", {}).items()])
         arr.status = [inp, inf, veh]
+        if self.map is not None:
+            m = self.map
+            st = DiagnosticStatus(level=DiagnosticStatus.ERROR if m.error else DiagnosticStatus.OK,
+                                  name="tsma_node: track map", hardware_id=str(m.path),
+                                  message=m.error or ("pass fused" if m.fused else "pass stored, not aligned yet"))
+            st.values = kv([("track_id", m.track_id), ("pass_id", m.pass_id if m.pass_id is not None else "-"),
+                            ("sleepers_written", m.written), ("phases_pending", len(m.pending)),
+                            ("fused", m.fused)])
+            arr.status.append(st)
         for ch, k, med in self._spots:
             st = DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"tsma_node: soft spot at {ch:.2f} m",
                                   hardware_id="track",
@@ -253,6 +276,10 @@ class TsmaNode(Node):
         """Finish the phase in progress, record pending phases, close the files."""
         self.live.stop()
         self.out.close()
+        if self.map is not None:
+            self.map.close()
+            if self.map.error:
+                self.get_logger().error(self.map.error)
         c = self.input.counters
         s = self.live.pipeline.summary
         self.get_logger().info(

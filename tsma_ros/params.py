@@ -111,6 +111,9 @@ def node_params(cfg: Config | None = None) -> list[NodeParam]:
                   "seconds (and at stop)", min_value=0.0, max_value=86400.0),
         NodeParam("soft_spot_fraction", 0.7, "a sleeper below this fraction of the local median is a soft spot",
                   read_only=False, min_value=0.05, max_value=1.0),
+        NodeParam("map_db", "", "ingest each inferred phase into this track map (SQLite: tsma_map.sqlite; '' off)"),
+        NodeParam("track_id", "", "the track the node's passes belong to (with map_db)"),
+        NodeParam("vehicle_id", "", "this vehicle's id, recorded with its passes in the track map"),
         NodeParam("vehicle_file", "", "a YAML with a vehicle section (what `tsma calibrate` writes); its values "
                   "take the place of the vehicle.* parameters ('' uses them)"),
         NodeParam("poll_period", 0.05, "seconds between checks for a complete phase", min_value=0.001,

@@ -126,3 +126,110 @@ def write_csv(path: str | Path, columns: list[str], rows: list[list]) -> None:
         w = csv.writer(fh)
         w.writerow(columns)
         w.writerows(rows)
+
+
+class LiveIngest:
+    """The node's pass into the track map, phase by phase as each ends.
+
+    The pass's row is written with its first phase; every inferred phase appends its sleepers (one
+    transaction each). The first pass of a track defines its frame at once; a later pass is aligned
+    to the map when it has ``align_after`` sleepers (alignment needs 40 overlapping ones), and
+    re-aligned every ``align_after`` more until it aligns. A store that cannot be opened or written
+    is reported in ``error`` (the node's ERROR on /diagnostics) and the phases it could not take
+    wait in ``pending`` to be written at the next phase: nothing inferred is lost to a store that
+    comes back, and the node keeps inferring and keeps its files either way.
+    """
+
+    def __init__(self, path: str | Path, track_id: str, vehicle_id: str, solver: str, cfg: Config,
+                 align_after: int = 60) -> None:
+        import threading
+
+        self.path, self.track_id, self.vehicle_id, self.solver, self.cfg = Path(path), track_id, vehicle_id, solver, cfg
+        self.align_after = align_after
+        self.store: MapStore | None = None
+        self.pass_id: int | None = None
+        self.fused = False
+        self.written = 0  # sleepers in the store
+        self._next_align = 0
+        self.pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.error = ""
+        self.reason = ""
+        self._speeds: list[float] = []
+        self._start_ns: int | None = None  # the first phase's first stamp: the pass's start
+        self._lock = threading.Lock()
+
+    def add(self, chainage: np.ndarray, k: np.ndarray, sd: np.ndarray, start_ns: int, speed: float) -> None:
+        with self._lock:
+            self.pending.append((np.asarray(chainage, float), np.asarray(k, float), np.asarray(sd, float)))
+            self._speeds.append(float(speed))
+            if self._start_ns is None:
+                self._start_ns = int(start_ns)
+            self._flush()
+
+    def _flush(self) -> None:
+        import sqlite3
+
+        from .store import StoreError
+
+        try:
+            if self.store is None:
+                self.store = MapStore(self.path, any_thread=True)
+            if self.pass_id is None:
+                self.pass_id = self.store.open_pass({
+                    "track_id": self.track_id, "source_hash": f"live:{self.vehicle_id}:{self._start_ns}",
+                    "source": "tsma_node", "vehicle_id": self.vehicle_id, "start_utc": utc(self._start_ns),
+                    "mean_speed_m_s": float(np.mean(self._speeds)), "solver": self.solver,
+                    "config_hash": config_hash(self.cfg), "software": f"tsma_ros {__version__}", "shift_m": None,
+                    "scale": None, "fused": 0, "reason": "live: not aligned yet",
+                    "ingested_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+                    "vehicle_calibration": vehicle_label(self.cfg.vehicle)})
+                self._next_align = 0
+            while self.pending:
+                c, k, sd = self.pending[0]
+                self.store.append(self.pass_id, [(float(a), float(b), float(e), None) for a, b, e in zip(c, k, sd,
+                                                                                                        strict=True)])
+                self.pending.pop(0)
+                self.written += c.size
+            if not self.fused and self.written >= self._next_align:
+                self._align()
+            self.error = ""
+        except (sqlite3.Error, StoreError, OSError) as exc:
+            self.error = f"track map '{self.path}' cannot be written: {str(exc).splitlines()[0]}"
+
+    def _align(self) -> None:
+        spacing = self.cfg.track.sleeper_spacing
+        others = [p for p in self.store.passes(self.track_id) if p.fused and p.id != self.pass_id]
+        rows = np.array(self.store.estimates(self.pass_id), dtype=float).reshape(-1, 4)
+        if not others:
+            al = fusion.Alignment(0.0, 1.0, 1.0, int(rows.shape[0]), True, "defines the track's frame")
+        else:
+            if rows.shape[0] < self.align_after:
+                self._next_align = self.align_after
+                return
+            m = fused(self.store, self.track_id, spacing, last=REFERENCE_PASSES)
+            ok = np.isfinite(m.stiffness)
+            al = fusion.align(rows[:, 0], rows[:, 1], m.chainage[ok], m.stiffness[ok], spacing)
+        q = al.correlation if np.isfinite(al.correlation) else None
+        if al.ok:
+            self.store.set_alignment(self.pass_id, al.shift_m, al.scale, True, al.reason or "", q)
+            self.fused = True
+        else:
+            self.store.set_alignment(self.pass_id, None, None, False, f"live: not aligned yet ({al.reason})")
+            self._next_align = self.written + self.align_after
+        self.reason = al.reason
+
+    def close(self) -> None:
+        """Write what is pending, refresh the track's alerts, close the store."""
+        with self._lock:
+            if self.store is None and not self.pending:
+                return
+            if self.pending:
+                self._flush()
+            if self.store is not None:
+                try:
+                    if self.fused:
+                        refresh_alerts(self.store, self.track_id, self.cfg.track.sleeper_spacing)
+                    self.store.close()
+                except Exception as exc:  # the files hold everything; a map that cannot refresh is reported
+                    self.error = f"track map '{self.path}': alerts not refreshed: {str(exc).splitlines()[0]}"
+                self.store = None

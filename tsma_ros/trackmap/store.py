@@ -111,12 +111,15 @@ def content_hash(path: str | Path) -> str:
 
 
 class MapStore:
-    def __init__(self, path: str | Path, create: bool = True) -> None:
+    def __init__(self, path: str | Path, create: bool = True, any_thread: bool = False) -> None:
+        """``any_thread``: the connection may be used from another thread than the one that opened it
+        (the node's worker writes, its main thread closes); the caller serialises the access."""
         self.path = Path(path)
         if not create and not self.path.exists():
             raise StoreError(f"track map '{self.path}' does not exist")
         try:
-            self.conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
+            self.conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None,
+                                        check_same_thread=not any_thread)
             self.conn.execute("PRAGMA journal_mode=WAL")
             self.conn.execute("PRAGMA foreign_keys=ON")
             self._migrate()
@@ -173,6 +176,43 @@ class MapStore:
             self.conn.executemany("INSERT INTO estimates VALUES (?, ?, ?, ?, ?)", [(pid, *r) for r in rows])
             self.conn.execute("COMMIT")
             return pid
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+
+    def open_pass(self, rec: dict) -> int:
+        """A pass written as it is inferred (the node's): its row first, its sleepers phase by phase
+        (``append``), its alignment when there are enough of them (``set_alignment``). Each write is
+        one transaction, so a crash leaves the pass with its finished phases, never half a phase."""
+        cols = [c for c in PASS_COLUMNS if c != "id"]
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            cur = self.conn.execute(f"INSERT INTO passes ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+                                    [rec[c] for c in cols])
+            self.conn.execute("COMMIT")
+            return int(cur.lastrowid)
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+
+    def append(self, pass_id: int, rows: list[tuple[float, float, float, float]]) -> None:
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            self.conn.executemany("INSERT INTO estimates VALUES (?, ?, ?, ?, ?)", [(pass_id, *r) for r in rows])
+            self.conn.execute("COMMIT")
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+
+    def set_alignment(self, pass_id: int, shift_m: float | None, scale: float | None, fused: bool, reason: str,
+                      quality: float | None = None) -> None:
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            self.conn.execute("UPDATE passes SET shift_m=?, scale=?, fused=?, reason=? WHERE id=?",
+                              (shift_m, scale, int(fused), reason, pass_id))
+            if quality is not None:
+                self.conn.execute("UPDATE estimates SET quality=? WHERE pass_id=?", (quality, pass_id))
+            self.conn.execute("COMMIT")
         except BaseException:
             self.conn.execute("ROLLBACK")
             raise
