@@ -385,3 +385,17 @@ def test_a_wrong_message_type_on_the_imu_topic_shows_as_no_imu_data(tmp_path):
         other.kill()
         other.wait()
         rclpy.try_shutdown(context=ctx)
+
+
+def test_a_soft_spot_of_five_sleepers_is_one_warning_zone():
+    from tsma_ros.node import soft_spots
+
+    c = np.arange(60) * 0.545
+    k = np.full(60, 60e6)
+    k[30:35] = [40e6, 30e6, 20e6, 30e6, 40e6]  # one soft spot over five sleepers
+    k[50] = 15e6  # and a hanging sleeper
+    zones = soft_spots(c, k, 0.7)
+    assert len(zones) == 2
+    worst, kk, med, a, b, n = zones[0]
+    assert (n, worst, a, b) == (5, c[32], c[30], c[34]) and kk == 20e6 and med == 60e6
+    assert zones[1][5] == 1 and zones[1][0] == c[50]

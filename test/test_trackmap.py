@@ -311,7 +311,7 @@ def test_the_nodes_pass_is_ingested_phase_by_phase_and_aligned_when_it_can_be(tm
             yield live, i + 15
         live.close()
 
-    for live, n in drive(0.0, 1.0, T0):
+    for live, _n in drive(0.0, 1.0, T0):
         assert live.fused and live.error == ""  # the track's first pass: its frame at once
     steps = []
     for live, n in drive(2.2, 1.003, T0 + DAY_NS):

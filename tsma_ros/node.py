@@ -61,15 +61,18 @@ def to_ros_array(msg: dict) -> Float64MultiArray:
 
 
 def soft_spots(c: np.ndarray, k: np.ndarray, fraction: float,
-               half_window: int = 15) -> list[tuple[float, float, float]]:
-    """Sleepers below ``fraction`` of the median of the 2*half_window+1 sleepers around them."""
-    spots = []
-    for i in range(k.size):
-        lo, hi = max(0, i - half_window), min(k.size, i + half_window + 1)
-        med = float(np.median(k[lo:hi]))
-        if k[i] < fraction * med:
-            spots.append((float(c[i]), float(k[i]), med))
-    return spots
+               half_window: int = 15) -> list[tuple[float, float, float, float, float, int]]:
+    """Zones of neighbouring sleepers below ``fraction`` of the median of the 2*half_window+1
+    sleepers around them, one per cause (a 5-sleeper soft spot is one warning, not five): (worst
+    sleeper's chainage, its stiffness, its local median, start, end, sleepers)."""
+    from .trackmap.fusion import zones
+
+    med = np.array([np.median(k[max(0, i - half_window): i + half_window + 1]) for i in range(k.size)])
+    out = []
+    for a, b in zones(k < fraction * med):
+        j = a + int(np.argmin(k[a: b + 1] / med[a: b + 1]))
+        out.append((float(c[j]), float(k[j]), float(med[j]), float(c[a]), float(c[b]), b - a + 1))
+    return out
 
 
 class TsmaNode(Node):
@@ -118,7 +121,7 @@ class TsmaNode(Node):
         self.create_timer(float(g("poll_period").value), self._poll)
         self.create_timer(1.0, self._publish_diagnostics)
         self._rate_mark = (time.monotonic(), 0, 0)
-        self._spots: list[tuple[float, float, float]] = []
+        self._spots: list[tuple[float, float, float, float, float, int]] = []
         rec = self.out.recovered
         for note in rec.notes:
             self.get_logger().warning(f"output_dir: {note}")
@@ -257,12 +260,13 @@ class TsmaNode(Node):
                             ("sleepers_written", m.written), ("phases_pending", len(m.pending)),
                             ("fused", m.fused)])
             arr.status.append(st)
-        for ch, k, med in self._spots:
+        for ch, k, med, a, b, n in self._spots:
             st = DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"tsma_node: soft spot at {ch:.2f} m",
                                   hardware_id="track",
-                                  message=f"sleeper at {ch:.2f} m: {k / 1e6:.1f} MN/m, "
-                                          f"{100 * k / med:.0f}% of the local median")
-            st.values = kv([("chainage_m", f"{ch:.3f}"), ("stiffness_n_per_m", f"{k:.0f}"),
+                                  message=f"{n} sleeper{'s' if n > 1 else ''} {a:.2f}-{b:.2f} m, the softest at "
+                                          f"{ch:.2f} m: {k / 1e6:.1f} MN/m, {100 * k / med:.0f}% of the local median")
+            st.values = kv([("chainage_m", f"{ch:.3f}"), ("start_m", f"{a:.3f}"), ("end_m", f"{b:.3f}"),
+                            ("sleepers", n), ("stiffness_n_per_m", f"{k:.0f}"),
                             ("local_median_n_per_m", f"{med:.0f}")])
             arr.status.append(st)
         if not self.context.ok():
