@@ -228,3 +228,21 @@ def test_node_parameters_include_vehicle_file():
     names = {p.name for p in node_params()}
     assert "vehicle_file" in names and "vehicle.calibration" in names
     assert Path(__file__).parent.joinpath("..", "config", "tsma.yaml").resolve().read_text().count("vehicle_file") == 1
+
+
+def test_what_the_passes_cannot_tell_is_left_as_it_was(loaded_passes, tmp_path, capsys):
+    """A parameter the passes do not pin down (the secondary damping, from two 50 m passes) stays
+    at its configured value with the reason; a pass too short for any phase is named, not fitted."""
+    _, bags, _ = loaded_passes
+    res = cal_cmd.calibrate(bags, make_config(), free=("mc", "cs"), workers=1, progress=False)
+    assert res.value["cs"] == 5_000.0 and res.status["cs"].startswith("kept as it was: the passes know it only to")
+    assert "cs" not in res.std
+    short = tmp_path / "short"
+    prof = dip_profile(n=60)
+    cfg = make_config()
+    drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 4, start_m=8.0, end_m=14.0, fidelity="inference")
+    synthetic.write_bag(drive, prof, short, cfg.integrator.dt)
+    code = main(["calibrate", str(short), "--out", str(tmp_path / "v.yaml"), "--quiet", "--workers", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no phase could be inferred" in err and "no pass gave a phase" in err
+    assert "Traceback" not in err

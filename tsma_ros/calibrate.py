@@ -33,7 +33,7 @@ from .inference.calibration import VehicleEvidence
 # and 5 % on either moves the stiffness by less than 0.6 points (docs/method.md).
 DEFAULT_FREE = ("mc", "mb", "mw", "cp", "kp", "ks")
 DEFAULT_PRIOR_STD = 0.10  # relative: data-sheet values of an in-service vehicle, loads and ageing included
-MAX_ITERATIONS = 12  # replay rounds after the first (each: every pass once, on one trial vehicle)
+MAX_ITERATIONS = 24  # replay rounds after the first (each: every pass once, on one trial vehicle)
 CONVERGED = 0.1  # stop when every free parameter moves by less than this many of its stds
 # A parameter the passes know, on their own, no better than this fraction of its prior std is left
 # as it was: the data cannot move it for a reason, and a Gauss-Newton step on it follows whatever

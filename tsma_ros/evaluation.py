@@ -236,6 +236,30 @@ def passes_study(work: Path, base_cfg: Config, odometry: str = "realistic") -> d
         kt = np.interp(al.scale * f.chainage[okn] + al.shift_m, prof.chainage, prof.stiffness)
         res["by_count"][n] = metrics.relative_rms(kt, f.stiffness[okn])
     s2.close()
+    # the smallest loss that 4 passes per window detect: 4 passes of the unchanged track, then 4
+    # with a loss of each depth over three sleepers at 40.0 m, 60 days on
+    before = [drive(f"det-{odometry}-a{i}", prof.stiffness, i, speeds[i % 6], 800 + i)[0] for i in range(4)]
+    before = [(b, infer(b)) for b in before]
+    res["detect"] = {}
+    for depth in (0.10, 0.15, 0.20, 0.25, 0.35):
+        s3 = MapStore(work / f"det-{odometry}-{depth:g}.sqlite")
+        for i, (b, (c, kk, sd)) in enumerate(before):
+            service.ingest(s3, "t", content_hash(b), str(b), "sim", synthetic.T0_NS + int(i * day_ns), 30.0,
+                           "sleepers", base_cfg, c, kk, sd, refresh=False)
+        for i in range(4):
+            b, _ = drive(f"det-{odometry}-{depth:g}-{i}", loss(depth), 60.0 + i, speeds[(i + 2) % 6], 900 + i)
+            c, kk, sd = infer(b)
+            service.ingest(s3, "t", content_hash(b), str(b), "sim", synthetic.T0_NS + int((60.0 + i) * day_ns), 30.0,
+                           "sleepers", base_cfg, c, kk, sd, refresh=False)
+        first = s3.passes("t")[0]
+        rows = np.array(s3.estimates(first.id), dtype=float)
+        to_truth = fusion.align(rows[:, 0], rows[:, 1], prof.chainage, prof.stiffness, track.sleeper_spacing)
+        alerts = [a for a in service.refresh_alerts(s3, "t", track.sleeper_spacing) if a["kind"] != "soft_spot"]
+        at_truth = [(a["kind"], to_truth.scale * a["chainage_m"] + to_truth.shift_m, a["change_fraction"], a["z"])
+                    for a in alerts]
+        found = [a for a in at_truth if a[0] == "stiffness_loss" and abs(a[1] - at) <= 2 * track.sleeper_spacing]
+        res["detect"][depth] = (found[0] if found else None, [a for a in at_truth if a not in found[:1]])
+        s3.close()
     return res
 
 
@@ -661,6 +685,18 @@ def _passes_markdown(passes: dict) -> str:
         count = " / ".join(f"{100 * r['by_count'][n]:.2f}%" for n in (1, 2, 4, 8))
         lines.append(f"| {odo.replace('_', ' ')} | {single} | {100 * r['fused_epoch1']:.2f}% | {al} | {alerts} | "
                      f"{count} |")
+    lines += ["", "The smallest loss 4 passes per window detect (4 passes of the unchanged track, then 4 with a loss "
+              "over three sleepers at 40.0 m; an alert needs |z| >= 4 and a change of at least 15 %):", "",
+              "| odometry | " + " | ".join(f"loss {100 * d:g}%" for d in next(iter(passes.values()))["detect"])
+              + " |", "|---|" + "---|" * len(next(iter(passes.values()))["detect"])]
+    for odo, r in passes.items():
+        cells = []
+        for _d, (hit, others) in r["detect"].items():
+            txt = (f"found at {hit[1]:.2f} m, {100 * hit[2]:+.0f}%, z {hit[3]:.1f}" if hit else "not found")
+            if others:
+                txt += "; also " + ", ".join(f"{k} at {c:.1f} m" for k, c, _, _ in others)
+            cells.append(txt)
+        lines.append(f"| {odo.replace('_', ' ')} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
