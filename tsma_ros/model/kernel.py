@@ -129,9 +129,20 @@ def _local_flex(xi: float, cflex: float) -> float:
 
 
 @njit(cache=True, nogil=True)
+def _level(xq: float, ix: np.ndarray, iy: np.ndarray) -> float:
+    """The rail-top irregularity (positive down) at xq, linear between its points; 0 outside."""
+    n = ix.shape[0]
+    if n < 2 or xq <= ix[0] or xq >= ix[n - 1]:
+        return 0.0
+    j = np.searchsorted(ix, xq)
+    w = (xq - ix[j - 1]) / (ix[j] - ix[j - 1])
+    return iy[j - 1] + w * (iy[j] - iy[j - 1])
+
+
+@njit(cache=True, nogil=True)
 def _static_state(k: np.ndarray, Kb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray, Fv: np.ndarray,
                   wheels: np.ndarray, offsets: np.ndarray, loads: np.ndarray, kH: float, x0: float,
-                  Le: float, m: int, cflex: float, u: np.ndarray) -> None:
+                  Le: float, m: int, cflex: float, ix: np.ndarray, iy: np.ndarray, u: np.ndarray) -> None:
     """Static equilibrium under gravity. The wheel loads are statically determinate (given); the
     rail deflects under them, each wheelset sits on its Hertzian spring, and the sprung DOFs follow
     from the suspension's equilibrium with the wheelsets held there."""
@@ -160,7 +171,8 @@ def _static_state(k: np.ndarray, Kb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray,
         wr = loads[c] * _local_flex(xi[c], cflex)
         for j in range(4):
             wr += N[c, j] * ut[d0[c] + j]
-        u[wheels[c]] = wr + loads[c] / kH
+        # the wheel sits on the rail top, which an irregularity lowers (positive down)
+        u[wheels[c]] = wr + loads[c] / kH + _level(x0 - offsets[c], ix, iy)
         is_wheel[wheels[c]] = True
     free = np.flatnonzero(~is_wheel)
     nf = free.shape[0]
@@ -226,8 +238,8 @@ def _solve_small(A: np.ndarray, b: np.ndarray, n: int) -> None:
 @njit(cache=True, nogil=True)
 def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray,
             Cv: np.ndarray, Fv: np.ndarray, wheels: np.ndarray, offsets: np.ndarray, sensor: np.ndarray,
-            kH: float, x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
-            theta: float, state: np.ndarray, acc: np.ndarray, rec: np.ndarray) -> None:
+            kH: float, x: np.ndarray, Le: float, m: int, cflex: float, ix: np.ndarray, iy: np.ndarray, dt: float,
+            sub: int, scheme: int, theta: float, state: np.ndarray, acc: np.ndarray, rec: np.ndarray) -> None:
     """Step one candidate from ``state`` (updated in place) over positions x[0..T] of the leading
     wheelset, sample by sample.
 
@@ -325,7 +337,9 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv
                 g = y[wheels[c]]
                 for i in range(d0[c], nt):
                     g -= W[c, i] * yr[i]
-                f[c] = g
+                # the rail top's irregularity r under the contact: its compression is
+                # z_wheel - z_rail - r, so r enters the contact equation as a prescribed gap
+                f[c] = g - _level(xt - offsets[c], ix, iy)
                 for e in range(c, nc):
                     sm = Avi[wheels[c], wheels[e]]
                     for i in range(max(d0[c], d0[e]), nt):
@@ -369,7 +383,7 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv
             for j in range(4):
                 wn += N[0, j] * u[nv + dd + j]
             kk = 1.0 / (1.0 / kH + _local_flex(xi, cflex))
-            fc = kk * (u[wheels[0]] - wn)
+            fc = kk * (u[wheels[0]] - wn - _level(x[t + 1] - offsets[0], ix, iy))
             rec[t, 0] = u[0]
             rec[t, 1] = u[1]
             rec[t, 2] = u[wheels[0]]
@@ -399,8 +413,8 @@ def lanes_for(P: int) -> int:
 @njit(cache=True, nogil=True)
 def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray,
                Cv: np.ndarray, Fv: np.ndarray, wheels: np.ndarray, offsets: np.ndarray, sensor: np.ndarray,
-               kH: float, x: np.ndarray, Le: float, m: int, cflex: float, dt: float, sub: int, scheme: int,
-               theta: float, st: np.ndarray, acc: np.ndarray) -> None:
+               kH: float, x: np.ndarray, Le: float, m: int, cflex: float, ix: np.ndarray, iy: np.ndarray,
+               dt: float, sub: int, scheme: int, theta: float, st: np.ndarray, acc: np.ndarray) -> None:
     """run_one for W candidates at once: K (W, N), st (3, n, W), acc (W, T); the same operations in
     the same order as run_one, lane by lane."""
     W = K.shape[0]
@@ -504,8 +518,9 @@ def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray,
                         we[i, c] = 0.0
                 _forward_lanes(L, rd, we, d0[e])
             for e in range(nc):
+                gap = _level(xt - offsets[e], ix, iy)
                 for c in range(W):
-                    f[c, e] = y[wheels[e], c]
+                    f[c, e] = y[wheels[e], c] - gap
                 for i in range(d0[e], nt):
                     for c in range(W):
                         f[c, e] -= Wc[e, i, c] * yr[i, c]
@@ -593,9 +608,9 @@ def _backward_lanes(L: np.ndarray, rd: np.ndarray, b: np.ndarray) -> None:
 @njit(cache=True, nogil=True, parallel=True)
 def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray,
               Cv: np.ndarray, Fv: np.ndarray, wheels: np.ndarray, offsets: np.ndarray, loads: np.ndarray,
-              sensor: np.ndarray, kH: float, x: np.ndarray, Le: float, m: int, cflex: float, dt: float,
-              sub: int, scheme: int, theta: float, states: np.ndarray, static_start: bool,
-              acc: np.ndarray) -> None:
+              sensor: np.ndarray, kH: float, x: np.ndarray, Le: float, m: int, cflex: float, ix: np.ndarray,
+              iy: np.ndarray, dt: float, sub: int, scheme: int, theta: float, states: np.ndarray,
+              static_start: bool, acc: np.ndarray) -> None:
     """Run every candidate profile K[p] from states[p] (or from static equilibrium), in groups of
     lanes_for(P); the last group is padded with copies of the last candidate."""
     P = K.shape[0]
@@ -609,10 +624,10 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
                 for r in range(3):
                     for i in range(n):
                         states[idx, r, i] = 0.0
-                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex,
+                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex, ix, iy,
                               states[idx, 0])
-            run_one(K[idx], c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, dt, sub,
-                    scheme, theta, states[idx], acc[idx], rec)
+            run_one(K[idx], c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, ix, iy, dt,
+                    sub, scheme, theta, states[idx], acc[idx], rec)
         return
     groups = (P + W - 1) // W
     for grp in prange(groups):
@@ -626,15 +641,15 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
                 for r in range(3):
                     for i in range(n):
                         states[idx, r, i] = 0.0
-                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex,
+                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex, ix, iy,
                               states[idx, 0])
         for c in range(W):
             idx = min(grp * W + c, P - 1)
             for r in range(3):
                 for i in range(n):
                     st[r, i, c] = states[idx, r, i]
-        _run_lanes(Kg, c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, dt, sub,
-                   scheme, theta, st, ag)
+        _run_lanes(Kg, c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, ix, iy, dt,
+                   sub, scheme, theta, st, ag)
         for c in range(W):
             idx = grp * W + c
             if idx < P:
@@ -648,7 +663,7 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
 @njit(cache=True, nogil=True)
 def static_state(k: np.ndarray, Kb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray, Fv: np.ndarray,
                  wheels: np.ndarray, offsets: np.ndarray, loads: np.ndarray, kH: float, x0: float, Le: float,
-                 m: int, cflex: float) -> np.ndarray:
+                 m: int, cflex: float, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
     u = np.zeros(Mv.shape[0] + Kb.shape[0])
-    _static_state(k, Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x0, Le, m, cflex, u)
+    _static_state(k, Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x0, Le, m, cflex, ix, iy, u)
     return u

@@ -55,21 +55,46 @@ def _gravity(cfg: Config, n: int) -> np.ndarray:
     return F
 
 
-def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
+def level_at(irregularity: tuple[np.ndarray, np.ndarray] | None, x: float) -> float:
+    if irregularity is None or len(irregularity[0]) < 2:
+        return 0.0
+    return float(np.interp(x, irregularity[0], irregularity[1], left=0.0, right=0.0))
+
+
+def irregularity_load(x: float, N: int, cfg: Config, irregularity) -> np.ndarray:
+    """The contact springs' force from the rail top's irregularity r (positive down): each spring's
+    energy is kc (g.u - r)^2 / 2 with g = e_wheelset - N(x), so r loads the system by kc r g."""
+    vm = vehicle.model(cfg.vehicle)
+    n = vm.nv + 2 * rail.n_nodes(cfg.track, N)
+    out = np.zeros(n)
+    for w, off in zip(vm.wheels, vm.offsets, strict=True):
+        r = level_at(irregularity, x - off)
+        if r == 0.0:
+            continue
+        g = np.zeros(n)
+        g[w] = 1.0
+        g[vm.nv:] = -rail.contact_vector(x - off, N, cfg.track)
+        kc = 1.0 / (1.0 / vm.kH + rail.load_point_flexibility(x - off, cfg.track))
+        out += kc * r * g
+    return out
+
+
+def static_state(k: np.ndarray, x0: float, cfg: Config, irregularity=None) -> np.ndarray:
     _, _, K = coupled_matrices(k, cfg)
-    F = _gravity(cfg, K.shape[0])
+    F = _gravity(cfg, K.shape[0]) + irregularity_load(x0, k.size, cfg, irregularity)
     state = np.zeros((3, K.shape[0]))
     state[0] = np.linalg.solve(K + contact_stiffness(x0, k.size, cfg), F)
     return state
 
 
-def _wilson(state, x0, x1, k, cfg, h):
+def _wilson(state, x0, x1, k, cfg, h, irregularity=None):
     th = cfg.integrator.theta
     M, C, K = coupled_matrices(k, cfg)
-    K = K + contact_stiffness(x0 + th * (x1 - x0), k.size, cfg)
+    xc = x0 + th * (x1 - x0)
+    K = K + contact_stiffness(xc, k.size, cfg)
     u, v, a = state
     tdt = th * h
-    F = _gravity(cfg, K.shape[0])
+    F = _gravity(cfg, K.shape[0]) + irregularity_load(xc, k.size, cfg, irregularity)
     Khat = K + 6 / tdt**2 * M + 3 / tdt * C
     Rhat = F + M @ (6 / tdt**2 * u + 6 / tdt * v + 2 * a) + C @ (3 / tdt * u + 2 * v + tdt / 2 * a)
     u_th = np.linalg.solve(Khat, Rhat)
@@ -80,12 +105,12 @@ def _wilson(state, x0, x1, k, cfg, h):
     return np.stack([u_new, v_new, a_new])
 
 
-def _newmark(state, x0, x1, k, cfg, h):
+def _newmark(state, x0, x1, k, cfg, h, irregularity=None):
     # average acceleration: u1 = u + h v + h^2/4 (a + a1), v1 = v + h/2 (a + a1), equilibrium at t + h
     M, C, K = coupled_matrices(k, cfg)
     K = K + contact_stiffness(x1, k.size, cfg)
     u, v, a = state
-    F = _gravity(cfg, K.shape[0])
+    F = _gravity(cfg, K.shape[0]) + irregularity_load(x1, k.size, cfg, irregularity)
     # a1 = 4/h^2 (u1 - u) - 4/h v - a ; v1 = 2/h (u1 - u) - v
     Khat = K + 4 / h**2 * M + 2 / h * C
     Rhat = F + M @ (4 / h**2 * u + 4 / h * v + a) + C @ (2 / h * u + v)
@@ -95,25 +120,26 @@ def _newmark(state, x0, x1, k, cfg, h):
     return np.stack([u_new, v_new, a_new])
 
 
-def step(state: np.ndarray, x0: float, x1: float, k: np.ndarray, cfg: Config) -> np.ndarray:
+def step(state: np.ndarray, x0: float, x1: float, k: np.ndarray, cfg: Config, irregularity=None) -> np.ndarray:
     """One sample from positions x0 to x1: ``substeps`` steps of the configured scheme, each
     rebuilding and solving the full system."""
     sub = cfg.integrator.substeps
     h = cfg.integrator.dt / sub
     one = _newmark if cfg.integrator.scheme == "newmark" else _wilson
     for r in range(sub):
-        state = one(state, x0 + r / sub * (x1 - x0), x0 + (r + 1) / sub * (x1 - x0), k, cfg, h)
+        state = one(state, x0 + r / sub * (x1 - x0), x0 + (r + 1) / sub * (x1 - x0), k, cfg, h, irregularity)
     return state
 
 
 def simulate(
-    k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None
+    k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None, irregularity=None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The sensor's acceleration at samples 1..T and the final state."""
+    """The sensor's acceleration at samples 1..T and the final state; ``irregularity`` (positions,
+    level m positive down) the rail top the wheels ride on."""
     sensor = vehicle.model(cfg.vehicle).sensor
-    st = static_state(k, x[0], cfg) if state is None else np.array(state, dtype=float)
+    st = static_state(k, x[0], cfg, irregularity) if state is None else np.array(state, dtype=float)
     acc = np.empty(x.size - 1)
     for t in range(x.size - 1):
-        st = step(st, x[t], x[t + 1], k, cfg)
+        st = step(st, x[t], x[t + 1], k, cfg, irregularity)
         acc[t] = float(sensor @ st[2, : sensor.size])
     return acc, st

@@ -85,14 +85,28 @@ def _check(k: np.ndarray, x: np.ndarray, n_sleepers: int, cfg: Config) -> None:
             f"(0..{(n_sleepers - 1) * Ls:.3f} m)")
 
 
-def static_state(k: np.ndarray, x0: float, cfg: Config) -> np.ndarray:
-    """State (u, v, a) at rest in static equilibrium with the contact at x0."""
+_SMOOTH = (np.zeros(0), np.zeros(0))
+
+
+def _irr(irregularity: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+    """The rail-top irregularity as the kernel takes it: (positions in the model's frame, level m,
+    positive down), or none (smooth rail)."""
+    if irregularity is None:
+        return _SMOOTH
+    ix, iy = irregularity
+    return np.ascontiguousarray(ix, dtype=float), np.ascontiguousarray(iy, dtype=float)
+
+
+def static_state(k: np.ndarray, x0: float, cfg: Config,
+                 irregularity: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """State (u, v, a) at rest in static equilibrium with the contact at x0; ``irregularity`` is
+    the rail top's level (positions in the model's frame, m positive down)."""
     k = np.ascontiguousarray(k, dtype=float)
     Kb, _ = _bands(cfg.track, k.size)
     vm = _vehicle(cfg.vehicle)
     state = np.zeros((3, n_dofs(k.size, cfg)))
     state[0] = kernel.static_state(k, Kb, vm.M, vm.K, vm.F, vm.wheels.astype(np.int64), vm.offsets, vm.wheel_loads,
-                                   vm.kH, float(x0), *_mesh(cfg.track))
+                                   vm.kH, float(x0), *_mesh(cfg.track), *_irr(irregularity))
     return state
 
 
@@ -106,20 +120,22 @@ class Run:
     state: np.ndarray  # (3, n) final u, v, a
 
 
-def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None) -> Run:
-    """Simulate one profile k (N/m per sleeper) over positions x[0..T]; static start if no state."""
+def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None = None,
+             irregularity: tuple[np.ndarray, np.ndarray] | None = None) -> Run:
+    """Simulate one profile k (N/m per sleeper) over positions x[0..T]; static start if no state;
+    the wheels ride on the rail top's ``irregularity`` (model frame, m positive down) if given."""
     k = np.ascontiguousarray(k, dtype=float)
     x = np.ascontiguousarray(x, dtype=float)
     _check(k, x, k.size, cfg)
     Kb, Mb = _bands(cfg.track, k.size)
-    st = static_state(k, x[0], cfg) if state is None else np.array(state, dtype=float, copy=True)
+    st = static_state(k, x[0], cfg, irregularity) if state is None else np.array(state, dtype=float, copy=True)
     T = x.size - 1
     acc = np.zeros(T)
     rec = np.zeros((T, 5))
     c_sup = np.full(k.size, cfg.track.support_damping)
     vm = _vehicle(cfg.vehicle)
-    kernel.run_one(k, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.sensor, vm.kH, x, *_mesh(cfg.track), *_scheme(cfg),
-                   st, acc, rec)
+    kernel.run_one(k, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.sensor, vm.kH, x, *_mesh(cfg.track),
+                   *_irr(irregularity), *_scheme(cfg), st, acc, rec)
     return Run(acc, rec[:, :4].copy(), rec[:, 4].copy(), st)
 
 
@@ -142,7 +158,8 @@ def warm_up(cfg: Config) -> None:
 
 
 def simulate_batch(
-    K: np.ndarray, x: np.ndarray, cfg: Config, states: np.ndarray | None = None
+    K: np.ndarray, x: np.ndarray, cfg: Config, states: np.ndarray | None = None,
+    irregularity: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Simulate a population of profiles K (P, N) over the same positions.
 
@@ -167,5 +184,5 @@ def simulate_batch(
     c_sup = np.full(N, cfg.track.support_damping)
     vm = _vehicle(cfg.vehicle)
     kernel.run_batch(K, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.wheel_loads, vm.sensor, vm.kH, x,
-                     *_mesh(cfg.track), *_scheme(cfg), st, static, acc)
+                     *_mesh(cfg.track), *_irr(irregularity), *_scheme(cfg), st, static, acc)
     return acc, st
