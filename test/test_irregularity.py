@@ -116,3 +116,35 @@ def test_the_bogie_frame_follows_a_long_wave_as_its_suspension_says():
     ang = phase_wheel + np.angle(Z[1])
     want = -want_amp * complex(np.cos(ang), np.sin(ang))
     assert abs(got - want) < 0.03 * want_amp
+
+
+def test_simulate_writes_the_true_geometry_and_refuses_a_bad_file(tmp_path, capsys):
+    from rosbags.highlevel import AnyReader
+
+    from tsma_ros.cli import main
+
+    bag = tmp_path / "rough"
+    assert main(["simulate", "--profile", "field-like-3", "--length-m", "60", "--irregularity", "low",
+                 "--irregularity-seed", "3", "--out", str(bag), "--quiet"]) == 0
+    assert "rail irregularity low (D1 std" in capsys.readouterr().out
+    with AnyReader([bag]) as r:
+        (con,) = [c for c in r.connections if c.topic == "/tsma/true_geometry"]
+        (_, _, raw), = list(r.messages(connections=[con]))
+        msg = r.deserialize(raw, con.msgtype)
+    assert [d.label for d in msg.layout.dim] == ["point", "chainage_m,level_m"]
+    rows = np.asarray(msg.data).reshape(msg.layout.dim[0].size, 2)
+    assert np.all(np.diff(rows[:, 0]) > 0) and 0.5e-3 < irr.band_passed(irr.Irregularity(*rows.T)).std() < 2e-3
+    # the same drive on smooth rail is another signal; a replay reads the rough bag as any other
+    smooth = tmp_path / "smooth"
+    assert main(["simulate", "--profile", "field-like-3", "--length-m", "60", "--out", str(smooth), "--quiet"]) == 0
+    from tsma_ros.io import bag_reader, measurements
+
+    a = measurements.runs_from_bag(bag_reader.read_bag(bag), "/bogie/imu", "/odom", None)[0]
+    b = measurements.runs_from_bag(bag_reader.read_bag(smooth), "/bogie/imu", "/odom", None)[0]
+    assert a.imu_fz.size == b.imu_fz.size and np.std(a.imu_fz - b.imu_fz) > np.std(b.imu_fz - 9.81)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("chainage_m,level_m\n0,0\n0,1\n")
+    code = main(["simulate", "--profile", "field-like-3", "--length-m", "60", "--irregularity", str(bad),
+                 "--out", str(tmp_path / "x"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "not strictly increasing" in err[0]

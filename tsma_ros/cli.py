@@ -10,8 +10,11 @@ import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .config import SOLVERS, ConfigError, load_config, validate
 from .io.bag_reader import BagError
+from .model.irregularity import IrregularityError
 from .profiles import ProfileError
 from .trackmap.store import StoreError
 
@@ -22,7 +25,7 @@ class UsageError(ValueError):
     """A command-line mistake: reported in one line, exit status 2."""
 
 
-USER_ERRORS = (UsageError, ProfileError, BagError, ConfigError, StoreError)
+USER_ERRORS = (UsageError, ProfileError, BagError, ConfigError, StoreError, IrregularityError)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -57,14 +60,25 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     cfg = cfg.replace(track={"sleeper_spacing": prof.sleeper_spacing, "sleeper_offset": prof.sleeper_offset})
     out = Path(args.out)
     _prepare_out(out, args.force)
+    from .model import irregularity
+
+    # the rail's level over the whole profile and a wheelbase before it (the trailing wheelset)
+    wb = cfg.vehicle.wheelbase if cfg.vehicle.model == "bogie" else 0.0
+    irr = irregularity.resolve(args.irregularity, float(prof.chainage[0]) - wb - 1.0, float(prof.chainage[-1]) + 1.0,
+                               seed=args.irregularity_seed)
     drive = synthetic.simulate_drive(prof, cfg, args.speed_kmh, args.noise, args.seed, args.start_m, args.end_m,
-                                     progress=not args.quiet, fidelity=args.fidelity)
+                                     progress=not args.quiet, fidelity=args.fidelity,
+                                     irregularity=irr if irr.chainage.size else None)
     synthetic.write_bag(drive, prof, out, cfg.integrator.dt, vehicle_id=args.vehicle_id)
     if args.plot:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         synthetic.plot_drive(drive, prof, args.plot)
+    rough = ""
+    if irr.chainage.size:
+        d1 = irregularity.band_passed(irr)
+        rough = f", rail irregularity {args.irregularity} (D1 std {1e3 * float(np.std(d1)):.2f} mm)"
     print(f"simulated {prof.name}: {drive.chainage[0]:.2f}-{drive.chainage[-1]:.2f} m at {args.speed_kmh:g} km/h, "
-          f"{drive.time_s.size} IMU samples, noise {args.noise:g}, {args.fidelity} fidelity -> {out}")
+          f"{drive.time_s.size} IMU samples, noise {args.noise:g}, {args.fidelity} fidelity{rough} -> {out}")
     return EXIT_OK
 
 
@@ -208,6 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bogie: the accelerometer's distance from the frame centre, m, positive toward the leading "
                         "wheelset (default 0)")
     s.add_argument("--vehicle-id", default="", help="record this vehicle id in the bag (its custom data)")
+    s.add_argument("--irregularity", default="none",
+                   help="the rail top's vertical profile: none (default), good (half of low), low or high (the German "
+                        "low/high-disturbance spectra, 0.3-70 m), or a CSV with chainage_m,level_m (m, positive down)")
+    s.add_argument("--irregularity-seed", type=int, default=0, help="seed of a generated irregularity")
     s.add_argument("--config", default=None, help="YAML of parameter overrides (the simulated truth)")
     s.add_argument("--force", action="store_true", help="replace an existing output")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

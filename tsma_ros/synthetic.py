@@ -21,6 +21,7 @@ from .config import GRAVITY, Config
 from .io import messages
 from .io.bag_writer import LATCHED_QOS, RELIABLE_QOS, SENSOR_QOS, BagWriter
 from .model import simulation, vehicle
+from .model.irregularity import Irregularity
 from .profiles import Profile, ProfileError
 
 FIDELITIES = ("reference", "inference")
@@ -30,6 +31,7 @@ FRONT_END_CUTOFF_HZ = 400.0
 FRONT_END_TAPS_S = 0.02  # the filter's length in seconds (201 taps at 10 kHz)
 T0_NS = 1_767_225_600 * 1_000_000_000  # 2026-01-01T00:00:00Z: recordings carry wall-clock stamps
 IMU_TOPIC, ODOM_TOPIC, TRUTH_TOPIC = "/bogie/imu", "/odom", "/tsma/true_stiffness"
+GEOMETRY_TRUTH_TOPIC = "/tsma/true_geometry"
 ODOM_DECIMATION = 20  # 50 Hz odometry from the 1 kHz model grid
 
 
@@ -42,6 +44,7 @@ class Drive:
     measured_acc: np.ndarray  # clean + noise
     contact_force: np.ndarray
     displacements: np.ndarray
+    irregularity: Irregularity | None = None  # the rail top the wheels rode on (chainage, level)
 
 
 def default_range(profile: Profile) -> tuple[float, float]:
@@ -75,7 +78,10 @@ def front_end(acc: np.ndarray, fs_in: float, fs_out: float) -> np.ndarray:
 
 def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float, seed: int,
                    start_m: float | None = None, end_m: float | None = None,
-                   progress: bool = False, fidelity: str = "reference") -> Drive:
+                   progress: bool = False, fidelity: str = "reference",
+                   irregularity: Irregularity | None = None) -> Drive:
+    """The vehicle crossing ``profile`` from ``start_m`` to ``end_m`` at constant speed, with its
+    wheels on the rail top's ``irregularity`` (chainage, level m positive down) if given."""
     c0, c1 = default_range(profile)
     lo, hi = float(profile.chainage[0]), float(profile.chainage[-1])
     start = c0 if start_m is None else start_m
@@ -102,7 +108,10 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
     x_local = simulation.constant_speed_positions(start - profile.sleeper_offset, v, T, dt)
     x_sim = simulation.constant_speed_positions(start - profile.sleeper_offset, v, T * n, dt / n)
     k = profile.stiffness
-    state = simulation.static_state(k, x_sim[0], sim_cfg)
+    irr = None
+    if irregularity is not None and irregularity.chainage.size:
+        irr = (irregularity.chainage - profile.sleeper_offset, irregularity.level)  # the model's frame
+    state = simulation.static_state(k, x_sim[0], sim_cfg, irr)
     acc = np.zeros(T * n + 1)
     force = np.zeros(T * n + 1)
     disp = np.zeros((T * n + 1, 4))
@@ -117,7 +126,7 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
         bar = tqdm(total=T, unit="sample", desc=f"simulate ({fidelity})", leave=False)
     for s in range(0, T * n, chunk):
         e = min(T * n, s + chunk)
-        run = simulation.simulate(k, x_sim[s : e + 1], sim_cfg, state)
+        run = simulation.simulate(k, x_sim[s : e + 1], sim_cfg, state, irr)
         state = run.state
         acc[s + 1 : e + 1] = run.bogie_acc
         force[s + 1 : e + 1] = run.contact_force
@@ -132,7 +141,8 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
     rng = np.random.default_rng(seed)
     sigma = noise * np.sqrt(np.mean(acc**2))
     measured = acc + rng.normal(0.0, sigma, acc.size) if sigma > 0 else acc.copy()
-    return Drive(np.arange(T + 1) * dt, x_local + profile.sleeper_offset, v, acc, measured, force, disp)
+    return Drive(np.arange(T + 1) * dt, x_local + profile.sleeper_offset, v, acc, measured, force, disp,
+                 irregularity if irr is not None else None)
 
 
 def recorded_from(drive: Drive, metres: float) -> Drive:
@@ -142,7 +152,7 @@ def recorded_from(drive: Drive, metres: float) -> Drive:
         raise ProfileError(f"the drive is shorter than {metres:g} m")
     keep = slice(cut, None)
     return Drive(drive.time_s[keep] - drive.time_s[cut], drive.chainage[keep], drive.speed, drive.clean_acc[keep],
-                 drive.measured_acc[keep], drive.contact_force[keep], drive.displacements[keep])
+                 drive.measured_acc[keep], drive.contact_force[keep], drive.displacements[keep], drive.irregularity)
 
 
 def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
@@ -164,6 +174,11 @@ def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
         bag.add_topic(TRUTH_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
         bag.write(TRUTH_TOPIC, messages.stiffness_array(profile.chainage, profile.stiffness,
                                                         np.zeros(profile.n_sleepers)), t0_ns)
+        if drive.irregularity is not None:  # the rail's true vertical profile, for scoring
+            bag.add_topic(GEOMETRY_TRUTH_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
+            irr = drive.irregularity
+            bag.write(GEOMETRY_TRUTH_TOPIC, messages.point_array([irr.chainage, irr.level],
+                                                                 messages.GEOMETRY_TRUTH_LABELS), t0_ns)
         step_ns = int(round(dt * 1e9))
         for i in range(drive.time_s.size):
             t_ns = t0_ns + i * step_ns

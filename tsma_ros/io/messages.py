@@ -25,6 +25,24 @@ def stiffness_array(chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndar
     }
 
 
+GEOMETRY_TRUTH_LABELS = "chainage_m,level_m"
+GEOMETRY_LABELS = "chainage_m,level_m,stddev_m"
+
+
+def point_array(columns: list[np.ndarray], labels: str) -> dict:
+    """Float64MultiArray of N points x len(columns), row-major: dim[0] 'point', dim[1] the labels
+    (/tsma/true_geometry, /tsma/geometry)."""
+    n, m = int(len(columns[0])), len(columns)
+    data = np.column_stack(columns).astype(float).ravel() if n else np.zeros(0)
+    return {
+        "layout": {
+            "dim": [{"label": "point", "size": n, "stride": m * n}, {"label": labels, "size": m, "stride": m}],
+            "data_offset": 0,
+        },
+        "data": data.tolist(),
+    }
+
+
 def parse_stiffness_array(layout_dims: list, data: np.ndarray) -> np.ndarray:
     """Inverse of ``stiffness_array``: (N, 3) rows, checking the layout instead of guessing."""
     if len(layout_dims) != 2 or layout_dims[1][1] != 3:
