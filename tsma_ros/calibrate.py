@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import math
 import multiprocessing
+import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -91,10 +92,16 @@ def vehicle_id(bag: str | Path) -> str:
     return bag_reader.read_metadata(bag).get("vehicle_id", "")
 
 
-def pass_evidence(bag: str, overrides: dict, seed: int = 0) -> PassEvidence:
+def pass_evidence(bag: str, overrides: dict, seed: int = 0, threads: int = 0) -> PassEvidence:
     """Replay one bag with the sleepers solver and the given config; the summed vehicle evidence.
 
-    A task of its own (a worker process): takes and returns plain data only."""
+    A task of its own (a worker process): takes and returns plain data only. ``threads`` caps the
+    kernel's own threads (workers side by side would otherwise oversubscribe the cores: measured,
+    two passes on two workers took 2.8 times one pass's round)."""
+    if threads:
+        import numba
+
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     from .io.bag_reader import BagError
     from .pipeline import Pipeline
     from .replay import load
@@ -161,13 +168,16 @@ def calibrate(bags: list[str], cfg: Config, free: tuple[str, ...] = DEFAULT_FREE
 
         bar = tqdm(total=max_iterations + 1, unit="round", desc="calibrate", leave=False)
     # spawn: the kernel's threading layer must not be forked mid-use
-    pool = (ProcessPoolExecutor(max_workers=max(1, min(workers, len(bags))),
-                                mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None)
+    n_workers = max(1, min(workers, len(bags)))
+    pool = (ProcessPoolExecutor(max_workers=n_workers, mp_context=multiprocessing.get_context("spawn"))
+            if workers > 1 else None)
+    threads = max(1, (os.cpu_count() or 1) // n_workers)
 
     def round_of(theta: np.ndarray) -> tuple[list[PassEvidence], VehicleEvidence]:
         ov = _overrides(calibration_config(_with_theta(cfg, start, theta)))
         if pool is not None:
-            passes = list(pool.map(pass_evidence, bags, [ov] * len(bags), [seed] * len(bags)))
+            passes = list(pool.map(pass_evidence, bags, [ov] * len(bags), [seed] * len(bags),
+                                   [threads] * len(bags)))
         else:
             passes = [pass_evidence(b, ov, seed) for b in bags]
         total = VehicleEvidence.zero()
