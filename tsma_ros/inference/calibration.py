@@ -199,9 +199,10 @@ class DriftMonitor:
     by its discrepancy principle.
 
     ``recalibrate`` when the predicted gain reaches ``gain`` and some parameter would move by more
-    than ``change``. Measured on 100 m passes at 100-140 km/h (docs/method.md): a vehicle 6 % off
-    predicts 0.03-0.17 noise energies per sample, the right one 0.01-0.02, and 0.15 at 140 km/h,
-    where the inference model's own error is largest: a window of one 100 m pass is short."""
+    than ``change``. Measured on four 100 m passes at 100-140 km/h (9 phases each, docs/method.md):
+    the loaded and aged vehicle replayed with Table 1's values predicts 0.05-0.17 noise energies
+    per sample (recalibrate on 3 of 4), the true one 0.01-0.04 but 0.15 at 140 km/h, where the
+    inference model's own error is largest (one false alarm in 4): nine phases are a short window."""
 
     def __init__(self, window: int = 30, free: tuple[str, ...] = ("mc", "mb", "mw", "cp", "kp", "ks"),
                  prior_std: float = 0.10, gain: float = 0.05, change: float = 0.03) -> None:
