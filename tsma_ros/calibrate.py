@@ -212,7 +212,7 @@ def calibrate(bags: list[str], cfg: Config, free: tuple[str, ...] = DEFAULT_FREE
         objective = total.objective + calibration.prior_value(theta, prior_std)
         history.append((theta.copy(), total.chi2, total.n))
         damping = 0.0
-        st = calibration.step(total, theta, active, prior_std, cfg.sleepers.model_error) if active else None
+        st = None
         while active and rounds <= max_iterations:
             st = calibration.step(total, theta, active, prior_std, cfg.sleepers.model_error, damping=damping)
             if all(abs(st.delta[i]) < CONVERGED * st.std[i] for i in active):

@@ -375,36 +375,33 @@ def make_config(overrides: dict[str, dict[str, Any]] | None = None) -> Config:
     return cfg
 
 
+def _read_yaml(path: str | Path, what: str) -> dict:
+    """A YAML file's mapping of sections, or one ConfigError line."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{what} {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{what} {p} must hold a mapping of sections")
+    return data
+
+
 def load_config(path: str | Path | None) -> Config:
     """Load a YAML file of {section: {field: value}}; None gives the defaults."""
     if path is None:
         return make_config()
-    import yaml
-
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"config file not found: {p}")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"config file {p} must hold a mapping of sections")
-    return make_config(data)
+    return make_config(_read_yaml(path, "config file"))
 
 
 def vehicle_section(path: str | Path) -> dict[str, Any]:
     """The ``vehicle`` section of a YAML config file (what `tsma calibrate` writes), checked."""
-    import yaml
-
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"vehicle file not found: {p}")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"vehicle file {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
-    if not isinstance(data, dict) or not isinstance(data.get("vehicle"), dict):
-        raise ConfigError(f"vehicle file {p} has no 'vehicle' section")
+    data = _read_yaml(path, "vehicle file")
+    if not isinstance(data.get("vehicle"), dict):
+        raise ConfigError(f"vehicle file {path} has no 'vehicle' section")
     make_config({"vehicle": data["vehicle"]})  # its values must be valid on their own
     return dict(data["vehicle"])

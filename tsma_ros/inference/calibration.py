@@ -50,13 +50,12 @@ class VehicleEvidence:
     n: float  # samples in the objective
     overlap: float = 1.0  # samples counted in this many phases (windows overlap by window_extra)
     penalty: float = 0.0  # the sleepers' regulariser at the fit: chi2 + penalty is the objective
-    lam_relative: float = 0.0  # the fit's smoothing weight, relative to mean diag(J^T J) (summed)
 
     def __add__(self, other: VehicleEvidence) -> VehicleEvidence:
         n = self.n + other.n
         ov = (self.overlap * self.n + other.overlap * other.n) / max(n, 1e-300)
         return VehicleEvidence(self.A + other.A, self.b + other.b, self.chi2 + other.chi2, n, ov,
-                               self.penalty + other.penalty, self.lam_relative + other.lam_relative)
+                               self.penalty + other.penalty)
 
     @property
     def objective(self) -> float:
@@ -74,7 +73,6 @@ class Step:
 
     delta: np.ndarray  # (m,) change of ln(parameter), zero for the fixed ones
     std: np.ndarray  # (m,) posterior std of ln(parameter), nan for the fixed ones
-    data_std: np.ndarray  # (m,) what the data alone say (no prior), inf when they say nothing
     cov: np.ndarray  # (f, f) over the free ones
     free: list[int] = field(default_factory=list)
 
@@ -96,7 +94,7 @@ def phase_evidence(fit, J_theta: np.ndarray, n: float, overlap: float) -> Vehicl
     A = J_theta.T @ J_theta + J_theta.T @ (J @ S)
     # the regulariser at the new weight (exact when the fit already used it, as calibration's do)
     penalty = fit.penalty * lam / fit.lam if fit.lam > 0 else 0.0
-    return VehicleEvidence(A, J_theta.T @ rc, float(rc @ rc), n, overlap, penalty, EVIDENCE_LAMBDA)
+    return VehicleEvidence(A, J_theta.T @ rc, float(rc @ rc), n, overlap, penalty)
 
 
 def prior_value(theta: np.ndarray, prior_std: float) -> float:
@@ -159,11 +157,7 @@ def step(ev: VehicleEvidence, theta: np.ndarray, free: list[int], prior_std: flo
         S = score_covariance(scores)[np.ix_(F, F)] / scale**2
         var = np.maximum(var, np.diag(Hi @ S @ Hi))
     std[F] = np.sqrt(var)
-    data_std = np.full(m, np.inf)
-    diag = np.diag(A)
-    with np.errstate(divide="ignore"):
-        data_std[F] = np.where(diag > 0, np.sqrt(scale / np.maximum(diag, 1e-300)), np.inf)
-    return Step(delta, std, data_std, cov, list(F))
+    return Step(delta, std, cov, list(F))
 
 
 def identification(std: float, prior_std: float) -> str:

@@ -26,9 +26,6 @@ from ..io.measurements import Measurements
 from ..model import simulation
 from . import calibration, cross_entropy, initial_state, least_squares, metrics, sleepers, surrogate, template
 
-# every vehicle property the model has (Table 1); the evaluation's Section 4.5 perturbs the same ones
-
-
 __all__ = ["SOLVERS", "PhaseResult", "PhaseSpec", "PhaseStepper"]
 
 
