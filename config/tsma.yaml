@@ -83,7 +83,7 @@ tsma_node:
       step_tol: 0.0001  # stop when no ln k moves by more than this
       fd_step: 0.001  # finite-difference step in ln k for the batched Jacobian
       start_levels: 9  # uniform start profiles tried in the first phase
-      std_inflation: 1.5  # published std = posterior std x this (calibrated on held-out profiles)
+      std_inflation: 4.44  # published std = posterior std x this (calibrated on held-out profiles)
       vehicle_uncertainty: 0.03  # relative std of each vehicle property, propagated into the published std (0 off)
       model_error: 0.03  # relative error of the model's sleeper-passing ripple, propagated into the published std
     phases:

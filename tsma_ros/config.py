@@ -195,11 +195,12 @@ class Sleepers:
     # The published standard deviation is the Gauss-Newton posterior's times this factor, with
     # the vehicle and model-error terms below added. The posterior of one phase takes the previous
     # phase's sleepers and dynamic state as exact, and leaves out the smoothing bias, so along a
-    # line errors run wider than it says (docs/method.md). 1.5 puts 68 % of the true values inside
+    # line errors run wider than it says (docs/method.md). 4.44 puts 68 % of the true values inside
     # +-1 sigma over two held-out profiles (field-like seeds 11 and 12, 75 m, 120 km/h, 3 % noise,
-    # converged truth), which are not among the evaluation cases (benchmarks/calibrate_std.py);
-    # 1 publishes the raw posterior.
-    std_inflation: float = 1.5
+    # converged truth), which are not among the evaluation cases (benchmarks/calibrate_std.py;
+    # 1.5 before the sleeper grid was read against the previous phase's fit, whose errors are
+    # smaller but more of them a level bias the posterior does not see); 1 publishes the raw posterior.
+    std_inflation: float = 4.44
     # Relative standard deviation of each vehicle property (masses, suspension and contact
     # stiffnesses, dampings) as the inference model knows it. Its effect on each sleeper is
     # propagated linearly (du/dtheta = -H^-1 J^T J_theta, one extra simulation per property) and
