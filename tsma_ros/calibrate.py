@@ -71,7 +71,6 @@ class Calibration:
     iterations: int
     calibration_id: str
     weakest: tuple[float, dict[str, float]] | None = None
-    history: list[tuple[np.ndarray, float, float]] = field(default_factory=list)
 
     def line(self) -> str:
         parts = []
@@ -189,7 +188,6 @@ def calibrate(bags: list[str], cfg: Config, free: tuple[str, ...] = DEFAULT_FREE
         return passes, total
 
     status: dict[str, str] = {}
-    history: list[tuple[np.ndarray, float, float]] = []
     theta = np.zeros(len(names))
     rounds = 0
     try:
@@ -210,7 +208,6 @@ def calibrate(bags: list[str], cfg: Config, free: tuple[str, ...] = DEFAULT_FREE
             else:
                 active.append(i)
         objective = total.objective + calibration.prior_value(theta, prior_std)
-        history.append((theta.copy(), total.chi2, total.n))
         damping = 0.0
         st = None
         while active and rounds <= max_iterations:
@@ -226,7 +223,6 @@ def calibrate(bags: list[str], cfg: Config, free: tuple[str, ...] = DEFAULT_FREE
                                     f"({'kept' if objective_t < objective else 'rejected'})")
             if total_t.n > 0 and objective_t < objective:
                 theta, passes, total, objective = trial, passes_t, total_t, objective_t
-                history.append((theta.copy(), total.chi2, total.n))
                 damping = damping / 4.0 if damping > 1e-3 else 0.0
             else:  # the linearisation overshot: a shorter, steeper step from the same point
                 damping = max(4.0 * damping, 0.1)
@@ -254,7 +250,7 @@ def calibrate(bags: list[str], cfg: Config, free: tuple[str, ...] = DEFAULT_FREE
     cid = f"calibration-{digest}"
     final = final.replace(vehicle={"calibration": cid})
     return Calibration(final, {n: float(getattr(start.vehicle, n)) for n in names}, value, std, status, passes,
-                       rounds, cid, weakest, history)
+                       rounds, cid, weakest)
 
 
 def write_yaml(cal: Calibration, path: str | Path) -> None:

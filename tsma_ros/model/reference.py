@@ -33,19 +33,21 @@ def coupled_matrices(k: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray
     return M, C, K
 
 
-def contact_stiffness(x: float, N: int, cfg: Config) -> np.ndarray:
-    """Every wheelset's contact spring kH, in series with the rail's load-point flexibility, as a
-    full matrix; x is the leading wheelset's position."""
+def _contacts(x: float, N: int, cfg: Config):
+    """Each wheelset's contact: its position, its spring kc (kH in series with the rail's load-point
+    flexibility) and g = e_wheelset - N(x) over all DOFs; x is the leading wheelset's position."""
     vm = vehicle.model(cfg.vehicle)
     n = vm.nv + 2 * rail.n_nodes(cfg.track, N)
-    out = np.zeros((n, n))
     for w, off in zip(vm.wheels, vm.offsets, strict=True):
         g = np.zeros(n)
         g[w] = 1.0
         g[vm.nv:] = -rail.contact_vector(x - off, N, cfg.track)
-        kc = 1.0 / (1.0 / vm.kH + rail.load_point_flexibility(x - off, cfg.track))
-        out += kc * np.outer(g, g)
-    return out
+        yield x - off, 1.0 / (1.0 / vm.kH + rail.load_point_flexibility(x - off, cfg.track)), g
+
+
+def contact_stiffness(x: float, N: int, cfg: Config) -> np.ndarray:
+    """Every wheelset's contact spring as a full matrix."""
+    return sum(kc * np.outer(g, g) for _, kc, g in _contacts(x, N, cfg))
 
 
 def _gravity(cfg: Config, n: int) -> np.ndarray:
@@ -64,19 +66,7 @@ def level_at(irregularity: tuple[np.ndarray, np.ndarray] | None, x: float) -> fl
 def irregularity_load(x: float, N: int, cfg: Config, irregularity) -> np.ndarray:
     """The contact springs' force from the rail top's irregularity r (positive down): each spring's
     energy is kc (g.u - r)^2 / 2 with g = e_wheelset - N(x), so r loads the system by kc r g."""
-    vm = vehicle.model(cfg.vehicle)
-    n = vm.nv + 2 * rail.n_nodes(cfg.track, N)
-    out = np.zeros(n)
-    for w, off in zip(vm.wheels, vm.offsets, strict=True):
-        r = level_at(irregularity, x - off)
-        if r == 0.0:
-            continue
-        g = np.zeros(n)
-        g[w] = 1.0
-        g[vm.nv:] = -rail.contact_vector(x - off, N, cfg.track)
-        kc = 1.0 / (1.0 / vm.kH + rail.load_point_flexibility(x - off, cfg.track))
-        out += kc * r * g
-    return out
+    return sum(kc * level_at(irregularity, xw) * g for xw, kc, g in _contacts(x, N, cfg))
 
 
 def static_state(k: np.ndarray, x0: float, cfg: Config, irregularity=None) -> np.ndarray:

@@ -65,6 +65,18 @@ def fused(store: MapStore, track_id: str, spacing: float, since: str | None = No
     return fusion.fuse(grid, keep, spacing)
 
 
+def _pass_record(track_id: str, source_hash: str, source: str, vehicle_id: str, start_ns: int,
+                 mean_speed: float | None, solver: str, cfg: Config, shift_m: float | None, scale: float | None,
+                 fused: bool, reason: str) -> dict:
+    """A pass's row of the store, with its provenance (software, config, vehicle calibration)."""
+    return {"track_id": track_id, "source_hash": source_hash, "source": source, "vehicle_id": vehicle_id,
+            "start_utc": utc(start_ns), "mean_speed_m_s": mean_speed, "solver": solver,
+            "config_hash": config_hash(cfg), "software": f"tsma_ros {__version__}", "shift_m": shift_m,
+            "scale": scale, "fused": int(fused), "reason": reason,
+            "ingested_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "vehicle_calibration": vehicle_label(cfg.vehicle)}
+
+
 def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicle_id: str, start_ns: int,
            mean_speed: float | None, solver: str, cfg: Config, chainage: np.ndarray, k: np.ndarray,
            sd: np.ndarray, refresh: bool = True) -> tuple[int | None, fusion.Alignment | None]:
@@ -83,12 +95,8 @@ def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicl
         m = fused(store, track_id, spacing, last=REFERENCE_PASSES)
         ok = np.isfinite(m.stiffness)
         al = fusion.align(chainage, k, m.chainage[ok], m.stiffness[ok], spacing)
-    rec = {"track_id": track_id, "source_hash": source_hash, "source": str(source), "vehicle_id": vehicle_id,
-           "start_utc": utc(start_ns), "mean_speed_m_s": mean_speed, "solver": solver,
-           "config_hash": config_hash(cfg), "software": f"tsma_ros {__version__}", "shift_m": al.shift_m,
-           "scale": al.scale, "fused": int(al.ok), "reason": "" if al.ok and not al.reason else al.reason,
-           "ingested_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-           "vehicle_calibration": vehicle_label(cfg.vehicle)}
+    rec = _pass_record(track_id, source_hash, str(source), vehicle_id, start_ns, mean_speed, solver, cfg,
+                       al.shift_m, al.scale, al.ok, "" if al.ok and not al.reason else al.reason)
     quality = np.full(chainage.size, al.correlation if np.isfinite(al.correlation) else np.nan)
     pid = store.add_pass(rec, [tuple(map(float, r)) for r in zip(chainage, k, sd, quality, strict=True)])
     if pid is not None and refresh:
@@ -175,14 +183,10 @@ class LiveIngest:
             if self.store is None:
                 self.store = MapStore(self.path, any_thread=True)
             if self.pass_id is None:
-                self.pass_id = self.store.open_pass({
-                    "track_id": self.track_id, "source_hash": f"live:{self.vehicle_id}:{self._start_ns}",
-                    "source": "tsma_node", "vehicle_id": self.vehicle_id, "start_utc": utc(self._start_ns),
-                    "mean_speed_m_s": float(np.mean(self._speeds)), "solver": self.solver,
-                    "config_hash": config_hash(self.cfg), "software": f"tsma_ros {__version__}", "shift_m": None,
-                    "scale": None, "fused": 0, "reason": "live: not aligned yet",
-                    "ingested_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-                    "vehicle_calibration": vehicle_label(self.cfg.vehicle)})
+                self.pass_id = self.store.open_pass(_pass_record(
+                    self.track_id, f"live:{self.vehicle_id}:{self._start_ns}", "tsma_node", self.vehicle_id,
+                    self._start_ns, float(np.mean(self._speeds)), self.solver, self.cfg, None, None, False,
+                    "live: not aligned yet"))
                 self._next_align = 0
             while self.pending:
                 c, k, sd = self.pending[0]
