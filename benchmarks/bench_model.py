@@ -29,7 +29,9 @@ CANDIDATES = [
     ("2 el, plain Hermite, Newmark 1 ms", 2, False, "newmark", 1),
     ("2 el + flex., Wilson 1 ms", 2, True, "wilson", 1),
     ("2 el + flex., Wilson 0.5 ms", 2, True, "wilson", 2),
-    ("2 el + flex., Newmark 1 ms (default)", 2, True, "newmark", 1),
+    ("2 el + flex., Newmark 1 ms", 2, True, "newmark", 1),
+    ("2 el + flex., Newmark 0.5 ms", 2, True, "newmark", 2),
+    ("2 el + flex., Newmark 0.25 ms", 2, True, "newmark", 4),
 ]
 
 
@@ -43,6 +45,35 @@ def _acc(k, x0, v, T, m, flex, scheme, sub, oversample=1):
 def _rel(a, ref):
     s = slice(100, None)
     return 100 * np.sqrt(np.mean((a[s] - ref[s]) ** 2) / np.mean(ref[s] ** 2))
+
+
+def _ripple_amplitude(acc: np.ndarray, v: float, Ls: float) -> float:
+    """Amplitude of the sleeper-passing harmonic (speed / spacing) over the steady part."""
+    a = acc[200:]
+    t = 1e-3 * np.arange(a.size)
+    a = a[: int(a.size * v * 1e-3 / Ls) * int(round(Ls / (v * 1e-3))) or a.size]
+    t = t[: a.size]
+    return float(2.0 * np.abs(np.mean((a - a.mean()) * np.exp(-2j * np.pi * v / Ls * t))))
+
+
+def ripple(base, speeds: list[float]) -> None:
+    """The sleeper-passing ripple on uniform 60 MN/m track, each candidate against the reference:
+    the error that biases the stiffness level (sleepers.model_error is set from it)."""
+    k = np.full(160, 60e6)
+    Ls = base.track.sleeper_spacing
+    print("\nsleeper-passing ripple on uniform 60 MN/m track, relative to the reference, %")
+    print(f"{'candidate':42s}" + "".join(f"{s:>12g} km/h" for s in speeds))
+    refs = []
+    for kmh in speeds:
+        v = kmh / 3.6
+        x0 = 15 * Ls
+        T = int(100 * Ls / (v * 1e-3))
+        refs.append((v, x0, T, _ripple_amplitude(_acc(k, x0, v, T, synthetic.REFERENCE_ELEMENTS, True, "newmark", 1,
+                                                      synthetic.REFERENCE_OVERSAMPLE), v, Ls)))
+    for label, m, flex, scheme, sub in CANDIDATES:
+        errs = [100 * (_ripple_amplitude(_acc(k, x0, v, T, m, flex, scheme, sub), v, Ls) / r - 1)
+                for v, x0, T, r in refs]
+        print(f"{label:42s}" + "".join(f"{e:+17.2f}" for e in errs))
 
 
 def main() -> None:
@@ -72,6 +103,7 @@ def main() -> None:
             errs = [_rel(_acc(p.stiffness, x0, v, T, m, flex, scheme, sub), ref) for p, x0, T, ref in refs]
             worst[label] = max(worst[label], max(errs))
             print(f"{label:42s}" + "".join(f"{e:15.2f}" for e in errs))
+    ripple(base, [float(s) for s in args.speeds.split(",")])
     print("\ncost per candidate per 45-sleeper phase at 120 km/h (batch of 100, all threads), and the worst "
           "difference over the profiles and speeds above")
     rng = np.random.default_rng(0)

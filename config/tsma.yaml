@@ -41,7 +41,8 @@ tsma_node:
       load_point_flexibility: true  # add the rail's clamped-span deflection under the wheel inside an element
     integrator:
       dt: 0.001  # sample period of the model's output, s (the IMU grid)
-      substeps: 1  # integration steps per sample
+      substeps: 2  # integration steps per sample
+      linearisation_substeps: 1  # steps per sample of the cheaper model the solvers linearise and screen on, re-anchored to the model at each iterate (0: substeps)
       scheme: "newmark"  # time integration: newmark (average acceleration) or wilson (Wilson-theta, the paper's)
       theta: 1.420815  # Wilson-theta parameter (>= 1.37 for unconditional stability; wilson only)
     ce:
@@ -83,9 +84,9 @@ tsma_node:
       step_tol: 0.0001  # stop when no ln k moves by more than this
       fd_step: 0.001  # finite-difference step in ln k for the batched Jacobian
       start_levels: 9  # uniform start profiles tried in the first phase
-      std_inflation: 4.44  # published std = posterior std x this (calibrated on held-out profiles)
+      std_inflation: 1.0  # published std = posterior std x this (calibrated on held-out profiles)
       vehicle_uncertainty: 0.03  # relative std of each vehicle property, propagated into the published std (0 off)
-      model_error: 0.03  # relative error of the model's sleeper-passing ripple, propagated into the published std
+      model_error: 0.0075  # relative error of the model's sleeper-passing ripple, propagated into the published std
     phases:
       known: 15  # sleepers behind the fitted section, from earlier phases
       kept: 15  # sleepers kept per phase (the step)

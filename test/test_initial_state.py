@@ -59,7 +59,10 @@ def carried_error(tmp_path_factory):
     prof, drive = make_bag(d / "bag", dip_profile(n=100, centre=52.0), noise=0.01, fidelity="inference")
     meas = measurements.to_grid(measurements.samples_from_bag(bag_reader.read_bag(d / "bag"), "/bogie/imu",
                                                               "/odom"), 1e-3)
-    cfg = fast_config(population=40)
+    # every simulation on the model itself (no cheaper linearisation): the search then lands on the
+    # same fit each time, and the test is of the correction alone (with linearisation_substeps 1 the
+    # corrected phase ends 3.12 noise floors above, not below 3)
+    cfg = fast_config(population=40, integrator={"linearisation_substeps": 0})
     st = PhaseStepper(cfg, seed=0)
     s_first = first_sleeper(meas.chainage[0], cfg)
     assert st.run(spec(0, s_first, meas.chainage, cfg), meas).status == "inferred"

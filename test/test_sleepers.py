@@ -185,3 +185,38 @@ def test_vehicle_sensitivity_predicts_the_profile_a_wrong_vehicle_infers(cfg):
         assert np.linalg.norm(moved[crossed]) > 1e-3, name  # a 3 % error does move the profile
         rel = np.linalg.norm(predicted[crossed] - moved[crossed]) / np.linalg.norm(moved[crossed])
         assert rel < 0.2, (name, rel)
+
+
+def test_a_fit_linearised_on_a_longer_step_converges_on_the_model_itself(cfg):
+    """integrator.linearisation_substeps: Jacobians and candidates on 1 step per sample, each iterate
+    re-anchored to the model at 2: the fit lands where the 2-step fit does, not where the 1-step
+    one does (whose ripple is a few percent small, docs/method.md)."""
+    k = _field_section(cfg)
+    cfg = cfg.replace(integrator={"substeps": 1, "linearisation_substeps": 1})
+    fine = cfg.replace(integrator={"substeps": 2})
+    truth = cfg.replace(integrator={"substeps": 8})  # the time-converged answer for this mesh
+    Ls = cfg.track.sleeper_spacing
+    x = 15 * Ls + V * cfg.integrator.dt * np.arange(int(22 * Ls / V / cfg.integrator.dt) + 1)
+    st = simulation.static_state(k, x[0], cfg)
+    clean = simulation.simulate(k, x, truth, st).bogie_acc
+    meas = clean + 0.01 * np.sqrt(np.mean(clean**2)) * np.random.default_rng(3).standard_normal(clean.size)
+    s2 = metrics.noise_variance(meas, cfg.integrator.dt)
+
+    def residuals(u, model):
+        K = np.concatenate([np.repeat(k[None, :15], u.shape[0], 0), np.exp(u)], axis=1)
+        acc, _ = simulation.simulate_batch(K, x, model, st)
+        return (acc - meas[None, :]) / np.sqrt(s2)
+
+    u0 = np.full(30, np.log(np.median(k)))
+    anchor = float(np.log(k[14]))
+    one = sleepers.fit(lambda u: residuals(u, cfg), u0, meas.size, anchor)
+    two = sleepers.fit(lambda u: residuals(u, fine), u0, meas.size, anchor)
+    both = sleepers.fit(lambda u: residuals(u, cfg), u0, meas.size, anchor, exact=lambda u: residuals(u, fine))
+    true_u = np.log(k[15:])
+    err = {name: float(np.sqrt(np.mean((f.u[:15] - true_u[:15]) ** 2))) for name, f in
+           (("one", one), ("two", two), ("both", both))}
+    # the corrected fit is the 2-step fit, to a small part of the 1-step fit's error
+    assert np.sqrt(np.mean((both.u[:15] - two.u[:15]) ** 2)) < 0.05 * np.sqrt(np.mean((one.u[:15] - two.u[:15]) ** 2))
+    assert err["both"] < 0.5 * err["one"], err
+    # and its residuals are the 2-step model's
+    np.testing.assert_allclose(both.residual, residuals(both.u[None, :], fine)[0], rtol=0, atol=1e-9)

@@ -115,7 +115,10 @@ class Integrator:
     takes ``substeps`` steps of ``scheme`` inside each sample."""
 
     dt: float = 1.0e-3
-    substeps: int = 1
+    substeps: int = 2
+    # steps per sample of the model the solvers linearise and screen candidates on (0: substeps);
+    # each iterate is re-anchored to the model above (docs/method.md, "The converged model")
+    linearisation_substeps: int = 1
     # wilson: Wilson-theta (the paper's); newmark: Newmark average acceleration (trapezoidal)
     scheme: str = "newmark"
     theta: float = 1.420815  # Wilson's theta; unused by newmark
@@ -193,14 +196,14 @@ class Sleepers:
     # profiles, log-spaced from 0.25 to 4 times ce.D_mean, simulated as one batch.
     start_levels: int = 9
     # The published standard deviation is the Gauss-Newton posterior's times this factor, with
-    # the vehicle and model-error terms below added. The posterior of one phase takes the previous
-    # phase's sleepers and dynamic state as exact, and leaves out the smoothing bias, so along a
-    # line errors run wider than it says (docs/method.md). 4.44 puts 68 % of the true values inside
-    # +-1 sigma over two held-out profiles (field-like seeds 11 and 12, 75 m, 120 km/h, 3 % noise,
-    # converged truth), which are not among the evaluation cases (benchmarks/calibrate_std.py;
-    # 1.5 before the sleeper grid was read against the previous phase's fit, whose errors are
-    # smaller but more of them a level bias the posterior does not see); 1 publishes the raw posterior.
-    std_inflation: float = 4.44
+    # the vehicle and model-error terms below added. With the model converged in its step
+    # (integrator.substeps 2) the raw posterior plus those terms already puts 68 % of the true
+    # values inside +-1 sigma over two held-out profiles (field-like seeds 11 and 12, 75 m,
+    # 120 km/h, 3 % noise, converged truth; not evaluation cases; benchmarks/calibrate_std.py):
+    # the bisection gives 0.80, and a factor below 1 would claim the data say more than the
+    # noise lets them, so it stays at 1. (4.44 with one step per sample: the 2.8 % ripple error
+    # put a level bias into every phase that the posterior does not see.)
+    std_inflation: float = 1.0
     # Relative standard deviation of each vehicle property (masses, suspension and contact
     # stiffnesses, dampings) as the inference model knows it. Its effect on each sleeper is
     # propagated linearly (du/dtheta = -H^-1 J^T J_theta, one extra simulation per property) and
@@ -208,10 +211,11 @@ class Sleepers:
     # 3 % is the smaller of the paper's Section 4.5 levels, a typical data-sheet tolerance; 0 off.
     vehicle_uncertainty: float = 0.03
     # Relative error of the amplitude of the inference model's sleeper-passing ripple: against the
-    # converged reference almost all of the model's error is there (2.8-3.0 % at 120-160 km/h,
-    # 1.3 % at 80 km/h; docs/method.md, "The converged model"). It is propagated into the published
-    # standard deviation like a vehicle property, not used in the fit; 0 trusts the model exactly.
-    model_error: float = 0.03
+    # converged reference almost all of the model's error is there (with 2 steps per sample 0.69-0.73 %
+    # small at 120-160 km/h, 0.31 % large at 80 km/h; 2.8-3.0 % with one step; docs/method.md, "The
+    # converged model", benchmarks/bench_model.py). It is propagated into the published standard
+    # deviation like a vehicle property, not used in the fit; 0 trusts the model exactly.
+    model_error: float = 0.0075
 
 
 @dataclass(frozen=True)
@@ -298,6 +302,10 @@ def validate(cfg: Config) -> None:
     for sec, name in positive:
         if not getattr(getattr(cfg, sec), name) > 0:
             raise ConfigError(f"{sec}.{name} must be > 0, got {getattr(getattr(cfg, sec), name)}")
+    lin = cfg.integrator.linearisation_substeps
+    if not 0 <= lin <= cfg.integrator.substeps:
+        raise ConfigError(f"integrator.linearisation_substeps must be 0..substeps ({cfg.integrator.substeps}), "
+                          f"got {lin}")
     for sec, name in [("vehicle", "cp"), ("vehicle", "cs"), ("track", "support_damping"),
                       ("ce", "D_std"), ("ce", "baseline_drift"), ("ce", "feature_significance"),
                       ("phases", "max_gap_samples"), ("phases", "min_speed"),

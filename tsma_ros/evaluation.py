@@ -23,7 +23,7 @@ from .replay import replay
 # The paper's forward model (one plain Hermite element per bay, Wilson-theta at 1 ms) as the
 # inference model, on the same converged truth: what it costs.
 PAPER_MODEL = (("track", "elements_per_bay", 1), ("track", "load_point_flexibility", False),
-               ("integrator", "scheme", "wilson"))
+               ("integrator", "scheme", "wilson"), ("integrator", "substeps", 1))
 
 PAPER = {
     "e_rss_swedish": 52_176.0,  # N/m/m, 1.5 km of Swedish RSMV data, population 400

@@ -38,6 +38,8 @@ DESCRIPTIONS = {
     "track.load_point_flexibility": "add the rail's clamped-span deflection under the wheel inside an element",
     "integrator.dt": "sample period of the model's output, s (the IMU grid)",
     "integrator.substeps": "integration steps per sample",
+    "integrator.linearisation_substeps": ("steps per sample of the cheaper model the solvers linearise and screen "
+                                          "on, re-anchored to the model at each iterate (0: substeps)"),
     "integrator.scheme": "time integration: newmark (average acceleration) or wilson (Wilson-theta, the paper's)",
     "integrator.theta": "Wilson-theta parameter (>= 1.37 for unconditional stability; wilson only)",
     "ce.population": "cross-entropy population per generation",

@@ -116,6 +116,26 @@ class PhaseStepper:
         self.collect_vehicle = False
         self._evidence: calibration.VehicleEvidence | None = None
 
+    @property
+    def lin_cfg(self) -> Config:
+        """The model the solvers linearise and screen candidates on: the inference model with
+        ``integrator.linearisation_substeps`` steps per sample (the same mesh, so the same states).
+
+        The inference model's step is its accuracy (the sleeper-passing ripple, docs/method.md);
+        a Jacobian need not be as accurate as the residuals it multiplies. So Jacobians, candidate
+        batches, grids and start levels run on the cheaper step, and every iterate is re-anchored
+        to the model itself (sleepers.fit, surrogate.linearise): the fit converges on the model.
+        """
+        it = self.cfg.integrator
+        sub = it.linearisation_substeps or it.substeps
+        if sub == it.substeps:
+            return self.cfg
+        cached = getattr(self, "_lin", None)
+        if cached is None or cached[0] is not self.cfg:
+            cached = (self.cfg, self.cfg.replace(integrator={"substeps": sub}))
+            self._lin = cached
+        return cached[1]
+
     # -- checks before fitting -------------------------------------------------
     def _check(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> None:
         ph = self.cfg.phases
@@ -311,13 +331,15 @@ class PhaseStepper:
         return float(-np.angle(zd / zm) * Ls / (2 * np.pi))
 
     def _state_response(self, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None,
-                        w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The start state (the static one on k if none is carried), its acceleration, and G."""
+                        w: np.ndarray, exact: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The start state (the static one on k if none is carried), its acceleration, and G; on the
+        linearisation model unless ``exact`` (the basis a search projects out needs no more)."""
         st0 = simulation.static_state(k, x_local[0], self.cfg) if state is None else state
+        model = self.cfg if exact else self.lin_cfg
 
         def simulate(states: np.ndarray) -> np.ndarray:
             K = np.repeat(k[None, :], states.shape[0], axis=0)
-            return simulation.simulate_batch(K, x_local, self.cfg, states)[0]
+            return simulation.simulate_batch(K, x_local, model, states)[0]
 
         acc0, G = initial_state.response(simulate, st0, w, initial_state.modes_for(self.cfg.vehicle))
         return st0, acc0, G
@@ -350,11 +372,14 @@ class PhaseStepper:
         Q, sims = None, 0
         if correct:  # the start-state correction, as for the template (one basis, at the start level)
             start = np.log(known[-1]) if have[-1] else np.log(cfg.ce.D_mean)
-            _, _, G = self._state_response(profiles(np.full((1, ph.fitted), start))[0], x_local, state, w)
+            _, _, G = self._state_response(profiles(np.full((1, ph.fitted), start))[0], x_local, state, w,
+                                           exact=False)
             Q, sims = initial_state.basis(G, self._scale(1.0)), len(initial_state.modes_for(self.cfg.vehicle)) + 1
 
-        def residuals(u: np.ndarray) -> np.ndarray:
-            acc, _ = simulation.simulate_batch(profiles(u), x_local, cfg, state)
+        lin = self.lin_cfg
+
+        def residuals(u: np.ndarray, model: Config = lin) -> np.ndarray:
+            acc, _ = simulation.simulate_batch(profiles(u), x_local, model, state)
             R = (acc - target[None, :]) * w[None, :]
             return R if Q is None else initial_state.project_out(R, Q)
 
@@ -376,7 +401,12 @@ class PhaseStepper:
             anchor_var = float(post[2][i, i])
         grid = np.logspace(np.log10(sl.lambda_min), np.log10(sl.lambda_max), sl.lambda_count)
         out = sleepers.fit(residuals, u0, n_obj, anchor, anchor_var, sl.penalty, sl.huber_delta, sl.discrepancy,
-                           grid, sl.max_iterations, sl.step_tol, sl.fd_step)
+                           grid, sl.max_iterations, sl.step_tol, sl.fd_step,
+                           exact=None if lin is cfg else lambda u: residuals(u, cfg),
+                           # the calibration's evidence is a Schur complement in which the sleepers'
+                           # Jacobian nearly cancels the vehicle's: on the one-step model its
+                           # curvature in the carriage mass came out 25 % low
+                           exact_posterior=self.collect_vehicle)
         self._posterior = ({int(s): i for i, s in enumerate(fitted_s)}, out.u.copy(), out.cov.copy())
         best_k = profiles(out.u[None, :])[0]
         var_u = sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
@@ -431,19 +461,22 @@ class PhaseStepper:
         """Derivatives of the weighted residuals: (T, m) in each vehicle property's relative change,
         and (T,) in a common change of ln k of the first n_known (known) sleepers."""
         h = 1e-2  # 1 %: inside the tolerance being propagated, far above the kernel's round-off
+        # on the model itself: these derivatives are the calibration's evidence, whose curvature in the
+        # carriage mass the one-step model puts 25 % low (test_calibration's envelope check)
+        lin = self.cfg
         shifted = k.copy()
         shifted[:n_known] *= np.exp(h)
-        static0 = None if state is None else simulation.static_state(k, x_local[0], self.cfg)
-        acc0, _ = simulation.simulate_batch(k[None, :], x_local, self.cfg, state)
+        static0 = None if state is None else simulation.static_state(k, x_local[0], lin)
+        acc0, _ = simulation.simulate_batch(k[None, :], x_local, lin, state)
         st = state
         if state is not None:  # the state carried over stiffer sleepers sits higher on them
             st = state.copy()
-            st[0] += simulation.static_state(shifted, x_local[0], self.cfg)[0] - static0[0]
-        acc1, _ = simulation.simulate_batch(shifted[None, :], x_local, self.cfg, st)
+            st[0] += simulation.static_state(shifted, x_local[0], lin)[0] - static0[0]
+        acc1, _ = simulation.simulate_batch(shifted[None, :], x_local, lin, st)
         level = (acc1[0] - acc0[0]) * w / h
         cols = []
         for name in VEHICLE_PROPERTIES:
-            cfg = self.cfg.replace(vehicle={name: getattr(self.cfg.vehicle, name) * (1.0 + h)})
+            cfg = lin.replace(vehicle={name: getattr(self.cfg.vehicle, name) * (1.0 + h)})
             st = state
             if state is not None:
                 # the carried state is in equilibrium with the nominal vehicle; a heavier carriage
@@ -532,17 +565,19 @@ class PhaseStepper:
         Q, extra_sims = None, 0
         if correct:
             # one basis for every candidate, from the template's start (no change on this baseline)
-            _, _, G = self._state_response(profiles(sanitize(mean0[None, :]))[0], x_local, state, w)
+            _, _, G = self._state_response(profiles(sanitize(mean0[None, :]))[0], x_local, state, w, exact=False)
             Q, extra_sims = (initial_state.basis(G, self._scale(float(np.sqrt(sigma2)))),
                              len(initial_state.modes_for(self.cfg.vehicle)) + 1)
 
-        def simulated_residuals(K: np.ndarray) -> np.ndarray:
-            acc, _ = simulation.simulate_batch(K, x_local, cfg, state)
+        lin = self.lin_cfg
+
+        def simulated_residuals(K: np.ndarray, model: Config = cfg) -> np.ndarray:
+            acc, _ = simulation.simulate_batch(K, x_local, model, state)
             R = (acc - target[None, :]) * w[None, :]
             return R if Q is None else initial_state.project_out(R, Q)
 
-        def objective(params: np.ndarray) -> np.ndarray:
-            r = simulated_residuals(profiles(params))
+        def objective(params: np.ndarray, model: Config = cfg) -> np.ndarray:
+            r = simulated_residuals(profiles(params), model)
             return np.sum(r**2, axis=1) + prior(params)
 
         def optimise(obj, residuals, start=None):
@@ -604,7 +639,7 @@ class PhaseStepper:
                 return grid_cache[0] + (0,)
             level = float(mean0[template.D]) if with_baseline else float(self.baseline)
             grid = sanitize(least_squares.starts(ph.fitted, mean0, std0, warm, ce.hanging_start, level))
-            grid_cache.append((grid, objective(grid)))
+            grid_cache.append((grid, objective(grid, lin)))  # a screen: the cheaper model
             return grid_cache[0] + (grid.shape[0],)
 
         quick = None
@@ -707,8 +742,15 @@ class PhaseStepper:
                 K[:, group] = K[:, cols[:1]]
             return K
 
+        lin = self.lin_cfg
+
         def residuals_u(U: np.ndarray) -> np.ndarray:
+            return simulated_residuals(expand(U), lin)
+
+        def exact_u(U: np.ndarray) -> np.ndarray:
             return simulated_residuals(expand(U))
+
+        exact = None if lin is self.cfg else exact_u
 
         # The model is only as good as its centre: far from it a large change is mispredicted
         # enough to hide the true minimum. So the first centre is the best of a coarse grid of
@@ -716,7 +758,7 @@ class PhaseStepper:
         # batch: the simulation explores, the model refines.
         grid, grid_objective, n_grid = coarse_grid()
         centre = grid[int(np.argmin(grid_objective))]
-        model = surrogate.linearise(residuals_u, free(centre[None, :])[0])
+        model = surrogate.linearise(residuals_u, free(centre[None, :])[0], exact=exact)
         sims = n_grid + cols.size + 1
         centre_objective = model.centre_objective + float(prior(centre[None, :])[0])
         best, best_true = None, np.inf
@@ -742,7 +784,7 @@ class PhaseStepper:
             if 0 <= gain < max(sigma2, ce.agree_objective * true):
                 break
             # (a winner worse than its centre means the model misled far from it: start again there)
-            model = surrogate.linearise(residuals_u, free(result.best[None, :])[0])
+            model = surrogate.linearise(residuals_u, free(result.best[None, :])[0], exact=exact)
             centre_objective = true
             sims += cols.size + 1
             linearisations += 1

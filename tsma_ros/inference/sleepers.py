@@ -107,7 +107,8 @@ def jacobian(residuals_batch: Callable[[np.ndarray], np.ndarray], u: np.ndarray,
 def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_data: float,
         anchor: float | None = None, anchor_var: float = 0.0, penalty: str = "huber", delta: float = 0.05,
         tau: float = 1.0, lam_grid: np.ndarray | None = None, max_iterations: int = 8, step_tol: float = 1e-4,
-        fd_step: float = 1e-3) -> SleeperFit:
+        fd_step: float = 1e-3, exact: Callable[[np.ndarray], np.ndarray] | None = None,
+        exact_posterior: bool = False) -> SleeperFit:
     """Minimise the data misfit plus the regulariser over u = ln k.
 
     residuals_batch maps (P, n) log-stiffness rows to (P, T) residuals already divided by sigma.
@@ -116,6 +117,14 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     variance anchor_var is propagated linearly into the covariance (u* moves with the anchor by
     du*/dc = H^-1 lam D^T W e_0), so the level's uncertainty accumulates along the line.
     lam_grid is relative to the mean diagonal of J^T J, so it does not depend on units.
+
+    exact, if given, is the model the fit converges on, and residuals_batch a cheaper one (a longer
+    time step) that only linearises and screens: at each iterate the residuals are exact's, and the
+    cheap model's candidates are shifted by the two models' difference there (a defect correction).
+    A fixed point then fits the exact model's residuals; only the Jacobian is the cheap model's,
+    whose error, times residuals at the noise level, moves the solution by a second-order amount.
+    exact_posterior takes the Jacobian at the solution (the posterior's, and the vehicle evidence's)
+    from exact too: n + 1 more simulations of the model.
     """
     if penalty not in PENALTIES:
         raise ValueError(f"unknown penalty '{penalty}' (known: {', '.join(PENALTIES)})")
@@ -133,10 +142,19 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     sims, iterations = 0, 0
     lam = float("nan")
     misfit_prev = np.inf
+    def linearised(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | float]:
+        """Residuals at u (exact's), their Jacobian, and the shift from the cheap model to exact."""
+        r, J = jacobian(residuals_batch, u, fd_step)
+        if exact is None:
+            return r, J, 0.0
+        r_exact = exact(u[None, :])[0]
+        return r_exact, J, r_exact - r
+
+    per_iteration = n + 1 + (0 if exact is None else 1)
     for _ in range(max_iterations):
         iterations += 1
-        r, J = jacobian(residuals_batch, u, fd_step)
-        sims += n + 1
+        r, J, shift = linearised(u)
+        sims += per_iteration
         misfit = float(r @ r)
         d = Dm @ u - c
         w = penalty_weights(d, penalty, delta)
@@ -157,7 +175,7 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
             step *= min(1.0, 1.0 / max(np.max(np.abs(step)), 1e-300))
             cands.append((lm, u + step))
         U = np.array([cu for _, cu in cands])
-        Rc = residuals_batch(U)
+        Rc = residuals_batch(U) + shift
         sims += U.shape[0]
         mis = np.sum(Rc**2, axis=1)
         # the largest lam that meets the target; if none does (the noise estimate is a few percent
@@ -175,8 +193,12 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         if moved < step_tol or (lam == lam_prev and abs(misfit - misfit_prev) < 1e-3 * target):
             break
     # the posterior at the solution, with the lam chosen there
-    r, J = jacobian(residuals_batch, u, fd_step)
-    sims += n + 1
+    if exact is not None and exact_posterior:
+        r, J = jacobian(exact, u, fd_step)
+        sims += n + 1
+    else:
+        r, J, _ = linearised(u)
+        sims += per_iteration
     w = penalty_weights(Dm @ u - c, penalty, delta)
     if not np.isfinite(lam):
         lam = float(lam_grid[len(lam_grid) // 2] * max(float(np.mean(np.sum(J**2, axis=0))), 1e-300))

@@ -67,7 +67,14 @@ class LinearModel:
 
 
 def linearise(residuals_batch: Callable[[np.ndarray], np.ndarray], u_c: np.ndarray,
-              fd_step: float = 1e-3) -> LinearModel:
-    """The linear model at u_c from one batch of n + 1 simulations (residuals_batch: (P, n) -> (P, T))."""
+              fd_step: float = 1e-3, exact: Callable[[np.ndarray], np.ndarray] | None = None) -> LinearModel:
+    """The linear model at u_c from one batch of n + 1 simulations (residuals_batch: (P, n) -> (P, T)).
+
+    With ``exact`` (the model the fit converges on; residuals_batch then a cheaper one), the centre's
+    residuals are exact's and only the Jacobian is the cheap model's: the fixed point is still a
+    stationary point of exact's objective, up to the Jacobian's error times the residuals.
+    """
     r_c, J = sleepers.jacobian(residuals_batch, np.asarray(u_c, dtype=float), fd_step)
+    if exact is not None:
+        r_c = exact(np.asarray(u_c, dtype=float)[None, :])[0]
     return LinearModel(np.asarray(u_c, dtype=float).copy(), r_c, J, J.T @ r_c, J.T @ J)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Schema
 from mcap.stream_reader import ReadDataStream
@@ -221,7 +222,9 @@ def read_bag(path: str | Path) -> BagData:
     _summary_channels(mcap, w)
     try:
         w.records(buf, len(MAGIC), inner=False)
-    except (struct.error, UnicodeDecodeError, ValueError) as exc:
+    except (struct.error, UnicodeDecodeError, ValueError, McapError) as exc:
+        # (McapError: mcap's own record parsers, e.g. EndOfFile in a schema or channel record whose
+        # length field was damaged)
         w.truncated = True
         w.warnings.append(f"corrupt record ({exc.__class__.__name__}); reading stopped there")
     if w.truncated:
