@@ -61,7 +61,7 @@ def carried_error(tmp_path_factory):
                                                               "/odom"), 1e-3)
     # every simulation on the model itself (no cheaper linearisation): the search then lands on the
     # same fit each time, and the test is of the correction alone (with linearisation_substeps 1 the
-    # corrected phase ends 3.12 noise floors above, not below 3)
+    # corrected phase ends 3.16 noise floors above, not below 3)
     cfg = fast_config(population=40, integrator={"linearisation_substeps": 0})
     st = PhaseStepper(cfg, seed=0)
     s_first = first_sleeper(meas.chainage[0], cfg)

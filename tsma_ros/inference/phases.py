@@ -29,6 +29,13 @@ from . import calibration, cross_entropy, initial_state, least_squares, metrics,
 __all__ = ["SOLVERS", "PhaseResult", "PhaseSpec", "PhaseStepper"]
 
 
+# The sleeper grid's offset follows a straight line in the sleeper number from this many phase
+# estimates on (the median before): an odometer's scale error of 0.3 % moves the grid by a sleeper
+# in 180 m, and a median lagged it by 0.2 sleepers within 60 m (study 4.7, one pass 32.6 % off;
+# 6.3 % from four estimates on; from three the grid tilted on field-like-7's features, 1.7 % not 1.1 %).
+MIN_SLOPE = 4
+
+
 @dataclass(frozen=True)
 class PhaseSpec:
     index: int
@@ -290,7 +297,7 @@ class PhaseStepper:
         del hist[:-12]  # the last dozen phases (100 m): enough to average, short enough to follow
         x = np.array([h[0] for h in hist])
         y = np.array([h[1] for h in hist])
-        if y.size < 6:  # too few for a slope that one bad estimate cannot tilt: the median
+        if y.size < MIN_SLOPE:  # too few for a slope that one bad estimate cannot tilt: the median
             return float(np.median(y))
         # Theil-Sen: the median of the pairwise slopes, and the median intercept
         i, j = np.triu_indices(y.size, 1)
@@ -332,16 +339,22 @@ class PhaseStepper:
 
     def _state_response(self, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None,
                         w: np.ndarray, exact: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The start state (the static one on k if none is carried), its acceleration, and G; on the
-        linearisation model unless ``exact`` (the basis a search projects out needs no more)."""
+        """The start state (the static one on k if none is carried), its acceleration, and G.
+
+        G, a derivative, is the linearisation model's; the acceleration is the model's when
+        ``exact`` (a search's basis needs none). (G on the model itself was tried for the winner's
+        correction: test_initial_state's corrected phase then ended at 3.12 noise floors instead of 3.16,
+        at 10 more model runs a phase.)"""
         st0 = simulation.static_state(k, x_local[0], self.cfg) if state is None else state
-        model = self.cfg if exact else self.lin_cfg
+        lin = self.lin_cfg
 
         def simulate(states: np.ndarray) -> np.ndarray:
             K = np.repeat(k[None, :], states.shape[0], axis=0)
-            return simulation.simulate_batch(K, x_local, model, states)[0]
+            return simulation.simulate_batch(K, x_local, lin, states)[0]
 
         acc0, G = initial_state.response(simulate, st0, w, initial_state.modes_for(self.cfg.vehicle))
+        if exact and lin is not self.cfg:
+            acc0 = simulation.simulate_batch(k[None, :], x_local, self.cfg, st0)[0][0]
         return st0, acc0, G
 
     def _scale(self, noise_sd: float) -> np.ndarray:
@@ -461,9 +474,10 @@ class PhaseStepper:
         """Derivatives of the weighted residuals: (T, m) in each vehicle property's relative change,
         and (T,) in a common change of ln k of the first n_known (known) sleepers."""
         h = 1e-2  # 1 %: inside the tolerance being propagated, far above the kernel's round-off
-        # on the model itself: these derivatives are the calibration's evidence, whose curvature in the
-        # carriage mass the one-step model puts 25 % low (test_calibration's envelope check)
-        lin = self.cfg
+        # for the published sigma the one-step model's derivatives do; for the calibration's evidence
+        # the model's own (with the one-step sleeper Jacobian its curvature in the carriage mass came
+        # out 25 % low: test_calibration's envelope check)
+        lin = self.cfg if self.collect_vehicle else self.lin_cfg
         shifted = k.copy()
         shifted[:n_known] *= np.exp(h)
         static0 = None if state is None else simulation.static_state(k, x_local[0], lin)
