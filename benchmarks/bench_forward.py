@@ -1,7 +1,9 @@
 """Forward simulation speed: the compiled batched kernel against the plain dense reference.
 
 Prints ms per 45-sleeper phase per candidate of the default inference model (2 elements per bay,
-Newmark), amortised over a population batch, and the speed-up over tsma_ros.model.reference
+Newmark) as the solvers' candidates run on it (one step per sample, integrator.linearisation_substeps)
+and as each iterate's anchor runs (integrator.substeps), amortised over a population batch, and the
+speed-up over tsma_ros.model.reference
 (rebuild the coupled system and solve it densely at every step), both run here in the same
 process on the same inputs; also one candidate at a time, and the paper's one-element model.
 Also checks that kernel and reference agree.
@@ -23,7 +25,10 @@ from tsma_ros.model import reference, simulation
 
 
 def main() -> None:
-    cfg = make_config()
+    model = make_config()
+    # the candidates (Jacobians, batches, grids) run on the linearisation model; the model itself once
+    # per iterate (docs/method.md, "Linearised on one step, converged on two")
+    cfg = model.replace(integrator={"substeps": model.integrator.linearisation_substeps or model.integrator.substeps})
     Ls = cfg.track.sleeper_spacing
     v = 120 / 3.6
     rng = np.random.default_rng(0)
@@ -48,6 +53,12 @@ def main() -> None:
         print(f"kernel, {threads} thread(s): {1e3 * dt:.3f} ms per candidate per phase "
               f"({1e3 * dt * steps_kept / steps_obj:.3f} ms over the kept window alone), "
               f"{1e6 * dt / steps_obj:.2f} us per step")
+    t0 = time.perf_counter()
+    for _ in range(3):
+        simulation.simulate_batch(K, x, model)
+    t_model = (time.perf_counter() - t0) / 3 / P
+    print(f"the model itself ({model.integrator.substeps} steps per sample), each iterate's anchor: "
+          f"{1e3 * t_model:.3f} ms per candidate per phase")
     # the same population one candidate at a time (the kernel before the lanes), and the paper's
     # one-element Wilson model, in this process
     t0 = time.perf_counter()
@@ -68,7 +79,7 @@ def main() -> None:
     n_ref = 3
     t0 = time.perf_counter()
     for p in range(n_ref):
-        a_ref, _ = reference.simulate(K[p], x, cfg)
+        a_ref, _ = reference.simulate(K[p], x, cfg)  # one step per sample, as the batch above
     t_ref = (time.perf_counter() - t0) / n_ref
     best = min(results.values())
     print(f"dense reference: {1e3 * t_ref:.1f} ms per candidate per phase")
@@ -77,7 +88,7 @@ def main() -> None:
     print(f"agreement with the reference: max relative difference {err:.1e}")
     target = 0.5e-3
     print(f"target <= 0.5 ms per candidate per phase: {'met' if best <= target else 'NOT met'} "
-          f"({1e3 * best:.3f} ms)")
+          f"({1e3 * best:.3f} ms on the candidates' model; a phase adds one run of the model per iterate)")
     # cold start: a fresh process importing the cached kernel and running one phase
     code = ("import time; t=time.perf_counter(); import numpy as np; from tsma_ros.config import make_config;"
             "from tsma_ros.model import simulation; cfg=make_config();"
