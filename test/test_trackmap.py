@@ -95,6 +95,25 @@ def test_fusion_beats_one_pass_and_one_bad_pass_does_not_pull_it(tmp_path, truth
     assert np.max(np.abs(g.stiffness[zone] / np.interp(g.chainage[zone], *truth) - 1)) < 0.05
 
 
+def test_a_pass_biased_throughout_with_small_sigmas_does_not_pull_the_map(truth):
+    """Three passes: two as their sigmas say (2 %), one 6 % soft all along with 1 % noise and sigmas
+    of 1 % (a sleeper grid off, a level carried wrong: its posterior does not know). Per sleeper it
+    is no outlier; as a pass it is, and its own variance component takes it out."""
+    rng = np.random.default_rng(5)
+    passes = [_pass(truth, rng), _pass(truth, rng)]
+    c, k, _ = _pass(truth, rng, rel_sd=0.01)
+    passes.append((c, 0.94 * k, 0.01 * k))
+    grid = np.arange(20, 241) * LS
+    f = fusion.fuse(grid, passes, LS)
+    ok = f.passes == 3
+    bias = float(np.mean(np.log(f.stiffness[ok] / np.interp(f.chainage[ok], *truth))))
+    # precision weights alone put the map at 4/6 of the bad pass's bias (its weight is 4x each other's)
+    naive = 4.0 / 6.0 * np.log(0.94)
+    assert abs(bias) < 0.25 * abs(naive), (bias, naive)
+    # and the fused sigma says how far apart the passes are, not 1/sqrt(6) of the smallest
+    assert float(np.median(f.stddev[ok] / f.stiffness[ok])) > 0.01
+
+
 def test_a_new_loss_is_one_alert_zone_and_noise_raises_none(tmp_path, truth):
     s = MapStore(tmp_path / "m.sqlite")
     rng = np.random.default_rng(3)

@@ -154,14 +154,33 @@ def fuse(grid: np.ndarray, aligned: list[tuple[np.ndarray, np.ndarray, np.ndarra
             med = np.nanmedian(np.where(have, Y, np.nan), axis=0) if np.any(n > 0) else mu
         mu = np.where(n >= 3, med, mu)
     w = w0
+    # A pass can be wrong as a whole, not sleeper by sleeper: a sleeper grid a few centimetres off
+    # or a level carried wrong biases all of its sleepers alike, and its sigma, the posterior of a
+    # model that took its grid as exact, does not know (study 4.7: one pass 6.3 % off with the
+    # smallest sigmas of three pulled the fused map to 3.2 %). A per-sleeper Huber weight cannot
+    # see an error of the same size at every sleeper. So with three or more passes each pass gets
+    # its own extra variance tau_p^2 (ln k), constant along the track: the method of moments on its
+    # differences from the other passes' mean, less the variances both sides already state (a
+    # random effect per pass), iterated with the robust mean.
+    S2 = np.where(have, S, 1.0) ** 2
+    tau2 = np.zeros(P)
     for _ in range(iterations):
-        r = np.where(have, (Yz - mu[None, :]) / np.where(have, S, 1.0), 0.0)
-        w = w0 * np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-300))
+        V = S2 + tau2[:, None]
+        r = np.where(have, (Yz - mu[None, :]) / np.sqrt(V), 0.0)
+        hub = np.where(np.abs(r) <= huber, 1.0, huber / np.maximum(np.abs(r), 1e-300))
+        w = np.where(have, hub / V, 0.0)
         mu = np.sum(w * Yz, axis=0) / np.maximum(w.sum(axis=0), 1e-300)
+        if P >= 3:
+            rest = np.maximum(w.sum(axis=0)[None, :] - w, 1e-300)
+            others = (np.sum(w * Yz, axis=0)[None, :] - w * Yz) / rest
+            both = have & (n[None, :] >= 3)
+            excess = np.where(both, (Yz - others) ** 2 - S2 - 1.0 / rest, 0.0)
+            counts = both.sum(axis=1)
+            tau2 = np.where(counts >= 10, np.maximum(excess.sum(axis=1) / np.maximum(counts, 1), 0.0), 0.0)
     sig = 1.0 / np.sqrt(np.maximum(w.sum(axis=0), 1e-300))
-    r = np.where(have, (Yz - mu[None, :]) / np.where(have, S, 1.0), 0.0)
+    r = np.where(have, (Yz - mu[None, :]) / np.sqrt(S2 + tau2[:, None]), 0.0)
     dof = np.maximum(n - 1, 1)
-    birge = np.sqrt(np.sum(np.where(have, (w / np.maximum(w0, 1e-300)) * r**2, 0.0), axis=0) / dof)
+    birge = np.sqrt(np.sum(np.where(have, (w * (S2 + tau2[:, None])) * r**2, 0.0), axis=0) / dof)
     sig = sig * np.where(n >= 2, np.maximum(birge, 1.0), 1.0)
     k = np.exp(mu)
     return Fused(grid, np.where(n > 0, k, np.nan), np.where(n > 0, k * sig, np.nan), n.astype(int))
