@@ -29,10 +29,10 @@ from . import calibration, cross_entropy, initial_state, least_squares, metrics,
 __all__ = ["SOLVERS", "PhaseResult", "PhaseSpec", "PhaseStepper"]
 
 
-# The sleeper grid's offset follows a straight line in the sleeper number from this many phase
-# estimates on (the median before): an odometer's scale error of 0.3 % moves the grid by a sleeper
-# in 180 m, and a median lagged it by 0.2 sleepers within 60 m (study 4.7, one pass 32.6 % off;
-# 6.3 % from four estimates on; from three the grid tilted on field-like-7's features, 1.7 % not 1.1 %).
+# The sleeper grid's offset follows a robust straight line in the sleeper number from this many
+# phase estimates on (the median before): an odometer's scale error of 0.3 % moves the grid by a
+# sleeper in 180 m, and a median lagged it by 0.2 sleepers within 60 m (study 4.7, one pass 32.6 %
+# off; 6.3 % from four estimates on; from three the line tilted on field-like-7's features).
 MIN_SLOPE = 4
 
 
@@ -299,9 +299,13 @@ class PhaseStepper:
         y = np.array([h[1] for h in hist])
         if y.size < MIN_SLOPE:  # too few for a slope that one bad estimate cannot tilt: the median
             return float(np.median(y))
-        # Theil-Sen: the median of the pairwise slopes, and the median intercept
-        i, j = np.triu_indices(y.size, 1)
-        slope = float(np.median((y[j] - y[i]) / (x[j] - x[i])))
+        # Siegel's repeated median: for each estimate the median of its slopes to the others, then
+        # the median of those; its breakdown point is a half (Theil-Sen's, 29 %, let one phase's
+        # estimate in four tilt the line), and the median intercept
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pair = (y[None, :] - y[:, None]) / (x[None, :] - x[:, None])
+        np.fill_diagonal(pair, np.nan)
+        slope = float(np.median(np.nanmedian(pair, axis=1)))
         return float(np.median(y - slope * x) + slope * s0)
 
     def _sleeper_phase(self, x_local: np.ndarray, target: np.ndarray, mask: np.ndarray, known: np.ndarray,
