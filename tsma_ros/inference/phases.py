@@ -32,7 +32,7 @@ __all__ = ["SOLVERS", "PhaseResult", "PhaseSpec", "PhaseStepper"]
 # The sleeper grid's offset follows a robust straight line in the sleeper number from this many
 # phase estimates on (the median before): an odometer's scale error of 0.3 % moves the grid by a
 # sleeper in 180 m, and a median lagged it by 0.2 sleepers within 60 m (study 4.7, one pass 32.6 %
-# off; 6.3 % from four estimates on; from three the line tilted on field-like-7's features).
+# off; 6.3-7.2 % from four estimates on; from three the line tilted on field-like-7's features).
 MIN_SLOPE = 4
 
 
@@ -122,6 +122,7 @@ class PhaseStepper:
         # sleepers: also compute each phase's vehicle evidence when the vehicle terms are off (calibration)
         self.collect_vehicle = False
         self._evidence: calibration.VehicleEvidence | None = None
+        self._lin: tuple[Config, Config] | None = None  # (the config, its linearisation model)
 
     @property
     def lin_cfg(self) -> Config:
@@ -137,11 +138,9 @@ class PhaseStepper:
         sub = it.linearisation_substeps or it.substeps
         if sub == it.substeps:
             return self.cfg
-        cached = getattr(self, "_lin", None)
-        if cached is None or cached[0] is not self.cfg:
-            cached = (self.cfg, self.cfg.replace(integrator={"substeps": sub}))
-            self._lin = cached
-        return cached[1]
+        if self._lin is None or self._lin[0] is not self.cfg:
+            self._lin = (self.cfg, self.cfg.replace(integrator={"substeps": sub}))
+        return self._lin[1]
 
     # -- checks before fitting -------------------------------------------------
     def _check(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> None:
