@@ -24,6 +24,14 @@ from tsma_ros.config import make_config
 from tsma_ros.model import reference, simulation
 
 
+def _per_candidate(K: np.ndarray, x: np.ndarray, cfg, reps: int) -> float:
+    """Seconds per candidate of one batch simulation of the population K, the mean of reps runs."""
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        simulation.simulate_batch(K, x, cfg)
+    return (time.perf_counter() - t0) / reps / K.shape[0]
+
+
 def main() -> None:
     model = make_config()
     # the candidates (Jacobians, batches, grids) run on the linearisation model; the model itself once
@@ -44,19 +52,12 @@ def main() -> None:
     results = {}
     for threads in sorted({1, numba.config.NUMBA_NUM_THREADS}):
         numba.set_num_threads(threads)
-        reps = 5
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            acc, _ = simulation.simulate_batch(K, x, cfg)
-        dt = (time.perf_counter() - t0) / reps / P
+        dt = _per_candidate(K, x, cfg, 5)
         results[threads] = dt
         print(f"kernel, {threads} thread(s): {1e3 * dt:.3f} ms per candidate per phase "
               f"({1e3 * dt * steps_kept / steps_obj:.3f} ms over the kept window alone), "
               f"{1e6 * dt / steps_obj:.2f} us per step")
-    t0 = time.perf_counter()
-    for _ in range(3):
-        simulation.simulate_batch(K, x, model)
-    t_model = (time.perf_counter() - t0) / 3 / P
+    t_model = _per_candidate(K, x, model, 3)
     print(f"the model itself ({model.integrator.substeps} steps per sample), each iterate's anchor: "
           f"{1e3 * t_model:.3f} ms per candidate per phase")
     # the same population one candidate at a time (the kernel before the lanes), and the paper's
@@ -68,12 +69,9 @@ def main() -> None:
     print(f"one candidate at a time (run_one, 1 thread): {1e3 * single:.3f} ms per candidate per phase; "
           f"the lanes are {single / results[max(results)] / max(results):.1f}x faster per core")
     paper = make_config({"track": {"elements_per_bay": 1, "load_point_flexibility": False},
-                         "integrator": {"scheme": "wilson"}})
+                         "integrator": {"scheme": "wilson", "substeps": 1}})
     simulation.simulate_batch(K[:2], x, paper)
-    t0 = time.perf_counter()
-    for _ in range(5):
-        simulation.simulate_batch(K, x, paper)
-    t_paper = (time.perf_counter() - t0) / 5 / P
+    t_paper = _per_candidate(K, x, paper, 5)
     print(f"the paper's model (1 element per bay, Wilson-theta): {1e3 * t_paper:.3f} ms per candidate per phase; "
           f"the default model costs {min(results.values()) / t_paper:.2f}x that")
     n_ref = 3
@@ -84,6 +82,7 @@ def main() -> None:
     best = min(results.values())
     print(f"dense reference: {1e3 * t_ref:.1f} ms per candidate per phase")
     print(f"speed-up of the batched kernel over the dense reference: {t_ref / best:.0f}x")
+    acc, _ = simulation.simulate_batch(K, x, cfg)  # the lanes (a batch under 8 runs on run_one)
     err = np.max(np.abs(acc[n_ref - 1] - a_ref)) / np.max(np.abs(a_ref))
     print(f"agreement with the reference: max relative difference {err:.1e}")
     target = 0.5e-3
