@@ -107,7 +107,7 @@ def test_inference_model_is_within_two_percent_of_the_reference(short_field):
     matched = synthetic.simulate_drive(prof, cfg, 120.0, 0.0, 0, fidelity="inference")
     assert _rel_rms(matched.clean_acc, drive.clean_acc) < 0.02
     paper = cfg.replace(track={"elements_per_bay": 1, "load_point_flexibility": False},
-                        integrator={"scheme": "wilson"})
+                        integrator={"scheme": "wilson", "substeps": 1})
     off = synthetic.simulate_drive(prof, paper, 120.0, 0.0, 0, fidelity="inference")
     assert _rel_rms(off.clean_acc, drive.clean_acc) > 0.10  # what the paper's model misses
 
