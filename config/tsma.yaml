@@ -99,3 +99,6 @@ tsma_node:
       new_run_after_s: 1.0  # stamps jumping back by more than this (s) start a new run (a looped bag)
       max_speed_change: 0.2  # skip a phase whose speed changes by more than this fraction
       max_odom_gap_s: 0.5  # skip a phase with an odometry silence longer than this, s
+      lag: 0  # smoother lag: a sleeper is final (published) this many phases after the phase that kept it
+      deadline_margin: 0.25  # fraction of the train's time over a phase kept back from the solver's deadline
+      deadline: true  # live phases must be solved before the next is due (false: no deadline, as offline)

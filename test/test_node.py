@@ -215,7 +215,9 @@ def _play(bag: Path, domain: int, *extra: str) -> subprocess.CompletedProcess:
 
 def test_dds_round_trip_across_processes_and_live_equals_offline(tmp_path, bag):
     domain = next(_domains)
-    node = _node(tmp_path / "live", domain, "-p", "soft_spot_fraction:=0.8")
+    # no deadline: phase for phase the same solve as offline (with one, a phase the solver cannot
+    # finish before the next is due returns its best so far, and live is then a cheaper answer)
+    node = _node(tmp_path / "live", domain, "-p", "soft_spot_fraction:=0.8", "-p", "phases.deadline:=false")
     _wait_for(node, "listening on")
     listener = _listen(domain, 40.0)
     played = _play(bag, domain)

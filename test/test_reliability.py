@@ -123,7 +123,9 @@ def test_live_input_starts_a_new_run_when_stamps_jump_back(tmp_path, drive_bag):
     out = OutputDir(tmp_path / "out")
     got = []
     # every phase gets the full solve (degrade_at 0): the runs are compared phase for phase
-    live = LiveInference(SLEEPERS, out, solver="sleepers", on_result=lambda r, m: got.append(r), degrade_at=0)
+    # and no deadline: the whole recording is fed at once, far faster than a train
+    live = LiveInference(SLEEPERS.replace(phases={"deadline": False}), out, solver="sleepers",
+                         on_result=lambda r, m: got.append(r), degrade_at=0)
     inp = LiveInput(new_run_after_s=0.25)
     _feed(inp, imu, odom)
     n1 = live.poll(inp)

@@ -249,6 +249,19 @@ class Phases:
     max_speed_change: float = 0.2
     # Odometry is interpolated between messages; a phase with a longer silence is skipped.
     max_odom_gap_s: float = 0.5
+    # The sleepers solver's fixed-lag smoother (inference/belief.py): a sleeper is final this many
+    # phases after the phase that kept it, each later phase's data revising it (and the level it
+    # shares with its neighbours) until then; 0 makes each phase's kept sleepers final at once.
+    # 0 by measurement (docs/evaluation.md, "The smoother's lag"): lags 1 and 2 were no more
+    # accurate on converged truth, and their sigma covered the truth half as often.
+    lag: int = 0
+    # Live, a phase must be solved before the next one is due: its solver gets the train's time over
+    # one phase less this fraction (for recording, publishing and the rest of the computer's work),
+    # and returns its best so far when that runs out (phases.csv's reason says how far it got).
+    deadline_margin: float = 0.25
+    # False gives live phases no deadline (a bag fed faster than real time, or a test comparing
+    # live with offline phase for phase: offline there is none).
+    deadline: bool = True
 
     @property
     def model_sleepers(self) -> int:
@@ -309,11 +322,13 @@ def validate(cfg: Config) -> None:
     for sec, name in [("vehicle", "cp"), ("vehicle", "cs"), ("track", "support_damping"),
                       ("ce", "D_std"), ("ce", "baseline_drift"), ("ce", "feature_significance"),
                       ("phases", "max_gap_samples"), ("phases", "min_speed"),
-                      ("phases", "window_extra")]:
+                      ("phases", "window_extra"), ("phases", "lag")]:
         if getattr(getattr(cfg, sec), name) < 0:
             raise ConfigError(f"{sec}.{name} must be >= 0")
     if cfg.phases.window_extra > cfg.phases.lookahead - 6:
         raise ConfigError("phases.window_extra must leave at least 6 sleepers of rail ahead of the wheel")
+    if not 0 <= cfg.phases.deadline_margin < 1:
+        raise ConfigError(f"phases.deadline_margin must be in [0, 1), got {cfg.phases.deadline_margin}")
     if cfg.ce.elite > cfg.ce.population:
         raise ConfigError(f"ce.elite ({cfg.ce.elite}) must not exceed ce.population ({cfg.ce.population})")
     if cfg.ce.elite < 2:

@@ -337,6 +337,51 @@ def calibration_study(work: Path, base_cfg: Config, quick: bool = False) -> dict
     return res
 
 
+LAGS = (0, 1, 2)
+
+
+def lag_study(work: Path, base_cfg: Config, quick: bool = False) -> list[dict]:
+    """The smoother's lag (``phases.lag``) against accuracy, coverage, delay and speed: the sleepers
+    solver on the idealised profile and two field-like ones (study 4.2b's length), converged truth,
+    3 % noise, 120 km/h; one drive per profile, replayed once per lag."""
+    track = base_cfg.track
+    length = 60.0 if quick else 75.0
+    profs = [profiles.idealised_140m(track), profiles.field_like(track, length_m=length, seed=7),
+             profiles.field_like(track, length_m=length, seed=13)]
+    rows = []
+    for prof in profs:
+        for lag in LAGS:
+            case = Case("4.12 smoother lag", f"{prof.name}, lag {lag}", prof, solver="sleepers",
+                        settings=(("phases", "lag", lag),))
+            r = run_case(case, work, base_cfg)
+            rows.append({"profile": prof.name, "lag": lag, "rel_rms": r["rel_rms"], "rtf": r["rtf"],
+                         "inside": r["inside_1sigma"], "n": int(r["c"].size)})
+    return rows
+
+
+def _lag_markdown(rows: list[dict], cfg: Config) -> str:
+    if not rows:
+        return ""
+    ph = cfg.phases
+    phase_m = ph.kept * cfg.track.sleeper_spacing
+    lines = ["", "## 4.12 The smoother's lag (`phases.lag`)", "",
+             "The sleepers solver with its fixed-lag smoother (inference/belief.py): a sleeper is final, and "
+             f"published, `lag` phases after the phase that kept it. Converged truth, 3% noise, 120 km/h; the "
+             f"delay is counted from when the train passes the sleeper (a phase is {phase_m:.2f} m). Coverage: "
+             "the truth within the published +-1 sigma.", "",
+             "| lag | delay (phases / m at most) | " + " | ".join(sorted({r['profile'] for r in rows}, key=str))
+             + " | +-1 sigma coverage | RTF (mean) |",
+             "|---|---|" + "---|" * len({r["profile"] for r in rows}) + "---|---|"]
+    names = sorted({r["profile"] for r in rows}, key=str)
+    for lag in sorted({r["lag"] for r in rows}):
+        mine = [r for r in rows if r["lag"] == lag]
+        acc = " | ".join(f"{100 * next(r['rel_rms'] for r in mine if r['profile'] == nm):.2f} %" for nm in names)
+        cover = sum(r["inside"] for r in mine) / max(sum(r["n"] for r in mine), 1)
+        rtf = float(np.mean([r["rtf"] for r in mine]))
+        lines.append(f"| {lag} | {lag + 1} / {(lag + 1) * phase_m:.1f} | {acc} | {100 * cover:.0f} % | {rtf:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def _calibration_markdown(r: dict) -> str:
     if not r:
         return ""
@@ -513,6 +558,7 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
                                       f"{exc.__class__.__name__}: {exc}") from exc
         passes = {} if quick else {odo: passes_study(Path(tmp), base, odo) for odo in ("whole_sleepers", "realistic")}
         calib = {} if skip_calibration else calibration_study(Path(tmp), base, quick)
+        lags = lag_study(Path(tmp), base, quick)
     total = time.perf_counter() - t_all
     studies: dict[str, list[Case]] = {}
     for cs in cases:
@@ -523,7 +569,8 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
             if mine:
                 _plot(mine, figs / f"eval-{study.split()[0]}{'' if solver == 'ce' else '-sleepers'}.png",
                       f"{study} ({solver})")
-    md = _markdown(cases, studies, quick, total) + _passes_markdown(passes) + _calibration_markdown(calib)
+    md = (_markdown(cases, studies, quick, total) + _passes_markdown(passes) + _calibration_markdown(calib)
+          + _lag_markdown(lags, base))
     path = out / "evaluation.md"
     path.write_text(md)
     print(f"wrote {path} ({len(cases)} cases, {total / 60:.1f} min)")

@@ -194,11 +194,13 @@ class LiveInference:
         self._worker_run = 1  # the run of the phases the worker is on
         self._run_notes: dict[int, str] = {}
         self._next_end_m: float | None = None  # odometry must pass this before the next phase is ready
-        self._queue: deque[tuple[int, PhaseSpec, Measurements]] = deque()
+        # (run, phase, its data, when its data were complete: time.perf_counter())
+        self._queue: deque[tuple[int, PhaseSpec, Measurements, float]] = deque()
         self._cv = threading.Condition()
         self._record_lock = threading.Lock()
         self._stop = False
         self._busy = False
+        self._last_t_ns = 0  # the stamp of the last phase recorded
         self._worker = threading.Thread(target=self._work, name="tsma-worker", daemon=True)
         self._worker.start()
 
@@ -236,17 +238,30 @@ class LiveInference:
     def _enqueue(self, run: int, sp: PhaseSpec, meas: Measurements) -> None:
         with self._cv:
             if len(self._queue) >= self.backlog:
-                _, old, _ = self._queue.popleft()
+                _, old, _, _ = self._queue.popleft()
                 self.dropped += 1
                 self._record(self._dropped_result(old, "backlog full: inference fell behind, oldest pending "
                                                        "phase dropped"), None)
-            self._queue.append((run, sp, meas))
+            self._queue.append((run, sp, meas, time.perf_counter()))
             self._cv.notify()
 
     def _dropped_result(self, sp: PhaseSpec, reason: str) -> PhaseResult:
         ph, tr = self.cfg.phases, self.cfg.track
         first = sp.s0 + ph.known
         return PhaseResult(sp.index, tr.chainage(first), tr.chainage(first + ph.kept), "skipped", reason)
+
+    def budget(self, sp: PhaseSpec, meas: Measurements) -> float:
+        """Seconds a phase may take from when its data are complete: the train's time over one
+        phase (when the next phase's data will be), less ``phases.deadline_margin`` of it for
+        recording, publishing and the rest of the computer's work."""
+        ph = self.cfg.phases
+        if not ph.deadline:
+            return float("inf")
+        j0, j1 = sp.j_win0 - meas.j_base, sp.j_obj1 - meas.j_base
+        v = float(np.mean(meas.speed[max(j0, 0) : max(j1, 1)])) if meas.n else 0.0
+        if not v > 0:
+            return float("inf")
+        return ph.kept * self.cfg.track.sleeper_spacing / v * (1.0 - ph.deadline_margin)
 
     # -- the worker --------------------------------------------------------------------------
     def _work(self) -> None:
@@ -258,21 +273,24 @@ class LiveInference:
                     return
                 # the phases still waiting behind this one: at degrade_at, this one is solved cheaply
                 behind = len(self._queue) - 1
-                run, sp, meas = self._queue.popleft()
+                run, sp, meas, t_ready = self._queue.popleft()
                 self._busy = True
             try:
                 note = ""
                 if run != self._worker_run:  # the first phase of a new run starts afresh
                     self._worker_run = run
+                    self._finish(self._last_t_ns)
                     self.pipeline.reset_stepper()
                     note = self._run_notes.pop(run, "")
                 cheap = self.degrade_at > 0 and behind + 1 >= self.degrade_at
                 cheapest = cheap and behind >= self.degrade_at
+                budget = self.budget(sp, meas)
+                deadline = t_ready + budget if math.isfinite(budget) else None
                 # never raises: faults come back as 'failed'
                 if cheapest:
-                    r = self.pipeline.stepper.run(sp, meas, self._cheapest_cfg, "sleepers")
+                    r = self.pipeline.stepper.run(sp, meas, self._cheapest_cfg, "sleepers", deadline=deadline)
                 else:
-                    r = self.pipeline.stepper.run(sp, meas, self._degraded_cfg if cheap else None)
+                    r = self.pipeline.stepper.run(sp, meas, self._degraded_cfg if cheap else None, deadline=deadline)
                 if cheap:
                     self.degraded += 1
                     how = "the sleepers solver's cheaper solve" if cheapest else "cheaper solve"
@@ -280,7 +298,8 @@ class LiveInference:
                 if note:
                     r.reason = "; ".join(x for x in (note, r.reason) if x)
                 self.last_solve_s = r.wall_s
-                self._record(r, meas.time_ns(sp.j_obj1 - 1))
+                self._last_t_ns = meas.time_ns(sp.j_obj1 - 1)
+                self._record(r, self._last_t_ns)
             except Exception as exc:  # the worker must outlive any fault in recording
                 self.output_error = f"{exc.__class__.__name__}: {exc}"
             finally:
@@ -296,7 +315,7 @@ class LiveInference:
                 self.output_error = None
             except OSError as exc:  # disk full or unwritable: report it, keep inferring and publishing
                 self.output_error = f"cannot write outputs: {exc.strerror or exc}"
-            if r.status == "inferred":
+            if r.chainage.size:
                 self._published.add(r)
                 if msgs is None:
                     msgs = (messages.stiffness_array(r.chainage, r.stiffness, r.stddev),
@@ -331,5 +350,27 @@ class LiveInference:
             self._stop = True
             self._cv.notify_all()
         self._worker.join(timeout)
-        for _, sp, _ in pending:
+        for _, sp, _, _ in pending:
             self._record(self._dropped_result(sp, "node shut down before this phase was inferred"), None)
+        self._finish(self._last_t_ns)
+
+    def _finish(self, t_ns: int) -> None:
+        """The smoother's sleepers not yet final are recorded and published as they stand."""
+        with self._record_lock:
+            msgs = None
+            try:
+                r, msgs = self.pipeline.finish(t_ns)
+            except OSError as exc:
+                self.output_error = f"cannot write outputs: {exc.strerror or exc}"
+                return
+            if r is None:
+                return
+            self._published.add(r)
+            if msgs is None:
+                msgs = (messages.stiffness_array(r.chainage, r.stiffness, r.stddev),
+                        messages.stiffness_array(*self._published.arrays()))
+        if self.on_result is not None:
+            try:
+                self.on_result(r, msgs)
+            except Exception as exc:
+                self.output_error = f"publishing failed: {exc}"

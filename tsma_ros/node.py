@@ -186,6 +186,7 @@ class TsmaNode(Node):
     def _on_result(self, r: PhaseResult, msgs: tuple[dict, dict] | None) -> None:
         if r.status != "inferred":
             self.get_logger().warning(f"phase {r.index} ({r.start_m:.1f}-{r.end_m:.1f} m) {r.status}: {r.reason}")
+        if r.chainage.size == 0:
             return
         if self.map is not None:  # the files have the phase already; the map may fail on its own
             self.map.add(r.chainage, r.stiffness, r.stddev, self._first_ns or 0, r.speed)

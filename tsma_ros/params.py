@@ -77,6 +77,9 @@ DESCRIPTIONS = {
     "phases.min_speed": "no inference below this speed, m/s",
     "phases.max_speed_change": "skip a phase whose speed changes by more than this fraction",
     "phases.max_odom_gap_s": "skip a phase with an odometry silence longer than this, s",
+    "phases.lag": "smoother lag: a sleeper is final (published) this many phases after the phase that kept it",
+    "phases.deadline_margin": "fraction of the train's time over a phase kept back from the solver's deadline",
+    "phases.deadline": "live phases must be solved before the next is due (false: no deadline, as offline)",
     "phases.new_run_after_s": "stamps jumping back by more than this (s) start a new run (a looped bag)",
 }
 

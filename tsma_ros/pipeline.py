@@ -167,9 +167,9 @@ class Pipeline:
         s = self.summary
         s.phases += 1
         s.wall_s += r.wall_s
+        s.sleepers += int(r.stiffness.size)
         if r.status == "inferred":
             s.inferred += 1
-            s.sleepers += int(r.stiffness.size)
             s.track_m += r.length_m
             s.train_time_s += r.length_m / r.speed
         elif r.status == "skipped":
@@ -177,6 +177,21 @@ class Pipeline:
         else:
             s.failed += 1
         return self.out.phase_done(r, time_ns) if self.out is not None else None
+
+    def finish(self, time_ns: int) -> tuple[PhaseResult | None, tuple[dict, dict] | None]:
+        """The data end (or the node stops): the sleepers the smoother still holds are final as they
+        stand, and recorded like a phase's (no row in phases.csv: no phase was solved)."""
+        final = self.stepper.flush()
+        if len(final) == 0:
+            return None, None
+        tr = self.cfg.track
+        c = tr.chainage(final.sleeper)
+        r = PhaseResult(max(self.number - 1, 0), float(c[0]), float(c[-1] + tr.sleeper_spacing), "inferred",
+                        "end of data: the smoother's last sleepers, final as they stand",
+                        chainage=c, stiffness=final.stiffness, stddev=final.stddev)
+        self.summary.sleepers += int(final.stiffness.size)
+        msgs = self.out.sleepers_done(c, final.stiffness, final.stddev, time_ns) if self.out is not None else None
+        return r, msgs
 
     def score(self, truth: np.ndarray | None) -> None:
         """E_RSS and relative RMS over the inferred sleepers, when the truth is known."""

@@ -91,6 +91,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
                 back = (runs[i - 1].time_ns(runs[i - 1].n - 1) - meas.t0_ns) / 1e9
                 note = f"run {i + 1}: stamps jumped back {back:.1f} s, a new run starts here"
                 print(f"tsma replay: warning: {note}", file=sys.stderr)
+                pipe.finish(runs[i - 1].time_ns(runs[i - 1].n - 1))
                 pipe.new_run(note)
             while (sp := pipe.ready(meas)) is not None:
                 r = pipe.run(sp, meas)
@@ -99,6 +100,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
                 if bar is not None:
                     bar.set_postfix_str(f"phase {r.index} {r.status} {r.wall_s:.1f}s")
                     bar.update(1)
+        pipe.finish(runs[-1].time_ns(runs[-1].n - 1))
     finally:
         if bar is not None:
             bar.close()

@@ -10,6 +10,7 @@ poorly determined, e.g. the position of a change of almost zero size).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -31,9 +32,15 @@ class CEResult:
     agreed: bool
 
 
+def past(deadline: float | None) -> bool:
+    """Has the phase's deadline (time.perf_counter() seconds, None: none) passed?"""
+    return deadline is not None and time.perf_counter() > deadline
+
+
 def _run(objective: Callable[[np.ndarray], np.ndarray], mean: np.ndarray, std0: np.ndarray,
          ce: CrossEntropy, rng: np.random.Generator,
-         sanitize: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+         sanitize: Callable[[np.ndarray], np.ndarray],
+         deadline: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     mean = mean.copy()
     std = std0.copy()
     elite = elite_obj = None
@@ -53,6 +60,8 @@ def _run(objective: Callable[[np.ndarray], np.ndarray], mean: np.ndarray, std0: 
         new_std = ce.smoothing * elite.std(axis=0, ddof=1) + (1 - ce.smoothing) * std
         moved = np.max(np.abs(new_mean - mean) / std0)
         mean, std = new_mean, new_std
+        if past(deadline):
+            break  # anytime: the elite so far
         if moved < ce.tol and np.max(std / std0) < 10 * ce.tol:
             break
     return mean, elite, elite_obj, gen
@@ -60,8 +69,11 @@ def _run(objective: Callable[[np.ndarray], np.ndarray], mean: np.ndarray, std0: 
 
 def minimize(objective: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, std0: np.ndarray,
              ce: CrossEntropy, rng: np.random.Generator,
-             sanitize: Callable[[np.ndarray], np.ndarray] = lambda p: p) -> CEResult:
-    """Minimise objective(population (P, d)) -> (P,) by CE with restarts until two runs agree."""
+             sanitize: Callable[[np.ndarray], np.ndarray] = lambda p: p, deadline: float | None = None) -> CEResult:
+    """Minimise objective(population (P, d)) -> (P,) by CE with restarts until two runs agree.
+
+    Past ``deadline`` (time.perf_counter() seconds) the generations and restarts stop, and the best
+    found so far is returned: the node's phase must be done before the next one is due."""
     generations = 0
     prev_mean = prev_obj = None
     best, best_obj = None, np.inf
@@ -70,7 +82,7 @@ def minimize(objective: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, s
     runs = 0
     elite = elite_obj = None
     for runs in range(1, ce.max_runs + 1):  # noqa: B007 (the count is returned)
-        mean, elite, elite_obj, gens = _run(objective, mean, std0, ce, rng, sanitize)
+        mean, elite, elite_obj, gens = _run(objective, mean, std0, ce, rng, sanitize, deadline)
         generations += gens
         run_obj = float(elite_obj[0])
         if run_obj < best_obj:
@@ -81,6 +93,8 @@ def minimize(objective: Callable[[np.ndarray], np.ndarray], mean0: np.ndarray, s
             if same_params or same_obj:
                 agreed = True
                 break
+        if past(deadline):
+            break
         prev_mean, prev_obj = mean.copy(), run_obj
         mean = best.copy()  # restart from the best converged solution, initial stds
     return CEResult(best, best_obj, elite, elite_obj, mean, generations,

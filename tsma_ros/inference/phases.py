@@ -21,10 +21,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import SOLVERS, VEHICLE_PROPERTIES, Config
+from ..config import SOLVERS, Config
 from ..io.measurements import Measurements
 from ..model import simulation
-from . import calibration, cross_entropy, initial_state, least_squares, metrics, sleepers, surrogate, template
+from . import calibration, cross_entropy, initial_state, least_squares, metrics, surrogate, template
+from .problem import PhaseProblem
+from .solve_sleepers import Final, SleepersSolver
 
 __all__ = ["SOLVERS", "PhaseResult", "PhaseSpec", "PhaseStepper"]
 
@@ -114,15 +116,13 @@ class PhaseStepper:
         self._state: np.ndarray | None = None  # (3, n) at grid sample _state_j, for model start _state_s0
         self._state_j = -1
         self._state_s0 = 0
-        # the last sleepers phase: {global sleeper: row}, ln k, posterior covariance (the next phase's
-        # start, and the variance of its anchor)
-        self._posterior: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
-        # d ln k / d(relative vehicle property) of the last sleepers phase's fitted sleepers
-        self._vehicle_sensitivity: dict[int, np.ndarray] = {}
+        # the sleepers solver's belief over the sleepers not yet final (the fixed-lag smoother)
+        self._sleepers = SleepersSolver()
         # sleepers: also compute each phase's vehicle evidence when the vehicle terms are off (calibration)
         self.collect_vehicle = False
         self._evidence: calibration.VehicleEvidence | None = None
         self._lin: tuple[Config, Config] | None = None  # (the config, its linearisation model)
+        self._deadline: float | None = None  # the phase being solved must be done by then (perf_counter)
 
     @property
     def lin_cfg(self) -> Config:
@@ -179,7 +179,7 @@ class PhaseStepper:
 
     # -- one phase -------------------------------------------------------------
     def run(self, sp: PhaseSpec, meas: Measurements, cfg: Config | None = None,
-            solver: str | None = None) -> PhaseResult:
+            solver: str | None = None, deadline: float | None = None) -> PhaseResult:
         """Infer one phase; ``cfg`` and ``solver`` solve it with other solver settings, or another
         solver, on the same model (the node's cheaper solves when it falls behind). The solvers
         share the known sleepers and the carried state; each keeps its own warm starts, which it
@@ -188,7 +188,7 @@ class PhaseStepper:
             saved = self.cfg, self.solver
             self.cfg, self.solver = cfg or self.cfg, solver or self.solver
             try:
-                return self.run(sp, meas)
+                return self.run(sp, meas, deadline=deadline)
             finally:
                 self.cfg, self.solver = saved
         ph, tr = self.cfg.phases, self.cfg.track
@@ -203,34 +203,49 @@ class PhaseStepper:
             self._state = None
             res.wall_s = time.perf_counter() - t_start
             return res
+        # the smoother's window is one run of sleepers phases: any other phase ends it first
+        flushed = Final()
+        if self.solver != "sleepers" or not self._sleepers.follows(sp.s0 + ph.known):
+            flushed = self.flush()
         try:
             self._check(sp, meas, j_state)
-            self._fit(sp, meas, j_state, carried, res)
+            self._fit(sp, meas, j_state, carried, res, deadline)
             res.status = "inferred"
         except PhaseError as exc:
             res.status, res.reason = "skipped", str(exc)
             self._state = None  # the next phase restarts from static equilibrium
+            flushed = flushed + self.flush()
         except Exception as exc:  # a fault must not stop the line: mark it and carry on
             res.status, res.reason = "failed", f"{exc.__class__.__name__}: {exc}".replace("\n", " ")
             self._state = None
+            flushed = flushed + self.flush()
+        if len(flushed):  # published with this phase, before its own
+            res.chainage = np.concatenate([tr.chainage(flushed.sleeper), res.chainage])
+            res.stiffness = np.concatenate([flushed.stiffness, res.stiffness])
+            res.stddev = np.concatenate([flushed.stddev, res.stddev])
         res.wall_s = time.perf_counter() - t_start
         return res
 
+    def flush(self) -> Final:
+        """The sleepers the smoother still holds, final as they stand (the run breaks or ends)."""
+        final = self._sleepers.flush()
+        for s, k in zip(final.sleeper, final.stiffness, strict=True):
+            self.known[int(s)] = float(k)
+        return final
+
     def _fit(self, sp_global: PhaseSpec, meas: Measurements, j_state_global: int, carried: bool,
-             res: PhaseResult) -> None:
+             res: PhaseResult, deadline: float | None = None) -> None:
         cfg, ph = self.cfg, self.cfg.phases
         sp, j_state = _local(sp_global, meas), j_state_global - meas.j_base
         s_model = np.arange(sp.s0, sp.s0 + ph.model_sleepers)
         x_local = meas.chainage[j_state : sp.j_obj1] - cfg.track.chainage(sp.s0)
         target = meas.acc[j_state + 1 : sp.j_obj1]
         mask = meas.valid[j_state + 1 : sp.j_obj1].astype(float)
-        n_obj = float(mask.sum())
         known = np.array([self.known.get(int(s), np.nan) for s in s_model[: ph.known]])
         state = self._state if carried else None
         sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt, taper=self.solver == "sleepers")
         # a noiseless signal would give sigma ~ 0 and a target no model reaches in floating point
         sigma2 = max(sigma2, 1e-8 * float(np.mean(target[mask > 0] ** 2)))
-        floor = max(n_obj * sigma2, 1e-30)
         grid_note = None
         if ph.sleeper_phase:
             raw = self._sleeper_phase(x_local, target, mask, known, state, s_model)
@@ -242,19 +257,25 @@ class PhaseStepper:
         # it is as good as the data can tell, and a correction would only take up some of the
         # signal of a change near the window's start (a dip's far flank).
         correct = cfg.phases.state_correction and not (carried and self._fitted_to_noise)
+        self._deadline = deadline
+        pb = PhaseProblem(cfg, self.lin_cfg, s_model, known, x_local, target, mask, state, sigma2, correct,
+                          sp.j_win1 - j_state - 1, deadline)
+        floor = pb.floor
         self._evidence = None
+        final = None
         if self.solver == "sleepers":
-            best_k, stddev, objective_value, gens, sims, notes, params = self._solve_sleepers(
-                s_model, known, x_local, target, mask, state, sigma2, n_obj, correct)
+            sol = self._sleepers.solve(pb, ph.lag, self.collect_vehicle)
+            best_k, stddev, objective_value, gens, sims, notes, params = (
+                sol.k, sol.stddev, sol.objective, sol.iterations, sol.simulations, sol.notes, sol.params)
+            final, self._evidence = sol.final, sol.evidence
         else:
             best_k, stddev, objective_value, gens, sims, notes, params = self._solve_template(
                 sp, s_model, known, x_local, target, mask, state, sigma2, floor, correct)
         if correct:
             # the winner's own exact correction (the search used one basis for all candidates)
-            state, objective_value, note = self._corrected_state(best_k, x_local, target, np.sqrt(mask), state,
-                                                                 float(np.sqrt(sigma2)))
+            state, objective_value, note = pb.corrected_state(best_k)
             notes.append(note)
-            sims += len(initial_state.modes_for(self.cfg.vehicle)) + 1
+            sims += len(pb.modes()) + 1
         if grid_note is not None:
             notes.append(grid_note)
         # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path
@@ -262,15 +283,21 @@ class PhaseStepper:
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
         self._carry(run.state, sp_global)
         kept = slice(ph.known, ph.known + ph.kept)
-        for s, k in zip(s_model[kept], best_k[kept], strict=True):
+        if final is None:  # the template solvers: the kept sleepers are final at once
+            final = Final(s_model[kept], best_k[kept].copy(), stddev[kept])
+        else:  # the smoother's sleepers not yet final: their latest value, for whoever reads them
+            for s, k in zip(s_model[:ph.known + ph.kept], best_k[:ph.known + ph.kept], strict=True):
+                if int(s) >= sp.s0 + ph.known - ph.lag * ph.kept:
+                    self.known[int(s)] = float(k)
+        for s, k in zip(final.sleeper, final.stiffness, strict=True):
             self.known[int(s)] = float(k)
         # later phases start further on, and read only the sleepers from their own start: a day's
         # worth of sleepers must not pile up here (the files and the profile keep them)
         for s in [s for s in self.known if s < sp.s0]:
             del self.known[s]
-        res.chainage = cfg.track.chainage(s_model[kept])
-        res.stiffness = best_k[kept].copy()
-        res.stddev = stddev[kept]
+        res.chainage = cfg.track.chainage(final.sleeper)
+        res.stiffness = final.stiffness
+        res.stddev = final.stddev
         res.params = params
         res.objective = objective_value
         res.generations, res.simulations = gens, sims + 1
@@ -322,7 +349,7 @@ class PhaseStepper:
         k = np.full(self.cfg.phases.model_sleepers, level)
         nk = self.cfg.phases.known
         k[:nk] = np.where(np.isfinite(known), known, level)
-        post = self._posterior
+        post = self._sleepers.posterior
         if post is not None and s_model is not None:
             # the sleepers ahead as the previous phase's fit saw them (its look-ahead is this phase's
             # kept section): a feature there would otherwise pull the ripple's phase toward it
@@ -365,145 +392,6 @@ class PhaseStepper:
         sqrt(mask) / noise_sd."""
         return initial_state.prior_scale(initial_state.modes_for(self.cfg.vehicle)) / noise_sd
 
-    def _corrected_state(self, k, x_local, target, w, state, noise_sd):
-        st0, acc0, G = self._state_response(k, x_local, state, w)
-        r = (acc0 - target) * w
-        delta = initial_state.correction(G, r, self._scale(noise_sd))
-        objective_value = float(np.sum((r + G @ delta) ** 2))
-        modes = initial_state.modes_for(self.cfg.vehicle)
-        note = "start state corrected: " + initial_state.describe(delta, modes)
-        return initial_state.perturbed(st0, delta, modes), objective_value, note
-
-    def _solve_sleepers(self, s_model, known, x_local, target, mask, state, sigma2, n_obj, correct):
-        cfg, ph, sl = self.cfg, self.cfg.phases, self.cfg.sleepers
-        w = np.sqrt(mask) / np.sqrt(sigma2)
-        have = np.isfinite(known)
-        fitted_s = s_model[ph.known :]
-
-        def profiles(u: np.ndarray) -> np.ndarray:
-            k_fit = np.exp(u)
-            kn = np.where(have[None, :], known[None, :], k_fit[:, :1])  # unknown ones follow the first fitted
-            return np.concatenate([kn, k_fit], axis=1)
-
-        Q, sims = None, 0
-        if correct:  # the start-state correction, as for the template (one basis, at the start level)
-            start = np.log(known[-1]) if have[-1] else np.log(cfg.ce.D_mean)
-            _, _, G = self._state_response(profiles(np.full((1, ph.fitted), start))[0], x_local, state, w,
-                                           exact=False)
-            Q, sims = initial_state.basis(G, self._scale(1.0)), len(initial_state.modes_for(self.cfg.vehicle)) + 1
-
-        lin = self.lin_cfg
-
-        def residuals(u: np.ndarray, model: Config = lin) -> np.ndarray:
-            acc, _ = simulation.simulate_batch(profiles(u), x_local, model, state)
-            R = (acc - target[None, :]) * w[None, :]
-            return R if Q is None else initial_state.project_out(R, Q)
-
-        post = self._posterior
-        if post is not None and all(int(s) in post[0] for s in fitted_s[: ph.kept]):
-            last = post[1][post[0][int(fitted_s[ph.kept - 1])]]
-            u0 = np.array([post[1][post[0][int(s)]] if int(s) in post[0] else last for s in fitted_s])
-        else:  # nothing ahead is known yet: the best uniform level, from one batch
-            levels = np.log(cfg.ce.D_mean) + np.linspace(np.log(0.25), np.log(4.0), sl.start_levels)
-            if have[-1]:
-                levels = np.append(levels, np.log(known[-1]))
-            R = residuals(np.repeat(levels[:, None], ph.fitted, axis=1))
-            sims += levels.size
-            u0 = np.full(ph.fitted, levels[int(np.argmin(np.sum(R**2, axis=1)))])
-        anchor = float(np.log(known[-1])) if have[-1] else None
-        anchor_var = 0.0
-        if anchor is not None and post is not None and int(s_model[ph.known - 1]) in post[0]:
-            i = post[0][int(s_model[ph.known - 1])]
-            anchor_var = float(post[2][i, i])
-        grid = np.logspace(np.log10(sl.lambda_min), np.log10(sl.lambda_max), sl.lambda_count)
-        out = sleepers.fit(residuals, u0, n_obj, anchor, anchor_var, sl.penalty, sl.huber_delta, sl.discrepancy,
-                           grid, sl.max_iterations, sl.step_tol, sl.fd_step,
-                           exact=None if lin is cfg else lambda u: residuals(u, cfg),
-                           # the calibration's evidence is a Schur complement in which the sleepers'
-                           # Jacobian nearly cancels the vehicle's: on the one-step model its
-                           # curvature in the carriage mass came out 25 % low
-                           exact_posterior=self.collect_vehicle)
-        self._posterior = ({int(s): i for i, s in enumerate(fitted_s)}, out.u.copy(), out.cov.copy())
-        best_k = profiles(out.u[None, :])[0]
-        var_u = sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
-        evidence = None
-        if sl.vehicle_uncertainty > 0 or sl.model_error > 0 or self.collect_vehicle:
-            J_theta, J_level = self._vehicle_jacobian(best_k, x_local, w, state, ph.known)
-            # The forward model's own error, which the noise estimate cannot see: against the
-            # converged reference it is almost all in the amplitude of the sleeper-passing ripple
-            # (docs/method.md, "The converged model"), so it enters as one more uncertain
-            # parameter, a relative error of that ripple, propagated and chained like the vehicle's.
-            J_theta = np.concatenate([J_theta, self._ripple(best_k, x_local, state, w)[:, None]], axis=1)
-            if Q is not None:  # what a start-state correction would take up is not the vehicle's
-                J_theta = initial_state.project_out(J_theta.T, Q).T
-                J_level = initial_state.project_out(J_level[None, :], Q)[0]
-            S = sleepers.parameter_sensitivity(out, J_theta)
-            # what the phase says about the vehicle, its sleepers eliminated; the sleepers behind are held
-            evidence = calibration.phase_evidence(out, J_theta, n_obj, float(ph.window_extra + ph.kept) / ph.kept)
-            # A wrong vehicle is wrong in every phase, and the error it put into the sleepers behind
-            # comes into this phase through them (the rail they carry, the anchor): so the
-            # sensitivities are chained along the line. The known sleepers' own sensitivities are
-            # nearly a common level, so one simulation with their ln k shifted together stands for
-            # all of them.
-            prev = [self._vehicle_sensitivity.get(int(s)) for s in s_model[: ph.known]]
-            if anchor is not None and all(p is not None for p in prev):
-                d_level = sleepers.parameter_sensitivity(out, J_level[:, None])[:, 0] + out.anchor_sensitivity
-                S = S + np.outer(d_level, np.mean(prev, axis=0))
-            self._vehicle_sensitivity = {int(s): S[i] for i, s in enumerate(fitted_s)}
-            var_u = (var_u + sl.vehicle_uncertainty**2 * np.sum(S[:, :-1] ** 2, axis=1)
-                     + sl.model_error**2 * S[:, -1] ** 2)
-            sims += len(VEHICLE_PROPERTIES) + 3
-        std_u = np.sqrt(var_u)
-        stddev = np.concatenate([np.full(ph.known, np.nan), np.exp(out.u) * std_u])
-        notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / n_obj:.2f} noise energies "
-                 f"(target {sl.discrepancy:g})"]
-        self._evidence = evidence
-        return best_k, stddev, out.misfit * sigma2, out.iterations, sims + out.simulations, notes, out.u.copy()
-
-    def _ripple(self, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None, w: np.ndarray) -> np.ndarray:
-        """The weighted sleeper-passing ripple of the model's acceleration on k: its content within
-        25 % of the sleeper-passing frequency (the speed over the sleeper spacing)."""
-        acc, _ = simulation.simulate_batch(k[None, :], x_local, self.cfg, state)
-        dt = self.cfg.integrator.dt
-        speed = float(np.mean(np.diff(x_local))) / dt
-        f_sp = speed / self.cfg.track.sleeper_spacing
-        spec = np.fft.rfft(acc[0])
-        f = np.fft.rfftfreq(acc.shape[1], dt)
-        spec[(f < 0.75 * f_sp) | (f > 1.25 * f_sp)] = 0.0
-        return np.fft.irfft(spec, acc.shape[1]) * w
-
-    def _vehicle_jacobian(self, k: np.ndarray, x_local: np.ndarray, w: np.ndarray, state: np.ndarray | None,
-                          n_known: int) -> tuple[np.ndarray, np.ndarray]:
-        """Derivatives of the weighted residuals: (T, m) in each vehicle property's relative change,
-        and (T,) in a common change of ln k of the first n_known (known) sleepers."""
-        h = 1e-2  # 1 %: inside the tolerance being propagated, far above the kernel's round-off
-        # for the published sigma the one-step model's derivatives do; for the calibration's evidence
-        # the model's own (with the one-step sleeper Jacobian its curvature in the carriage mass came
-        # out 25 % low: test_calibration's envelope check)
-        lin = self.cfg if self.collect_vehicle else self.lin_cfg
-        shifted = k.copy()
-        shifted[:n_known] *= np.exp(h)
-        static0 = None if state is None else simulation.static_state(k, x_local[0], lin)
-        acc0, _ = simulation.simulate_batch(k[None, :], x_local, lin, state)
-        st = state
-        if state is not None:  # the state carried over stiffer sleepers sits higher on them
-            st = state.copy()
-            st[0] += simulation.static_state(shifted, x_local[0], lin)[0] - static0[0]
-        acc1, _ = simulation.simulate_batch(shifted[None, :], x_local, lin, st)
-        level = (acc1[0] - acc0[0]) * w / h
-        cols = []
-        for name in VEHICLE_PROPERTIES:
-            cfg = lin.replace(vehicle={name: getattr(self.cfg.vehicle, name) * (1.0 + h)})
-            st = state
-            if state is not None:
-                # the carried state is in equilibrium with the nominal vehicle; a heavier carriage
-                # would have arrived sitting lower on its springs, not dropping from where it was
-                st = state.copy()
-                st[0] += simulation.static_state(k, x_local[0], cfg)[0] - static0[0]
-            acc, _ = simulation.simulate_batch(k[None, :], x_local, cfg, st)
-            cols.append((acc[0] - acc0[0]) * w / h)
-        return np.stack(cols, axis=1), level
-
     def _solve_template(self, sp, s_model, known, x_local, target, mask, state, sigma2, floor, correct):
         """The template fit; with ce.carry_change, on two baselines, and the lower Eq. 7 wins.
 
@@ -521,7 +409,7 @@ class PhaseStepper:
             return self._solve_on_baseline(*args, None)
         before = self._last_params
         flat = self._solve_on_baseline(*args, None)
-        if flat[2] <= ce.retry_factor * floor:
+        if flat[2] <= ce.retry_factor * floor or cross_entropy.past(self._deadline):
             return flat  # the data are fitted to their noise: nothing left for another baseline to explain
         after_flat, self._last_params = self._last_params, before
         carried = self._solve_on_baseline(*args, tail)
@@ -606,7 +494,7 @@ class PhaseStepper:
             """
             param_std = None
             if start is not None and self.solver == "ce":
-                result = cross_entropy.minimize(obj, start, std0, ce, rng, sanitize)
+                result = cross_entropy.minimize(obj, start, std0, ce, rng, sanitize, deadline=self._deadline)
                 return result, None, result.simulations, result.generations, []
             if self.solver == "lsq":
                 lsq, result = self._lsq(residuals, mean0, std0, sanitize, sigma2, with_baseline, a_range, warm_ok,
@@ -614,12 +502,12 @@ class PhaseStepper:
                 evals, gens = lsq.simulations, lsq.iterations
                 param_std = lsq.covariance
                 if result.best_objective > ce.retry_factor * floor:  # fall back on the paper's method
-                    fallback_ce = cross_entropy.minimize(obj, mean0, std0, ce, rng, sanitize)
+                    fallback_ce = cross_entropy.minimize(obj, mean0, std0, ce, rng, sanitize, deadline=self._deadline)
                     evals, gens = evals + fallback_ce.simulations, gens + fallback_ce.generations
                     if fallback_ce.best_objective < result.best_objective:
                         result, param_std = fallback_ce, None
             else:
-                result = cross_entropy.minimize(obj, mean0, std0, ce, rng, sanitize)
+                result = cross_entropy.minimize(obj, mean0, std0, ce, rng, sanitize, deadline=self._deadline)
                 evals, gens = result.simulations, result.generations
             retries = 0
             first_ratio = result.best_objective / floor
@@ -627,13 +515,13 @@ class PhaseStepper:
             # and a shallow soft one look alike to the bogie at first), so each retry restarts CE from
             # both signs of the scale, with the location spread over the fitted section.
             while (self.solver == "ce" and result.best_objective > ce.retry_factor * floor
-                   and retries < ce.max_retries):
+                   and retries < ce.max_retries and not cross_entropy.past(self._deadline)):
                 retries += 1
                 for sign in (1.0, -1.0):
                     start = mean0.copy()
                     start[template.C] = sign * std0[template.C]
                     start[template.A] = ph.fitted / 3.0 * retries
-                    again = cross_entropy.minimize(obj, start, std0, ce, rng, sanitize)
+                    again = cross_entropy.minimize(obj, start, std0, ce, rng, sanitize, deadline=self._deadline)
                     evals, gens = evals + again.simulations, gens + again.generations
                     if again.best_objective < result.best_objective:
                         result = again
@@ -782,7 +670,11 @@ class PhaseStepper:
         gens = evals = 0
         notes: list[str] = []
         linearisations = 1
+        cut = False
         for _ in range(ce.surrogate_iterations):
+            if best is not None and cross_entropy.past(self._deadline):
+                cut = True
+                break
             result, param_std, n_eval, n_gen, more = optimise(
                 lambda P, m=model: m.objective(free(P)) + prior(P),
                 lambda P, m=model: m.residuals(free(sanitize(P))),
@@ -800,6 +692,9 @@ class PhaseStepper:
             # one noise variance): two consecutive results the paper's CE would accept as the same
             if 0 <= gain < max(sigma2, ce.agree_objective * true):
                 break
+            if cross_entropy.past(self._deadline):
+                cut = True
+                break
             # (a winner worse than its centre means the model misled far from it: start again there)
             model = surrogate.linearise(residuals_u, free(result.best[None, :])[0], exact=exact)
             centre_objective = true
@@ -807,6 +702,8 @@ class PhaseStepper:
             linearisations += 1
         result, param_std, notes = best
         notes = notes + [f"surrogate: {linearisations} linearisation(s), {evals} model evaluations"]
+        if cut or cross_entropy.past(self._deadline):
+            notes.append(f"deadline: stopped after {linearisations} linearisation(s), {gens} generations")
         return result, param_std, sims, gens, notes
 
     def _lsq_bounds(self, with_baseline: bool, a_range: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:

@@ -27,6 +27,7 @@ Gauss-Newton approximation at the solution; the standard deviation of k_i is k_i
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -98,17 +99,24 @@ def penalty_value(d: np.ndarray, penalty: str, delta: float) -> float:
 
 
 def jacobian(residuals_batch: Callable[[np.ndarray], np.ndarray], u: np.ndarray,
-             fd_step: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """Residuals at u and their Jacobian (T, n), from one batch of u and its n forward perturbations."""
-    R = residuals_batch(np.vstack([u[None, :], u[None, :] + fd_step * np.eye(u.size)]))
-    return R[0], ((R[1:] - R[0]) / fd_step).T
+             fd_step: float = 1e-3, cols: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals at u and their Jacobian (T, n), from one batch of u and its forward perturbations
+    in ``cols`` (all of u when None; the other columns are zero: unknowns the residuals do not see)."""
+    cols = np.arange(u.size) if cols is None else np.asarray(cols, dtype=int)
+    P = np.repeat(u[None, :], cols.size + 1, axis=0)
+    P[1 + np.arange(cols.size), cols] += fd_step
+    R = residuals_batch(P)
+    J = np.zeros((R.shape[1], u.size))
+    J[:, cols] = ((R[1:] - R[0]) / fd_step).T
+    return R[0], J
 
 
 def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_data: float,
         anchor: float | None = None, anchor_var: float = 0.0, penalty: str = "huber", delta: float = 0.05,
         tau: float = 1.0, lam_grid: np.ndarray | None = None, max_iterations: int = 8, step_tol: float = 1e-4,
         fd_step: float = 1e-3, exact: Callable[[np.ndarray], np.ndarray] | None = None,
-        exact_posterior: bool = False) -> SleeperFit:
+        exact_posterior: bool = False, prior: tuple[np.ndarray, np.ndarray] | None = None,
+        cols: np.ndarray | None = None, deadline: float | None = None) -> SleeperFit:
     """Minimise the data misfit plus the regulariser over u = ln k.
 
     residuals_batch maps (P, n) log-stiffness rows to (P, T) residuals already divided by sigma.
@@ -125,6 +133,13 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     whose error, times residuals at the noise level, moves the solution by a second-order amount.
     exact_posterior takes the Jacobian at the solution (the posterior's, and the vehicle evidence's)
     from exact too: n + 1 more simulations of the model.
+
+    prior (Lam, eta), when given, is what earlier data said about u, in information form: the
+    objective gains u^T Lam u - 2 eta^T u (so the posterior precision gains Lam; the fixed-lag
+    smoother of inference/belief.py). cols are the unknowns the residuals depend on (the others
+    are held by the prior and the regulariser alone): only they are perturbed for the Jacobian.
+    deadline (time.perf_counter() seconds) stops the iterations once passed, with the best iterate
+    so far; ``iterations`` then tells how far the fit got.
     """
     if penalty not in PENALTIES:
         raise ValueError(f"unknown penalty '{penalty}' (known: {', '.join(PENALTIES)})")
@@ -144,14 +159,18 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     misfit_prev = np.inf
     def linearised(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | float]:
         """Residuals at u (exact's), their Jacobian, and the shift from the cheap model to exact."""
-        r, J = jacobian(residuals_batch, u, fd_step)
+        r, J = jacobian(residuals_batch, u, fd_step, cols)
         if exact is None:
             return r, J, 0.0
         r_exact = exact(u[None, :])[0]
         return r_exact, J, r_exact - r
 
-    per_iteration = n + 1 + (0 if exact is None else 1)
+    cols_i = np.arange(n) if cols is None else np.asarray(cols, dtype=int)
+    Lp, ep = (np.zeros((n, n)), np.zeros(n)) if prior is None else prior
+    per_iteration = cols_i.size + 1 + (0 if exact is None else 1)
     for _ in range(max_iterations):
+        if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
+            break  # anytime: the best iterate so far
         iterations += 1
         r, J, shift = linearised(u)
         sims += per_iteration
@@ -159,15 +178,15 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         d = Dm @ u - c
         w = penalty_weights(d, penalty, delta)
         JtJ = J.T @ J
-        scale = max(float(np.mean(np.diag(JtJ))), 1e-300)
+        scale = max(float(np.mean(np.diag(JtJ)[cols_i])), 1e-300)
         G = Dm.T @ (w[:, None] * Dm)
-        g_data = J.T @ r
+        g_data = J.T @ r + Lp @ u - ep
         g_reg = Dm.T @ (w * d)
         cands = []
         for rel in lam_grid:
             lm = rel * scale
             try:
-                step = np.linalg.solve(JtJ + lm * G + 1e-12 * scale * eye, -(g_data + lm * g_reg))
+                step = np.linalg.solve(JtJ + Lp + lm * G + 1e-12 * scale * eye, -(g_data + lm * g_reg))
             except np.linalg.LinAlgError:
                 continue
             # a log-stiffness step beyond +/-1 (a factor 2.7) per iteration is the linearisation
@@ -200,10 +219,11 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         r, J, _ = linearised(u)
         sims += per_iteration
     w = penalty_weights(Dm @ u - c, penalty, delta)
+    data_weight = max(float(np.mean(np.sum(J[:, cols_i] ** 2, axis=0))), 1e-300)
     if not np.isfinite(lam):
-        lam = float(lam_grid[len(lam_grid) // 2] * max(float(np.mean(np.sum(J**2, axis=0))), 1e-300))
-    lam_relative = lam / max(float(np.mean(np.sum(J**2, axis=0))), 1e-300)
-    H = J.T @ J + lam * Dm.T @ (w[:, None] * Dm)
+        lam = float(lam_grid[len(lam_grid) // 2] * data_weight)
+    lam_relative = lam / data_weight
+    H = J.T @ J + Lp + lam * Dm.T @ (w[:, None] * Dm)
     cov = np.linalg.pinv(H)
     sens = np.zeros(n)
     if anchor is not None:

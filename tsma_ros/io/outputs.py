@@ -221,15 +221,23 @@ class OutputDir:
         return old
 
     def phase_done(self, r: PhaseResult, time_ns: int) -> tuple[dict, dict] | None:
-        """Record a finished phase; returns the (stiffness, profile) messages if it was inferred."""
+        """Record a finished phase; returns the (stiffness, profile) messages if it made sleepers
+        final (an inferred phase, or a skipped one that ended the smoother's window)."""
         self._phases_csv.rows([[r.index, _fmt(r.start_m), _fmt(r.end_m), r.status, r.reason, _fmt(r.objective),
                                 r.generations, r.simulations, f"{r.wall_s:.3f}", self.vehicle_calibration]])
-        if r.status != "inferred":
+        return self.sleepers_done(r.chainage, r.stiffness, r.stddev, time_ns)
+
+    def sleepers_done(self, chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndarray,
+                      time_ns: int) -> tuple[dict, dict] | None:
+        """Record sleepers that are final (a phase's, or the smoother's last ones when the data
+        end); returns the (stiffness, profile) messages, None if there are none."""
+        if np.size(chainage) == 0:
             return None
-        self.profile.add(r)
+        for c, k, s in zip(chainage, stiffness, stddev, strict=True):
+            self.profile.add_row(c, k, s)
         self._profile_csv.rows([[_fmt(c), _fmt(k), _fmt(s)] for c, k, s in
-                                zip(r.chainage, r.stiffness, r.stddev, strict=True)])
-        stiff = messages.stiffness_array(r.chainage, r.stiffness, r.stddev)
+                                zip(chainage, stiffness, stddev, strict=True)])
+        stiff = messages.stiffness_array(chainage, stiffness, stddev)
         prof = messages.stiffness_array(*self.profile.arrays())
         self._bag.write(STIFFNESS_TOPIC, stiff, time_ns)
         every = self._profile_every_ns
