@@ -70,7 +70,7 @@ class TrackBelief:
             return
         Lff, Lfr, Lrr = self.Lam[:k, :k], self.Lam[:k, k:], self.Lam[k:, k:]
         scale = max(float(np.max(np.abs(np.diag(Lff)))) if k else 0.0, 1e-300)
-        X = np.linalg.pinv(Lff, rcond=1e-12, hermitian=True) @ Lfr if scale > 1e-200 else np.zeros_like(Lfr)
+        X = np.linalg.pinv(Lff, rcond=1e-12) @ Lfr if scale > 1e-200 else np.zeros_like(Lfr)
         self.Lam = Lrr - Lfr.T @ X
         self.Lam = 0.5 * (self.Lam + self.Lam.T)
         self.eta = self.eta[k:] - X.T @ self.eta[:k]

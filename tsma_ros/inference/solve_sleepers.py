@@ -164,7 +164,7 @@ class SleepersSolver:
         J_theta, sims_theta = self._theta_jacobian(pb, best_k, w, Q, in_w, collect_vehicle)
         sims += sims_theta + out.simulations
         # the window's sensitivity to theta: this phase's data, the belief's, and the anchor's
-        H_inv = np.linalg.pinv(out.precision, hermitian=True)
+        H_inv = np.linalg.pinv(out.precision)
         S = -H_inv @ (out.jac.T @ J_theta + b.B) + np.outer(out.anchor_sensitivity, a_sens)
         self.var = (sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
                     + sl.vehicle_uncertainty**2 * np.sum(S[:, :-1] ** 2, axis=1) + sl.model_error**2 * S[:, -1] ** 2)
