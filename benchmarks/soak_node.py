@@ -1,11 +1,12 @@
 """Soak test of the live node: a long simulated drive at 1 kHz through `tsma_node`, in real time.
 
-Not in CI (it takes the drive's length in wall time). The drive is idealised-140m at 120 km/h,
-simulated once; its measured acceleration is repeated end to end while the chainage runs on at
-constant speed. The physics is not continuous at the joins (the soak measures the software, not
-the accuracy), so phases there fit worse, but every one must be accounted for. A publisher in this process sends
-/bogie/imu at 1 kHz and /odom at 50 Hz with the drive's stamps, paced by the wall clock; the node
-runs in its own process with its own ROS_DOMAIN_ID. Reported:
+Not in CI (it takes the drive's length in wall time). The drive is ``--profile`` (any name or CSV
+`tsma simulate` takes; idealised-140m by default; field-like-7 has soft spots, a hanging sleeper
+and a transition) at 120 km/h, simulated once; its measured acceleration is repeated end to end
+while the chainage runs on at constant speed. The physics is not continuous at the joins (the
+soak measures the software, not the accuracy), so phases there fit worse, but every one must be
+accounted for. A publisher in this process sends /bogie/imu at 1 kHz and /odom at 50 Hz with the
+drive's stamps, paced by the wall clock; the node runs in its own process with its own ROS_DOMAIN_ID. Reported:
 - callbacks lost: messages published minus messages the node says it received;
 - phases accounted for: rows in phases.csv against the phases the drive contains;
 - the node's peak RSS, and its growth (a line fitted to the RSS over the second half of the run).
@@ -16,8 +17,8 @@ node's bounds) in this process as fast as the worker takes it, so hours of drive
 minutes. The feed waits while two phases are pending, so every phase gets the full solve. The
 process's RSS is sampled every 100 phases; the growth per phase is the slope over the second half.
 
-Run: .venv/bin/python benchmarks/soak_node.py [--minutes 10] [--solver sleepers]
-     .venv/bin/python benchmarks/soak_node.py --accelerated [--phases 10000] [--solver ce]
+Run: .venv/bin/python benchmarks/soak_node.py [--minutes 10] [--solver ce] [--profile field-like-7]
+     .venv/bin/python benchmarks/soak_node.py --accelerated [--phases 10000] [--solver ce] [--profile NAME]
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def accelerated(n_phases: int, solver: str) -> int:
+def accelerated(n_phases: int, solver: str, profile: str) -> int:
     from tsma_ros import profiles, synthetic
     from tsma_ros.config import GRAVITY, make_config
     from tsma_ros.inference.phases import first_sleeper, spec
@@ -56,7 +57,7 @@ def accelerated(n_phases: int, solver: str) -> int:
 
     defaults = {p.name: p.default for p in node_params()}
     cfg = make_config()
-    prof = profiles.idealised_140m(cfg.track)
+    prof = profiles.resolve(profile, cfg.track)
     drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 0)
     lap = drive.measured_acc
     dt = cfg.integrator.dt
@@ -118,13 +119,14 @@ def accelerated(n_phases: int, solver: str) -> int:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--solver", default="sleepers")
+    ap.add_argument("--solver", default="ce", help="the node's solver (its default: ce)")
+    ap.add_argument("--profile", default="idealised-140m", help="a profile name or CSV, as tsma simulate takes")
     ap.add_argument("--domain", type=int, default=90 + os.getpid() % 10)
     ap.add_argument("--accelerated", action="store_true", help="feed the node's core in-process, as fast as it goes")
     ap.add_argument("--phases", type=int, default=10_000, help="phases of the accelerated soak")
     args = ap.parse_args()
     if args.accelerated:
-        return accelerated(args.phases, args.solver)
+        return accelerated(args.phases, args.solver, args.profile)
 
     import rclpy
     from nav_msgs.msg import Odometry
@@ -136,14 +138,15 @@ def main() -> int:
     from tsma_ros.inference.phases import first_sleeper, spec
 
     cfg = make_config()
-    prof = profiles.idealised_140m(cfg.track)
+    prof = profiles.resolve(args.profile, cfg.track)
     drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 0)
     lap_n = drive.time_s.size
     n_total = int(args.minutes * 60 / cfg.integrator.dt)
     reps = -(-n_total // lap_n)
     acc = np.tile(drive.measured_acc[:lap_n], reps)[:n_total]
     x = (drive.chainage[0] + drive.speed * cfg.integrator.dt * np.arange(n_total))
-    print(f"soak: {args.minutes:g} min drive, {n_total} IMU samples, {x[-1] - x[0]:.0f} m, solver {args.solver}, "
+    print(f"soak: {args.minutes:g} min drive of {prof.name}, {n_total} IMU samples, {x[-1] - x[0]:.0f} m, "
+          f"solver {args.solver}, "
           f"ROS_DOMAIN_ID {args.domain}", flush=True)
     s_first = first_sleeper(float(x[0]), cfg)
     expected = 0
@@ -249,11 +252,13 @@ def main() -> int:
     half = t >= t[-1] / 2
     slope = np.polyfit(t[half], r_mb[half], 1)[0] * 60 if half.sum() >= 2 else float("nan")
     print()
-    print(f"drive: {args.minutes:g} min, {x[-1] - x[0]:.0f} m at 120 km/h, solver {args.solver}, "
+    cut = sum("deadline:" in r["reason"] for r in rows if r["status"] == "inferred")
+    print(f"drive: {args.minutes:g} min of {prof.name}, {x[-1] - x[0]:.0f} m at 120 km/h, solver {args.solver}, "
           f"{os.cpu_count()} cores; player finished {late:+.1f} s from real time")
     print(f"callbacks lost: IMU {sent_imu - got_imu} of {sent_imu}, odometry {sent_odom - got_odom} of {sent_odom}")
     print(f"phases accounted for: {len(rows)} of {expected} ({status['inferred']} inferred, {status['skipped']} "
-          f"skipped, {status['failed']} failed){'; skipped: ' + str(reasons) if reasons else ''}")
+          f"skipped, {status['failed']} failed){'; skipped: ' + str(reasons) if reasons else ''}; "
+          f"{cut} inferred phases stopped at their deadline")
     print(f"node RSS: start {r_mb[0]:.0f} MB, peak {np.nanmax(r_mb):.0f} MB, end {r_mb[-1]:.0f} MB; "
           f"growth over the second half {slope:+.2f} MB/min")
     print(f"node exit: {code}; outputs in {out}")
