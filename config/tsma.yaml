@@ -77,6 +77,7 @@ tsma_node:
       penalty: "huber"  # regulariser on neighbouring ln k differences: huber, tv or quadratic
       huber_delta: 0.05  # Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)
       discrepancy: 1.0  # target data misfit in expected noise energies (discrepancy principle)
+      discrepancy_dof: true  # aim the misfit at (n - p) noise variances, p the fit's effective parameters
       lambda_min: 0.0001  # smallest regularisation weight tried, relative to mean diag(J^T J)
       lambda_max: 10.0  # largest regularisation weight tried, relative to mean diag(J^T J)
       lambda_count: 11  # regularisation weights tried per Gauss-Newton iteration (one batch)

@@ -186,6 +186,9 @@ class Sleepers:
     # background's sleeper-to-sleeper change) are penalised linearly, so edges survive.
     huber_delta: float = 0.05
     discrepancy: float = 1.0  # target misfit, in expected noise energies n sigma^2
+    # ... less the dimensions the fit takes up: (n - p) sigma^2, p the effective number of
+    # parameters at each lam (docs/method.md, "The discrepancy's degrees of freedom"); False: n sigma^2
+    discrepancy_dof: bool = True
     lambda_min: float = 1.0e-4  # range of lam tried per iteration, relative to mean diag(J^T J)
     lambda_max: float = 10.0
     lambda_count: int = 11

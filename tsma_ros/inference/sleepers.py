@@ -116,7 +116,8 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         tau: float = 1.0, lam_grid: np.ndarray | None = None, max_iterations: int = 8, step_tol: float = 1e-4,
         fd_step: float = 1e-3, exact: Callable[[np.ndarray], np.ndarray] | None = None,
         exact_posterior: bool = False, prior: tuple[np.ndarray, np.ndarray] | None = None,
-        cols: np.ndarray | None = None, deadline: float | None = None) -> SleeperFit:
+        cols: np.ndarray | None = None, deadline: float | None = None, dof: bool = True,
+        removed: int = 0) -> SleeperFit:
     """Minimise the data misfit plus the regulariser over u = ln k.
 
     residuals_batch maps (P, n) log-stiffness rows to (P, T) residuals already divided by sigma.
@@ -138,6 +139,10 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     objective gains u^T Lam u - 2 eta^T u (so the posterior precision gains Lam; the fixed-lag
     smoother of inference/belief.py). cols are the unknowns the residuals depend on (the others
     are held by the prior and the regulariser alone): only they are perturbed for the Jacobian.
+    dof aims each lam's misfit at tau * (n_data - removed - p(lam)), p the data's effective number of
+    parameters at that lam (the trace of the influence matrix) and ``removed`` the dimensions the
+    caller projected out of the residuals (a start-state correction): what the noise leaves in the
+    residuals of a fit that has taken up p of its dimensions; False aims at tau * n_data.
     deadline (time.perf_counter() seconds) stops the iterations once passed, with the best iterate
     so far; ``iterations`` then tells how far the fit got.
     """
@@ -182,26 +187,33 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         G = Dm.T @ (w[:, None] * Dm)
         g_data = J.T @ r + Lp @ u - ep
         g_reg = Dm.T @ (w * d)
-        cands = []
+        cands, targets = [], []
         for rel in lam_grid:
             lm = rel * scale
+            A = JtJ + Lp + lm * G + 1e-12 * scale * eye
             try:
-                step = np.linalg.solve(JtJ + Lp + lm * G + 1e-12 * scale * eye, -(g_data + lm * g_reg))
+                step = np.linalg.solve(A, -(g_data + lm * g_reg))
+                # the data's effective number of parameters at this lam: the trace of the influence
+                # matrix J A^-1 J^T. A fit with p of them leaves (n - p) sigma^2 of the noise in
+                # its residuals, not n sigma^2: aimed at n, the discrepancy principle oversmooths
+                p_eff = float(np.trace(np.linalg.solve(A, JtJ))) if dof else 0.0
             except np.linalg.LinAlgError:
                 continue
             # a log-stiffness step beyond +/-1 (a factor 2.7) per iteration is the linearisation
             # speaking, not the data: shorten it
             step *= min(1.0, 1.0 / max(np.max(np.abs(step)), 1e-300))
             cands.append((lm, u + step))
+            targets.append(tau * max(n_data - removed - p_eff, 0.5 * n_data))
         U = np.array([cu for _, cu in cands])
         Rc = residuals_batch(U) + shift
         sims += U.shape[0]
         mis = np.sum(Rc**2, axis=1)
-        # the largest lam that meets the target; if none does (the noise estimate is a few percent
+        # the largest lam that meets its target; if none does (the noise estimate is a few percent
         # low, or the model cannot follow), the largest lam within 1 % of the best fit, so that a
         # target just out of reach does not throw the smoothing away
-        ok = np.flatnonzero(mis <= max(target, 1.01 * float(np.min(mis))))
+        ok = np.flatnonzero(mis <= np.maximum(np.array(targets), 1.01 * float(np.min(mis))))
         pick = int(ok[np.argmax([cands[i][0] for i in ok])])
+        target = targets[pick]
         if mis[pick] >= misfit and misfit_prev <= misfit * (1 + 1e-9) and misfit > target:
             break  # no candidate fits better than where we stand: converged as far as the data allow
         lam_prev, lam, u_new = lam, cands[pick][0], cands[pick][1]

@@ -159,7 +159,8 @@ class SleepersSolver:
                            # Jacobian nearly cancels the vehicle's: on the one-step model its
                            # curvature in the carriage mass came out 25 % low
                            exact_posterior=collect_vehicle,
-                           prior=(b.Lam, b.eta) if b.Lam.size else None, cols=cols, deadline=pb.deadline)
+                           prior=(b.Lam, b.eta) if b.Lam.size else None, cols=cols, deadline=pb.deadline,
+                           dof=sl.discrepancy_dof, removed=0 if Q is None else int(Q.shape[1]))
         best_k = profiles(out.u[None, :])[0]
         J_theta, sims_theta = self._theta_jacobian(pb, best_k, w, Q, in_w, collect_vehicle)
         sims += sims_theta + out.simulations
