@@ -9,7 +9,10 @@ is the first 52 m of idealised-140m (its first soft spot included), 3 % noise, s
 replay uses its defaults (CE: population 100, elite 10, the restart rule). Also prints a profile of
 one CE phase and of one sleepers replay: where the time goes. The sleepers solver also runs over
 field-like-7 (75 m), the profile its accuracy targets are set on.
+With ``--vehicle bogie`` the drives and the inference are the full bogie (wheelbase 2.5 m, the
+accelerometer at the frame centre: study 4.6's).
 Run: .venv/bin/python benchmarks/bench_realtime.py [--quick] [--repeat 3] [--solvers ce,ce-direct,lsq,sleepers]
+     [--vehicle half_bogie|bogie]
 """
 
 from __future__ import annotations
@@ -29,9 +32,18 @@ from tsma_ros import profiles, synthetic
 from tsma_ros.config import make_config
 from tsma_ros.replay import replay
 
+VEHICLE = {"half_bogie": {}, "bogie": {"vehicle": {"model": "bogie", "wheelbase": 2.5, "sensor_x": 0.0}}}
+
+
+def vehicle_arg() -> str:
+    v = sys.argv[sys.argv.index("--vehicle") + 1] if "--vehicle" in sys.argv else "half_bogie"
+    if v not in VEHICLE:
+        raise SystemExit(f"--vehicle must be one of {', '.join(VEHICLE)}")
+    return v
+
 
 def drive(tmp: Path, speed_kmh: float, field: bool = False) -> Path:
-    cfg = make_config()
+    cfg = make_config(VEHICLE[vehicle_arg()])
     if field:
         prof = profiles.field_like(cfg.track, length_m=75.0, seed=7)
         d = synthetic.simulate_drive(prof, cfg, speed_kmh, 0.03, 0)
@@ -49,8 +61,8 @@ def main() -> None:
     solvers = ["ce", "ce-direct", "lsq", "sleepers"]
     if "--solvers" in sys.argv:
         solvers = sys.argv[sys.argv.index("--solvers") + 1].split(",")
-    cfg = make_config()
-    print(f"machine: {os.cpu_count()} cores")
+    cfg = make_config(VEHICLE[vehicle_arg()])
+    print(f"machine: {os.cpu_count()} cores; vehicle {vehicle_arg()}")
     speeds = [120.0] if quick else [80.0, 120.0, 160.0]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

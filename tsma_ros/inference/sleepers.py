@@ -117,7 +117,7 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         fd_step: float = 1e-3, exact: Callable[[np.ndarray], np.ndarray] | None = None,
         exact_posterior: bool = False, prior: tuple[np.ndarray, np.ndarray] | None = None,
         cols: np.ndarray | None = None, deadline: float | None = None, dof: bool = True,
-        removed: int = 0) -> SleeperFit:
+        removed: int = 0, reuse_jacobian: bool = True) -> SleeperFit:
     """Minimise the data misfit plus the regulariser over u = ln k.
 
     residuals_batch maps (P, n) log-stiffness rows to (P, T) residuals already divided by sigma.
@@ -143,6 +143,8 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     parameters at that lam (the trace of the influence matrix) and ``removed`` the dimensions the
     caller projected out of the residuals (a start-state correction): what the noise leaves in the
     residuals of a fit that has taken up p of its dimensions; False aims at tau * n_data.
+    reuse_jacobian: once converged, the posterior takes the last iteration's Jacobian (one small
+    step behind the solution) and the residuals at the solution, instead of a new linearisation.
     deadline (time.perf_counter() seconds) stops the iterations once passed, with the best iterate
     so far; ``iterations`` then tells how far the fit got.
     """
@@ -173,11 +175,17 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     cols_i = np.arange(n) if cols is None else np.asarray(cols, dtype=int)
     Lp, ep = (np.zeros((n, n)), np.zeros(n)) if prior is None else prior
     per_iteration = cols_i.size + 1 + (0 if exact is None else 1)
+    # the last linearisation's Jacobian and the residuals at u: at convergence the posterior's
+    # (a Jacobian one small step behind the solution saves a whole batch of perturbed runs)
+    J_sol = r_sol = None
+    settled = False
     for _ in range(max_iterations):
         if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
-            break  # anytime: the best iterate so far
+            settled = True  # anytime: the best iterate so far, with what is known about it
+            break
         iterations += 1
         r, J, shift = linearised(u)
+        J_sol, r_sol = J, r
         sims += per_iteration
         misfit = float(r @ r)
         d = Dm @ u - c
@@ -188,7 +196,13 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         g_data = J.T @ r + Lp @ u - ep
         g_reg = Dm.T @ (w * d)
         cands, targets = [], []
-        for rel in lam_grid:
+        grid = lam_grid
+        if np.isfinite(lam) and lam_grid.size > 5:
+            # once lam has been chosen, the next iterations try its neighbours within a factor 10
+            # (where the choice moves between iterations): half the candidates to simulate
+            near = np.abs(np.log10(lam_grid * scale / lam)) <= 1.5 + 1e-9
+            grid = lam_grid[near] if near.sum() >= 3 else lam_grid
+        for rel in grid:
             lm = rel * scale
             A = JtJ + Lp + lm * G + 1e-12 * scale * eye
             try:
@@ -215,18 +229,27 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         pick = int(ok[np.argmax([cands[i][0] for i in ok])])
         target = targets[pick]
         if mis[pick] >= misfit and misfit_prev <= misfit * (1 + 1e-9) and misfit > target:
+            settled = True
             break  # no candidate fits better than where we stand: converged as far as the data allow
         lam_prev, lam, u_new = lam, cands[pick][0], cands[pick][1]
         moved = float(np.max(np.abs(u_new - u)))
         u, misfit_prev = u_new, float(mis[pick])
+        r_sol = Rc[pick]  # the residuals at the new u (the model's own, by the defect correction)
         # converged when lam has settled and the misfit no longer moves (the data are so sensitive
         # that a step of 1e-3 in ln k can still be worth a noise energy: the misfit is the measure)
         if moved < step_tol or (lam == lam_prev and abs(misfit - misfit_prev) < 1e-3 * target):
+            settled = True
             break
     # the posterior at the solution, with the lam chosen there
     if exact is not None and exact_posterior:
-        r, J = jacobian(exact, u, fd_step)
-        sims += n + 1
+        r, J = jacobian(exact, u, fd_step, cols)
+        sims += cols_i.size + 1
+    elif settled and J_sol is not None and reuse_jacobian:
+        J = J_sol
+        # the residuals at u: the candidate's were the cheap model's shifted by the two models'
+        # difference one step back; the published misfit is the model's own
+        r = r_sol if exact is None else exact(u[None, :])[0]
+        sims += 0 if exact is None else 1
     else:
         r, J, _ = linearised(u)
         sims += per_iteration
