@@ -123,3 +123,26 @@ def test_a_phase_past_its_deadline_returns_its_first_estimate_and_says_so(tmp_pa
         assert "deadline: stopped after 1" in cut.reason and word in cut.reason, cut.reason
         full = Pipeline(cfg, None, solver=solver).run(sp, runs[0])
         assert "deadline" not in full.reason and full.generations > cut.generations
+
+
+def test_the_discrepancy_target_is_less_the_fits_effective_parameters():
+    """With one lam to choose from, the target the fit reports is tau (n - q - p): p the trace of
+    the influence matrix A (A^T A + lam D^T D)^-1 A^T, computed here densely, q the dimensions the
+    caller projected out; without ``dof`` it is tau n."""
+    rng = np.random.default_rng(11)
+    n, m = 120, 30
+    A = np.zeros((n, m))
+    for i in range(n):
+        A[i] = np.exp(-0.5 * ((np.arange(m) - i * (m - 1) / (n - 1)) / 1.5) ** 2)
+    y = A @ (0.3 * np.sin(np.linspace(0, 6, m))) + rng.standard_normal(n)
+    rel = np.array([0.01])
+    fit = sleepers.fit(lambda U: U @ A.T - y[None, :], np.zeros(m), n, penalty="quadratic", lam_grid=rel,
+                       max_iterations=3, dof=True, removed=4, tau=0.9)
+    D = sleepers.differences(m, False)
+    lam = rel[0] * np.mean(np.diag(A.T @ A))
+    p = np.trace(A @ np.linalg.solve(A.T @ A + lam * D.T @ D, A.T))
+    assert 5 < p < m  # the regulariser takes some of the unknowns' freedom, not all
+    np.testing.assert_allclose(fit.target, 0.9 * (n - 4 - p), rtol=1e-6)
+    plain = sleepers.fit(lambda U: U @ A.T - y[None, :], np.zeros(m), n, penalty="quadratic", lam_grid=rel,
+                         max_iterations=3, dof=False, removed=4, tau=0.9)
+    assert plain.target == 0.9 * n

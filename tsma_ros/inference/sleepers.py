@@ -217,7 +217,7 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
             # speaking, not the data: shorten it
             step *= min(1.0, 1.0 / max(np.max(np.abs(step)), 1e-300))
             cands.append((lm, u + step))
-            targets.append(tau * max(n_data - removed - p_eff, 0.5 * n_data))
+            targets.append(tau * max(n_data - (removed + p_eff if dof else 0.0), 0.5 * n_data))
         U = np.array([cu for _, cu in cands])
         Rc = residuals_batch(U) + shift
         sims += U.shape[0]

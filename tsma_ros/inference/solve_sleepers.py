@@ -98,59 +98,28 @@ class SleepersSolver:
         return Final(s, k, k * np.sqrt(self.var[i]))
 
     def solve(self, pb: PhaseProblem, lag: int, collect_vehicle: bool = False) -> Solution:
+        """Fit the window on this phase's data; the sleepers kept ``lag`` phases ago become final."""
         cfg = pb.cfg
         ph, sl = cfg.phases, cfg.sleepers
-        s_model = pb.s_model
-        s0, first_fit = int(s_model[0]), int(s_model[ph.known])
-        end = s0 + ph.model_sleepers
-        if self.belief is not None and self._kept_end != first_fit:
-            raise RuntimeError("the sleepers solver's belief does not end where this phase starts")
-        fresh = self.belief is None
-        b = self.belief = TrackBelief.empty(first_fit, N_THETA) if fresh else self.belief
-        b.extend(end)
-        self._kept_end = first_fit + ph.kept
-        n_w = b.mean.size
-        in_w = s_model >= b.lo
-        iw = b.index(s_model[in_w])
-        known_ok = np.isfinite(pb.known)
+        b, fresh = self._open(pb)
+        in_w = pb.s_model >= b.lo
+        iw = b.index(pb.s_model[in_w])
         w = np.sqrt(pb.mask) / np.sqrt(pb.sigma2)
-        j_first = int(b.index(first_fit))
-
-        def profiles(U: np.ndarray) -> np.ndarray:
-            K = np.empty((U.shape[0], s_model.size))
-            K[:, in_w] = np.exp(U[:, iw])
-            out = np.flatnonzero(~in_w)  # final sleepers behind the window; none known: the first fitted's
-            if out.size:
-                kn = pb.known[out]
-                K[:, out] = np.where(known_ok[out][None, :], kn[None, :], np.exp(U[:, j_first : j_first + 1]))
-            return K
-
+        profiles = self._profiles(pb, b, in_w, iw)
         Q, sims = None, 0
         if pb.correct:  # the start-state correction, one basis for every candidate, at the start level
-            start = math.log(pb.known[-1]) if known_ok[-1] else math.log(cfg.ce.D_mean)
-            Q, sims = pb.start_basis(np.full(s_model.size, math.exp(start)) if fresh else profiles(b.mean[None])[0],
-                                     w, 1.0)
+            start = math.log(pb.known[-1]) if np.isfinite(pb.known[-1]) else math.log(cfg.ce.D_mean)
+            k0 = np.full(pb.s_model.size, math.exp(start)) if fresh else profiles(b.mean[None])[0]
+            Q, sims = pb.start_basis(k0, w, 1.0)
 
         def residuals(U: np.ndarray, model=pb.lin) -> np.ndarray:
             R = (pb.simulate(profiles(U), model) - pb.target[None, :]) * w[None, :]
             return R if Q is None else initial_state.project_out(R, Q)
 
-        if fresh:  # nothing behind or ahead is known yet: the best uniform level, from one batch
-            levels = math.log(cfg.ce.D_mean) + np.linspace(math.log(0.25), math.log(4.0), sl.start_levels)
-            if known_ok[-1]:
-                levels = np.append(levels, math.log(pb.known[-1]))
-            R = residuals(np.repeat(levels[:, None], n_w, axis=1))
-            sims += levels.size
-            b.mean = np.full(n_w, levels[int(np.argmin(np.sum(R**2, axis=1)))])
-        # the regulariser's tie to the last final sleeper (this run's, or what came before it)
-        anchor_s = b.lo - 1
-        anchor, anchor_var, a_sens = None, 0.0, np.zeros(N_THETA)
-        if anchor_s in self.anchor:
-            anchor, anchor_var, a_sens = self.anchor[anchor_s]
-        elif s0 <= anchor_s < first_fit and known_ok[anchor_s - s0]:
-            anchor = math.log(pb.known[anchor_s - s0])
-        cols = b.index(s_model[max(ph.known - self._behind(cfg), 0):])
-        cols = cols[cols >= 0]
+        if fresh:
+            sims += self._start_level(pb, b, residuals)
+        anchor, anchor_var, a_sens = self._anchor(pb, b)
+        cols = b.index(pb.s_model[max(ph.known - self._behind(cfg), 0):])
         grid = np.logspace(math.log10(sl.lambda_min), math.log10(sl.lambda_max), sl.lambda_count)
         out = sleepers.fit(residuals, b.mean.copy(), pb.n_obj, anchor, anchor_var, sl.penalty, sl.huber_delta,
                            sl.discrepancy, grid, sl.max_iterations, sl.step_tol, sl.fd_step,
@@ -159,43 +128,109 @@ class SleepersSolver:
                            # Jacobian nearly cancels the vehicle's: on the one-step model its
                            # curvature in the carriage mass came out 25 % low
                            exact_posterior=collect_vehicle,
-                           prior=(b.Lam, b.eta) if b.Lam.size else None, cols=cols, deadline=pb.deadline,
+                           prior=(b.Lam, b.eta) if b.Lam.size else None, cols=cols[cols >= 0], deadline=pb.deadline,
                            dof=sl.discrepancy_dof, removed=0 if Q is None else int(Q.shape[1]))
         best_k = profiles(out.u[None, :])[0]
         J_theta, sims_theta = self._theta_jacobian(pb, best_k, w, Q, in_w, collect_vehicle)
         sims += sims_theta + out.simulations
-        # the window's sensitivity to theta: this phase's data, the belief's, and the anchor's
-        H_inv = np.linalg.pinv(out.precision)
-        S = -H_inv @ (out.jac.T @ J_theta + b.B) + np.outer(out.anchor_sensitivity, a_sens)
-        self.var = (sl.std_inflation**2 * np.maximum(np.diag(out.cov), 0.0)
-                    + sl.vehicle_uncertainty**2 * np.sum(S[:, :-1] ** 2, axis=1) + sl.model_error**2 * S[:, -1] ** 2)
-        self.sens, self.cov_diag = S, np.maximum(np.diag(out.cov), 0.0)
+        self._published_variance(out, J_theta, b, a_sens, sl)
         evidence = None
         if sl.vehicle_uncertainty > 0 or sl.model_error > 0 or collect_vehicle:
             evidence = calibration.phase_evidence(out, J_theta, pb.n_obj, float(ph.window_extra + ph.kept) / ph.kept)
-        # what this phase's data say enters the belief: the samples over its kept sleepers only, as
-        # the next phase's window begins where they end
-        nk = pb.kept_samples
-        b.add(*data_factor(out.jac[:nk], out.residual[:nk], out.u, J_theta[:nk], N_THETA))
-        b.mean = out.u.copy()
-        fitted = s_model[ph.known:]
-        self.posterior = ({int(s): int(i) for i, s in enumerate(fitted)}, out.u[b.index(fitted)].copy(),
-                          out.cov[np.ix_(b.index(fitted), b.index(fitted))].copy())
-        stddev = np.full(s_model.size, np.nan)
+        stddev = np.full(pb.s_model.size, np.nan)
         stddev[in_w] = np.exp(out.u[iw]) * np.sqrt(self.var[iw])
-        # the sleepers kept `lag` phases ago are final
-        final_end = first_fit + ph.kept - lag * ph.kept
-        final = self._final(b.lo, max(final_end - b.lo, 0))
-        b.marginalise(final_end)
-        drop = len(final)
-        self.var, self.sens, self.cov_diag = self.var[drop:], self.sens[drop:], self.cov_diag[drop:]
+        final = self._absorb(pb, out, J_theta, lag)
         notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / pb.n_obj:.2f} noise energies "
-                 f"(target {sl.discrepancy:g})"]
+                 f"(target {out.target / max(pb.n_obj, 1.0):.2f})"]
         complete = not (pb.deadline is not None and pb.time_left() < 0)
         if not complete:
             notes.append(f"deadline: stopped after {out.iterations} of at most {sl.max_iterations} iterations")
         return Solution(best_k, stddev, out.misfit * pb.sigma2, out.iterations, sims, notes, out.u.copy(),
                         final, evidence, complete)
+
+    def _open(self, pb: PhaseProblem) -> tuple[TrackBelief, bool]:
+        """The window for this phase: the belief carried on to this phase's look-ahead, or a new one
+        from its first fitted sleeper."""
+        ph = pb.cfg.phases
+        s0 = int(pb.s_model[0])
+        first_fit = s0 + ph.known
+        if self.belief is not None and self._kept_end != first_fit:
+            raise RuntimeError("the sleepers solver's belief does not end where this phase starts")
+        fresh = self.belief is None
+        if fresh:
+            self.belief = TrackBelief.empty(first_fit, N_THETA)
+        self.belief.extend(s0 + ph.model_sleepers)
+        self._kept_end = first_fit + ph.kept
+        return self.belief, fresh
+
+    @staticmethod
+    def _profiles(pb: PhaseProblem, b: TrackBelief, in_w: np.ndarray, iw: np.ndarray):
+        """Window rows of ln k -> the model's stiffness rows: the final sleepers behind the window
+        at their values (none known yet, in a run's first phase: the first fitted sleeper's)."""
+        out = np.flatnonzero(~in_w)
+        known_ok = np.isfinite(pb.known)
+        j_first = int(b.index(pb.s_model[pb.cfg.phases.known]))
+
+        def profiles(U: np.ndarray) -> np.ndarray:
+            K = np.empty((U.shape[0], pb.s_model.size))
+            K[:, in_w] = np.exp(U[:, iw])
+            if out.size:
+                kn = pb.known[out]
+                K[:, out] = np.where(known_ok[out][None, :], kn[None, :], np.exp(U[:, j_first : j_first + 1]))
+            return K
+
+        return profiles
+
+    @staticmethod
+    def _start_level(pb: PhaseProblem, b: TrackBelief, residuals) -> int:
+        """Nothing behind or ahead is known yet: the best uniform level, from one batch."""
+        sl = pb.cfg.sleepers
+        levels = math.log(pb.cfg.ce.D_mean) + np.linspace(math.log(0.25), math.log(4.0), sl.start_levels)
+        if np.isfinite(pb.known[-1]):
+            levels = np.append(levels, math.log(pb.known[-1]))
+        R = residuals(np.repeat(levels[:, None], b.mean.size, axis=1))
+        b.mean = np.full(b.mean.size, levels[int(np.argmin(np.sum(R**2, axis=1)))])
+        return int(levels.size)
+
+    def _anchor(self, pb: PhaseProblem, b: TrackBelief) -> tuple[float | None, float, np.ndarray]:
+        """The regulariser's tie to the last final sleeper (this run's, or what came before it):
+        its ln k, variance and sensitivity to theta."""
+        s0, first_fit = int(pb.s_model[0]), int(pb.s_model[pb.cfg.phases.known])
+        anchor_s = b.lo - 1
+        if anchor_s in self.anchor:
+            return self.anchor[anchor_s]
+        if s0 <= anchor_s < first_fit and np.isfinite(pb.known[anchor_s - s0]):
+            return math.log(pb.known[anchor_s - s0]), 0.0, np.zeros(N_THETA)
+        return None, 0.0, np.zeros(N_THETA)
+
+    def _published_variance(self, out: sleepers.SleeperFit, J_theta: np.ndarray, b: TrackBelief,
+                            a_sens: np.ndarray, sl) -> None:
+        """The window's sensitivity to theta (this phase's data, the belief's, the anchor's) and the
+        published variance of ln k: the posterior's, the vehicle's and the ripple's terms."""
+        H_inv = np.linalg.pinv(out.precision)
+        S = -H_inv @ (out.jac.T @ J_theta + b.B) + np.outer(out.anchor_sensitivity, a_sens)
+        self.cov_diag = np.maximum(np.diag(out.cov), 0.0)
+        self.var = (sl.std_inflation**2 * self.cov_diag
+                    + sl.vehicle_uncertainty**2 * np.sum(S[:, :-1] ** 2, axis=1) + sl.model_error**2 * S[:, -1] ** 2)
+        self.sens = S
+
+    def _absorb(self, pb: PhaseProblem, out: sleepers.SleeperFit, J_theta: np.ndarray, lag: int) -> Final:
+        """What this phase's data say enters the belief (the samples over its kept sleepers only, as
+        the next phase's window begins where they end); the sleepers kept ``lag`` phases ago are
+        final and leave the window."""
+        ph, b = pb.cfg.phases, self.belief
+        nk = pb.kept_samples
+        b.add(*data_factor(out.jac[:nk], out.residual[:nk], out.u, J_theta[:nk], N_THETA))
+        b.mean = out.u.copy()
+        fitted = b.index(pb.s_model[ph.known:])
+        self.posterior = ({int(s): int(i) for i, s in enumerate(pb.s_model[ph.known:])}, out.u[fitted].copy(),
+                          out.cov[np.ix_(fitted, fitted)].copy())
+        final_end = int(pb.s_model[ph.known]) + ph.kept - lag * ph.kept
+        final = self._final(b.lo, max(final_end - b.lo, 0))
+        b.marginalise(final_end)
+        drop = len(final)
+        self.var, self.sens, self.cov_diag = self.var[drop:], self.sens[drop:], self.cov_diag[drop:]
+        return final
 
     @staticmethod
     def _behind(cfg) -> int:
