@@ -78,6 +78,7 @@ tsma_node:
       huber_delta: 0.05  # Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)
       discrepancy: 1.0  # target data misfit in expected noise energies (discrepancy principle)
       discrepancy_dof: true  # aim the misfit at (n - p) noise variances, p the fit's effective parameters
+      trusted_misfit: 1.2  # a carried state is trusted (not corrected) only below this misfit, in noise energies
       lambda_min: 0.0001  # smallest regularisation weight tried, relative to mean diag(J^T J)
       lambda_max: 10.0  # largest regularisation weight tried, relative to mean diag(J^T J)
       lambda_count: 11  # regularisation weights tried per Gauss-Newton iteration (one batch)

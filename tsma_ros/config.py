@@ -189,6 +189,12 @@ class Sleepers:
     # ... less the dimensions the fit takes up: (n - p) sigma^2, p the effective number of
     # parameters at each lam (docs/method.md, "The discrepancy's degrees of freedom"); False: n sigma^2
     discrepancy_dof: bool = True
+    # The next phase trusts the state this phase carries (no start-state correction) only if this
+    # phase's misfit is within this many noise energies: a sleepers fit meets its noise, so one
+    # that does not has the wrong state or track behind it. (CE's is ce.retry_factor, 3: the
+    # template rarely meets its noise.) Measured: the full bogie with the sensor at the frame
+    # centre 4.64 / 11.28 / 3.22 % -> 2.26 / 4.20 / 1.65 % on field-like 7, 13, 14 (at 3).
+    trusted_misfit: float = 1.2
     lambda_min: float = 1.0e-4  # range of lam tried per iteration, relative to mean diag(J^T J)
     lambda_max: float = 10.0
     lambda_count: int = 11
@@ -341,7 +347,8 @@ def validate(cfg: Config) -> None:
     sl = cfg.sleepers
     if sl.penalty not in ("huber", "tv", "quadratic"):
         raise ConfigError(f"sleepers.penalty must be huber, tv or quadratic, got '{sl.penalty}'")
-    for name in ("huber_delta", "discrepancy", "lambda_min", "lambda_max", "lambda_count", "max_iterations",
+    for name in ("huber_delta", "discrepancy", "trusted_misfit", "lambda_min", "lambda_max", "lambda_count",
+                 "max_iterations",
                  "step_tol", "fd_step", "start_levels", "std_inflation"):
         if not getattr(sl, name) > 0:
             raise ConfigError(f"sleepers.{name} must be > 0, got {getattr(sl, name)}")

@@ -60,6 +60,7 @@ DESCRIPTIONS = {
     "sleepers.huber_delta": "Huber corner in ln k difference: larger jumps are penalised linearly (edges kept)",
     "sleepers.discrepancy": "target data misfit in expected noise energies (discrepancy principle)",
     "sleepers.discrepancy_dof": "aim the misfit at (n - p) noise variances, p the fit's effective parameters",
+    "sleepers.trusted_misfit": "a carried state is trusted (not corrected) only below this misfit, in noise energies",
     "sleepers.lambda_min": "smallest regularisation weight tried, relative to mean diag(J^T J)",
     "sleepers.lambda_max": "largest regularisation weight tried, relative to mean diag(J^T J)",
     "sleepers.lambda_count": "regularisation weights tried per Gauss-Newton iteration (one batch)",

@@ -275,8 +275,11 @@ class PhaseStepper:
             sims += len(pb.modes()) + 1
         if grid_note is not None:
             notes.append(grid_note)
-        # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path
-        self._fitted_to_noise = objective_value <= cfg.ce.retry_factor * floor
+        # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path; and
+        # only then is the state it carries trusted without a correction. The sleepers solver fits to
+        # its noise, so a misfit above sleepers.trusted_misfit says its state is suspect too.
+        trust = cfg.sleepers.trusted_misfit if self.solver == "sleepers" else cfg.ce.retry_factor
+        self._fitted_to_noise = objective_value <= trust * floor
         run = simulation.simulate(best_k, x_local[: sp.j_win1 - j_state], cfg, state)
         self._carry(run.state, sp_global)
         kept = slice(ph.known, ph.known + ph.kept)
