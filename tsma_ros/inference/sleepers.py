@@ -159,7 +159,6 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         lam_grid = np.logspace(-4.0, 1.0, 11)
     target = tau * n_data
     u = np.asarray(u0, dtype=float).copy()
-    eye = np.eye(n)
 
     sims, iterations = 0, 0
     lam = float("nan")
@@ -188,50 +187,21 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         J_sol, r_sol = J, r
         sims += per_iteration
         misfit = float(r @ r)
-        d = Dm @ u - c
-        w = penalty_weights(d, penalty, delta)
-        JtJ = J.T @ J
-        scale = max(float(np.mean(np.diag(JtJ)[cols_i])), 1e-300)
-        G = Dm.T @ (w[:, None] * Dm)
-        g_data = J.T @ r + Lp @ u - ep
-        g_reg = Dm.T @ (w * d)
-        cands, targets = [], []
-        grid = lam_grid
-        if np.isfinite(lam) and lam_grid.size > 5:
-            # once lam has been chosen, the next iterations try its neighbours within a factor 10
-            # (where the choice moves between iterations): half the candidates to simulate
-            near = np.abs(np.log10(lam_grid * scale / lam)) <= 1.5 + 1e-9
-            grid = lam_grid[near] if near.sum() >= 3 else lam_grid
-        for rel in grid:
-            lm = rel * scale
-            A = JtJ + Lp + lm * G + 1e-12 * scale * eye
-            try:
-                step = np.linalg.solve(A, -(g_data + lm * g_reg))
-                # the data's effective number of parameters at this lam: the trace of the influence
-                # matrix J A^-1 J^T. A fit with p of them leaves (n - p) sigma^2 of the noise in
-                # its residuals, not n sigma^2: aimed at n, the discrepancy principle oversmooths
-                p_eff = float(np.trace(np.linalg.solve(A, JtJ))) if dof else 0.0
-            except np.linalg.LinAlgError:
-                continue
-            # a log-stiffness step beyond +/-1 (a factor 2.7) per iteration is the linearisation
-            # speaking, not the data: shorten it
-            step *= min(1.0, 1.0 / max(np.max(np.abs(step)), 1e-300))
-            cands.append((lm, u + step))
-            targets.append(tau * max(n_data - (removed + p_eff if dof else 0.0), 0.5 * n_data))
-        U = np.array([cu for _, cu in cands])
+        lams, U, targets = _candidates(u, r, J, Dm, c, penalty, delta, (Lp, ep), cols_i, lam_grid, lam, tau,
+                                       n_data, removed, dof)
         Rc = residuals_batch(U) + shift
         sims += U.shape[0]
         mis = np.sum(Rc**2, axis=1)
         # the largest lam that meets its target; if none does (the noise estimate is a few percent
         # low, or the model cannot follow), the largest lam within 1 % of the best fit, so that a
         # target just out of reach does not throw the smoothing away
-        ok = np.flatnonzero(mis <= np.maximum(np.array(targets), 1.01 * float(np.min(mis))))
-        pick = int(ok[np.argmax([cands[i][0] for i in ok])])
-        target = targets[pick]
+        ok = np.flatnonzero(mis <= np.maximum(targets, 1.01 * float(np.min(mis))))
+        pick = int(ok[np.argmax(lams[ok])])
+        target = float(targets[pick])
         if mis[pick] >= misfit and misfit_prev <= misfit * (1 + 1e-9) and misfit > target:
             settled = True
             break  # no candidate fits better than where we stand: converged as far as the data allow
-        lam_prev, lam, u_new = lam, cands[pick][0], cands[pick][1]
+        lam_prev, lam, u_new = lam, float(lams[pick]), U[pick]
         moved = float(np.max(np.abs(u_new - u)))
         u, misfit_prev = u_new, float(mis[pick])
         r_sol = Rc[pick]  # the residuals at the new u (the model's own, by the defect correction)
@@ -253,11 +223,63 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     else:
         r, J, _ = linearised(u)
         sims += per_iteration
-    w = penalty_weights(Dm @ u - c, penalty, delta)
-    data_weight = max(float(np.mean(np.sum(J[:, cols_i] ** 2, axis=0))), 1e-300)
+    return _posterior(u, r, J, Dm, c, penalty, delta, Lp, cols_i, lam, lam_grid, anchor, anchor_var, target,
+                      iterations, sims)
+
+
+def _candidates(u: np.ndarray, r: np.ndarray, J: np.ndarray, Dm: np.ndarray, c: np.ndarray, penalty: str,
+                delta: float, prior: tuple[np.ndarray, np.ndarray], cols: np.ndarray, lam_grid: np.ndarray,
+                lam: float, tau: float, n_data: float, removed: int, dof: bool
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One Gauss-Newton step from u for each lam tried: the lams (absolute), the candidates (P, n)
+    and each one's discrepancy target."""
+    Lp, ep = prior
+    n = u.size
+    d = Dm @ u - c
+    w = penalty_weights(d, penalty, delta)
+    JtJ = J.T @ J
+    scale = max(float(np.mean(np.diag(JtJ)[cols])), 1e-300)
+    G = Dm.T @ (w[:, None] * Dm)
+    g_data = J.T @ r + Lp @ u - ep
+    g_reg = Dm.T @ (w * d)
+    grid = lam_grid
+    if np.isfinite(lam) and lam_grid.size > 5:
+        # once lam has been chosen, the next iterations try its neighbours within 1.5 decades
+        # (where the choice moves between iterations): fewer candidates to simulate
+        near = np.abs(np.log10(lam_grid * scale / lam)) <= 1.5 + 1e-9
+        grid = lam_grid[near] if near.sum() >= 3 else lam_grid
+    lams, cands, targets = [], [], []
+    for rel in grid:
+        lm = rel * scale
+        A = JtJ + Lp + lm * G + 1e-12 * scale * np.eye(n)
+        try:
+            step = np.linalg.solve(A, -(g_data + lm * g_reg))
+            # the data's effective number of parameters at this lam: the trace of the influence
+            # matrix J A^-1 J^T. A fit with p of them leaves (n - p) sigma^2 of the noise in its
+            # residuals, not n sigma^2: aimed at n, the discrepancy principle oversmooths
+            p_eff = float(np.trace(np.linalg.solve(A, JtJ))) if dof else 0.0
+        except np.linalg.LinAlgError:
+            continue
+        # a log-stiffness step beyond +/-1 (a factor 2.7) per iteration is the linearisation
+        # speaking, not the data: shorten it
+        step *= min(1.0, 1.0 / max(np.max(np.abs(step)), 1e-300))
+        lams.append(lm)
+        cands.append(u + step)
+        targets.append(tau * max(n_data - (removed + p_eff if dof else 0.0), 0.5 * n_data))
+    return np.array(lams), np.array(cands), np.array(targets)
+
+
+def _posterior(u: np.ndarray, r: np.ndarray, J: np.ndarray, Dm: np.ndarray, c: np.ndarray, penalty: str,
+               delta: float, Lp: np.ndarray, cols: np.ndarray, lam: float, lam_grid: np.ndarray,
+               anchor: float | None, anchor_var: float, target: float, iterations: int, sims: int) -> SleeperFit:
+    """The Gauss-Newton posterior at the solution u, with the lam chosen there (and the anchor's
+    variance propagated through du*/d(anchor))."""
+    n = u.size
+    d = Dm @ u - c
+    w = penalty_weights(d, penalty, delta)
+    data_weight = max(float(np.mean(np.sum(J[:, cols] ** 2, axis=0))), 1e-300)
     if not np.isfinite(lam):
         lam = float(lam_grid[len(lam_grid) // 2] * data_weight)
-    lam_relative = lam / data_weight
     H = J.T @ J + Lp + lam * Dm.T @ (w[:, None] * Dm)
     cov = np.linalg.pinv(H)
     sens = np.zeros(n)
@@ -267,7 +289,6 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         sens = cov @ (lam * Dm.T @ (w * e0))
         if anchor_var > 0:
             cov = cov + anchor_var * np.outer(sens, sens)
-    pen = lam * penalty_value(Dm @ u - c, penalty, delta)
-    d = Dm @ u - c
-    return SleeperFit(u, cov, float(r @ r), target, lam, lam_relative, iterations, sims, J, H, sens, r, pen,
+    pen = lam * penalty_value(d, penalty, delta)
+    return SleeperFit(u, cov, float(r @ r), target, lam, lam / data_weight, iterations, sims, J, H, sens, r, pen,
                       Dm.T @ (w[:, None] * Dm), Dm.T @ (w * d))
