@@ -146,3 +146,33 @@ def test_the_discrepancy_target_is_less_the_fits_effective_parameters():
     plain = sleepers.fit(lambda U: U @ A.T - y[None, :], np.zeros(m), n, penalty="quadratic", lam_grid=rel,
                          max_iterations=3, dof=False, removed=4, tau=0.9)
     assert plain.target == 0.9 * n
+
+
+def test_the_node_publishes_the_smoothers_last_sleepers_when_it_stops(tmp_path):
+    """Live, with lag 1: every sleeper is published once, and those the smoother still held when
+    the node stopped are published then, as offline at the end of the bag."""
+    from tsma_ros import synthetic
+    from tsma_ros.config import GRAVITY
+    from tsma_ros.live import LiveInference, LiveInput
+
+    cfg = make_config({"phases": {"lag": 1, "deadline": False}})
+    prof = dip_profile(n=110, centre=60.0)
+    drive = synthetic.simulate_drive(prof, make_config(), 120.0, 0.03, 0)
+    synthetic.write_bag(drive, prof, tmp_path / "bag", cfg.integrator.dt)
+    got = []
+    live = LiveInference(cfg, None, solver="sleepers", on_result=lambda r, m: got.append(r), degrade_at=0)
+    inp = LiveInput(new_run_after_s=cfg.phases.new_run_after_s)
+    speed = np.broadcast_to(np.asarray(drive.speed, dtype=float), drive.chainage.shape)
+    for i in range(drive.chainage.size):
+        t = synthetic.T0_NS + i * 1_000_000
+        inp.add_imu(t, GRAVITY - float(drive.measured_acc[i]))
+        if i % 20 == 0:
+            inp.add_odom(t, float(drive.chainage[i]), float(speed[i]))
+    live.poll(inp)
+    assert live.wait_idle(120)
+    live.stop()
+    live_c = np.concatenate([r.chainage for r in got])
+    assert got[-1].reason.startswith("end of data") and got[-1].chainage.size == cfg.phases.kept
+    replay(tmp_path / "bag", tmp_path / "offline", cfg, solver="sleepers", progress=False)
+    off_c = np.array([float(r["chainage_m"]) for r in _rows(tmp_path / "offline" / "profile.csv")])
+    np.testing.assert_allclose(live_c, off_c, atol=5e-4)

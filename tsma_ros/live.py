@@ -308,10 +308,21 @@ class LiveInference:
                     self._cv.notify_all()
 
     def _record(self, r: PhaseResult, t_ns: int | None) -> None:
+        self._deliver(r, lambda: self.pipeline.record(r, t_ns or 0))
+
+    def _finish(self, t_ns: int) -> None:
+        """The smoother's sleepers not yet final are recorded and published as they stand."""
+        r = self.pipeline.final_result()
+        if r is not None:
+            self._deliver(r, lambda: self.pipeline.record_final(r, t_ns))
+
+    def _deliver(self, r: PhaseResult, write: Callable[[], tuple[dict, dict] | None]) -> None:
+        """Record a result with ``write`` and publish it; a disk that cannot be written is reported
+        and the result is published all the same."""
         with self._record_lock:
             msgs = None
             try:
-                msgs = self.pipeline.record(r, t_ns or 0)
+                msgs = write()
                 self.output_error = None
             except OSError as exc:  # disk full or unwritable: report it, keep inferring and publishing
                 self.output_error = f"cannot write outputs: {exc.strerror or exc}"
@@ -354,23 +365,3 @@ class LiveInference:
             self._record(self._dropped_result(sp, "node shut down before this phase was inferred"), None)
         self._finish(self._last_t_ns)
 
-    def _finish(self, t_ns: int) -> None:
-        """The smoother's sleepers not yet final are recorded and published as they stand."""
-        with self._record_lock:
-            msgs = None
-            try:
-                r, msgs = self.pipeline.finish(t_ns)
-            except OSError as exc:
-                self.output_error = f"cannot write outputs: {exc.strerror or exc}"
-                return
-            if r is None:
-                return
-            self._published.add(r)
-            if msgs is None:
-                msgs = (messages.stiffness_array(r.chainage, r.stiffness, r.stddev),
-                        messages.stiffness_array(*self._published.arrays()))
-        if self.on_result is not None:
-            try:
-                self.on_result(r, msgs)
-            except Exception as exc:
-                self.output_error = f"publishing failed: {exc}"

@@ -181,17 +181,24 @@ class Pipeline:
     def finish(self, time_ns: int) -> tuple[PhaseResult | None, tuple[dict, dict] | None]:
         """The data end (or the node stops): the sleepers the smoother still holds are final as they
         stand, and recorded like a phase's (no row in phases.csv: no phase was solved)."""
+        r = self.final_result()
+        return r, (self.record_final(r, time_ns) if r is not None else None)
+
+    def final_result(self) -> PhaseResult | None:
+        """The smoother's pending sleepers as a result of their own (None if there are none)."""
         final = self.stepper.flush()
         if len(final) == 0:
-            return None, None
+            return None
         tr = self.cfg.track
         c = tr.chainage(final.sleeper)
-        r = PhaseResult(max(self.number - 1, 0), float(c[0]), float(c[-1] + tr.sleeper_spacing), "inferred",
-                        "end of data: the smoother's last sleepers, final as they stand",
-                        chainage=c, stiffness=final.stiffness, stddev=final.stddev)
         self.summary.sleepers += int(final.stiffness.size)
-        msgs = self.out.sleepers_done(c, final.stiffness, final.stddev, time_ns) if self.out is not None else None
-        return r, msgs
+        return PhaseResult(max(self.number - 1, 0), float(c[0]), float(c[-1] + tr.sleeper_spacing), "inferred",
+                           "end of data: the smoother's last sleepers, final as they stand",
+                           chainage=c, stiffness=final.stiffness, stddev=final.stddev)
+
+    def record_final(self, r: PhaseResult, time_ns: int) -> tuple[dict, dict] | None:
+        """Write the result of ``final_result`` to the output folder."""
+        return self.out.sleepers_done(r.chainage, r.stiffness, r.stddev, time_ns) if self.out is not None else None
 
     def score(self, truth: np.ndarray | None) -> None:
         """E_RSS and relative RMS over the inferred sleepers, when the truth is known."""
