@@ -118,7 +118,6 @@ class PhaseStepper:
         self._sleepers = SleepersSolver()
         # sleepers: also compute each phase's vehicle evidence when the vehicle terms are off (calibration)
         self.collect_vehicle = False
-        self._evidence: calibration.VehicleEvidence | None = None
         self._lin: tuple[Config, Config] | None = None  # (the config, its linearisation model)
 
     @property
@@ -257,17 +256,12 @@ class PhaseStepper:
         pb = PhaseProblem(cfg, self.lin_cfg, s_model, known, x_local, target, mask, state, sigma2, correct,
                           sp.j_win1 - j_state - 1, deadline)
         floor = pb.floor
-        self._evidence = None
-        final = None
         if self.solver == "sleepers":
             sol = self._sleepers.solve(pb, ph.lag, self.collect_vehicle)
-            best_k, stddev, objective_value, gens, sims, notes, params = (
-                sol.k, sol.stddev, sol.objective, sol.iterations, sol.simulations, sol.notes, sol.params)
-            final, self._evidence = sol.final, sol.evidence
         else:
             sol = self._template.solve(sp, pb, self.solver, self._fitted_to_noise)
-            best_k, stddev, objective_value, gens, sims, notes, params = (
-                sol.k, sol.stddev, sol.objective, sol.iterations, sol.simulations, sol.notes, sol.params)
+        best_k, stddev, objective_value, gens, sims, notes, params, final = (
+            sol.k, sol.stddev, sol.objective, sol.iterations, sol.simulations, sol.notes, sol.params, sol.final)
         if correct:
             # the winner's own exact correction (the search used one basis for all candidates)
             state, objective_value, note = pb.corrected_state(best_k)
@@ -307,7 +301,7 @@ class PhaseStepper:
         res.speed = float(np.mean(meas.speed[j_state : sp.j_obj1]))
         res.length_m = ph.kept * cfg.track.sleeper_spacing
         res.reason = "; ".join(notes)
-        res.vehicle_evidence = self._evidence
+        res.vehicle_evidence = sol.evidence
 
     def _grid_track(self, s0: int, raw: float) -> float:
         """The sleeper grid's offset at this phase from every estimate of the run so far: a robust

@@ -56,7 +56,6 @@ class Solution:
     params: np.ndarray
     final: Final | None = None  # the sleepers this phase made final (None: its kept sleepers)
     evidence: calibration.VehicleEvidence | None = None
-    complete: bool = True  # False when the deadline cut the fit short
 
 
 class SleepersSolver:
@@ -142,11 +141,10 @@ class SleepersSolver:
         final = self._absorb(pb, out, J_theta, lag)
         notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / pb.n_obj:.2f} noise energies "
                  f"(target {out.target / max(pb.n_obj, 1.0):.2f})"]
-        complete = not (pb.deadline is not None and pb.time_left() < 0)
-        if not complete:
+        if pb.time_left() < 0:  # the deadline cut the fit short
             notes.append(f"deadline: stopped after {out.iterations} of at most {sl.max_iterations} iterations")
         return Solution(best_k, stddev, out.misfit * pb.sigma2, out.iterations, sims, notes, out.u.copy(),
-                        final, evidence, complete)
+                        final, evidence)
 
     def _open(self, pb: PhaseProblem) -> tuple[TrackBelief, bool]:
         """The window for this phase: the belief carried on to this phase's look-ahead, or a new one

@@ -149,7 +149,6 @@ class TemplateSolver:
             else:
                 flat.simulations = sims
                 self._last_params, self._last_s0, self.baseline, self.anchor = state_after_flat
-        flat.complete = not cross_entropy.past(pb.deadline)
         return flat
 
     def _carried_change(self, sp: PhaseSpec) -> np.ndarray | None:
