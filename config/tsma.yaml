@@ -43,6 +43,8 @@ tsma_node:
       pad_stiffness: 600000000.0  # two_layer: railpad stiffness of one sleeper's two rail seats together, N/m
       pad_damping: 50000.0  # two_layer: railpad damping of one sleeper's two rail seats together, Ns/m
       sleeper_mass: 300.0  # two_layer: mass of one sleeper, kg
+      irregularity: "auto"  # the rail's unevenness: auto (its amplitude read from the data), none, low or high (the German track spectra)
+      irregularity_scale: 1.0  # the unevenness's amplitude relative to its spectrum's (auto: where the data cannot tell it)
     integrator:
       dt: 0.001  # sample period of the model's output, s (the IMU grid)
       substeps: 2  # integration steps per sample

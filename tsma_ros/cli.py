@@ -6,6 +6,7 @@ User mistakes end with one line on stderr and exit status 2; internal errors wit
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import sys
 from pathlib import Path
@@ -47,6 +48,12 @@ def _prepare_out(path: Path, force: bool) -> None:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from . import profiles, synthetic
 
+    if args.noise is not None and args.noise_abs is not None:
+        raise UsageError("give --noise (a fraction of the signal) or --noise-abs (m/s^2 RMS), not both")
+    if args.noise_abs is not None and not (math.isfinite(args.noise_abs) and args.noise_abs > 0):
+        raise UsageError(f"--noise-abs must be a positive m/s^2 RMS, got {args.noise_abs:g}")
+    noise = 0.0 if args.noise_abs is not None else (0.03 if args.noise is None else args.noise)
+
     cfg = load_config(args.config)
     vehicle = {}
     if args.vehicle is not None:
@@ -66,9 +73,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     wb = cfg.vehicle.wheelbase if cfg.vehicle.model == "bogie" else 0.0
     irr = irregularity.resolve(args.irregularity, float(prof.chainage[0]) - wb - 1.0, float(prof.chainage[-1]) + 1.0,
                                seed=args.irregularity_seed)
-    drive = synthetic.simulate_drive(prof, cfg, args.speed_kmh, args.noise, args.seed, args.start_m, args.end_m,
+    drive = synthetic.simulate_drive(prof, cfg, args.speed_kmh, noise, args.seed, args.start_m, args.end_m,
                                      progress=not args.quiet, fidelity=args.fidelity,
-                                     irregularity=irr if irr.chainage.size else None)
+                                     irregularity=irr if irr.chainage.size else None, noise_abs=args.noise_abs)
     synthetic.write_bag(drive, prof, out, cfg.integrator.dt, vehicle_id=args.vehicle_id)
     if args.plot:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
@@ -77,8 +84,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if irr.chainage.size:
         d1 = irregularity.band_passed(irr)
         rough = f", rail irregularity {args.irregularity} (D1 std {1e3 * float(np.std(d1)):.2f} mm)"
+    noise_text = f"{noise:g}" if args.noise_abs is None else f"{args.noise_abs:g} m/s^2 RMS"
     print(f"simulated {prof.name}: {drive.chainage[0]:.2f}-{drive.chainage[-1]:.2f} m at {args.speed_kmh:g} km/h, "
-          f"{drive.time_s.size} IMU samples, noise {args.noise:g}, {args.fidelity} fidelity{rough} -> {out}")
+          f"{drive.time_s.size} IMU samples, noise {noise_text}, {args.fidelity} fidelity{rough} -> {out}")
     return EXIT_OK
 
 
@@ -206,7 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="a synthetic drive as a rosbag2 bag")
     s.add_argument("--profile", default="idealised-140m", help="idealised-140m, field-like[-SEED] or a CSV file")
     s.add_argument("--speed-kmh", type=float, default=120.0)
-    s.add_argument("--noise", type=float, default=0.03, help="noise std as a fraction of the signal RMS")
+    s.add_argument("--noise", type=float, default=None, help="noise std as a fraction of the signal RMS (default 0.03)")
+    s.add_argument("--noise-abs", type=float, default=None,
+                   help="an accelerometer's noise floor instead, m/s^2 RMS (it does not grow with the signal)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True)
     s.add_argument("--start-m", type=float, default=None)

@@ -125,6 +125,14 @@ class Track:
     pad_stiffness: float = 600.0e6  # N/m, one sleeper's two rail seats together
     pad_damping: float = 50.0e3  # Ns/m, both rail seats
     sleeper_mass: float = 300.0  # kg, one sleeper
+    # The rail top's unevenness, a random input of the German track spectra's shape to every
+    # solver (inference/irregularity.py): its response is marginalised out of the fit, so uneven
+    # rail widens the sigma instead of being fitted as stiffness, and the level it rides on is
+    # estimated (geometry.csv). auto: the low-disturbance spectrum with its amplitude estimated from
+    # each phase's data (irregularity_scale is the amplitude kept where the data cannot tell it);
+    # low, high: that spectrum at irregularity_scale; none: smooth rail, the paper's assumption.
+    irregularity: str = "auto"
+    irregularity_scale: float = 1.0  # amplitude relative to the spectrum's (0.5: a good line)
 
     @property
     def EI(self) -> float:
@@ -143,6 +151,7 @@ class Track:
 
 
 TRACK_MODELS = ("two_layer", "single_layer")
+IRREGULARITY_MODELS = ("auto", "none", "low", "high")
 INTEGRATION_SCHEMES = ("wilson", "newmark")
 
 
@@ -379,6 +388,11 @@ def validate(cfg: Config) -> None:
     tr = cfg.track
     if tr.model not in TRACK_MODELS:
         raise ConfigError(f"track.model must be one of {', '.join(TRACK_MODELS)}, got '{tr.model}'")
+    if tr.irregularity not in IRREGULARITY_MODELS:
+        raise ConfigError(f"track.irregularity must be one of {', '.join(IRREGULARITY_MODELS)}, "
+                          f"got '{tr.irregularity}'")
+    if not (math.isfinite(tr.irregularity_scale) and tr.irregularity_scale > 0):
+        raise ConfigError(f"track.irregularity_scale must be positive and finite, got {tr.irregularity_scale}")
     for name in ("pad_stiffness", "sleeper_mass"):
         if not (math.isfinite(getattr(tr, name)) and getattr(tr, name) > 0):
             raise ConfigError(f"track.{name} must be positive and finite, got {getattr(tr, name)}")

@@ -60,18 +60,17 @@ def to_ros_array(msg: dict) -> Float64MultiArray:
     return out
 
 
-def soft_spots(c: np.ndarray, k: np.ndarray, fraction: float,
+def soft_spots(c: np.ndarray, k: np.ndarray, fraction: float, sd: np.ndarray | None = None,
                half_window: int = 15) -> list[tuple[float, float, float, float, float, int]]:
     """Zones of neighbouring sleepers below ``fraction`` of the median of the 2*half_window+1
-    sleepers around them, one per cause (a 5-sleeper soft spot is one warning, not five): (worst
+    sleepers around them, and significantly so under their sigma ``sd`` (trackmap/fusion.py,
+    SOFT_SPOT_Z), one per cause (a 5-sleeper soft spot is one warning, not five): (worst
     sleeper's chainage, its stiffness, its local median, start, end, sleepers)."""
-    from .trackmap.fusion import zones
+    from .trackmap.fusion import soft_spot_zones
 
-    med = np.array([np.median(k[max(0, i - half_window): i + half_window + 1]) for i in range(k.size)])
     out = []
-    for a, b in zones(k < fraction * med):
-        j = a + int(np.argmin(k[a: b + 1] / med[a: b + 1]))
-        out.append((float(c[j]), float(k[j]), float(med[j]), float(c[a]), float(c[b]), b - a + 1))
+    for a, b, j, ratio, _ in soft_spot_zones(k, sd, fraction, half_window):
+        out.append((float(c[j]), float(k[j]), float(k[j] / ratio), float(c[a]), float(c[b]), b - a + 1))
     return out
 
 
@@ -117,6 +116,9 @@ class TsmaNode(Node):
             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
         self.pub_profile = self.create_publisher(
             Float64MultiArray, "/tsma/profile",
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.pub_geometry = self.create_publisher(
+            Float64MultiArray, "/tsma/geometry",
             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(float(g("poll_period").value), self._poll)
@@ -188,6 +190,12 @@ class TsmaNode(Node):
     def _on_result(self, r: PhaseResult, msgs: tuple[dict, dict] | None) -> None:
         if r.status != "inferred":
             self.get_logger().warning(f"phase {r.index} ({r.start_m:.1f}-{r.end_m:.1f} m) {r.status}: {r.reason}")
+        geometry, self.out.last_geometry = self.out.last_geometry, None
+        if geometry is not None and self.context.ok():
+            try:
+                self.pub_geometry.publish(to_ros_array(geometry))
+            except RCLError as exc:
+                self.get_logger().warning(f"phase {r.index}: geometry not published: {exc}")
         if r.chainage.size == 0:
             return
         if self.map is not None:  # the files have the phase already; the map may fail on its own
@@ -197,7 +205,7 @@ class TsmaNode(Node):
         if msgs is not None:
             stiff, prof = msgs
             rows = np.asarray(prof["data"]).reshape(-1, 3)
-            self._spots = soft_spots(rows[:, 0], rows[:, 1], self.soft_fraction)
+            self._spots = soft_spots(rows[:, 0], rows[:, 1], self.soft_fraction, rows[:, 2])
             if not self.context.ok():
                 return  # shutting down: the phase is in the files, there is no one to publish to
             try:

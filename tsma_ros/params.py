@@ -40,6 +40,10 @@ DESCRIPTIONS = {
     "track.pad_stiffness": "two_layer: railpad stiffness of one sleeper's two rail seats together, N/m",
     "track.pad_damping": "two_layer: railpad damping of one sleeper's two rail seats together, Ns/m",
     "track.sleeper_mass": "two_layer: mass of one sleeper, kg",
+    "track.irregularity": "the rail's unevenness: auto (its amplitude read from the data), none, low or high (the "
+                          "German track spectra)",
+    "track.irregularity_scale": "the unevenness's amplitude relative to its spectrum's (auto: where the data cannot "
+                                "tell it)",
     "integrator.dt": "sample period of the model's output, s (the IMU grid)",
     "integrator.substeps": "integration steps per sample",
     "integrator.linearisation_substeps": ("steps per sample of the cheaper model the solvers linearise and screen "

@@ -12,6 +12,7 @@ matched model.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,9 +80,13 @@ def front_end(acc: np.ndarray, fs_in: float, fs_out: float) -> np.ndarray:
 def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float, seed: int,
                    start_m: float | None = None, end_m: float | None = None,
                    progress: bool = False, fidelity: str = "reference",
-                   irregularity: Irregularity | None = None) -> Drive:
+                   irregularity: Irregularity | None = None, noise_abs: float | None = None) -> Drive:
     """The vehicle crossing ``profile`` from ``start_m`` to ``end_m`` at constant speed, with its
-    wheels on the rail top's ``irregularity`` (chainage, level m positive down) if given."""
+    wheels on the rail top's ``irregularity`` (chainage, level m positive down) if given.
+
+    ``noise`` is a fraction of the signal's RMS; ``noise_abs`` (m/s^2 RMS), when given, replaces it:
+    an accelerometer's own noise floor, which does not grow with the signal (on uneven rail 3 % of
+    the signal is ten times a sensor's floor)."""
     c0, c1 = default_range(profile)
     lo, hi = float(profile.chainage[0]), float(profile.chainage[-1])
     start = c0 if start_m is None else start_m
@@ -96,6 +101,8 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
         raise ProfileError(f"--speed-kmh must be > 0, got {speed_kmh:g}")
     if not noise >= 0:
         raise ProfileError(f"--noise must be >= 0, got {noise:g}")
+    if noise_abs is not None and not (math.isfinite(noise_abs) and noise_abs > 0):
+        raise ProfileError(f"--noise-abs must be a positive m/s^2 RMS, got {noise_abs:g}")
     if fidelity not in FIDELITIES:
         raise ProfileError(f"fidelity must be one of {', '.join(FIDELITIES)}, got '{fidelity}'")
     v = speed_kmh / 3.6
@@ -139,7 +146,7 @@ def simulate_drive(profile: Profile, cfg: Config, speed_kmh: float, noise: float
         acc = front_end(acc, n / dt, 1.0 / dt)
         force, disp = force[::n], disp[::n]
     rng = np.random.default_rng(seed)
-    sigma = noise * np.sqrt(np.mean(acc**2))
+    sigma = noise * np.sqrt(np.mean(acc**2)) if noise_abs is None else noise_abs
     measured = acc + rng.normal(0.0, sigma, acc.size) if sigma > 0 else acc.copy()
     return Drive(np.arange(T + 1) * dt, x_local + profile.sleeper_offset, v, acc, measured, force, disp,
                  irregularity if irr is not None else None)
@@ -211,3 +218,16 @@ def plot_drive(drive: Drive, profile: Profile, path: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def loaded_level(profile: Profile, cfg: Config, irregularity: Irregularity | None, chainage: np.ndarray,
+                 fidelity: str = "reference") -> np.ndarray:
+    """The true loaded longitudinal level at ``chainage`` (m, positive down): the rail's own level
+    plus the rail top's static deflection under the leading wheelset's static load, on the true
+    support and the model of ``fidelity`` (what geometry.csv estimates)."""
+    from .inference.irregularity import static_deflection
+
+    sim_cfg = reference_config(cfg) if fidelity == "reference" else cfg
+    x = np.asarray(chainage, float) - profile.sleeper_offset
+    level = np.zeros(x.size) if irregularity is None else irregularity.at(chainage)
+    return level + static_deflection(profile.stiffness, x, sim_cfg)

@@ -60,7 +60,7 @@ def perturbed(state: np.ndarray, delta: np.ndarray, modes: tuple[tuple[int, int]
 
 
 def response(simulate: Callable[[np.ndarray], np.ndarray], state: np.ndarray,
-             weight: np.ndarray, modes: tuple[tuple[int, int], ...] = MODES) -> tuple[np.ndarray, np.ndarray]:
+             weight, modes: tuple[tuple[int, int], ...] = MODES) -> tuple[np.ndarray, np.ndarray]:
     """The acceleration from ``state`` (T,), and G (T, modes): the weighted acceleration's derivative
     in each correction.
 
@@ -71,7 +71,9 @@ def response(simulate: Callable[[np.ndarray], np.ndarray], state: np.ndarray,
     states = [state] + [perturbed(state, _STEP[row] * unit[i], modes) for i, (row, _) in enumerate(modes)]
     acc = simulate(np.stack(states))
     steps = np.array([_STEP[row] for row, _ in modes])
-    return acc[0], ((acc[1:] - acc[:1]) / steps[:, None]).T * weight[:, None]
+    D = (acc[1:] - acc[:1]) / steps[:, None]
+    # weight: per-sample weights (T,), or a Weight (problem.py) that also whitens
+    return acc[0], (weight(D) if callable(weight) else D * weight[None, :]).T
 
 
 # What a state error can plausibly be, per mode row: tens of micrometres and about a millimetre

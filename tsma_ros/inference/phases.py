@@ -26,6 +26,7 @@ from ..config import SOLVERS, Config
 from ..io.measurements import Measurements
 from ..model import simulation
 from . import calibration, metrics
+from .irregularity import RailLevel, RandomInput, refined
 from .problem import PhaseProblem
 from .solve_sleepers import Final, SleepersSolver
 from .solve_template import TemplateSolver
@@ -83,6 +84,8 @@ class PhaseResult:
     grid_shift_m: float = 0.0  # where the phase put the sleepers behind the odometry's grid, m
     score: float = float("nan")  # sleepers: misfit plus regulariser (noise energies)
     lam_relative: float = float("nan")  # sleepers: the smoothing weight it chose
+    # the loaded longitudinal level over the kept sleepers: rows (chainage m, level m, stddev m)
+    geometry: np.ndarray | None = None
 
 
 class PhaseError(RuntimeError):
@@ -138,6 +141,7 @@ class PhaseStepper:
         self._sleepers = SleepersSolver()
         # sleepers: also compute each phase's vehicle evidence when the vehicle terms are off (calibration)
         self.collect_vehicle = False
+        self._level = RailLevel(cfg)  # the rail's unevenness: the solvers' random input, its level
         self._lin: tuple[Config, Config] | None = None  # (the config, its linearisation model)
 
     @property
@@ -247,7 +251,7 @@ class PhaseStepper:
     # -- the grid trials ----------------------------------------------------------
     def _trying(self) -> bool:
         ph = self.cfg.phases
-        return (self.solver == "sleepers" and ph.sleeper_phase and ph.grid_trial_m > 0
+        return (self.solver == "sleepers" and ph.sleeper_phase and ph.grid_trial_m > 0 and not self._level.uneven
                 and self._forced_shift is None and self._trial_phases < ph.grid_trial_phases)
 
     def _trial_start(self) -> PhaseStepper | None:
@@ -312,54 +316,99 @@ class PhaseStepper:
         target = meas.acc[j_state + 1 : sp.j_obj1]
         mask = meas.valid[j_state + 1 : sp.j_obj1].astype(float)
         known = np.array([self.known.get(int(s), np.nan) for s in s_model[: ph.known]])
-        state = self._state if carried else None
+        # On uneven rail a phase starts at rest on each candidate support, not from the state the
+        # last fit carried: that state's rail sits on the last fit's sleepers, known there to tens of
+        # percent, and a fit started from it read them again from the start transient (the next
+        # phase's first sleeper came out at 5 % sigma, 150 % off). The bogie's motion at the start is
+        # the level's behind the window (its nodes there) and the start-state correction's.
+        state = self._state if carried and not self._level.uneven else None
+        carried = carried and state is not None
         sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt, taper=self.solver == "sleepers")
         # a noiseless signal would give sigma ~ 0 and a target no model reaches in floating point
         sigma2 = max(sigma2, 1e-8 * float(np.mean(target[mask > 0] ** 2)))
         x_odo, shift, refits = x_local, ph.grid_shift_m, 0
-        estimate = ph.sleeper_phase and self._forced_shift is None
+        held = shift if not self._grid_history else self._grid_history[-1][1]
+        # on rail the run has found uneven the grid stays where its estimates (or the odometry) put it
+        estimate = ph.sleeper_phase and self._forced_shift is None and not self._level.uneven
         if self._forced_shift is not None:  # a trial: its grid is given
             shift = self._forced_shift
             self._grid_history.append((float(sp.s0), shift))
         elif estimate:
             raw = self._sleeper_phase(x_local, target, mask, known, state, s_model)
             shift = self._grid_track(sp.s0, raw)
+        else:
+            shift = held
+        rough, q, nu, level_note, lin_k = self._rough_input(x_odo - shift, target, mask, sigma2, known, state, s_model)
+        if estimate and self._rough_now(q):  # a run's first phase found the rail uneven: the ripple
+            self._grid_history.pop()  # did not tell the grid
+            shift, estimate = held, False
         # The start state is corrected unless it is the one a fit to the noise carried over: then
         # it is as good as the data can tell, and a correction would only take up some of the
         # signal of a change near the window's start (a dip's far flank).
-        correct = cfg.phases.state_correction and not (carried and self._fitted_to_noise)
-        before = (copy.deepcopy(self._sleepers), copy.deepcopy(self._template)) if estimate else None
+        # On uneven rail a state carried from a fit whose sleepers are known to tens of percent is
+        # corrected always: its rail sits on those sleepers, and a fit that trusts it reads them again
+        # from the start transient (the next phase's first sleeper came out at 4 % sigma, 120 % off).
+        correct = cfg.phases.state_correction and not (carried and self._fitted_to_noise and not self._level.uneven)
+        before = ((copy.deepcopy(self._sleepers), copy.deepcopy(self._template))
+                  if estimate or rough is not None else None)
         while True:
             x_local = x_odo - shift
             t0 = time.perf_counter()
+            if rough is not None and q > 0 and not rough.exact:
+                # on uneven rail the level's response at every node, on the profile it is linearised at
+                rough = refined(rough, lin_k, x_local, state, mask, sigma2, cfg, self._level.responses)
             pb = PhaseProblem(cfg, self.lin_cfg, s_model, known, x_local, target, mask, state, sigma2, correct,
-                              sp.j_win1 - j_state - 1, deadline, self._grid_sd() if ph.sleeper_phase else 0.0)
+                              sp.j_win1 - j_state - 1, deadline, self._grid_sd() if ph.sleeper_phase else 0.0,
+                              white=None if rough is None else rough.whitening(q, nu))
             floor = pb.floor
             sol, fit_state, objective_value, sims = self._solve(sp, pb)
             best_k, stddev, gens, notes, params, final = (sol.k, sol.stddev, sol.iterations, sol.notes,
                                                           sol.params, sol.final)
-            if not estimate:
-                break
-            # this phase's own estimate again, on its fitted profile: a feature in the window or a
-            # level the earlier phases had wrong biases the one made before the fit (the ripple's
-            # phase moves with both), and the later phases' grid is the line through these
-            raw = shift + self._ripple_offset(best_k, x_local, target, mask, fit_state)
-            self._grid_history[-1] = (float(sp.s0), raw)
-            again = self._grid_track_at(sp.s0)
-            # a grid that moved by more than REGRID is fitted once more on it, from the solvers'
-            # state before this phase, if the deadline leaves the time the first fit took
-            if refits or abs(again - shift) <= REGRID * cfg.track.sleeper_spacing or pb.time_left() < 1.5 * (
-                    time.perf_counter() - t0):
+            level_refit = False
+            if rough is not None:  # the amplitude the fitted residual says, carried to the next phase
+                fitted = simulation.simulate_batch(best_k[None, :], x_local, cfg, fit_state)[0][0]
+                residual = target - fitted
+                q_after, nu_after, level_refit, level_note = self._level.after_fit(rough, residual, mask, sigma2, q, nu)
+                # the level's response was computed on lin_k: a fit far from it is made again there
+                moved = q > 0 and self._level.moved(lin_k, best_k)
+                level_refit = level_refit or moved
+            grid_moved = False
+            if estimate:
+                # this phase's own estimate again, on its fitted profile: a feature in the window or
+                # a level the earlier phases had wrong biases the one made before the fit (the
+                # ripple's phase moves with both), and the later phases' grid is the line through these
+                raw = shift + self._ripple_offset(best_k, x_local, target, mask, fit_state)
+                self._grid_history[-1] = (float(sp.s0), raw)
+                again = self._grid_track_at(sp.s0)
+                grid_moved = abs(again - shift) > REGRID * cfg.track.sleeper_spacing
+            # a grid that moved by more than REGRID, or a rail level whose amplitude the fit found far
+            # from the one it used, is fitted once more, from the solvers' state before this phase,
+            # if the deadline leaves the time the first fit took
+            if refits or not (grid_moved or level_refit) or pb.time_left() < 1.5 * (time.perf_counter() - t0):
                 break
             self._sleepers, self._template = copy.deepcopy(before[0]), copy.deepcopy(before[1])
-            shift, refits = again, 1
+            if grid_moved:
+                shift = again
+            if level_refit:
+                q, nu = q_after, nu_after
+                rough = self._level.relinearised(rough, lin_k, best_k, x_odo - shift, mask, sigma2)
+                lin_k = best_k.copy()
+            refits = 1
         state = fit_state
         res.grid_shift_m = shift
+        if rough is not None:
+            notes.append(level_note)
+            Ls = cfg.track.sleeper_spacing
+            res.geometry = self._level.geometry(rough, residual, mask, sigma2, q, nu, best_k, ph.known * Ls,
+                                                (ph.known + ph.kept) * Ls, cfg.track.chainage(sp.s0))
         if self._forced_shift is not None:
             notes.append(f"sleepers {1e3 * shift:+.0f} mm from where the odometry puts them (a grid trial)")
-        elif ph.sleeper_phase:
+        elif estimate:
             notes.append(f"sleepers {1e3 * shift:+.0f} mm from where the odometry puts them "
                          f"(this phase alone: {1e3 * raw:+.0f} mm{'; refitted on the moved grid' if refits else ''})")
+        elif ph.sleeper_phase:
+            notes.append(f"sleepers {1e3 * shift:+.0f} mm from where the odometry puts them (held: on uneven rail "
+                         f"the ripple does not tell the grid)")
         # a phase fitted to its noise suggests the next may be too: lsq then tries its fast path; and
         # only then is the state it carries trusted without a correction. The sleepers solver fits to
         # its noise, so a misfit above sleepers.trusted_misfit says its state is suspect too.
@@ -382,6 +431,30 @@ class PhaseStepper:
         res.length_m = ph.kept * cfg.track.sleeper_spacing
         res.reason = "; ".join(notes)
         res.vehicle_evidence = sol.evidence
+
+    def _rough_input(self, x_local: np.ndarray, target: np.ndarray, mask: np.ndarray, sigma2: float,
+                     known: np.ndarray, state: np.ndarray | None, s_model: np.ndarray
+                     ) -> tuple[RandomInput | None, float, float, str, np.ndarray | None]:
+        """The rail level as this phase's random input (None with track.irregularity none), the
+        amplitude^2 and noise excess its fit uses, a note, and the profile the level's response is
+        linearised at (the sleepers known, then the level they end at). A run's first phase (auto)
+        reads the amplitude from its residual there: the fit then says it again."""
+        if not self._level.active:
+            return None, 0.0, 1.0, "", None
+        ok = np.isfinite(known)
+        level = float(np.median(known[ok])) if np.any(ok) else self.cfg.ce.D_mean
+        k0 = np.full(s_model.size, float(known[ok][-1]) if np.any(ok) else level)
+        k0[: known.size][ok] = known[ok]
+        residual = None
+        if self._level.q is None:
+            residual = target - simulation.simulate_batch(k0[None, :], x_local, self.cfg, state)[0][0]
+        return (*self._level.prepare(x_local, mask, sigma2, level, residual), k0)
+
+    @staticmethod
+    def _rough_now(q: float) -> bool:
+        from .irregularity import Q_GRID_OFF
+
+        return q > Q_GRID_OFF
 
     def _solve(self, sp: PhaseSpec, pb: PhaseProblem) -> tuple:
         """The phase's solver on its problem, and the winner's own start-state correction: (the

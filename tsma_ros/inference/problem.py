@@ -18,6 +18,20 @@ from . import initial_state
 
 
 @dataclass
+class Weight:
+    """What turns an acceleration difference (..., T) into the fit's residuals: each sample by
+    sqrt(mask) / scale, then (on uneven rail) the whitening W of the rail level's response
+    (inference/irregularity.py), so that the misfit is the data's under the level marginalised."""
+
+    w: np.ndarray  # (T,) sqrt(mask) / scale
+    W: np.ndarray | None = None  # (T, T), W^T W = (I + q Gw C0 Gw^T)^-1, or None: smooth rail
+
+    def __call__(self, A: np.ndarray) -> np.ndarray:
+        B = A * self.w
+        return B if self.W is None else B @ self.W.T
+
+
+@dataclass
 class PhaseProblem:
     cfg: Config  # the inference model
     lin: Config  # the model the solvers linearise and screen on (fewer steps per sample)
@@ -32,6 +46,11 @@ class PhaseProblem:
     kept_samples: int  # the objective's first samples that lie over the kept sleepers
     deadline: float | None = None  # time.perf_counter() by which the solver must return
     grid_sd: float = 0.0  # how well the sleeper grid is known (m): its uncertainty enters the sigma
+    white: np.ndarray | None = None  # the rail level's whitening (noise units), None on smooth rail
+
+    def weight(self, scale: float) -> Weight:
+        """sqrt(mask) / scale, whitened against the rail's level if it is uneven."""
+        return Weight(np.sqrt(self.mask) / scale, self.white)
 
     @property
     def n_obj(self) -> float:
@@ -59,7 +78,7 @@ class PhaseProblem:
         sqrt(mask) / noise_sd."""
         return initial_state.prior_scale(self.modes()) / noise_sd
 
-    def state_response(self, k: np.ndarray, w: np.ndarray, exact: bool = True
+    def state_response(self, k: np.ndarray, w: Weight, exact: bool = True
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The start state (the static one on k if none is carried), its acceleration, and G.
 
@@ -76,24 +95,24 @@ class PhaseProblem:
             acc0 = simulation.simulate_batch(k[None, :], self.x_local, self.cfg, st0)[0][0]
         return st0, acc0, G
 
-    def start_basis(self, k: np.ndarray, w: np.ndarray, noise_sd: float) -> tuple[np.ndarray, int]:
+    def start_basis(self, k: np.ndarray, w: Weight, noise_sd: float) -> tuple[np.ndarray, int]:
         """The start-state modes' basis on profile k (one for every candidate), and its cost in runs."""
         _, _, G = self.state_response(k, w, exact=False)
         return initial_state.basis(G, self.scale(noise_sd)), len(self.modes()) + 1
 
     def corrected_state(self, k: np.ndarray) -> tuple[np.ndarray, float, str]:
         """The winner's own start-state correction: the state, the objective with it, a note."""
-        w = np.sqrt(self.mask)
+        w = self.weight(1.0)
         noise_sd = float(np.sqrt(self.sigma2))
         st0, acc0, G = self.state_response(k, w)
-        r = (acc0 - self.target) * w
+        r = w(acc0 - self.target)
         delta = initial_state.correction(G, r, self.scale(noise_sd))
         objective_value = float(np.sum((r + G @ delta) ** 2))
         note = "start state corrected: " + initial_state.describe(delta, self.modes())
         return initial_state.perturbed(st0, delta, self.modes()), objective_value, note
 
     # -- what the model's parameters do to the fit -------------------------------------------
-    def ripple(self, k: np.ndarray, w: np.ndarray) -> np.ndarray:
+    def ripple(self, k: np.ndarray, w: Weight) -> np.ndarray:
         """The weighted sleeper-passing ripple of the model's acceleration on k: its content within
         25 % of the sleeper-passing frequency (the speed over the sleeper spacing)."""
         acc = self.simulate(k[None, :])
@@ -103,9 +122,9 @@ class PhaseProblem:
         spec = np.fft.rfft(acc[0])
         f = np.fft.rfftfreq(acc.shape[1], dt)
         spec[(f < 0.75 * f_sp) | (f > 1.25 * f_sp)] = 0.0
-        return np.fft.irfft(spec, acc.shape[1]) * w
+        return w(np.fft.irfft(spec, acc.shape[1]))
 
-    def vehicle_jacobian(self, k: np.ndarray, w: np.ndarray, own_model: bool, track: bool = False) -> np.ndarray:
+    def vehicle_jacobian(self, k: np.ndarray, w: Weight, own_model: bool, track: bool = False) -> np.ndarray:
         """Derivatives of the weighted residuals (T, m) in each calibrated property's relative change
         (CALIBRATED: the vehicle's, then the two-layer track's pad and sleeper mass; their columns are
         zeros unless ``track`` and the track is two-layer).
@@ -132,10 +151,10 @@ class PhaseProblem:
                 st = state.copy()
                 st[0] += simulation.static_state(k, x0, cfg)[0] - static0[0]
             acc, _ = simulation.simulate_batch(k[None, :], self.x_local, cfg, st)
-            cols.append((acc[0] - acc0[0]) * w / h)
+            cols.append(w(acc[0] - acc0[0]) / h)
         return np.stack(cols, axis=1)
 
-    def level_jacobian(self, k: np.ndarray, w: np.ndarray, n: int) -> np.ndarray:
+    def level_jacobian(self, k: np.ndarray, w: Weight, n: int) -> np.ndarray:
         """Derivative of the weighted residuals (T,) in a common change of ln k of the model's
         first ``n`` sleepers (the final ones behind): how an error carried in them reaches this
         phase. The carried state sits higher on stiffer sleepers, and is moved with them."""
@@ -150,4 +169,4 @@ class PhaseProblem:
             st[0] += (simulation.static_state(shifted, self.x_local[0], lin)[0]
                       - simulation.static_state(k, self.x_local[0], lin)[0])
         acc1, _ = simulation.simulate_batch(shifted[None, :], self.x_local, lin, st)
-        return (acc1[0] - acc0[0]) * w / h
+        return w(acc1[0] - acc0[0]) / h

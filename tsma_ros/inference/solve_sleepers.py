@@ -21,7 +21,7 @@ from ..config import CALIBRATED, TRACK_PROPERTIES, VEHICLE_PROPERTIES
 from ..model import simulation
 from . import calibration, initial_state, sleepers
 from .belief import TrackBelief, data_factor
-from .problem import PhaseProblem
+from .problem import PhaseProblem, Weight
 
 # Sleepers behind the window's start whose stiffness one wheelset's data still see: the rail
 # spreads a wheel load over about +-3 sleepers (1/beta = 0.83 m on 60 MN/m; e^(-beta x) is 0.07 at
@@ -34,6 +34,36 @@ RIPPLE = len(CALIBRATED)
 GRID = RIPPLE + 1
 N_THETA = GRID + 1
 N_VEHICLE = len(VEHICLE_PROPERTIES)
+
+
+# the support's level where a run starts on uneven rail, which one pass cannot tell (ln k): the
+# paper's prior on its baseline, ce.D_std over ce.D_mean
+LEVEL_PRIOR = 20.0 / 60.0
+# ... and with it its slope and curvature over the window: with the level alone taken out, the
+# later phases' levels drifted through their slopes (223 % off, +-1 sigma 24 %); with these three,
+# 76 % and 53 % on field-like-7 (+-2 sigma 84 %)
+LEVEL_SHAPES = 3
+
+
+def _with_level(Q: np.ndarray | None, pb: PhaseProblem, k: np.ndarray, in_w: np.ndarray, w: Weight) -> np.ndarray:
+    """The basis Q (T, m) of what is projected out of the data, with the window's smooth shapes of
+    ln k: its level, slope and curvature over the window (Legendre polynomials of degree 0..
+    LEVEL_SHAPES-1)."""
+    h = 1e-2
+    i = np.flatnonzero(in_w)
+    t = np.linspace(-1.0, 1.0, i.size)
+    K = [k]
+    for d in range(LEVEL_SHAPES):
+        shape = np.polynomial.legendre.legval(t, np.eye(LEVEL_SHAPES)[d])
+        kk = k.copy()
+        kk[i] = k[i] * np.exp(h * shape)
+        K.append(kk)
+    acc = pb.simulate(np.stack(K), pb.lin)
+    cols = np.stack([w(acc[d + 1] - acc[0]) / h for d in range(LEVEL_SHAPES)], axis=1)
+    if Q is not None:
+        cols = np.concatenate([Q, cols], axis=1)
+    q, _ = np.linalg.qr(cols)
+    return q
 
 
 @dataclass
@@ -112,21 +142,35 @@ class SleepersSolver:
         b, fresh = self._open(pb)
         in_w = pb.s_model >= b.lo
         iw = b.index(pb.s_model[in_w])
-        w = np.sqrt(pb.mask) / np.sqrt(pb.sigma2)
+        w = pb.weight(math.sqrt(pb.sigma2))
         profiles = self._profiles(pb, b, in_w, iw)
         Q, sims = None, 0
+        start = math.log(pb.known[-1]) if np.isfinite(pb.known[-1]) else math.log(cfg.ce.D_mean)
+        k0 = np.full(pb.s_model.size, math.exp(start)) if fresh else profiles(b.mean[None])[0]
         if pb.correct:  # the start-state correction, one basis for every candidate, at the start level
-            start = math.log(pb.known[-1]) if np.isfinite(pb.known[-1]) else math.log(cfg.ce.D_mean)
-            k0 = np.full(pb.s_model.size, math.exp(start)) if fresh else profiles(b.mean[None])[0]
             Q, sims = pb.start_basis(k0, w, 1.0)
+        uneven = pb.white is not None
+        if uneven:
+            # On uneven rail one pass does not tell the support's level: what tells it is the level's
+            # response through the wheel-rail resonance, and that lever (15 chi-square units for 40 %
+            # of level on field-like-7) is smaller than the model's own error there (the converged
+            # model's response differs by 0.2 noise sigmas a sample): fitted, the level went 40-150 %
+            # off with a sigma of 10-20 %. The level's direction is taken out of the data, and the
+            # level is the anchor's (the run's first phase: the prior's, ce.D_mean +- LEVEL_PRIOR).
+            Q = _with_level(Q, pb, k0, in_w, w)
+            sims += LEVEL_SHAPES + 1
 
         def residuals(U: np.ndarray, model=pb.lin) -> np.ndarray:
-            R = (pb.simulate(profiles(U), model) - pb.target[None, :]) * w[None, :]
+            R = w(pb.simulate(profiles(U), model) - pb.target[None, :])
             return R if Q is None else initial_state.project_out(R, Q)
 
-        if fresh:
+        if fresh and not uneven:
             sims += self._start_level(pb, b, residuals)
+        elif fresh:
+            b.mean = np.full(b.mean.size, start)
         anchor, anchor_var, a_sens = self._anchor(pb, b)
+        if uneven and anchor is None:
+            anchor, anchor_var = math.log(cfg.ce.D_mean), LEVEL_PRIOR**2
         cols = b.index(pb.s_model[max(ph.known - self._behind(cfg), 0):])
         grid = np.logspace(math.log10(sl.lambda_min), math.log10(sl.lambda_max), sl.lambda_count)
         out = sleepers.fit(residuals, b.mean.copy(), pb.n_obj, anchor, anchor_var, sl.penalty, sl.huber_delta,
@@ -158,7 +202,7 @@ class SleepersSolver:
                         final, evidence, out.misfit + out.penalty, out.lam_relative)
 
     @staticmethod
-    def _grid_column(pb: PhaseProblem, k: np.ndarray, w: np.ndarray, Q: np.ndarray | None, model) -> np.ndarray:
+    def _grid_column(pb: PhaseProblem, k: np.ndarray, w: Weight, Q: np.ndarray | None, model) -> np.ndarray:
         """The weighted residuals' derivative (T,) in a shift of the sleeper grid (every position
         less it): for the published sigma (the grid is known only so well), and for the calibration
         (the pad moves the ripple's phase as a grid shift does, and a grid held where the start
@@ -166,7 +210,7 @@ class SleepersSolver:
         h = GRID_STEP
         a0 = simulation.simulate_batch(k[None, :], pb.x_local, model, pb.state)[0][0]
         a1 = simulation.simulate_batch(k[None, :], pb.x_local - h, model, pb.state)[0][0]
-        g = (a1 - a0) * w / h
+        g = w(a1 - a0) / h
         return g if Q is None else initial_state.project_out(g[None, :], Q)[0]
 
     def _open(self, pb: PhaseProblem) -> tuple[TrackBelief, bool]:
@@ -180,7 +224,17 @@ class SleepersSolver:
         fresh = self.belief is None
         if fresh:
             self.belief = TrackBelief.empty(first_fit, N_THETA)
+        n_before = self.belief.mean.size
         self.belief.extend(s0 + ph.model_sleepers)
+        if pb.white is not None:
+            # uneven rail: each sleeper enters with the prior on its support (ce.D_mean +-
+            # LEVEL_PRIOR in ln k), once. One pass cannot tell it (the linearised bound: 45 % per
+            # sleeper at half the low spectrum), and without it the fit wandered to 3-400 MN/m
+            # with sigmas a fifth of its errors.
+            b = self.belief
+            new = np.arange(n_before, b.mean.size)
+            b.Lam[new, new] += 1.0 / LEVEL_PRIOR**2
+            b.eta[new] += math.log(pb.cfg.ce.D_mean) / LEVEL_PRIOR**2
         self._kept_end = first_fit + ph.kept
         return self.belief, fresh
 
@@ -265,7 +319,7 @@ class SleepersSolver:
         extra = int(math.ceil(v.wheelbase / cfg.track.sleeper_spacing)) if v.model == "bogie" else 0
         return min(BEHIND + extra, cfg.phases.known)
 
-    def _theta_jacobian(self, pb: PhaseProblem, k: np.ndarray, w: np.ndarray, Q: np.ndarray | None,
+    def _theta_jacobian(self, pb: PhaseProblem, k: np.ndarray, w: Weight, Q: np.ndarray | None,
                         in_w: np.ndarray, own_model: bool) -> tuple[np.ndarray, int]:
         """(T, N_THETA): the weighted residuals' derivatives in the vehicle's and the track's
         properties, the ripple's relative amplitude (the forward model's own error against the
@@ -281,7 +335,7 @@ class SleepersSolver:
             cols.append(self._grid_column(pb, k, w, None, pb.cfg if own_model else pb.lin)[:, None])
             sims += 2
         else:
-            cols.append(np.zeros((w.size, 1)))
+            cols.append(np.zeros((pb.mask.size, 1)))
         J = np.concatenate(cols, axis=1)
         n_final = int(np.sum(~in_w))
         if n_final and self.anchor:

@@ -53,7 +53,7 @@ class Baseline:
             self.std0[template.D] = ce.baseline_drift * solver.baseline
         self.a_range = (-float(ph.known), float(ph.fitted + ph.known))
         self.rng = np.random.default_rng([solver.seed, sp.index])
-        self.w = np.sqrt(pb.mask)
+        self.w = pb.weight(1.0)
         self.Q, self.basis_sims = None, 0
         if pb.correct:
             # one basis for every candidate, from the template's start (no change on this baseline)
@@ -88,7 +88,7 @@ class Baseline:
 
     def residuals(self, K: np.ndarray, model: Config | None = None) -> np.ndarray:
         acc, _ = simulation.simulate_batch(K, self.pb.x_local, model or self.cfg, self.pb.state)
-        R = (acc - self.pb.target[None, :]) * self.w[None, :]
+        R = self.w(acc - self.pb.target[None, :])
         return R if self.Q is None else initial_state.project_out(R, self.Q)
 
     def objective(self, params: np.ndarray, model: Config | None = None) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Result files, written as each phase ends so that an interrupted run keeps what it finished.
 
-DIR/profile.csv, DIR/phases.csv (columns in CONVENTIONS.md), DIR/stiffness.mcap (+ metadata.yaml,
+DIR/profile.csv, DIR/phases.csv, DIR/geometry.csv (columns in CONVENTIONS.md), DIR/stiffness.mcap (+ metadata.yaml,
 so DIR is also a rosbag2 bag of what the node publishes) and, at the end, DIR/profile.png.
 """
 
@@ -31,7 +31,10 @@ SUBSTRUCTURE_COLUMN = "substructure_n_per_m"
 # CONVENTIONS.md's columns, then the provenance: which vehicle parameters the phase used
 PHASE_COLUMNS = ["phase", "start_m", "end_m", "status", "reason", "objective", "generations", "simulations",
                  "wall_s", "vehicle_calibration"]
-STIFFNESS_TOPIC, PROFILE_TOPIC = "/tsma/stiffness", "/tsma/profile"
+STIFFNESS_TOPIC, PROFILE_TOPIC, GEOMETRY_TOPIC = "/tsma/stiffness", "/tsma/profile", "/tsma/geometry"
+# the loaded longitudinal level under the pass's static wheel load, every 0.25 m (positive down)
+GEOMETRY_COLUMNS = ["chainage_m", "level_m", "stddev_m"]
+GEOMETRY_LABELS = ",".join(GEOMETRY_COLUMNS)
 
 
 class ProfileStore:
@@ -63,6 +66,35 @@ class ProfileStore:
         k = np.array([self._rows[c][0] for c in keys])
         s = np.array([self._rows[c][1] for c in keys])
         return np.array(keys, dtype=float), k, s
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+
+class GeometryStore:
+    """The loaded level measured so far by chainage, all of it or (``window_m``) the last metres."""
+
+    def __init__(self, window_m: float | None = None) -> None:
+        self._rows: dict[float, tuple[float, float]] = {}
+        self.window_m = window_m
+        self._order: deque[float] = deque()
+
+    def add_row(self, chainage: float, level: float, stddev: float) -> None:
+        key = round(float(chainage), 6)
+        if key not in self._rows:
+            self._order.append(key)
+        self._rows[key] = (float(level), float(stddev))
+        if self.window_m is not None:
+            while self._order and abs(self._order[0] - key) > self.window_m:
+                self._rows.pop(self._order.popleft(), None)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        keys = sorted(self._rows)
+        return (np.array(keys, dtype=float), np.array([self._rows[c][0] for c in keys]),
+                np.array([self._rows[c][1] for c in keys]))
+
+    def message(self) -> dict:
+        return messages.point_array(list(self.arrays()), GEOMETRY_LABELS)
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -158,6 +190,8 @@ class OutputDir:
         self.path.mkdir(parents=True, exist_ok=True)
         self.track = track or Track()
         self.profile = ProfileStore(profile_window_m)
+        self.geometry = GeometryStore(profile_window_m)
+        self.last_geometry: dict | None = None  # the /tsma/geometry message of the last phase that had one
         self._profile_every_ns = None if profile_every_s is None else int(profile_every_s * 1e9)
         self._profile_last_ns: int | None = None
         self._profile_pending: tuple[dict, int] | None = None
@@ -166,6 +200,7 @@ class OutputDir:
         self._profile_csv = _CsvAppender(self.path / "profile.csv",
                                          PROFILE_COLUMNS + ([SUBSTRUCTURE_COLUMN] if two else []))
         self._phases_csv = _CsvAppender(self.path / "phases.csv", PHASE_COLUMNS)
+        self._geometry_csv = _CsvAppender(self.path / "geometry.csv", GEOMETRY_COLUMNS)
         old = self._old_messages()
         self._bag = BagWriter(self.path, atomic=False, chunk_size=64 * 1024, file_name="stiffness.mcap")
         self.vehicle_calibration = vehicle_label(vehicle or Vehicle())
@@ -174,6 +209,7 @@ class OutputDir:
                                        "vehicle": json.dumps({n: getattr(vehicle, n) for n in VEHICLE_PROPERTIES})})
         self._bag.add_topic(STIFFNESS_TOPIC, "std_msgs/msg/Float64MultiArray", RELIABLE_QOS)
         self._bag.add_topic(PROFILE_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
+        self._bag.add_topic(GEOMETRY_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
         if old is not None:
             for topic, t_ns, data in old:
                 self._bag.write_raw(topic, data, t_ns)
@@ -182,7 +218,7 @@ class OutputDir:
 
     def _recover(self) -> Recovered:
         notes = []
-        for name in ("profile.csv", "phases.csv"):
+        for name in ("profile.csv", "phases.csv", "geometry.csv"):
             cut = _repair_tail(self.path / name)
             if cut:
                 notes.append(f"{name}: cut a half-written last line ({cut} bytes)")
@@ -195,6 +231,15 @@ class OutputDir:
                         self.profile.add_row(float(row["chainage_m"]), float(row["stiffness_n_per_m"]),
                                              float(row["stddev_n_per_m"] or "nan"))
                         rec.sleepers += 1
+                    except (KeyError, TypeError, ValueError):
+                        continue
+        geo = self.path / "geometry.csv"
+        if geo.exists():
+            with geo.open(newline="") as fh:
+                for row in csv.DictReader(fh):
+                    try:
+                        self.geometry.add_row(float(row["chainage_m"]), float(row["level_m"]),
+                                              float(row["stddev_m"] or "nan"))
                     except (KeyError, TypeError, ValueError):
                         continue
         phases = self.path / "phases.csv"
@@ -226,7 +271,7 @@ class OutputDir:
             self.recovered.notes += ("stiffness.mcap of the earlier run was unreadable and is not carried over",)
             return []
         old = []
-        for topic in (STIFFNESS_TOPIC, PROFILE_TOPIC):
+        for topic in (STIFFNESS_TOPIC, PROFILE_TOPIC, GEOMETRY_TOPIC):
             td = data.topics.get(topic)
             if td is not None:
                 old += [(topic, t, p) for t, p in zip(td.log_times, td.payloads, strict=True)]
@@ -241,6 +286,14 @@ class OutputDir:
         final (an inferred phase, or a skipped one that ended the smoother's window)."""
         self._phases_csv.rows([[r.index, _fmt(r.start_m), _fmt(r.end_m), r.status, r.reason, _fmt(r.objective),
                                 r.generations, r.simulations, f"{r.wall_s:.3f}", self.vehicle_calibration]])
+        self.last_geometry = None
+        if r.geometry is not None and r.geometry.size:
+            self._geometry_csv.rows([[_fmt(c), _fmt(z), _fmt(s)] for c, z, s in r.geometry])
+            for c, z, s in r.geometry:
+                self.geometry.add_row(c, z, s)
+            self.last_geometry = self.geometry.message()
+            self._bag.write(GEOMETRY_TOPIC, self.last_geometry, time_ns)
+            self._bag.flush()
         return self.sleepers_done(r.chainage, r.stiffness, r.stddev, time_ns)
 
     def sleepers_done(self, chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndarray,
@@ -269,6 +322,7 @@ class OutputDir:
     def close(self) -> None:
         self._profile_csv.close()
         self._phases_csv.close()
+        self._geometry_csv.close()
         if self._profile_pending is not None:  # the last profile is always recorded
             self._bag.write(PROFILE_TOPIC, *self._profile_pending)
             self._profile_pending = None

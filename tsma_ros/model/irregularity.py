@@ -61,13 +61,15 @@ def band_std(spectrum: str, band_m: tuple[float, float] = D1_M, scale: float = 1
 
 
 def generate(kind: str, start_m: float, end_m: float, seed: int = 0, dx: float = 0.05,
-             band_m: tuple[float, float] = BAND_M) -> Irregularity:
-    """A random profile of ``kind`` (good, low, high) over [start_m, end_m]."""
+             band_m: tuple[float, float] = BAND_M, scale: float | None = None) -> Irregularity:
+    """A random profile of ``kind`` (good, low, high) over [start_m, end_m]; ``scale`` replaces
+    the kind's amplitude (relative to its spectrum's)."""
     if kind == "none":
         return Irregularity(np.zeros(0), np.zeros(0))
     if kind not in AMPLITUDE:
         raise IrregularityError(f"unknown irregularity '{kind}' (known: {', '.join(KINDS)} or a CSV file)")
-    spectrum, scale = AMPLITUDE[kind]
+    spectrum, kind_scale = AMPLITUDE[kind]
+    scale = kind_scale if scale is None else scale
     # one FFT period at least twice the longest wavelength, so the band's low end is sampled
     length = max(end_m - start_m, 2.0 * band_m[1])
     n = int(2 ** math.ceil(math.log2(length / dx + 1)))

@@ -447,10 +447,10 @@ def lanes_for(P: int) -> int:
 def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv: np.ndarray, Kv: np.ndarray,
                Cv: np.ndarray, Fv: np.ndarray, wheels: np.ndarray, offsets: np.ndarray, sensor: np.ndarray,
                kH: float, x: np.ndarray, Le: float, m: int, cflex: float, ix: np.ndarray, iy: np.ndarray,
-               kp: float, cp: float, ms: float, dt: float, sub: int, scheme: int, theta: float, st: np.ndarray,
-               acc: np.ndarray) -> None:
+               irow: np.ndarray, kp: float, cp: float, ms: float, dt: float, sub: int, scheme: int, theta: float,
+               st: np.ndarray, acc: np.ndarray) -> None:
     """run_one for W candidates at once: K (W, N), st (3, n, W), acc (W, T); the same operations in
-    the same order as run_one, lane by lane."""
+    the same order as run_one, lane by lane. Lane c rides on the rail level iy[irow[c]] (R, points)."""
     W = K.shape[0]
     nv = Mv.shape[0]
     nt = Kb.shape[0]
@@ -566,9 +566,8 @@ def _run_lanes(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray,
                         we[i, c] = 0.0
                 _forward_lanes(L, rd, we, d0[e])
             for e in range(nc):
-                gap = _level(xt - offsets[e], ix, iy)
                 for c in range(W):
-                    f[c, e] = y[wheels[e], c] - gap
+                    f[c, e] = y[wheels[e], c] - _level(xt - offsets[e], ix, iy[irow[c]])
                 for i in range(d0[e], nt):
                     for c in range(W):
                         f[c, e] -= Wc[e, i, c] * yr[i, c]
@@ -664,44 +663,50 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
               iy: np.ndarray, kp: float, cp: float, ms: float, dt: float, sub: int, scheme: int, theta: float,
               states: np.ndarray, static_start: bool, acc: np.ndarray) -> None:
     """Run every candidate profile K[p] from states[p] (or from static equilibrium), in groups of
-    lanes_for(P); the last group is padded with copies of the last candidate."""
+    lanes_for(P); the last group is padded with copies of the last candidate. iy (R, points) is the
+    rail level: one row for every candidate (R = 1), or candidate p's own in row p (R = P: the
+    response to each of many levels on one profile is one batch)."""
     P = K.shape[0]
+    R = iy.shape[0]
     n = states.shape[2]
     T = x.shape[0] - 1
     W = lanes_for(P)
     if W == 1:
         rec = np.zeros((0, 5))
         for idx in prange(P):
+            row = np.int64(idx) if R > 1 else np.int64(0)  # (prange's index and a literal unify to float)
             if static_start:
                 for r in range(3):
                     for i in range(n):
                         states[idx, r, i] = 0.0
-                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex, ix, iy,
-                              kp, states[idx, 0])
-            run_one(K[idx], c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, ix, iy, kp,
-                    cp, ms, dt, sub, scheme, theta, states[idx], acc[idx], rec)
+                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex, ix,
+                              iy[row], kp, states[idx, 0])
+            run_one(K[idx], c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, ix,
+                    iy[row], kp, cp, ms, dt, sub, scheme, theta, states[idx], acc[idx], rec)
         return
     groups = (P + W - 1) // W
     for grp in prange(groups):
         Kg = np.empty((W, K.shape[1]))
         st = np.empty((3, n, W))
         ag = np.empty((W, T))
+        irow = np.zeros(W, dtype=np.int64)
         for c in range(W):
             idx = min(grp * W + c, P - 1)
             Kg[c] = K[idx]
+            irow[c] = np.int64(idx) if R > 1 else np.int64(0)
             if static_start and grp * W + c < P:
                 for r in range(3):
                     for i in range(n):
                         states[idx, r, i] = 0.0
-                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex, ix, iy,
-                              kp, states[idx, 0])
+                _static_state(K[idx], Kb, Mv, Kv, Fv, wheels, offsets, loads, kH, x[0], Le, m, cflex, ix,
+                              iy[irow[c]], kp, states[idx, 0])
         for c in range(W):
             idx = min(grp * W + c, P - 1)
             for r in range(3):
                 for i in range(n):
                     st[r, i, c] = states[idx, r, i]
-        _run_lanes(Kg, c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, ix, iy, kp,
-                   cp, ms, dt, sub, scheme, theta, st, ag)
+        _run_lanes(Kg, c_sup, Kb, Mb, Mv, Kv, Cv, Fv, wheels, offsets, sensor, kH, x, Le, m, cflex, ix, iy, irow,
+                   kp, cp, ms, dt, sub, scheme, theta, st, ag)
         for c in range(W):
             idx = grp * W + c
             if idx < P:

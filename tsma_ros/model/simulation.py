@@ -208,6 +208,8 @@ def simulate_batch(
     """Simulate a population of profiles K (P, N) over the same positions.
 
     ``states`` is (3, n) shared by all, (P, 3, n), or None for static equilibrium of each.
+    ``irregularity`` is (positions, level): the level (points,) shared by all, or (P, points), a
+    level for each candidate.
     Returns the bogie accelerations (P, T) and the final states (P, 3, n).
     """
     K = np.ascontiguousarray(K, dtype=float)
@@ -228,6 +230,10 @@ def simulate_batch(
     c_sup = np.full(N, cfg.track.support_damping)
     vm = _vehicle(cfg.vehicle)
     Kb_sub = np.ascontiguousarray(substructure(K, cfg.track), dtype=float)
+    ix, iy = _irr(irregularity)
+    iy = np.ascontiguousarray(np.atleast_2d(iy) if iy.size else np.zeros((1, 0)), dtype=float)
+    if iy.shape[0] not in (1, P):
+        raise ValueError(f"{iy.shape[0]} rail levels for {P} candidates (give one, or one per candidate)")
     kernel.run_batch(Kb_sub, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.wheel_loads, vm.sensor, vm.kH, x,
-                     *_mesh(cfg.track), *_irr(irregularity), *_layers(cfg.track), *_scheme(cfg), st, static, acc)
+                     *_mesh(cfg.track), ix, iy, *_layers(cfg.track), *_scheme(cfg), st, static, acc)
     return acc, st

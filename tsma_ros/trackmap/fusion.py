@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -216,19 +217,39 @@ def change_alerts(before: Fused, after: Fused, first_seen: str, last_seen: str, 
     return out
 
 
-def soft_spot_alerts(f: Fused, fraction: float, first_seen: str, last_seen: str, half_window: int = 15) -> list[dict]:
-    """Zones of sleepers below ``fraction`` of the median of the sleepers around them (the node's
-    soft-spot rule), one alert per zone at its softest sleeper."""
-    k = f.stiffness
+# A soft spot must also be significant: its drop below the local median at least this many of its
+# own sigmas (ln k). On uneven rail one pass's sigma is 30-45 % per sleeper, and a rule on the ratio
+# alone warned of soft spots every few metres of sound track.
+SOFT_SPOT_Z = 3.0
+
+
+def soft_spot_zones(k: np.ndarray, sd: np.ndarray | None, fraction: float, half_window: int = 15,
+                    z_min: float = SOFT_SPOT_Z) -> list[tuple[int, int, int, float, float]]:
+    """Zones of neighbouring sleepers below ``fraction`` of the median of the 2*half_window+1
+    sleepers around them and significantly so (``z_min`` sigmas of ln k; a sleeper without a
+    sigma, NaN, is judged on the ratio alone): (first, last, softest index, its ratio to the
+    median, its z), one per zone."""
     ok = np.isfinite(k)
     ratio = np.full(k.size, np.nan)
     for i in np.flatnonzero(ok):
         lo, hi = max(0, i - half_window), min(k.size, i + half_window + 1)
         ratio[i] = k[i] / np.nanmedian(k[lo:hi])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_ln = (np.full(k.size, np.nan) if sd is None else np.asarray(sd, float) / k)
+        z = np.where(np.isfinite(s_ln) & (s_ln > 0), -np.log(ratio) / s_ln, np.inf)
     out = []
-    for a, b in zones(ok & (ratio < fraction)):
+    for a, b in zones(ok & (ratio < fraction) & (z >= z_min)):
         j = a + int(np.nanargmin(ratio[a : b + 1]))
+        out.append((a, b, j, float(ratio[j]), float(z[j])))
+    return out
+
+
+def soft_spot_alerts(f: Fused, fraction: float, first_seen: str, last_seen: str, half_window: int = 15) -> list[dict]:
+    """Zones of sleepers below ``fraction`` of the median of the sleepers around them, significantly
+    under the fused sigma (the node's soft-spot rule), one alert per zone at its softest sleeper."""
+    out = []
+    for a, b, j, ratio, z in soft_spot_zones(f.stiffness, f.stddev, fraction, half_window):
         out.append({"chainage_m": float(f.chainage[j]), "start_m": float(f.chainage[a]), "end_m": float(f.chainage[b]),
-                    "kind": "soft_spot", "change_fraction": float(ratio[j] - 1.0), "z": float("nan"),
+                    "kind": "soft_spot", "change_fraction": ratio - 1.0, "z": z if math.isfinite(z) else float("nan"),
                     "first_seen_utc": first_seen, "last_seen_utc": last_seen})
     return out
