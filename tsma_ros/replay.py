@@ -113,7 +113,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         fits = [(last.chainage[r.fit_t - last.j_base], r.fit_acc) for r in pipe.results[last_run_first:]
                 if r.fit_t is not None]
         plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
-                     f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}")
+                     f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}", od.geometry)
     if store is not None:
         from .trackmap import service
         from .trackmap.store import content_hash

@@ -35,8 +35,13 @@ class Baseline:
         cfg = solver.cfg
         ph, ce = cfg.phases, cfg.ce
         self.cfg, self.lin, self.pb = cfg, solver.lin_cfg, pb
+        # on uneven rail one pass does not tell the support's level (docs/method.md, "Uneven rail"):
+        # the baseline is the prior's, ce.D_mean +- ce.D_std, as the sleepers solver's level is
+        self.uneven = pb.white is not None
+        if self.uneven and solver.baseline is None:
+            solver.baseline, solver.anchor, solver.baseline_var = ce.D_mean, ce.D_mean, ce.D_std**2
         self.first = solver.baseline is None
-        self.with_baseline = self.first or ce.baseline_drift > 0
+        self.with_baseline = self.first or (ce.baseline_drift > 0 and not self.uneven)
         base = None if self.with_baseline else solver.baseline
         self.fallback = solver.baseline if solver.baseline is not None else ce.D_mean
         self.base_fit = base if tail is None else np.maximum(base + tail, 2.0 * ce.k_floor)[None, :]
@@ -116,6 +121,7 @@ class TemplateSolver:
         self._last_s0 = -(10**9)
         self.baseline: float | None = None  # the template's baseline in the last phase
         self.anchor: float | None = None  # phase 1's baseline: the prior mean of every later one
+        self.baseline_var = 0.0  # ce: the baseline's posterior variance where it was fitted (N/m)^2
         # set per phase by solve(): the phase's settings and solver
         self.cfg: Config | None = None
         self.lin_cfg: Config | None = None
@@ -189,7 +195,18 @@ class TemplateSolver:
                 notes.append(f"no significant change: the fit gained {gain / sigma2:.1f} noise variances")
         best_k = f.profiles(result.best[None, :])[0]
         if result.elite is not None:
-            stddev = f.profiles(result.elite).std(axis=0, ddof=1)
+            # not the elite's spread (at convergence +-1.8 kN/m on 60 MN/m, which no data
+            # support): the template's posterior at the best, its data whitened against the rail's
+            # level as every residual is, under the prior CE starts from
+            cov, extra = _laplace(f, result.best)
+            # a template that cannot fit the data to its noise is wrong by what it leaves: its
+            # covariance scaled by the misfit over the noise floor (Birge's ratio)
+            cov = cov * max(1.0, result.best_objective / f.pb.floor)
+            stddev, sims = _propagate(f.profiles, result.best, cov), sims + extra
+            if f.with_baseline:
+                self.baseline_var = float(cov[template.D, template.D])
+            else:  # the baseline is phase 1's, known as well as phase 1 knew it
+                stddev = np.sqrt(stddev**2 + self.baseline_var)
         elif param_std is not None:
             stddev = _propagate(f.profiles, result.best, param_std)
         else:
@@ -407,6 +424,24 @@ class TemplateSolver:
         res = cross_entropy.CEResult(best, lsq.best_objective, None, None, best, lsq.iterations,
                                      lsq.simulations, 1, True)
         return lsq, res
+
+
+def _laplace(f: Baseline, params: np.ndarray) -> tuple[np.ndarray, int]:
+    """The template parameters' posterior covariance at ``params``: (J^T J / sigma^2 + diag(1 /
+    std0^2))^-1, J the weighted residuals' derivative in each parameter (a change the data do not
+    see keeps CE's starting spread), and the simulations it took."""
+    n = params.size
+    h = 1e-2 * np.where(f.std0 > 0, f.std0, np.maximum(np.abs(params), 1.0))
+    P = np.repeat(params[None, :], n + 1, axis=0)
+    P[1:] += np.diag(h)
+    R = f.residuals(f.profiles(P))
+    J = ((R[1:] - R[0]) / h[:, None]).T
+    prior = np.where(f.std0 > 0, 1.0 / np.maximum(f.std0, 1e-300) ** 2, 0.0)
+    H = J.T @ J / f.pb.sigma2 + np.diag(prior)
+    # in units of the steps: the baseline (N/m) and the template's shape (sleepers) differ by 1e7,
+    # and a pseudo-inverse in raw units took the baseline's direction for a null one
+    Hs = h[:, None] * H * h[None, :]
+    return h[:, None] * np.linalg.pinv(Hs, rcond=1e-12) * h[None, :], n + 1
 
 
 def _propagate(profiles, params: np.ndarray, cov: np.ndarray) -> np.ndarray:

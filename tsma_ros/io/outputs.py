@@ -331,14 +331,19 @@ class OutputDir:
 
 def plot_profile(path: str | Path, profile: ProfileStore, truth: np.ndarray | None,
                  acc_chainage: np.ndarray, acc: np.ndarray, fits: list[tuple[np.ndarray, np.ndarray]],
-                 title: str) -> None:
+                 title: str, geometry: GeometryStore | None = None) -> None:
+    """profile.png: the stiffness (with the truth when the bag has one), the loaded level when the
+    phases measured it, and the bogie acceleration with the fits."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     c, k, s = profile.arrays()
-    fig, ax = plt.subplots(2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    level = geometry is not None and len(geometry) > 0
+    rows = 3 if level else 2
+    fig, ax = plt.subplots(rows, 1, figsize=(11, 7 + 2.5 * (rows - 2)), sharex=True,
+                           gridspec_kw={"height_ratios": [3, 2, 2][:rows]})
     if truth is not None:
         ax[0].plot(truth[:, 0], truth[:, 1] / 1e6, "k-", lw=1.2, label="true")
     if c.size:
@@ -349,12 +354,19 @@ def plot_profile(path: str | Path, profile: ProfileStore, truth: np.ndarray | No
     ax[0].set_ylabel("stiffness per sleeper (MN/m)")
     ax[0].set_title(title)
     ax[0].legend(loc="best")
-    ax[1].plot(acc_chainage, acc, lw=0.5, color="0.4", label="measured")
+    if level:
+        gc, gz, gs = geometry.arrays()
+        ax[1].fill_between(gc, 1e3 * (gz - gs), 1e3 * (gz + gs), color="C0", alpha=0.3, label="±1σ")
+        ax[1].plot(gc, 1e3 * gz, "C0-", lw=1.0, label="loaded level")
+        ax[1].invert_yaxis()  # positive down: a dip in the rail is drawn as one
+        ax[1].set_ylabel("level (mm, down)")
+        ax[1].legend(loc="upper right")
+    ax[-1].plot(acc_chainage, acc, lw=0.5, color="0.4", label="measured")
     for i, (fc, fa) in enumerate(fits):
-        ax[1].plot(fc, fa, lw=0.9, color="C1", label="best fit" if i == 0 else None)
-    ax[1].set_ylabel("bogie acc. (m/s², down)")
-    ax[1].set_xlabel("chainage (m)")
-    ax[1].legend(loc="upper right")
+        ax[-1].plot(fc, fa, lw=0.9, color="C1", label="best fit" if i == 0 else None)
+    ax[-1].set_ylabel("bogie acc. (m/s², down)")
+    ax[-1].set_xlabel("chainage (m)")
+    ax[-1].legend(loc="upper right")
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
