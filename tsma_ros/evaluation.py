@@ -389,12 +389,12 @@ UNEVEN_SCALES = (0.25, 0.5, 1.0)
 def uneven_study(work: Path, base_cfg: Config, quick: bool = False) -> list[dict]:
     """Study 4.10 (issue 25), uneven rail, one pass: field-like-7 (75 m) on the low spectrum at a
     quarter, half and its full amplitude (two rail seeds each), converged truth, an accelerometer
-    noise floor of 2e-3 m/s^2 RMS, 120 km/h, the sleepers solver with track.irregularity auto.
+    noise floor of 2e-3 m/s^2 RMS, 120 km/h, track.irregularity auto: the sleepers solver, and ce
+    at half the amplitude.
     Scored: the support (relative RMS per sleeper and as 3-sleeper means, +-1 and +-2 sigma
     coverage), the soft-spot alerts away from the profile's features, and geometry.csv against the
     true loaded level in EN 13848's D1 band (correlation, error std over the truth's)."""
     from .model import irregularity as irr
-    from .trackmap.fusion import soft_spot_zones
 
     prof = profiles.field_like(base_cfg.track, length_m=60.0 if quick else 75.0, seed=7)
     rows = []
@@ -406,31 +406,41 @@ def uneven_study(work: Path, base_cfg: Config, quick: bool = False) -> list[dict
                                              noise_abs=2e-3)
             bag = work / f"uneven-{scale:g}-{rail_seed}"
             synthetic.write_bag(drive, prof, bag, base_cfg.integrator.dt)
-            out = bag.with_name(bag.name + "-out")
-            summary = replay(bag, out, base_cfg, solver="sleepers", progress=False)
-            data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
-            c, k, sd = (np.atleast_1d(data[n]) for n in ("chainage_m", "stiffness_n_per_m", "stddev_n_per_m"))
-            kt = np.interp(c, prof.chainage, prof.stiffness)
-            m3 = np.ones(3) / 3.0
-            spots = soft_spot_zones(k, sd, 0.7)
-            real = [f.chainage_m for f in prof.features if f.size < 0]
-            false = [float(c[j]) for _, _, j, _, _ in spots
-                     if not any(abs(c[j] - r) <= 2 * prof.sleeper_spacing for r in real)]
-            geo = np.genfromtxt(out / "geometry.csv", delimiter=",", names=True)
-            gc, gl = np.atleast_1d(geo["chainage_m"]), np.atleast_1d(geo["level_m"])
-            truth = synthetic.loaded_level(prof, base_cfg, level, gc)
-            eb, tb = (irr.band_passed(irr.Irregularity(gc, y)) for y in (gl, truth))
-            inner = (gc > gc[0] + 3.0) & (gc < gc[-1] - 3.0)  # the band-pass's edges left out
-            rows.append({
-                "scale": scale, "seed": rail_seed, "rel": metrics.relative_rms(kt, k),
-                "rel3": metrics.relative_rms(np.convolve(kt, m3, "valid"), np.convolve(k, m3, "valid")),
-                "cov1": float(np.mean(np.abs(k - kt) <= sd)), "cov2": float(np.mean(np.abs(k - kt) <= 2 * sd)),
-                "sd": float(np.median(sd / k)), "false_spots": false,
-                "corr": float(np.corrcoef(eb[inner], tb[inner])[0, 1]),
-                "err": float(np.std(eb[inner] - tb[inner]) / np.std(tb[inner])),
-                "d1_mm": 1e3 * float(np.std(tb[inner])), "rtf": summary.rtf,
-            })
+            for solver in ("sleepers", "ce") if scale == 0.5 else ("sleepers",):
+                rows.append(_uneven_row(prof, level, bag, base_cfg, solver, scale, rail_seed))
     return rows
+
+
+def _uneven_row(prof: profiles.Profile, level, bag: Path, base_cfg: Config, solver: str, scale: float,
+                rail_seed: int) -> dict:
+    """One replay of study 4.10, scored."""
+    from .model import irregularity as irr
+    from .trackmap.fusion import soft_spot_zones
+
+    out = bag.with_name(f"{bag.name}-{solver}-out")
+    summary = replay(bag, out, base_cfg, solver=solver, progress=False)
+    data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
+    c, k, sd = (np.atleast_1d(data[n]) for n in ("chainage_m", "stiffness_n_per_m", "stddev_n_per_m"))
+    kt = np.interp(c, prof.chainage, prof.stiffness)
+    m3 = np.ones(3) / 3.0
+    spots = soft_spot_zones(k, sd, 0.7)
+    real = [f.chainage_m for f in prof.features if f.size < 0]
+    false = [float(c[j]) for _, _, j, _, _ in spots
+             if not any(abs(c[j] - r) <= 2 * prof.sleeper_spacing for r in real)]
+    geo = np.genfromtxt(out / "geometry.csv", delimiter=",", names=True)
+    gc, gl = np.atleast_1d(geo["chainage_m"]), np.atleast_1d(geo["level_m"])
+    truth = synthetic.loaded_level(prof, base_cfg, level, gc)
+    eb, tb = (irr.band_passed(irr.Irregularity(gc, y)) for y in (gl, truth))
+    inner = (gc > gc[0] + 3.0) & (gc < gc[-1] - 3.0)  # the band-pass's edges left out
+    return {
+        "solver": solver, "scale": scale, "seed": rail_seed, "rel": metrics.relative_rms(kt, k),
+        "rel3": metrics.relative_rms(np.convolve(kt, m3, "valid"), np.convolve(k, m3, "valid")),
+        "cov1": float(np.mean(np.abs(k - kt) <= sd)), "cov2": float(np.mean(np.abs(k - kt) <= 2 * sd)),
+        "sd": float(np.median(sd / k)), "false_spots": false,
+        "corr": float(np.corrcoef(eb[inner], tb[inner])[0, 1]),
+        "err": float(np.std(eb[inner] - tb[inner]) / np.std(tb[inner])),
+        "d1_mm": 1e3 * float(np.std(tb[inner])), "rtf": summary.rtf,
+    }
 
 
 def _uneven_markdown(rows: list[dict]) -> str:
@@ -438,18 +448,18 @@ def _uneven_markdown(rows: list[dict]) -> str:
         return ""
     lines = ["", "## Study 4.10: uneven rail, one pass (issue 25)", "",
              "field-like-7 on the low spectrum at a quarter, half and its full amplitude (two rail seeds each), "
-             "converged truth, accelerometer noise 2e-3 m/s² RMS, 120 km/h, `--solver sleepers` with "
-             "`track.irregularity: auto`. The bound is the linearised one filed with the issue (the rail's level "
+             "converged truth, accelerometer noise 2e-3 m/s² RMS, 120 km/h, `--solver sleepers` (and `ce` at x0.5) "
+             "with `track.irregularity: auto`. The bound is the linearised one filed with the issue (the rail's level "
              "with the spectrum's prior, everything else known, noise 1.4e-3 m/s²): what no method reaches from "
              "one pass. Targets at x0.5: ±1σ 50-90 %, ±2σ ≥ 85 %, no soft spot away from a feature, geometry "
-             "correlation ≥ 0.9 and error ≤ 0.35 of the truth in the D1 band.", "",
-             "| amplitude | rail seed | per sleeper (bound) | 3-sleeper means (bound) | ±1σ | ±2σ | median σ | "
-             "false soft spots | D1 level std (mm) | geometry corr | geometry error / truth | RTF |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "correlation ≥ 0.9 and error ≤ 0.35 of the truth in the D1 band; ce's ±1σ ≥ 50 %.", "",
+             "| solver | amplitude | rail seed | per sleeper (bound) | 3-sleeper means (bound) | ±1σ | ±2σ | "
+             "median σ | false soft spots | D1 level std (mm) | geometry corr | geometry error / truth | RTF |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         b1, b3 = UNEVEN_BOUND.get(r["scale"], (float("nan"), float("nan")))
         spots = ", ".join(f"{x:.2f} m" for x in r["false_spots"]) or "none"
-        lines.append(f"| x{r['scale']:g} | {r['seed']} | {100 * r['rel']:.0f} % ({100 * b1:.0f} %) | "
+        lines.append(f"| {r['solver']} | x{r['scale']:g} | {r['seed']} | {100 * r['rel']:.0f} % ({100 * b1:.0f} %) | "
                      f"{100 * r['rel3']:.0f} % ({100 * b3:.0f} %) | {100 * r['cov1']:.0f} % | "
                      f"{100 * r['cov2']:.0f} % | "
                      f"{100 * r['sd']:.0f} % | {spots} | {r['d1_mm']:.2f} | {r['corr']:.2f} | {r['err']:.2f} | "
