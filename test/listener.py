@@ -35,6 +35,9 @@ def main() -> None:
     node.create_subscription(Float64MultiArray, "/tsma/profile", arr("/tsma/profile"),
                              QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    node.create_subscription(Float64MultiArray, "/tsma/geometry", arr("/tsma/geometry"),
+                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
     node.create_subscription(DiagnosticArray, "/diagnostics", diag, 10)
     end = time.monotonic() + seconds
     while time.monotonic() < end:

@@ -235,6 +235,11 @@ def test_dds_round_trip_across_processes_and_live_equals_offline(tmp_path, bag):
     diag = [m for m in msgs if m["topic"] == "/diagnostics"]
     assert len(stiff) == 2 and stiff[0]["dims"][0] == ["sleeper", 15, 45]
     assert prof and prof[-1]["dims"][0][1] == 30
+    # the loaded level of both phases, every 0.25 m, in the documented layout
+    geo = [m for m in msgs if m["topic"] == "/tsma/geometry"]
+    assert geo and geo[-1]["dims"][1][:2] == ["chainage_m,level_m,stddev_m", 3]
+    rows = np.asarray(geo[-1]["data"]).reshape(-1, 3)
+    assert rows.shape[0] == geo[-1]["dims"][0][1] >= 60 and np.allclose(np.diff(rows[:, 0]), 0.25)
     inference = [s for d in diag for s in d["status"] if s["name"] == "tsma_node: inference"]
     assert inference and int(inference[-1]["values"]["phases_inferred"]) == 2
     inputs = [s for d in diag for s in d["status"] if s["name"] == "tsma_node: input"]
@@ -252,6 +257,9 @@ def test_dds_round_trip_across_processes_and_live_equals_offline(tmp_path, bag):
     offline = np.genfromtxt(tmp_path / "offline" / "profile.csv", delimiter=",", skip_header=1)
     assert live.shape == offline.shape
     assert np.allclose(live, offline, rtol=1e-9, atol=0)
+    live_geo = np.genfromtxt(tmp_path / "live" / "geometry.csv", delimiter=",", skip_header=1)
+    offline_geo = np.genfromtxt(tmp_path / "offline" / "geometry.csv", delimiter=",", skip_header=1)
+    assert live_geo.shape == offline_geo.shape and np.allclose(live_geo, offline_geo, rtol=1e-9, atol=1e-15)
 
 
 def _cfg(tmp_path: Path) -> Path:

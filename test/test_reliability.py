@@ -108,6 +108,11 @@ def test_resume_after_a_crash_appends_without_duplicating_phases(tmp_path, drive
     assert [(r["start_m"], r["end_m"]) for r in got] == [(r["start_m"], r["end_m"]) for r in want]
     c = [r["chainage_m"] for r in _profile_rows(crashed)]
     assert len(c) == len(set(c)) == 15 * len(want)
+    # the loaded level: the crash's rows past phase 0 dropped and written again, once each
+    geo_got = (crashed / "geometry.csv").read_text().splitlines()
+    geo_want = (full / "geometry.csv").read_text().splitlines()
+    assert len(geo_got) == len(geo_want) > 30
+    assert [r.split(",")[0] for r in geo_got] == [r.split(",")[0] for r in geo_want]
     data = bag_reader.read_bag(crashed)  # a complete bag again, every phase published once
     assert not data.truncated and len(data.topics["/tsma/stiffness"].payloads) == len(want)
     # resuming a finished folder records nothing new

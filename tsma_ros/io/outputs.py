@@ -233,15 +233,6 @@ class OutputDir:
                         rec.sleepers += 1
                     except (KeyError, TypeError, ValueError):
                         continue
-        geo = self.path / "geometry.csv"
-        if geo.exists():
-            with geo.open(newline="") as fh:
-                for row in csv.DictReader(fh):
-                    try:
-                        self.geometry.add_row(float(row["chainage_m"]), float(row["level_m"]),
-                                              float(row["stddev_m"] or "nan"))
-                    except (KeyError, TypeError, ValueError):
-                        continue
         phases = self.path / "phases.csv"
         if phases.exists():
             with phases.open(newline="") as fh:
@@ -253,6 +244,24 @@ class OutputDir:
                     except (KeyError, TypeError, ValueError):
                         continue
                     rec.spans.append(span)
+        geo = self.path / "geometry.csv"
+        if geo.exists():
+            # rows past the last phase phases.csv holds belong to a phase a crash cut short: it is
+            # inferred again on resume, and its level written again (not twice)
+            done = max((end for _, end in rec.spans), default=float("-inf"))
+            with geo.open(newline="") as fh:
+                lines = fh.read().splitlines(keepends=True)
+            kept = lines[:1]
+            for line in lines[1:]:
+                try:
+                    c, z, sd = (float(v or "nan") for v in line.strip().split(","))
+                except ValueError:
+                    continue
+                if c < done - 1e-9:
+                    kept.append(line)
+                    self.geometry.add_row(c, z, sd)
+            if len(kept) < len(lines):
+                geo.write_text("".join(kept))
         return rec
 
     def _old_messages(self) -> list[tuple[str, int, bytes]] | None:
