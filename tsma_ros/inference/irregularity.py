@@ -344,15 +344,16 @@ class RailLevel:
     def active(self) -> bool:
         return self.mode != "none"
 
-    def prepare(self, x_local: np.ndarray, mask: np.ndarray, sigma2: float, level: float,
-                residual: np.ndarray | None) -> tuple[RandomInput, float, float, str]:
+    def prepare(self, x_local: np.ndarray, mask: np.ndarray, sigma2: float, level: float
+                ) -> tuple[RandomInput, float, float]:
         """This phase's random input and the amplitude^2 and noise excess its fit uses: the
-        carried ones, or (a run's first phase, auto) those its residual on the start profile says."""
+        carried ones; a run's first phase (auto) is fitted as on smooth rail, and refitted if its
+        fit finds the rail uneven (read before the fit, on the start profile, the amplitude carried
+        that profile's misfit: a smooth start 2 m into field-like-7 went from 4.5 to 8.6 %)."""
         rough = build(x_local, mask, sigma2, level, self.cfg, self.spectrum, self.responses)
         if self.q is not None:
-            return rough, self.q, self.nu, ""
-        q, nu, _, why = rough.estimate(residual * np.sqrt(mask) / math.sqrt(sigma2))
-        return rough, (self.prior_q if q is None else q), nu, why
+            return rough, self.q, self.nu
+        return rough, 0.0, 1.0
 
     def moved(self, k_lin: np.ndarray, k: np.ndarray) -> bool:
         """Has the fit's level moved so far from the linearisation's that it must be made again?"""

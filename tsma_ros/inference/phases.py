@@ -338,10 +338,8 @@ class PhaseStepper:
             shift = self._grid_track(sp.s0, raw)
         else:
             shift = held
-        rough, q, nu, level_note, lin_k = self._rough_input(x_odo - shift, target, mask, sigma2, known, state, s_model)
-        if estimate and self._rough_now(q):  # a run's first phase found the rail uneven: the ripple
-            self._grid_history.pop()  # did not tell the grid
-            shift, estimate = held, False
+        rough, q, nu, lin_k = self._rough_input(x_odo - shift, mask, sigma2, known, s_model)
+        level_note = ""
         # The start state is corrected unless it is the one a fit to the noise carried over: then
         # it is as good as the data can tell, and a correction would only take up some of the
         # signal of a change near the window's start (a dip's far flank).
@@ -373,7 +371,13 @@ class PhaseStepper:
                 moved = q > 0 and self._level.moved(lin_k, best_k)
                 level_refit = level_refit or moved
             grid_moved = False
-            if estimate:
+            if estimate and rough is not None and self._rough_now(q_after):
+                # the fit found the rail uneven (a run's first phase: its amplitude read before the
+                # fit carries the start level's misfit, and is not trusted for this): the ripple
+                # did not tell the grid, which is held where the odometry puts it, and refitted
+                self._grid_history.pop()
+                estimate, grid_moved, again = False, abs(held - shift) > 0, held
+            elif estimate:
                 # this phase's own estimate again, on its fitted profile: a feature in the window or
                 # a level the earlier phases had wrong biases the one made before the fit (the
                 # ripple's phase moves with both), and the later phases' grid is the line through these
@@ -390,9 +394,13 @@ class PhaseStepper:
             if grid_moved:
                 shift = again
             if level_refit:
+                # found uneven after a fit as on smooth rail: the responses on the prior's level
+                # (that fit took the level's response for support); else on the fit's profile
+                fresh = q == 0 and self._rough_now(q_after)
                 q, nu = q_after, nu_after
-                rough = self._level.relinearised(rough, lin_k, best_k, x_odo - shift, mask, sigma2)
-                lin_k = best_k.copy()
+                new_k = np.full(best_k.size, cfg.ce.D_mean) if fresh else best_k.copy()
+                rough = self._level.relinearised(rough, lin_k, new_k, x_odo - shift, mask, sigma2)
+                lin_k = new_k
             refits = 1
         state = fit_state
         res.grid_shift_m = shift
@@ -432,23 +440,18 @@ class PhaseStepper:
         res.reason = "; ".join(notes)
         res.vehicle_evidence = sol.evidence
 
-    def _rough_input(self, x_local: np.ndarray, target: np.ndarray, mask: np.ndarray, sigma2: float,
-                     known: np.ndarray, state: np.ndarray | None, s_model: np.ndarray
-                     ) -> tuple[RandomInput | None, float, float, str, np.ndarray | None]:
+    def _rough_input(self, x_local: np.ndarray, mask: np.ndarray, sigma2: float, known: np.ndarray,
+                     s_model: np.ndarray) -> tuple[RandomInput | None, float, float, np.ndarray | None]:
         """The rail level as this phase's random input (None with track.irregularity none), the
-        amplitude^2 and noise excess its fit uses, a note, and the profile the level's response is
-        linearised at (the sleepers known, then the level they end at). A run's first phase (auto)
-        reads the amplitude from its residual there: the fit then says it again."""
+        amplitude^2 and noise excess its fit uses, and the profile the level's response is computed
+        on: the sleepers known, then the level they end at."""
         if not self._level.active:
-            return None, 0.0, 1.0, "", None
+            return None, 0.0, 1.0, None
         ok = np.isfinite(known)
         level = float(np.median(known[ok])) if np.any(ok) else self.cfg.ce.D_mean
         k0 = np.full(s_model.size, float(known[ok][-1]) if np.any(ok) else level)
         k0[: known.size][ok] = known[ok]
-        residual = None
-        if self._level.q is None:
-            residual = target - simulation.simulate_batch(k0[None, :], x_local, self.cfg, state)[0][0]
-        return (*self._level.prepare(x_local, mask, sigma2, level, residual), k0)
+        return (*self._level.prepare(x_local, mask, sigma2, level), k0)
 
     @staticmethod
     def _rough_now(q: float) -> bool:
