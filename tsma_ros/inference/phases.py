@@ -372,9 +372,9 @@ class PhaseStepper:
                 level_refit = level_refit or moved
             grid_moved = False
             if estimate and rough is not None and self._rough_now(q_after):
-                # the fit found the rail uneven (a run's first phase: its amplitude read before the
-                # fit carries the start level's misfit, and is not trusted for this): the ripple
-                # did not tell the grid, which is held where the odometry puts it, and refitted
+                # the fit found the rail uneven (a run's first phase, fitted as on smooth rail):
+                # the ripple did not tell the grid, which is held where the odometry puts it, and
+                # the phase is refitted
                 self._grid_history.pop()
                 estimate, grid_moved, again = False, abs(held - shift) > 0, held
             elif estimate:
