@@ -71,33 +71,12 @@ class ProfileStore:
         return len(self._rows)
 
 
-class GeometryStore:
-    """The loaded level measured so far by chainage, all of it or (``window_m``) the last metres."""
-
-    def __init__(self, window_m: float | None = None) -> None:
-        self._rows: dict[float, tuple[float, float]] = {}
-        self.window_m = window_m
-        self._order: deque[float] = deque()
-
-    def add_row(self, chainage: float, level: float, stddev: float) -> None:
-        key = round(float(chainage), 6)
-        if key not in self._rows:
-            self._order.append(key)
-        self._rows[key] = (float(level), float(stddev))
-        if self.window_m is not None:
-            while self._order and abs(self._order[0] - key) > self.window_m:
-                self._rows.pop(self._order.popleft(), None)
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        keys = sorted(self._rows)
-        return (np.array(keys, dtype=float), np.array([self._rows[c][0] for c in keys]),
-                np.array([self._rows[c][1] for c in keys]))
+class GeometryStore(ProfileStore):
+    """The loaded level measured so far by chainage, all of it or (``window_m``) the last metres:
+    rows of (chainage, level, stddev), kept as the profile's are."""
 
     def message(self) -> dict:
         return messages.point_array(list(self.arrays()), GEOMETRY_LABELS)
-
-    def __len__(self) -> int:
-        return len(self._rows)
 
 
 def _fmt(v: float) -> str:
