@@ -1,0 +1,505 @@
+"""The joint solve over a fleet's passes: one support stiffness per sleeper and one rail level,
+shared by every pass, with each pass's own nuisances marginalised.
+
+Why many passes: one pass over uneven rail cannot tell the rail's level from the support's
+deflection under it (both move the wheel the same way). But the level stays where it is while the
+deflection scales with the wheel load, and loads differ from pass to pass (an empty and a full
+commuter train by 20-40 % of the carriage). Fitted together, the passes separate them.
+
+The unknowns, in the track's frame (sleeper s at ``sleeper_offset + s Ls``, level node m at
+``sleeper_offset + m Ls / LEVEL_PER_BAY``):
+
+- shared: ln k of every sleeper any pass's model touches, and the rail top's unloaded level r at
+  every node any wheelset crosses (positive down), with priors ln k ~ N(ln ce.D_mean,
+  LNK_PRIOR^2) and r ~ N(0, q C0 + eps I), C0 the German spectrum's covariance at unit amplitude
+  (inference/irregularity.prior_covariance), q its amplitude^2 read by EM from the posterior;
+- per pass: its chainage offset and scale against the track frame (``c = x + o + (s - 1)(x -
+  x_ref)``), its carriage load (ln of the factor on ``vehicle.mc``: a measured load is its prior),
+  and per segment its vehicle's start state (the start-state modes of inference/initial_state).
+
+Gauss-Newton with Levenberg damping on the data of every pass (weighted by its own noise floor,
+inflated by its misfit), re-linearised at every iterate. A pass's contribution to the normal
+equations is computed where the pass lies (``linearise``: a dask task per pass in
+trackmap/solve.py), its own nuisances eliminated there (a Schur complement), and the client sums
+the reduced systems. The residuals are the inference model's; the Jacobian is its one-step
+linearisation model's, by finite differences, each column run only from the checkpoint before
+the wheel first feels its parameter until its effect has decayed (DECAY_M), so a column costs
+about 20 m of simulation instead of the pass's length. The response is exactly linear in r (the
+contact is a linear spring), and each level column is the response to one node's hat.
+
+A pass is cut into segments of at most SEGMENT_M of data, each simulated on its own beam from
+LEAD_M before its first sample (the lead-in's data are the segment before's), so a pass costs in
+proportion to its length.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import Config
+from ..model import simulation
+from ..inference import initial_state
+from .passdata import PassData
+
+LEVEL_PER_BAY = 10  # level nodes per sleeper bay: 5 left 1.4 noise sigmas of misfit, 10 0.13 (issue 25)
+FELT_SLEEPERS = 5  # the rail spreads a wheel load over +-3 sleepers: felt from 5 before (from 4: 0.2 % of a column missed)
+DECAY_M = 12.0  # m after the wheels leave a parameter's reach: the frame's bounce has decayed to ~2 %
+CHECKPOINT_M = 1.0  # m of travel between the base run's saved states (a column starts at one)
+SEGMENT_M = 120.0  # m of data per segment
+LEAD_M = 6.0  # m simulated before a segment's first datum (the bogie's memory of the level behind)
+BEHIND_SLEEPERS = 6  # beam sleepers behind the rearmost wheelset at a segment's start
+AHEAD_SLEEPERS = 12  # ... and ahead of the leading one at its end (END_M of issue 25: free end 6 m off)
+LNK_PRIOR = 20.0 / 60.0  # the paper's ce.D_std over ce.D_mean, per sleeper (ln k)
+NUGGET_M = 2e-6  # m: the level's variance floor at every node (keeps the prior's precision finite)
+LOAD_PRIOR_SD = 0.15  # ln: a carriage's load not measured (empty to crush load is -10..+40 %)
+OFFSET_PRIOR_SD = 2.0  # m: an odometer's offset against the track
+SCALE_PRIOR_SD = 3e-3  # an odometer's scale error
+H_LNK = 1e-2  # finite-difference steps: ln k,
+H_LEVEL = 1e-4  # m of level (the response is linear: any step is exact but for round-off),
+H_LOAD = 1e-2  # ln of the load,
+H_OFFSET = 2e-3  # m of offset,
+H_SCALE = 2e-4  # of scale
+
+
+@dataclass
+class Frame:
+    """The solve's global unknowns: sleepers s_lo.. and level nodes m_lo.. of the track frame."""
+
+    origin: float  # chainage of sleeper 0 (track.sleeper_offset)
+    spacing: float
+    s_lo: int
+    n_s: int
+    m_lo: int
+    n_m: int
+
+    @property
+    def step(self) -> float:
+        return self.spacing / LEVEL_PER_BAY
+
+    @property
+    def size(self) -> int:
+        return self.n_s + self.n_m
+
+    def sleeper_chainage(self) -> np.ndarray:
+        return self.origin + (self.s_lo + np.arange(self.n_s)) * self.spacing
+
+    def node_chainage(self) -> np.ndarray:
+        return self.origin + (self.m_lo + np.arange(self.n_m)) * self.step
+
+
+@dataclass
+class Nuisance:
+    """One pass's own unknowns."""
+
+    offset: float = 0.0
+    scale: float = 1.0
+    load: float = 0.0  # ln of the factor on vehicle.mc
+    modes: list[np.ndarray] = field(default_factory=list)  # per segment, the start-state correction
+    load_prior: tuple[float, float] = (0.0, LOAD_PRIOR_SD)
+    offset_prior: float = 0.0
+
+    def vector(self) -> np.ndarray:
+        return np.concatenate([[self.load, self.offset, self.scale]] + self.modes)
+
+    def updated(self, step: np.ndarray) -> Nuisance:
+        v = self.vector() + step
+        out, i = [], 3
+        for m in self.modes:
+            out.append(v[i : i + m.size].copy())
+            i += m.size
+        return Nuisance(float(v[1]), float(v[2]), float(v[0]), out, self.load_prior, self.offset_prior)
+
+
+@dataclass
+class Segment:
+    j0: int  # the first simulated sample (the static start)
+    ja: int  # data: samples ja+1 .. jb
+    jb: int
+    run: int
+
+
+def segments(pd: PassData) -> list[Segment]:
+    """Each run cut into segments of at most SEGMENT_M of travel."""
+    out = []
+    for i, r in enumerate(pd.runs):
+        x = r.chainage
+        n = x.size
+        if n < 3:
+            continue
+        cuts = [0]
+        while cuts[-1] < n - 1:
+            nxt = int(np.searchsorted(x, x[cuts[-1]] + SEGMENT_M))
+            cuts.append(min(max(nxt, cuts[-1] + 2), n - 1))
+        if len(cuts) > 2 and x[cuts[-1]] - x[cuts[-2]] < 0.25 * SEGMENT_M:  # no short tail segment
+            cuts.pop(-2)
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            j0 = a if a == 0 else max(int(np.searchsorted(x, x[a] - LEAD_M)), 0)
+            out.append(Segment(j0, a, b, i))
+    return out
+
+
+def pass_config(pd: PassData) -> Config:
+    from ..config import make_config
+
+    return make_config({k: v for k, v in pd.config.items()})
+
+
+def _loaded(cfg: Config, load: float) -> Config:
+    return cfg.replace(vehicle={"mc": cfg.vehicle.mc * math.exp(load)})
+
+
+EXACT_JACOBIAN = False
+
+
+def _lin(cfg: Config) -> Config:
+    if EXACT_JACOBIAN:
+        return cfg
+    it = cfg.integrator
+    sub = it.linearisation_substeps or it.substeps
+    return cfg if sub == it.substeps else cfg.replace(integrator={"substeps": sub})
+
+
+def _behind(cfg: Config) -> float:
+    return cfg.vehicle.wheelbase if cfg.vehicle.model == "bogie" else 0.0
+
+
+@dataclass
+class _Seg:
+    """A segment's model: beam, positions, level points, start state, weights."""
+
+    s_b0: int  # the beam's first sleeper (track frame)
+    n_b: int
+    m0: int  # the level points' first node (track frame)
+    n_pts: int
+    x: np.ndarray  # (T+1,) model-frame positions of the leading wheelset
+    xt: np.ndarray  # (T+1,) track-frame chainage of the leading wheelset
+    target: np.ndarray  # (T,)
+    w: np.ndarray  # (T,) weight: valid / sigma, 0 in the lead-in
+
+
+def _segment_model(pd: PassData, seg: Segment, frame: Frame, nu: Nuisance, cfg: Config, sigma: float,
+                   offset: float | None = None, scale: float | None = None) -> _Seg:
+    r = pd.runs[seg.run]
+    x_ref = pd.runs[0].chainage[0]
+    o = nu.offset if offset is None else offset
+    s = nu.scale if scale is None else scale
+    xo = r.chainage[seg.j0 : seg.jb + 1]
+    xt = xo + o + (s - 1.0) * (xo - x_ref)
+    Ls, h = frame.spacing, frame.step
+    behind = _behind(cfg)
+    s_b0 = int(math.floor((xt[0] - behind - frame.origin) / Ls)) - BEHIND_SLEEPERS
+    s_b1 = int(math.ceil((xt[-1] - frame.origin) / Ls)) + AHEAD_SLEEPERS
+    m0 = int(math.floor((xt[0] - behind - frame.origin) / h)) - 2
+    m1 = int(math.ceil((xt[-1] - frame.origin) / h)) + 2
+    x = xt - (frame.origin + s_b0 * Ls)
+    target = r.acc[seg.j0 + 1 : seg.jb + 1]
+    w = r.valid[seg.j0 + 1 : seg.jb + 1].astype(float) / sigma
+    w[: max(seg.ja - seg.j0, 0)] = 0.0  # the lead-in's data belong to the segment before
+    return _Seg(s_b0, s_b1 - s_b0 + 1, m0, m1 - m0 + 1, x, xt, target, w)
+
+
+def _beam_k(sm: _Seg, frame: Frame, lnk: np.ndarray) -> np.ndarray:
+    """The beam's stiffness: the solve's ln k, its edge value beyond the frame."""
+    g = np.clip(sm.s_b0 + np.arange(sm.n_b) - frame.s_lo, 0, frame.n_s - 1)
+    return np.exp(lnk[g])
+
+
+def _beam_level(sm: _Seg, frame: Frame, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The level points (model frame) and heights: the solve's r, zero beyond the frame."""
+    m = sm.m0 + np.arange(sm.n_pts)
+    g = m - frame.m_lo
+    inside = (g >= 0) & (g < frame.n_m)
+    y = np.where(inside, r[np.clip(g, 0, frame.n_m - 1)], 0.0)
+    ix = frame.origin + m * frame.step - (frame.origin + sm.s_b0 * frame.spacing)
+    return ix, y
+
+
+# The carriage's bounce (about 1.4 Hz, 2 % damped on Table 1's secondary) lasts seconds: a pass's
+# start finds it moving on uneven rail (millimetres, centimetres a second), and its tail outlives
+# every column's horizon (below). Its start state is a nuisance here, with the other DOFs'.
+CARRIAGE_PRIOR = (2e-3, 2e-2)  # m, m/s
+
+
+def modes_of(cfg: Config) -> tuple[tuple[int, int], ...]:
+    return ((0, 0), (1, 0)) + initial_state.modes_for(cfg.vehicle)
+
+
+def modes_prior(cfg: Config) -> np.ndarray:
+    return np.concatenate([CARRIAGE_PRIOR, initial_state.prior_scale(initial_state.modes_for(cfg.vehicle))])
+
+
+def _start(k: np.ndarray, sm: _Seg, cfg: Config, level: tuple, delta: np.ndarray) -> np.ndarray:
+    st = simulation.static_state(k, float(sm.x[0]), cfg, level)
+    return initial_state.perturbed(st, delta, modes_of(cfg))
+
+
+@dataclass
+class PassResult:
+    """One pass's contribution: its misfit, and (``jacobian``) its reduced normal equations."""
+
+    cost: float  # sum of squared weighted residuals
+    n: int  # weighted samples
+    rss_units: float  # sum of squared residuals over the noise floor's variance (for the pass's nu)
+    idx: np.ndarray | None = None  # (F,) global indices of the footprint
+    H: np.ndarray | None = None  # (F, F) reduced
+    g: np.ndarray | None = None  # (F,)
+    B: np.ndarray | None = None  # (L, F): H_ll^-1 H_lg
+    b: np.ndarray | None = None  # (L,): H_ll^-1 g_l (with the locals' prior)
+    Hll_inv: np.ndarray | None = None  # (L, L)
+    local_cost: float = 0.0  # the locals' prior term
+    simulations: int = 0
+    residual: list[np.ndarray] = field(default_factory=list)
+
+
+def _local_prior(nu: Nuisance, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(precision diag, prior mean) of the pass's locals: load, offset, scale, modes."""
+    mu_l, sd_l = nu.load_prior
+    prec = [1.0 / sd_l**2, 1.0 / OFFSET_PRIOR_SD**2, 1.0 / SCALE_PRIOR_SD**2]
+    mean = [mu_l, nu.offset_prior, 1.0]
+    scale = modes_prior(cfg)
+    for m in nu.modes:
+        prec += list(1.0 / scale**2)
+        mean += [0.0] * m.size
+    return np.array(prec), np.array(mean)
+
+
+def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance, sigma: float,
+             jacobian: bool = False, keep_residual: bool = False) -> PassResult:
+    """The pass's weighted misfit on the inference model at (lnk, r, nu); with ``jacobian`` its
+    normal equations in the global unknowns with its own eliminated."""
+    cfg0 = pass_config(pd)
+    cfg = _loaded(cfg0, nu.load)
+    lin = _lin(cfg)
+    segs = segments(pd)
+    modes = modes_of(cfg)
+    if len(nu.modes) != len(segs):
+        nu.modes = [np.zeros(len(modes)) for _ in segs]
+    cost, n, sims = 0.0, 0, 0
+    res_list = []
+    L = 3 + sum(m.size for m in nu.modes)
+    foot: dict[int, int] = {}
+    blocks = []  # (global indices, J_g (T, f), J_l (T, L), e (T,))
+    for si, seg in enumerate(segs):
+        if seg.jb - seg.j0 < 2:
+            continue
+        sm = _segment_model(pd, seg, frame, nu, cfg, sigma)
+        k = _beam_k(sm, frame, lnk)
+        level = _beam_level(sm, frame, r)
+        st0 = _start(k, sm, cfg, level, nu.modes[si])
+        acc, _ = simulation.simulate_batch(k[None, :], sm.x, cfg, st0, level)
+        sims += 1
+        e = sm.w * (acc[0] - sm.target)
+        cost += float(e @ e)
+        n += int(np.count_nonzero(sm.w))
+        if keep_residual:
+            res_list.append(np.column_stack([sm.xt[1:], acc[0], sm.target, sm.w > 0]))
+        if not jacobian:
+            continue
+        Jg, gidx, Jl_seg, s_sims = _segment_jacobian(pd, seg, si, frame, lnk, r, nu, cfg0, sm, k, level, sigma)
+        sims += s_sims
+        Jl = np.zeros((e.size, L))
+        Jl[:, :3] = Jl_seg[:, :3]
+        off = 3 + sum(m.size for m in nu.modes[:si])
+        Jl[:, off : off + len(modes)] = Jl_seg[:, 3:]
+        for gi in gidx:
+            if gi not in foot:
+                foot[gi] = len(foot)
+        blocks.append((gidx, Jg, Jl, e))
+    rss_units = cost * sigma**2 / max(float(pd.noise_sd) ** 2, 1e-30)
+    out = PassResult(cost, n, rss_units, simulations=sims, residual=res_list)
+    prec_l, mean_l = _local_prior(nu, cfg)
+    dl = nu.vector() - mean_l
+    out.local_cost = float(np.sum(prec_l * dl**2))
+    if not jacobian:
+        return out
+    F = len(foot)
+    Hgg, Hgl, Hll = np.zeros((F, F)), np.zeros((F, L)), np.diag(prec_l)
+    gg, gl = np.zeros(F), prec_l * dl
+    for gidx, Jg, Jl, e in blocks:
+        p = np.array([foot[i] for i in gidx])
+        Hgg[np.ix_(p, p)] += Jg.T @ Jg
+        Hgl[p] += Jg.T @ Jl
+        Hll += Jl.T @ Jl
+        gg[p] += Jg.T @ e
+        gl += Jl.T @ e
+    Hll_inv = np.linalg.inv(Hll)
+    B = Hll_inv @ Hgl.T
+    b = Hll_inv @ gl
+    out.idx = np.array(sorted(foot, key=foot.get), dtype=int)
+    out.H = Hgg - Hgl @ B
+    out.g = gg - Hgl @ b
+    out.B, out.b, out.Hll_inv = B, b, Hll_inv
+    return out
+
+
+def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np.ndarray, r: np.ndarray,
+                      nu: Nuisance, cfg0: Config, sm: _Seg, k: np.ndarray, level: tuple, sigma: float
+                      ) -> tuple[np.ndarray, list[int], np.ndarray, int]:
+    """The segment's weighted Jacobian on the linearisation model: (T, f) in its global unknowns
+    (their indices), and (T, 3 + modes) in the load, offset, scale and start-state modes."""
+    cfg = _loaded(cfg0, nu.load)
+    lin = _lin(cfg)
+    T = sm.target.size
+    modes = modes_of(cfg)
+    delta = nu.modes[si]
+    Ls, h = frame.spacing, frame.step
+    behind = _behind(cfg)
+    sims = 0
+    st0 = _start(k, sm, lin, level, delta)
+    # the base run on the linearisation model, its state saved at every checkpoint
+    n_ck = max(int(round(CHECKPOINT_M / max(abs(sm.x[-1] - sm.x[0]) / T, 1e-9))), 1)
+    cks = list(range(0, T, n_ck))
+    states = {}
+    st = st0
+    base = np.zeros(T)
+    for a in cks:
+        b = min(a + n_ck, T)
+        states[a] = st
+        acc, fin = simulation.simulate_batch(k[None, :], sm.x[a : b + 1], lin, st, level)
+        base[a:b] = acc[0]
+        st = fin[0]
+        sims += 1
+    xt = sm.xt
+
+    def start_index(pos: float) -> int:
+        j = int(np.searchsorted(xt, pos, side="right")) - 1
+        return max(min((j // n_ck) * n_ck, cks[-1]), 0)
+
+    def end_index(pos: float) -> int:
+        return min(int(np.searchsorted(xt, pos + behind + DECAY_M)) + 1, T)
+
+    # the parameters and where each is first felt / forgotten (track-frame chainage of the lead wheel)
+    params = []  # (kind, beam index / point index, global index, first, last)
+    for i in range(sm.n_b):
+        s = sm.s_b0 + i
+        gi = s - frame.s_lo
+        if not 0 <= gi < frame.n_s:
+            continue
+        y = frame.origin + s * Ls
+        if y - FELT_SLEEPERS * Ls > xt[-1] or y + FELT_SLEEPERS * Ls + behind < xt[0]:
+            continue
+        params.append(("k", i, gi, y - FELT_SLEEPERS * Ls, y + FELT_SLEEPERS * Ls))
+    for i in range(sm.n_pts):
+        m = sm.m0 + i
+        gi = m - frame.m_lo
+        if not 0 <= gi < frame.n_m:
+            continue
+        y = frame.origin + m * h
+        if y - h > xt[-1] or y + h + behind < xt[0]:
+            continue
+        params.append(("r", i, frame.n_s + gi, y - h, y + h))
+    groups: dict[int, list] = {}
+    for p in params:
+        groups.setdefault(start_index(p[3]), []).append(p)
+    J = np.zeros((T, len(params)))
+    col_of = {p[2]: c for c, p in enumerate(params)}
+    # the vehicle's free response from a unit displacement and velocity of each of its DOFs (its
+    # modes are the same anywhere along the segment): a column's tail beyond its horizon, from the
+    # vehicle's state difference there (the carriage's bounce lasts seconds)
+    nv = simulation.vehicle_dofs(cfg.vehicle)
+    tail_modes = tuple((row, dof) for dof in range(nv) for row in (0, 1))
+    unit_step = np.array([1e-5 if row == 0 else 1e-4 for row, _ in tail_modes])
+    starts = [st0] + [initial_state.perturbed(st0, [u], (m,)) for u, m in zip(unit_step, tail_modes, strict=True)]
+    free = simulation.simulate_batch(np.repeat(k[None, :], len(starts), axis=0), sm.x, lin, np.stack(starts),
+                                     level)[0]
+    free = (free[1:] - free[:1]) / unit_step[:, None]
+    sims += len(starts)
+    rows_t = np.array([row for row, _ in tail_modes])
+    dofs_t = np.array([dof for _, dof in tail_modes])
+    for a, ps in sorted(groups.items()):
+        b = max(end_index(p[4]) for p in ps)
+        b = min(-(-b // n_ck) * n_ck, T)  # on a checkpoint, whose base state is saved
+        if b <= a:
+            continue
+        P = len(ps)
+        K = np.repeat(k[None, :], P, axis=0)
+        Y = np.repeat(level[1][None, :], P, axis=0)
+        for c, (kind, i, _, _, _) in enumerate(ps):
+            if kind == "k":
+                K[c, i] *= math.exp(H_LNK)
+            else:
+                Y[c, i] += H_LEVEL
+        if a == 0:
+            # at the start the static state depends on the parameter: each candidate's own
+            sts = np.stack([_start(K[c], sm, lin, (level[0], Y[c]), delta) for c in range(P)])
+        else:
+            sts = states[a]
+        acc, fin = simulation.simulate_batch(K, sm.x[a : b + 1], lin, sts, (level[0], Y))
+        sims += P
+        ref = base[a:b]
+        tail = b < T and b in states
+        for c, p in enumerate(ps):
+            step = H_LNK if p[0] == "k" else H_LEVEL
+            col = col_of[p[2]]
+            J[a:b, col] = (acc[c] - ref) / step
+            if tail:
+                du = (fin[c, rows_t, dofs_t] - states[b][rows_t, dofs_t]) / step
+                J[b:, col] = du @ free[:, : T - b]
+    # the locals: load, offset, scale and the start-state modes, over the whole segment
+    Jl = np.zeros((T, 3 + len(modes)))
+    lin_l = _lin(_loaded(cfg0, nu.load + H_LOAD))
+    st_l = _start(k, sm, lin_l, level, delta)
+    acc_l, _ = simulation.simulate_batch(k[None, :], sm.x, lin_l, st_l, level)
+    Jl[:, 0] = (acc_l[0] - base) / H_LOAD
+    for col, o, s, hh in ((1, nu.offset + H_OFFSET, nu.scale, H_OFFSET),
+                          (2, nu.offset, nu.scale + H_SCALE, H_SCALE)):
+        sm2 = _segment_model(pd, seg, frame, nu, cfg, sigma, offset=o, scale=s)
+        sm2.s_b0 = sm.s_b0
+        x2 = sm2.xt - (frame.origin + sm.s_b0 * Ls)
+        st2 = initial_state.perturbed(simulation.static_state(k, float(x2[0]), lin, level), delta, modes)
+        acc2, _ = simulation.simulate_batch(k[None, :], x2, lin, st2, level)
+        Jl[:, col] = (acc2[0] - base) / hh
+    sims += 3
+
+    def sim_states(S: np.ndarray) -> np.ndarray:
+        return simulation.simulate_batch(np.repeat(k[None, :], S.shape[0], axis=0), sm.x, lin, S, level)[0]
+
+    _, G = initial_state.response(sim_states, st0, np.ones(T), modes)
+    sims += len(modes) + 1
+    Jl[:, 3:] = G
+    w = sm.w[:, None]
+    gidx = [p[2] for p in params]
+    return J * w, gidx, Jl * w, sims
+
+
+# -- the client's side: sum, solve, iterate ---------------------------------------------------
+
+
+def level_prior(frame: Frame, q: float, spectrum: str = "low") -> tuple[np.ndarray, np.ndarray]:
+    """The level's prior covariance's eigen-decomposition at unit amplitude: (w, V)."""
+    from ..inference.irregularity import PRIOR_BAND_M, prior_covariance
+
+    C0 = prior_covariance(frame.n_m, frame.step, spectrum, PRIOR_BAND_M)
+    w, V = np.linalg.eigh(C0)
+    return np.maximum(w, 0.0), V
+
+
+def prior_system(frame: Frame, lnk: np.ndarray, r: np.ndarray, q: float, w: np.ndarray, V: np.ndarray,
+                 k_mean: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """The shared unknowns' prior: precision (n, n), gradient at (lnk, r), and its cost."""
+    n = frame.size
+    Pm = np.zeros((n, n))
+    ns = frame.n_s
+    Pm[np.arange(ns), np.arange(ns)] = 1.0 / LNK_PRIOR**2
+    lam = 1.0 / (q * w + NUGGET_M**2)
+    Pr = (V * lam[None, :]) @ V.T
+    Pm[ns:, ns:] = Pr
+    d = np.concatenate([lnk - math.log(k_mean), r])
+    grad = Pm @ d
+    return Pm, grad, float(d @ grad)
+
+
+def em_amplitude(frame: Frame, r_mean: np.ndarray, cov_rr: np.ndarray, q: float, w: np.ndarray,
+                 V: np.ndarray) -> float:
+    """The level's amplitude^2 by one EM step: the posterior's second moment in the prior's
+    significant eigen-directions, over their unit-amplitude variances."""
+    use = q * w > 100.0 * NUGGET_M**2
+    if not np.any(use):
+        return q
+    Vu = V[:, use]
+    a = Vu.T @ r_mean
+    c = np.einsum("ij,jk,ki->i", Vu.T, cov_rr, Vu)
+    return float(np.mean((a**2 + c) / w[use]))
