@@ -114,12 +114,36 @@ def cmd_map(args: argparse.Namespace) -> int:
     from .trackmap import service
     from .trackmap.store import PASS_COLUMNS, MapStore
 
-    if args.what != "report" and not args.out:
+    if args.what not in ("report", "solve") and not args.out:
         raise UsageError(f"tsma map {args.what} needs --out CSV")
+    if args.what == "solve" and args.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    for name in ("since", "until"):
+        value = getattr(args, name)
+        if value is not None:
+            import datetime as dt
+
+            try:
+                dt.datetime.fromisoformat(value)
+            except ValueError:
+                raise UsageError(f"--{name} must be a UTC time in ISO 8601 (2026-12-18T10:00:00+00:00), "
+                                 f"got '{value}'") from None
     store = MapStore(args.db, create=False)
     try:
         store.require_track(args.track_id)
         spacing = Track().sleeper_spacing
+        if args.what == "solve":
+            from .trackmap import solve
+
+            res = solve.solve_map(store, args.track_id, args.since, args.until, args.out, args.workers,
+                                  args.scheduler, progress=None if args.quiet else
+                                  (lambda m: print(f"tsma map solve: {m}", file=sys.stderr)))
+            print(res.line())
+            for pid, why in res.left_out:
+                print(f"tsma map solve: warning: pass {pid} left out: {why}", file=sys.stderr)
+            print(f"tsma map solve: solution {res.solution_id} stored in {args.db}"
+                  + (f", written to {args.out}" if args.out else ""))
+            return EXIT_OK
         if args.what == "passes":
             rows = [[getattr(p, c) for c in PASS_COLUMNS] for p in store.passes(args.track_id)]
             service.write_csv(args.out, PASS_COLUMNS, rows)
@@ -296,13 +320,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_calibrate)
 
     mp = sub.add_parser("map", help="read the track map: passes, the fused profile, alerts")
-    mp.add_argument("what", choices=["passes", "export", "alerts", "report"])
+    mp.add_argument("what", choices=["passes", "export", "alerts", "report", "solve"])
     mp.add_argument("db")
     mp.add_argument("--track-id", required=True)
     mp.add_argument("--out", default=None, help="the CSV (passes, export, alerts)")
     mp.add_argument("--html", default=None, help="report: the page to write")
     mp.add_argument("--since", default=None, help="export: passes from this UTC time (ISO 8601)")
     mp.add_argument("--until", default=None, help="export: passes up to this UTC time (ISO 8601)")
+    mp.add_argument("--workers", type=int, default=2, help="solve: local worker processes (a LocalCluster)")
+    mp.add_argument("--scheduler", default=None, help="solve: an existing dask scheduler (tcp://HOST:PORT)")
+    mp.add_argument("--quiet", action="store_true", help="solve: no progress lines")
     mp.set_defaults(func=cmd_map)
 
     e = sub.add_parser("evaluate", help="the paper's Section 4 studies -> docs/evaluation.md")
@@ -329,6 +356,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"tsma {args.command}: interrupted; finished results are kept", file=sys.stderr)
         return 130
+    except RuntimeError as exc:
+        from .trackmap.solve import SolveError
+
+        if not isinstance(exc, SolveError):
+            raise
+        print(f"tsma {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ class Summary:
     start_ns: int | None = None  # the recording's first stamp
     mean_speed: float | None = None  # m/s over the recording
     vehicle: str = ""  # the drift monitor's word when the vehicle no longer matches its parameters
+    pass_data: object | None = None  # the replay's measurements for the track map (trackmap/passdata.py)
 
     @property
     def rtf(self) -> float:

@@ -114,6 +114,14 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
                 if r.fit_t is not None]
         plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
                      f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}", od.geometry)
+    from .trackmap import passdata
+
+    geometry = None
+    if (out / "geometry.csv").exists():
+        g = np.genfromtxt(out / "geometry.csv", delimiter=",", skip_header=1)
+        geometry = g.reshape(-1, 3) if g.size else None
+    pipe.summary.pass_data = passdata.from_measurements(runs, cfg, geometry,
+                                                        measurements.load_from_bag(data, cfg.vehicle.mc))
     if store is not None:
         from .trackmap import service
         from .trackmap.store import content_hash
@@ -121,7 +129,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         c, k, sd = od.profile.arrays()
         s = pipe.summary
         pid, al = service.ingest(store, track_id, content_hash(bag), str(bag), vehicle_id, s.start_ns, s.mean_speed,
-                                 solver, cfg, c, k, sd)
+                                 solver, cfg, c, k, sd, data=pipe.summary.pass_data)
         if pid is None:
             print(f"tsma replay: {bag} is already in track '{track_id}' of {map_db}: nothing added", file=sys.stderr)
         elif not al.ok:

@@ -211,3 +211,28 @@ def truth_from_bag(bag: BagData, topic: str = "/tsma/true_stiffness") -> np.ndar
     m = decoder(td)(td.payloads[-1])
     dims = [(d.label, d.size, d.stride) for d in m.layout.dim]
     return parse_stiffness_array(dims, np.asarray(m.data))
+
+
+LOAD_TOPIC = "/vehicle/load"
+
+
+def load_from_bag(bag: BagData, mc: float, topic: str = LOAD_TOPIC) -> tuple[float, float] | None:
+    """A carriage load the train measured (its load weighing), as the joint solve's prior: the
+    topic's std_msgs/msg/Float64MultiArray ``data = [mass_kg, stddev_kg]`` is the mass on the
+    measuring bogie's secondary suspension in the model's terms (``vehicle.mc``), the median over
+    the pass's messages. Returned as (ln of mass / mc, its sd in ln), or None (no topic, or a value
+    that is not a positive mass: then the solve uses its own prior, and the bag reader has warned)."""
+    td = bag.topics.get(topic)
+    if td is None or not td.payloads:
+        return None
+    dec = decoder(td)
+    vals = []
+    for p in td.payloads:
+        d = np.asarray(dec(p).data, dtype=float)
+        if d.size >= 2 and np.isfinite(d[:2]).all() and d[0] > 0 and d[1] > 0:
+            vals.append(d[:2])
+    if not vals:
+        bag.warnings.append(f"{topic}: no message holds [mass_kg > 0, stddev_kg > 0]; the load is not used")
+        return None
+    m, s = np.median(np.array(vals), axis=0)
+    return float(np.log(m / mc)), float(s / m)

@@ -77,7 +77,7 @@ def _infer(bag: str, cfg: Config, solver: str, seed: int, out_dir: str | None) -
         data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
         return {"chainage": np.atleast_1d(data["chainage_m"]), "k": np.atleast_1d(data["stiffness_n_per_m"]),
                 "sd": np.atleast_1d(data["stddev_n_per_m"]), "start_ns": summary.start_ns,
-                "speed": summary.mean_speed, "line": summary.line()}
+                "speed": summary.mean_speed, "line": summary.line(), "data": summary.pass_data}
 
 
 def run(bags: list[str], map_db: str, track_id: str, vehicle_id: str = "", solver: str = "sleepers",
@@ -116,7 +116,7 @@ def run(bags: list[str], map_db: str, track_id: str, vehicle_id: str = "", solve
                 if "error" in r:
                     raise RuntimeError(r["error"])
                 pid, al = service.ingest(store, track_id, h, str(p), vehicle_id, r["start_ns"], r["speed"], solver,
-                                         cfg, r["chainage"], r["k"], r["sd"], refresh=False)
+                                         cfg, r["chainage"], r["k"], r["sd"], refresh=False, data=r["data"])
                 if pid is None:
                     res.already += 1
                 else:

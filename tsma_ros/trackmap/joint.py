@@ -40,13 +40,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import Config
-from ..model import simulation
 from ..inference import initial_state
+from ..model import simulation
 from .passdata import PassData
 
 LEVEL_PER_BAY = 10  # level nodes per sleeper bay: 5 left 1.4 noise sigmas of misfit, 10 0.13 (issue 25)
-FELT_SLEEPERS = 5  # the rail spreads a wheel load over +-3 sleepers: felt from 5 before (from 4: 0.2 % of a column missed)
-DECAY_M = 12.0  # m after the wheels leave a parameter's reach: the frame's bounce has decayed to ~2 %
+FELT_SLEEPERS = 5  # the rail spreads a wheel load over +-3 sleepers: a sleeper is felt from 5 before
+DECAY_M = 4.0  # m after the wheels leave a parameter: the track has settled; the vehicle goes on as its free response
 CHECKPOINT_M = 1.0  # m of travel between the base run's saved states (a column starts at one)
 SEGMENT_M = 120.0  # m of data per segment
 LEAD_M = 6.0  # m simulated before a segment's first datum (the bogie's memory of the level behind)
@@ -231,6 +231,21 @@ def modes_prior(cfg: Config) -> np.ndarray:
     return np.concatenate([CARRIAGE_PRIOR, initial_state.prior_scale(initial_state.modes_for(cfg.vehicle))])
 
 
+SUB_BEAM_M = 6.0  # m of rail kept beyond the wheels for a column's run (END_M of issue 25)
+
+
+def _sub_state(state: np.ndarray, i0: int, i1: int, n_b: int, cfg: Config) -> np.ndarray:
+    """The state of the beam's sleepers i0..i1 alone: the vehicle's DOFs, the rail's nodes over
+    them, their sleepers (two-layer)."""
+    nv = simulation.vehicle_dofs(cfg.vehicle)
+    m = cfg.track.elements_per_bay
+    nt = 2 * ((n_b - 1) * m + 1)
+    parts = [state[:, :nv], state[:, nv + 2 * i0 * m : nv + 2 * (i1 * m + 1)]]
+    if cfg.track.model == "two_layer":
+        parts.append(state[:, nv + nt + i0 : nv + nt + i1 + 1])
+    return np.ascontiguousarray(np.concatenate(parts, axis=1))
+
+
 def _start(k: np.ndarray, sm: _Seg, cfg: Config, level: tuple, delta: np.ndarray) -> np.ndarray:
     st = simulation.static_state(k, float(sm.x[0]), cfg, level)
     return initial_state.perturbed(st, delta, modes_of(cfg))
@@ -272,7 +287,6 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
     normal equations in the global unknowns with its own eliminated."""
     cfg0 = pass_config(pd)
     cfg = _loaded(cfg0, nu.load)
-    lin = _lin(cfg)
     segs = segments(pd)
     modes = modes_of(cfg)
     if len(nu.modes) != len(segs):
@@ -425,18 +439,28 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
         if a == 0:
             # at the start the static state depends on the parameter: each candidate's own
             sts = np.stack([_start(K[c], sm, lin, (level[0], Y[c]), delta) for c in range(P)])
+            acc, fin = simulation.simulate_batch(K, sm.x[a : b + 1], lin, sts, (level[0], Y))
+            ref, ref_state = base[a:b], states.get(b)
         else:
-            sts = states[a]
-        acc, fin = simulation.simulate_batch(K, sm.x[a : b + 1], lin, sts, (level[0], Y))
+            # on a beam of its own: the rail within SUB_BEAM_M of the wheels while the column runs
+            # (the rest of the rail is at rest for it), with the unperturbed run as its reference
+            i0 = max(int(math.floor((sm.x[a] - behind - SUB_BEAM_M) / Ls)), 0)
+            i1 = min(int(math.ceil((sm.x[b] + SUB_BEAM_M) / Ls)), sm.n_b - 1)
+            sub = _sub_state(states[a], i0, i1, sm.n_b, lin)
+            Ks = np.concatenate([k[None, i0 : i1 + 1], K[:, i0 : i1 + 1]])
+            Ys = np.concatenate([level[1][None, :], Y])
+            acc_s, fin = simulation.simulate_batch(Ks, sm.x[a : b + 1] - i0 * Ls, lin, sub,
+                                                   (level[0] - i0 * Ls, Ys))
+            ref, ref_state, acc, fin = acc_s[0], fin[0], acc_s[1:], fin[1:]
+            sims += 1
         sims += P
-        ref = base[a:b]
-        tail = b < T and b in states
+        tail = b < T and ref_state is not None
         for c, p in enumerate(ps):
             step = H_LNK if p[0] == "k" else H_LEVEL
             col = col_of[p[2]]
             J[a:b, col] = (acc[c] - ref) / step
             if tail:
-                du = (fin[c, rows_t, dofs_t] - states[b][rows_t, dofs_t]) / step
+                du = (fin[c, rows_t, dofs_t] - ref_state[rows_t, dofs_t]) / step
                 J[b:, col] = du @ free[:, : T - b]
     # the locals: load, offset, scale and the start-state modes, over the whole segment
     Jl = np.zeros((T, 3 + len(modes)))

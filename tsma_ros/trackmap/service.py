@@ -17,6 +17,7 @@ import numpy as np
 from .. import __version__
 from ..config import Config, vehicle_label
 from . import fusion
+from .passdata import PassData
 from .store import MapStore, PassRecord
 
 WINDOW_DAYS = 30.0  # the latest window of the change analysis
@@ -79,10 +80,13 @@ def _pass_record(track_id: str, source_hash: str, source: str, vehicle_id: str, 
 
 def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicle_id: str, start_ns: int,
            mean_speed: float | None, solver: str, cfg: Config, chainage: np.ndarray, k: np.ndarray,
-           sd: np.ndarray, refresh: bool = True) -> tuple[int | None, fusion.Alignment | None]:
+           sd: np.ndarray, refresh: bool = True, data: PassData | None = None
+           ) -> tuple[int | None, fusion.Alignment | None]:
     """Align the pass to the map (of the latest REFERENCE_PASSES passes, so a pass costs the same
     however long the track's history), write it in one transaction, and refresh the track's
     alerts unless ``refresh`` is False (a batch refreshes once at its end).
+
+    ``data``, the pass's measurements (trackmap/passdata.py), are stored with it for a joint solve.
 
     Returns (pass id, alignment); (None, None) when the source was already in the track."""
     if store.has_pass(track_id, source_hash):
@@ -98,7 +102,9 @@ def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicl
     rec = _pass_record(track_id, source_hash, str(source), vehicle_id, start_ns, mean_speed, solver, cfg,
                        al.shift_m, al.scale, al.ok, "" if al.ok and not al.reason else al.reason)
     quality = np.full(chainage.size, al.correlation if np.isfinite(al.correlation) else np.nan)
-    pid = store.add_pass(rec, [tuple(map(float, r)) for r in zip(chainage, k, sd, quality, strict=True)])
+    blob = None if data is None else data.to_blob()
+    pid = store.add_pass(rec, [tuple(map(float, r)) for r in zip(chainage, k, sd, quality, strict=True)], blob,
+                         0 if data is None else data.samples)
     if pid is not None and refresh:
         refresh_alerts(store, track_id, spacing)
     return pid, al

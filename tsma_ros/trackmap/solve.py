@@ -20,7 +20,7 @@ from . import joint
 from .passdata import PassData
 
 MAX_ITERATIONS = 10
-TOL = 1e-3  # relative change of the objective that ends the iterations
+TOL = 5e-3  # relative change of the objective that ends the iterations
 ANNEAL = True
 EM_MISFIT = 50.0
 ALIGN_HIGHPASS_M = 3.0  # the loaded levels are compared less their running mean over this
@@ -147,6 +147,10 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them)."""
     t_start = time.perf_counter()
     refs = data_refs if data_refs is not None else passes
+    for pd, nu in zip(passes, nus, strict=True):  # the start-state modes live here, not in a worker
+        if not nu.modes:
+            n_modes = len(joint.modes_of(joint.pass_config(pd)))
+            nu.modes = [np.zeros(n_modes) for _ in joint.segments(pd)]
     cfg0 = joint.pass_config(passes[0])
     frame = frame_for(passes, nus, cfg0.track.sleeper_offset, cfg0.track.sleeper_spacing)
     lnk = np.full(frame.n_s, math.log(k_mean))
@@ -241,3 +245,172 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     return Solution(frame, lnk, r, np.diag(cov).copy(), cov[frame.n_s :, frame.n_s :].copy(), q, nus, nus_sd,
                     [x.rss_units / max(x.n, 1) for x in lin], it, float(obj), time.perf_counter() - t_start, sims,
                     notes)
+
+
+# -- over the track map ----------------------------------------------------------------------
+
+
+class SolveError(RuntimeError):
+    """The solve could not be finished (a worker lost, the cluster gone): exit status 1, the map
+    left as it was."""
+
+
+@dataclass
+class MapSolve:
+    solution: Solution | None
+    solution_id: int | None
+    used: list[int]
+    left_out: list[tuple[int, str]]
+    summary: dict
+
+    def line(self) -> str:
+        s = self.summary
+        text = (f"map solve: {len(self.used)} passes ({len(self.left_out)} left out), {s.get('sleepers', 0)} sleepers, "
+                f"loads {s.get('loads', '')}; misfit {s.get('misfit', float('nan')):.2f} noise variances; "
+                f"{s.get('iterations', 0)} iterations, {s.get('wall_s', 0.0):.1f} s")
+        if s.get("separation"):
+            text += "; " + s["separation"]
+        return text
+
+
+def _task(pd, frame, lnk, r, nu, sigma, jacobian):
+    """One pass's evaluation in a worker: one numba thread (one worker per core)."""
+    import numba
+
+    numba.set_num_threads(1)
+    return joint.evaluate(pd, frame, lnk, r, nu, sigma, jacobian)
+
+
+def _initial(store, pass_recs, pds) -> list[joint.Nuisance]:
+    """Each pass's starting offset and scale: its loaded level's match to the others'; where it has
+    no level, the fusion's alignment (c_map = scale c + shift), else its odometry."""
+    nus = []
+    for (o, s, note), rec, pd in zip(align(pds), pass_recs, pds, strict=True):
+        if note.startswith("no ") and rec.shift_m is not None and rec.scale is not None:
+            x_ref = pd.runs[0].chainage[0]
+            o, s = rec.shift_m + (rec.scale - 1.0) * x_ref, rec.scale
+        prior = pd.load if pd.load is not None else (0.0, joint.LOAD_PRIOR_SD)
+        nus.append(joint.Nuisance(offset=o, scale=s, load_prior=prior, load=prior[0]))
+    return nus
+
+
+def solve_map(store, track_id: str, since: str | None = None, until: str | None = None, out_dir=None,
+              workers: int = 2, scheduler: str | None = None, progress: Callable[[str], None] | None = None,
+              max_iterations: int = MAX_ITERATIONS) -> MapSolve:
+    """The joint solve of the track's passes in [since, until]; the solution stored with its window
+    in one transaction, and written to ``out_dir`` (profile.csv, geometry.csv, passes.csv)."""
+    import datetime as dt
+    import json
+
+    from .passdata import PassData
+    from .service import write_csv
+
+    store.require_track(track_id)
+    recs = [p for p in store.passes(track_id)
+            if (since is None or p.start_utc >= since) and (until is None or p.start_utc <= until)]
+    have = store.has_data([p.id for p in recs])
+    used, left, pds = [], [], []
+    spacing = None
+    for p in recs:
+        if p.id not in have:
+            why = ("a live pass: the node does not keep its measurements" if p.source == "tsma_node"
+                   else "stored before the map kept measurements (ingest its bag again to include it)")
+            left.append((p.id, why))
+            continue
+        try:
+            pd = PassData.from_blob(store.pass_data(p.id))
+            cfg = joint.pass_config(pd)
+        except Exception as exc:  # a damaged record costs that pass, not the solve
+            left.append((p.id, f"its measurements cannot be read: {str(exc).splitlines()[0]}"))
+            continue
+        key = (cfg.track.sleeper_spacing, cfg.track.sleeper_offset)
+        if spacing is None:
+            spacing = key
+        if key != spacing:
+            left.append((p.id, f"sleeper grid {key} differs from the window's first pass's {spacing}"))
+            continue
+        if pd.samples < 200:
+            left.append((p.id, f"only {pd.samples} samples"))
+            continue
+        used.append(p)
+        pds.append(pd)
+    window = f"{since or 'the first pass'} to {until or 'the last'}"
+    if not pds:
+        from .store import StoreError
+
+        raise StoreError(f"track '{track_id}' has no pass with measurements from {window}"
+                         + (f" ({len(left)} left out: {left[0][1]})" if left else ""))
+    nus = _initial(store, used, pds)
+    k_mean = joint.pass_config(pds[0]).ce.D_mean
+    client = cluster = None
+    try:
+        from distributed import Client, LocalCluster
+
+        if scheduler:
+            client = Client(scheduler, timeout="30s")
+        else:
+            cluster = LocalCluster(n_workers=max(1, min(workers, len(pds))), threads_per_worker=1, processes=True,
+                                   dashboard_address=None)
+            client = Client(cluster)
+        refs = client.scatter(pds, broadcast=False)
+
+        def mapper(fn, args):
+            futs = [client.submit(_task, *a, pure=False) for a in args]
+            return client.gather(futs)
+
+        try:
+            sol = solve(pds, nus, mapper, data_refs=refs, k_mean=k_mean, max_iterations=max_iterations,
+                        progress=progress)
+        except (OSError, TimeoutError) as exc:
+            raise SolveError(f"the solve lost its cluster: {exc}") from None
+        except Exception as exc:
+            if type(exc).__name__ in ("KilledWorker", "CommClosedError", "FutureCancelledError", "CancelledError"):
+                raise SolveError(f"a worker was lost mid-solve ({type(exc).__name__}): nothing was stored") from None
+            raise
+    finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    # what the passes' data cover (the margins hold only the priors)
+    lo = min(float(np.min(pd.runs[0].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
+    hi = max(float(np.max(pd.runs[-1].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
+    c = sol.frame.sleeper_chainage()
+    inside = (c >= lo) & (c <= hi)
+    rows = [(float(a), float(b), float(e)) for a, b, e in
+            zip(c[inside], sol.stiffness[inside], sol.stddev[inside], strict=True)]
+    geo = sol.geometry()
+    gin = (geo[:, 0] >= lo) & (geo[:, 0] <= hi)
+    geometry = [tuple(map(float, g)) for g in geo[gin]]
+    loads = [math.exp(n.load) - 1.0 for n in sol.nuisances]
+    spread = max(loads) - min(loads)
+    sep = ""
+    if len(pds) < 2 or spread < 0.05:
+        sep = (f"the passes' loads span {100 * spread:.0f} %: the support cannot be told from the rail's level, "
+               "and its sigma says so")
+    per_pass = [{"pass_id": p.id, "start_utc": p.start_utc, "load": round(ld, 4), "load_sd": round(float(s[0]), 4),
+                 "offset_m": round(n.offset, 4), "offset_sd_m": round(float(s[1]), 4), "scale": round(n.scale, 6),
+                 "misfit": round(float(m), 3)}
+                for p, n, s, ld, m in zip(used, sol.nuisances, sol.nuisance_sd, loads, sol.nu, strict=True)]
+    summary = {"passes": per_pass, "left_out": [{"pass_id": i, "reason": why} for i, why in left],
+               "q": sol.q, "iterations": sol.iterations, "wall_s": round(sol.wall_s, 2),
+               "simulations": sol.simulations, "sleepers": len(rows), "notes": sol.notes,
+               "misfit": float(np.average(sol.nu, weights=[pd.samples for pd in pds])),
+               "loads": ", ".join(f"{100 * v:+.0f} %" for v in loads), "separation": sep}
+    rec = {"track_id": track_id, "since_utc": since or "", "until_utc": until or "",
+           "first_pass_utc": used[0].start_utc, "last_pass_utc": used[-1].start_utc,
+           "created_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "passes": len(used),
+           "left_out": len(left), "summary": json.dumps(summary)}
+    if out_dir is not None:
+        from pathlib import Path
+
+        out = Path(out_dir)
+        write_csv(out / "profile.csv", ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m"],
+                  [[f"{a:.3f}", f"{b:.9g}", f"{e:.6g}"] for a, b, e in rows])
+        write_csv(out / "geometry.csv", ["chainage_m", "level_m", "stddev_m"],
+                  [[f"{a:.3f}", f"{b:.6e}", f"{e:.3e}"] for a, b, e in geometry])
+        write_csv(out / "passes.csv", list(per_pass[0]) if per_pass else ["pass_id"],
+                  [list(p.values()) for p in per_pass] + [[i, "", "", "", "", "", "", f"left out: {why}"]
+                                                          for i, why in left])
+    sid = store.add_solution(rec, rows, geometry)
+    return MapSolve(sol, sid, [p.id for p in used], left, summary)

@@ -16,7 +16,9 @@ import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
-SCHEMA_VERSION = 2
+import numpy as np
+
+SCHEMA_VERSION = 3
 DEFAULT_DB = "tsma_map.sqlite"
 
 
@@ -71,8 +73,46 @@ _V1_TO_V2 = """
 ALTER TABLE passes ADD COLUMN vehicle_calibration TEXT NOT NULL DEFAULT 'unknown'
 """
 
+# Version 3 (issue 26): what a joint solve needs of each pass, so that it does not need the bags
+# (``pass_data``: trackmap/passdata.py), and the joint solutions with their windows. The passes a
+# version-2 store holds have no measurements: a solve leaves them out, with the reason.
+_V2_TO_V3 = """
+CREATE TABLE pass_data (
+    pass_id INTEGER PRIMARY KEY REFERENCES passes(id) ON DELETE CASCADE,
+    samples INTEGER NOT NULL,
+    data BLOB NOT NULL
+);
+CREATE TABLE solutions (
+    id INTEGER PRIMARY KEY,
+    track_id TEXT NOT NULL,
+    since_utc TEXT NOT NULL DEFAULT '',
+    until_utc TEXT NOT NULL DEFAULT '',
+    first_pass_utc TEXT NOT NULL,
+    last_pass_utc TEXT NOT NULL,
+    created_utc TEXT NOT NULL,
+    passes INTEGER NOT NULL,
+    left_out INTEGER NOT NULL,
+    summary TEXT NOT NULL
+);
+CREATE INDEX solutions_track ON solutions(track_id);
+CREATE TABLE solution_rows (
+    solution_id INTEGER NOT NULL REFERENCES solutions(id) ON DELETE CASCADE,
+    chainage_m REAL NOT NULL,
+    stiffness_n_per_m REAL NOT NULL,
+    stddev_n_per_m REAL NOT NULL
+);
+CREATE INDEX solution_rows_solution ON solution_rows(solution_id);
+CREATE TABLE solution_geometry (
+    solution_id INTEGER NOT NULL REFERENCES solutions(id) ON DELETE CASCADE,
+    chainage_m REAL NOT NULL,
+    level_m REAL NOT NULL,
+    stddev_m REAL NOT NULL
+);
+CREATE INDEX solution_geometry_solution ON solution_geometry(solution_id);
+"""
+
 # version -> the SQL that takes a store from the version before to it
-MIGRATIONS = {1: _SCHEMA_V1, 2: _V1_TO_V2}
+MIGRATIONS = {1: _SCHEMA_V1, 2: _V1_TO_V2, 3: _V2_TO_V3}
 
 
 @dataclass
@@ -161,9 +201,10 @@ class MapStore:
         return self.conn.execute("SELECT 1 FROM passes WHERE track_id=? AND source_hash=?",
                                  (track_id, source_hash)).fetchone() is not None
 
-    def add_pass(self, rec: dict, rows: list[tuple[float, float, float, float]]) -> int | None:
-        """Write one pass and its sleepers in one transaction; None if this source is already in
-        the track (nothing is added)."""
+    def add_pass(self, rec: dict, rows: list[tuple[float, float, float, float]], data: bytes | None = None,
+                 samples: int = 0) -> int | None:
+        """Write one pass, its sleepers and (``data``) its measurements in one transaction; None if
+        this source is already in the track (nothing is added)."""
         cols = [c for c in PASS_COLUMNS if c != "id"]
         self.conn.execute("BEGIN IMMEDIATE")
         try:
@@ -174,6 +215,8 @@ class MapStore:
                                     [rec[c] for c in cols])
             pid = int(cur.lastrowid)
             self.conn.executemany("INSERT INTO estimates VALUES (?, ?, ?, ?, ?)", [(pid, *r) for r in rows])
+            if data is not None:
+                self.conn.execute("INSERT INTO pass_data VALUES (?, ?, ?)", (pid, int(samples), data))
             self.conn.execute("COMMIT")
             return pid
         except BaseException:
@@ -253,3 +296,51 @@ class MapStore:
                                 "last_seen_utc FROM alerts WHERE track_id=? ORDER BY start_m", (track_id,))
         names = [d[0] for d in cur.description]
         return [dict(zip(names, r, strict=True)) for r in cur.fetchall()]
+
+    # -- the joint solutions (issue 26) ---------------------------------------------------------
+    def pass_data(self, pass_id: int) -> bytes | None:
+        row = self.conn.execute("SELECT data FROM pass_data WHERE pass_id=?", (pass_id,)).fetchone()
+        return None if row is None else bytes(row[0])
+
+    def has_data(self, pass_ids: list[int]) -> set[int]:
+        if not pass_ids:
+            return set()
+        q = ",".join("?" * len(pass_ids))
+        return {int(r[0]) for r in self.conn.execute(f"SELECT pass_id FROM pass_data WHERE pass_id IN ({q})",
+                                                     pass_ids)}
+
+    def add_solution(self, rec: dict, rows: list[tuple[float, float, float]],
+                     geometry: list[tuple[float, float, float]]) -> int:
+        """A joint solution, its sleepers and its level, in one transaction (all or nothing)."""
+        cols = ["track_id", "since_utc", "until_utc", "first_pass_utc", "last_pass_utc", "created_utc", "passes",
+                "left_out", "summary"]
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            cur = self.conn.execute(f"INSERT INTO solutions ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+                                    [rec[c] for c in cols])
+            sid = int(cur.lastrowid)
+            self.conn.executemany("INSERT INTO solution_rows VALUES (?, ?, ?, ?)", [(sid, *r) for r in rows])
+            self.conn.executemany("INSERT INTO solution_geometry VALUES (?, ?, ?, ?)", [(sid, *g) for g in geometry])
+            self.conn.execute("COMMIT")
+            return sid
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
+
+    def solutions(self, track_id: str) -> list[dict]:
+        """The track's joint solutions, oldest window first (by their last pass, then creation)."""
+        cur = self.conn.execute("SELECT id, since_utc, until_utc, first_pass_utc, last_pass_utc, created_utc, passes, "
+                                "left_out, summary FROM solutions WHERE track_id=? ORDER BY last_pass_utc, id",
+                                (track_id,))
+        names = [d[0] for d in cur.description]
+        return [dict(zip(names, r, strict=True)) for r in cur.fetchall()]
+
+    def solution_rows(self, solution_id: int) -> np.ndarray:
+        rows = self.conn.execute("SELECT chainage_m, stiffness_n_per_m, stddev_n_per_m FROM solution_rows WHERE "
+                                 "solution_id=? ORDER BY chainage_m", (solution_id,)).fetchall()
+        return np.array(rows, dtype=float).reshape(-1, 3)
+
+    def solution_geometry(self, solution_id: int) -> np.ndarray:
+        rows = self.conn.execute("SELECT chainage_m, level_m, stddev_m FROM solution_geometry WHERE solution_id=? "
+                                 "ORDER BY chainage_m", (solution_id,)).fetchall()
+        return np.array(rows, dtype=float).reshape(-1, 3)
