@@ -148,10 +148,14 @@ def cmd_map(args: argparse.Namespace) -> int:
             rows = [[getattr(p, c) for c in PASS_COLUMNS] for p in store.passes(args.track_id)]
             service.write_csv(args.out, PASS_COLUMNS, rows)
         elif args.what == "export":
-            f = service.fused(store, args.track_id, spacing, since=args.since, until=args.until)
+            sol = service.latest_solution(store, args.track_id, args.until)
+            if sol is not None:  # the joint solution of the latest window (tsma map solve)
+                f = service.solution_profile(store, sol)
+            else:
+                f = service.fused(store, args.track_id, spacing, since=args.since, until=args.until)
             ok = f.passes > 0
             service.write_csv(args.out, ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m", "passes"],
-                              [[f"{c:.6g}", f"{k:.9g}", f"{s:.6g}", int(n)] for c, k, s, n in
+                              [[f"{c:.3f}", f"{k:.9g}", f"{s:.6g}", int(n)] for c, k, s, n in
                                zip(f.chainage[ok], f.stiffness[ok], f.stddev[ok], f.passes[ok], strict=True)])
         elif args.what == "report":
             from .trackmap import report
@@ -164,7 +168,8 @@ def cmd_map(args: argparse.Namespace) -> int:
             alerts = service.refresh_alerts(store, args.track_id, spacing)
             cols = ["chainage_m", "start_m", "end_m", "kind", "change_fraction", "z", "first_seen_utc",
                     "last_seen_utc"]
-            service.write_csv(args.out, cols, [[a[c] for c in cols] for a in alerts])
+            mm = ("chainage_m", "start_m", "end_m")  # to the millimetre (CONVENTIONS.md)
+            service.write_csv(args.out, cols, [[f"{a[c]:.3f}" if c in mm else a[c] for c in cols] for a in alerts])
         print(f"tsma map {args.what}: {args.track_id} -> {args.out}")
     finally:
         store.close()

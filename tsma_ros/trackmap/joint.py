@@ -100,6 +100,7 @@ class Nuisance:
     modes: list[np.ndarray] = field(default_factory=list)  # per segment, the start-state correction
     load_prior: tuple[float, float] = (0.0, LOAD_PRIOR_SD)
     offset_prior: float = 0.0
+    scale_prior: float = 1.0
 
     def vector(self) -> np.ndarray:
         return np.concatenate([[self.load, self.offset, self.scale]] + self.modes)
@@ -110,7 +111,8 @@ class Nuisance:
         for m in self.modes:
             out.append(v[i : i + m.size].copy())
             i += m.size
-        return Nuisance(float(v[1]), float(v[2]), float(v[0]), out, self.load_prior, self.offset_prior)
+        return Nuisance(float(v[1]), float(v[2]), float(v[0]), out, self.load_prior, self.offset_prior,
+                        self.scale_prior)
 
 
 @dataclass
@@ -273,7 +275,7 @@ def _local_prior(nu: Nuisance, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     """(precision diag, prior mean) of the pass's locals: load, offset, scale, modes."""
     mu_l, sd_l = nu.load_prior
     prec = [1.0 / sd_l**2, 1.0 / OFFSET_PRIOR_SD**2, 1.0 / SCALE_PRIOR_SD**2]
-    mean = [mu_l, nu.offset_prior, 1.0]
+    mean = [mu_l, nu.offset_prior, nu.scale_prior]
     scale = modes_prior(cfg)
     for m in nu.modes:
         prec += list(1.0 / scale**2)

@@ -6,8 +6,9 @@ pass's samples, not only its per-pass profile: each run's acceleration, which sa
 the sample period and first stamp; the accelerometer's noise floor read from the data; the config
 the pass was inferred with (its vehicle, its calibration, its track); and the pass's own loaded
 level (geometry.csv), which aligns the passes before the solve. Stored compressed (the
-acceleration as float32, far below the sensor's noise; the chainage as float64, whose
-millimetres matter): about 6 bytes a sample, 0.4 MB for 2 km at 120 km/h.
+acceleration as float32, far below the sensor's noise; the chainage as its steps about their mean in
+float32, nanometres off when summed back): about 5 bytes a sample (noise does not compress), 0.3 MB for
+2 km at 120 km/h.
 
 An optional carriage load measured by the train (the air-spring pressure's load weighing) comes
 with the pass as ``load``: (relative load, its standard deviation), relative to the vehicle's
@@ -50,7 +51,13 @@ class PassData:
     def to_blob(self) -> bytes:
         arrays = {"geometry": np.asarray(self.geometry, float)}
         for i, r in enumerate(self.runs):
-            arrays[f"c{i}"] = np.asarray(r.chainage, np.float64)
+            # the chainage as its first value and float32 steps (nearly constant: they compress;
+            # summed back their error is nanometres over a pass)
+            c = np.asarray(r.chainage, np.float64)
+            d = np.diff(c)
+            mean = float(d.mean()) if d.size else 0.0
+            arrays[f"c{i}"] = np.array([c[0], mean]) if c.size else np.zeros(2)
+            arrays[f"d{i}"] = (d - mean).astype(np.float32)  # about the mean step: float32 keeps them exact
             arrays[f"a{i}"] = np.asarray(r.acc, np.float32)
             arrays[f"v{i}"] = np.packbits(np.asarray(r.valid, bool))
         head = {"format": FORMAT, "noise_sd": self.noise_sd, "config": self.config, "load": self.load,
@@ -69,8 +76,9 @@ class PassData:
             runs = []
             for i, r in enumerate(head["runs"]):
                 valid = np.unpackbits(z[f"v{i}"])[: r["n"]].astype(bool)
-                runs.append(Run(int(r["t0_ns"]), float(r["dt"]), z[f"c{i}"].astype(float), z[f"a{i}"].astype(float),
-                                valid))
+                c0, mean = z[f"c{i}"]
+                c = c0 + np.concatenate([[0.0], np.cumsum(z[f"d{i}"].astype(np.float64) + mean)])[: r["n"]]
+                runs.append(Run(int(r["t0_ns"]), float(r["dt"]), c, z[f"a{i}"].astype(float), valid))
             load = tuple(head["load"]) if head.get("load") else None
             return cls(head["config"], float(head["noise_sd"]), runs, z["geometry"].astype(float), load)
 

@@ -110,8 +110,51 @@ def ingest(store: MapStore, track_id: str, source_hash: str, source: str, vehicl
     return pid, al
 
 
+def solution_profile(store: MapStore, sol: dict) -> fusion.Fused:
+    """A joint solution as the map's profile (every sleeper told by all its passes at once)."""
+    rows = store.solution_rows(int(sol["id"]))
+    return fusion.Fused(rows[:, 0], rows[:, 1], rows[:, 2], np.full(rows.shape[0], int(sol["passes"])))
+
+
+def latest_solution(store: MapStore, track_id: str, until: str | None = None) -> dict | None:
+    sols = [s for s in store.solutions(track_id) if until is None or s["last_pass_utc"] <= until]
+    return sols[-1] if sols else None
+
+
+def _solution_alerts(store: MapStore, track_id: str, sols: list[dict]) -> list[dict]:
+    """The latest solution against the latest one whose passes all came before its first: a loss
+    or gain where both solutions say so significantly; soft spots of the latest."""
+    after_sol = sols[-1]
+    after = solution_profile(store, after_sol)
+    alerts: list[dict] = []
+    earlier = [s for s in sols[:-1] if s["last_pass_utc"] < after_sol["first_pass_utc"]]
+    if earlier:
+        b = solution_profile(store, earlier[-1])
+        # each window's frame is its own passes' mean odometry: the earlier solution is put onto the
+        # latest's (unaligned, a hanging sleeper one sleeper off read as a loss and a gain)
+        spacing = float(np.median(np.diff(after.chainage))) if after.chainage.size > 1 else 0.545
+        al = fusion.align(b.chainage, b.stiffness, after.chainage, after.stiffness, spacing)
+        if al.ok:
+            b = fusion.Fused(al.scale * b.chainage + al.shift_m, b.stiffness, b.stddev, b.passes)
+        inside = (after.chainage >= b.chainage[0] - 1e-6) & (after.chainage <= b.chainage[-1] + 1e-6)
+        before = fusion.Fused(after.chainage, np.where(inside, np.interp(after.chainage, b.chainage, b.stiffness),
+                                                       np.nan),
+                              np.where(inside, np.interp(after.chainage, b.chainage, b.stddev), np.nan), after.passes)
+        alerts += fusion.change_alerts(before, after, after_sol["first_pass_utc"], after_sol["last_pass_utc"])
+    alerts += fusion.soft_spot_alerts(after, SOFT_SPOT_FRACTION, after_sol["first_pass_utc"],
+                                      after_sol["last_pass_utc"])
+    return alerts
+
+
 def refresh_alerts(store: MapStore, track_id: str, spacing: float, window_days: float = WINDOW_DAYS) -> list[dict]:
-    """Changes of the latest window against the passes before it, and soft spots of the whole map."""
+    """Changes of the latest window against the passes before it, and soft spots of the whole map.
+    Where the track has joint solutions (`tsma map solve`), from them: the latest solution against
+    the one before its window."""
+    sols = store.solutions(track_id)
+    if sols:
+        alerts = _solution_alerts(store, track_id, sols)
+        store.replace_alerts(track_id, alerts)
+        return alerts
     passes = [p for p in store.passes(track_id) if p.fused]
     alerts: list[dict] = []
     if passes:

@@ -1,0 +1,180 @@
+"""Issue 26: the joint solve of stiffness and the rail's level over a fleet's passes.
+
+Truth is the converged reference model on uneven rail (the low spectrum at half its amplitude),
+with carriage loads the product is not told and an accelerometer's noise floor; the passes go
+through `tsma replay --map` and `tsma map solve` as a user runs them.
+"""
+
+import csv
+import dataclasses
+import math
+import sqlite3
+
+import numpy as np
+import pytest
+
+from tsma_ros import profiles, synthetic
+from tsma_ros.cli import main
+from tsma_ros.config import make_config
+from tsma_ros.model import irregularity as irr
+from tsma_ros.model import simulation
+from tsma_ros.trackmap import joint, passdata
+from tsma_ros.trackmap.store import MIGRATIONS, MapStore
+
+LOADS = (-0.08, 0.30)
+SPEEDS = (110.0, 130.0)
+T0 = synthetic.T0_NS
+
+
+@pytest.fixture(scope="module")
+def track():
+    cfg = make_config()
+    prof = profiles.field_like(cfg.track, length_m=45.0, seed=7)
+    level = irr.generate("low", float(prof.chainage[0]) - 3.0, float(prof.chainage[-1]) + 3.0, seed=1, scale=0.5)
+    return cfg, prof, level
+
+
+@pytest.fixture(scope="module")
+def two_passes(track, tmp_path_factory):
+    """Two passes, -8 % and +30 % of the carriage, at 110 and 130 km/h, odometry 0.4 m and -0.3 m
+    off, ingested with their measurements."""
+    cfg, prof, level = track
+    work = tmp_path_factory.mktemp("joint")
+    db = work / "map.sqlite"
+    for i, (load, speed, off) in enumerate(zip(LOADS, SPEEDS, (0.4, -0.3), strict=True)):
+        c = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1 + load)})
+        d = synthetic.simulate_drive(prof, c, speed, 0.0, 10 + i, irregularity=level, noise_abs=2e-3)
+        bag = work / f"pass{i}"
+        synthetic.write_bag(d, prof, bag, cfg.integrator.dt, t0_ns=T0 + i * 86_400 * 10**9, odometry=(off, 1.0))
+        assert main(["replay", str(bag), "--out", str(work / f"out{i}"), "--solver", "sleepers", "--quiet",
+                     "--map", str(db), "--track-id", "line-9"]) == 0
+    return work, db
+
+
+def test_pass_data_round_trips_compactly(track):
+    cfg, _, _ = track
+    n = 5000
+    rng = np.random.default_rng(0)
+    run = passdata.Run(123, 1e-3, 10.0 + 0.0333 * np.arange(n), rng.normal(0, 0.3, n), rng.random(n) > 0.01)
+    pd = passdata.PassData(dataclasses.asdict(make_config()), 2e-3, [run],
+                           np.column_stack([np.arange(10.0), np.zeros(10), np.ones(10)]), (0.1, 0.05))
+    blob = pd.to_blob()
+    back = passdata.PassData.from_blob(blob)
+    assert len(blob) < 6 * n  # float32 acceleration, float32 chainage steps, packed validity, compressed
+    np.testing.assert_allclose(back.runs[0].chainage, run.chainage, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(back.runs[0].acc, run.acc, rtol=1e-6)
+    np.testing.assert_array_equal(back.runs[0].valid, run.valid)
+    assert back.load == (0.1, 0.05) and back.noise_sd == 2e-3
+    assert joint.pass_config(back) == make_config()
+
+
+def test_a_windowed_column_is_the_whole_runs_derivative(two_passes):
+    """Each column of the Jacobian runs only from the checkpoint before its parameter is felt, on a
+    beam of its own, with the vehicle's free response as its tail: it must equal the derivative of
+    the whole run on the whole beam (an independent, brute-force solve)."""
+    work, db = two_passes
+    store = MapStore(db)
+    rec = store.passes("line-9")[0]
+    pd = passdata.PassData.from_blob(store.pass_data(rec.id))
+    store.close()
+    cfg = joint.pass_config(pd)
+    nu = joint.Nuisance(load=math.log(1 + LOADS[0]))
+    nu.modes = [np.zeros(len(joint.modes_of(cfg)))]
+    from tsma_ros.trackmap.solve import frame_for
+
+    fr = frame_for([pd], [nu], cfg.track.sleeper_offset, cfg.track.sleeper_spacing)
+    rng = np.random.default_rng(1)
+    lnk = math.log(60e6) + 0.1 * rng.standard_normal(fr.n_s)
+    r = 1e-3 * np.sin(2 * np.pi * fr.node_chainage() / 3.0)
+    seg = joint.segments(pd)[0]
+    sm = joint._segment_model(pd, seg, fr, nu, cfg, pd.noise_sd)
+    k, level = joint._beam_k(sm, fr, lnk), joint._beam_level(sm, fr, r)
+    J, gidx, _, _ = joint._segment_jacobian(pd, seg, 0, fr, lnk, r, nu, cfg, sm, k, level, pd.noise_sd)
+    lin = joint._lin(joint._loaded(cfg, nu.load))
+    st0 = joint._start(k, sm, lin, level, nu.modes[0])
+    base = simulation.simulate_batch(k[None], sm.x, lin, st0, level)[0][0]
+    for gi in (fr.n_s // 2, fr.n_s // 2 + 3, fr.n_s + fr.n_m // 2, fr.n_s + fr.n_m // 2 + 7):
+        K, Y = k.copy(), level[1].copy()
+        if gi < fr.n_s:
+            K[gi + fr.s_lo - sm.s_b0] *= math.exp(joint.H_LNK)
+            h = joint.H_LNK
+        else:
+            Y[gi - fr.n_s + fr.m_lo - sm.m0] += joint.H_LEVEL
+            h = joint.H_LEVEL
+        st = joint._start(K, sm, lin, (level[0], Y), nu.modes[0])
+        whole = (simulation.simulate_batch(K[None], sm.x, lin, st, (level[0], Y))[0][0] - base) / h * sm.w
+        col = J[:, gidx.index(gi)]
+        assert np.linalg.norm(col - whole) <= 0.01 * np.linalg.norm(whole), gi
+
+
+def test_two_loads_tell_the_support_from_the_rail(two_passes, track, capsys):
+    """One pass on this rail gives the prior (15-20 % off); two passes with loads 38 % apart,
+    solved jointly, give the support per sleeper, the loads, and the rail's unloaded level."""
+    cfg, prof, level = track
+    work, db = two_passes
+    out = work / "solve"
+    assert main(["map", "solve", str(db), "--track-id", "line-9", "--out", str(out), "--workers", "1",
+                 "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "2 passes (0 left out)" in text
+    with (out / "profile.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    c = np.array([float(r["chainage_m"]) for r in rows])
+    k = np.array([float(r["stiffness_n_per_m"]) for r in rows])
+    sd = np.array([float(r["stddev_n_per_m"]) for r in rows])
+    assert all(len(r["chainage_m"].split(".")[1]) == 3 for r in rows)  # to the millimetre
+    kt = np.interp(c, prof.chainage, prof.stiffness)
+    one = np.genfromtxt(work / "out0" / "profile.csv", delimiter=",", names=True)
+    k1 = np.interp(c, one["chainage_m"], one["stiffness_n_per_m"])
+    rel = float(np.sqrt(np.mean((k / kt - 1) ** 2)))
+    rel_one = float(np.sqrt(np.mean((k1 / kt - 1) ** 2)))
+    assert rel < 0.05 and rel < 0.5 * rel_one, (rel, rel_one)
+    assert 0.3 <= np.mean(np.abs(k - kt) <= 2 * sd) <= 1.0
+    with (out / "passes.csv").open() as fh:
+        loads = [float(r["load"]) for r in csv.DictReader(fh)]
+    # the loads' difference is what the data tell best; their common level partly through the
+    # prior (on 45 m both came out 3 % low)
+    np.testing.assert_allclose(loads, LOADS, atol=0.05)
+    assert abs((loads[1] - loads[0]) - (LOADS[1] - LOADS[0])) < 0.02
+    geo = np.genfromtxt(out / "geometry.csv", delimiter=",", names=True)
+    truth = np.interp(geo["chainage_m"], level.chainage, level.level)
+    eb, tb = (irr.band_passed(irr.Irregularity(geo["chainage_m"], y)) for y in (geo["level_m"], truth))
+    inner = slice(12, -12)
+    assert np.corrcoef(eb[inner], tb[inner])[0, 1] > 0.8
+    # the map keeps the solution; export reads it
+    store = MapStore(db)
+    sols = store.solutions("line-9")
+    assert len(sols) == 1 and sols[0]["passes"] == 2
+    store.close()
+    assert main(["map", "export", str(db), "--track-id", "line-9", "--out", str(work / "export.csv")]) == 0
+    with (work / "export.csv").open() as fh:
+        exp = list(csv.DictReader(fh))
+    assert len(exp) == len(rows) and {r["passes"] for r in exp} == {"2"}
+
+
+def test_an_older_map_is_migrated_and_its_passes_are_left_out_with_the_reason(tmp_path, two_passes, capsys):
+    """A version-2 map (no measurements) opens as version 3; a solve leaves its passes out and says
+    why, and a map with no pass to solve is one line and exit status 2."""
+    db = tmp_path / "old.sqlite"
+    conn = sqlite3.connect(db)
+    conn.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)")
+    for v in (1, 2):
+        for statement in MIGRATIONS[v].split(";"):
+            if statement.strip():
+                conn.execute(statement)
+    conn.execute("INSERT INTO meta VALUES ('schema_version', '2')")
+    conn.execute("INSERT INTO passes (track_id, source_hash, source, vehicle_id, start_utc, mean_speed_m_s, solver, "
+                 "config_hash, software, shift_m, scale, fused, reason, ingested_utc) VALUES ('old', 'h', 'bag', 'v', "
+                 "'2025-01-01T00:00:00+00:00', 33.0, 'sleepers', 'c', 's', 0.0, 1.0, 1, '', "
+                 "'2025-01-01T00:00:00+00:00')")
+    conn.commit()
+    conn.close()
+    store = MapStore(db)
+    assert store._version() == 3 and store.has_data([1]) == set()
+    store.close()
+    assert main(["map", "solve", str(db), "--track-id", "old", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no pass with measurements" in err and "stored before the map kept measurements" in err
+    assert len(err.strip().splitlines()) == 1
+    assert main(["map", "solve", str(db), "--track-id", "old", "--since", "yesterday"]) == 2
+    assert "ISO 8601" in capsys.readouterr().err
