@@ -140,6 +140,39 @@ def frame_for(passes: list[PassData], nus: list[joint.Nuisance], origin: float, 
 
 Mapper = Callable[[Callable, list], list]
 
+# The window's frame is its passes' mean odometry, which can be a metre off: the sleeper grid's
+# phase in it is not known. The data know it well (on epoch 2 of study 4.11 the objective, the
+# level and the support refitted, rose by 2,200 chi-square units for 5 cm), but only within about
+# a tenth of a sleeper: a solve started 0.3 m off fitted the data with the hanging sleeper two
+# sleepers away. So the common offset is first scanned over one sleeper spacing, each shift's
+# objective after one joint Gauss-Newton step from the flat start (on epoch 2 its minimum was at
+# the truth, 3,000 units below the shifts 9 cm either side).
+GRID_SCAN = int(__import__("os").environ.get("TSMA_GRID_SCAN", "6"))  # shifts over one sleeper spacing
+
+
+def _grid_scan(mapper, refs, frame, lnk, r, nus, sig, q, w_eig, V, k_mean):
+    """The common offset (m) whose one-step objective is lowest, its linearisation, simulations."""
+    if GRID_SCAN <= 1:
+        return None, 0.0, 0
+    Pm, grad, pc = joint.prior_system(frame, lnk, r, q, w_eig, V, k_mean)
+    best = None
+    sims = 0
+    for j in range(GRID_SCAN):
+        shift = frame.spacing * ((j + GRID_SCAN // 2) % GRID_SCAN - GRID_SCAN // 2) / GRID_SCAN
+        cand = [joint.Nuisance(nu.offset + shift, nu.scale, nu.load, nu.modes, nu.load_prior, nu.offset_prior,
+                               nu.scale_prior) for nu in nus]
+        lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s, True) for ref, nu, s in zip(refs, cand, sig,
+                                                                                                strict=True)])
+        sims += sum(x.simulations for x in lin)
+        H, g = Pm.copy(), grad.copy()
+        for x in lin:
+            H[np.ix_(x.idx, x.idx)] += x.H
+            g[x.idx] += x.g
+        obj = sum(x.cost + x.local_cost for x in lin) + pc - float(g @ np.linalg.solve(H, g))
+        if best is None or obj < best[0]:
+            best = (obj, shift, lin)
+    return best[2], best[1], sims
+
 
 def serial_map(fn: Callable, args: list) -> list:
     return [fn(*a) for a in args]
@@ -176,10 +209,17 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     last_trial = []
     it = 0
     H = None
+    lin, shift, scan = _grid_scan(mapper, refs, frame, lnk, r, nus, sig, q, w_eig, V, k_mean)
+    sims += scan
+    if shift:
+        nus = [joint.Nuisance(nu.offset + shift, nu.scale, nu.load, nu.modes, nu.load_prior, nu.offset_prior,
+                              nu.scale_prior) for nu in nus]
+        notes.append(f"the sleeper grid's phase: the passes' mean odometry moved {1e3 * shift:+.0f} mm")
     for it in range(1, max_iterations + 1):
-        lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
-                                      for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
-        sims += sum(x.simulations for x in lin)
+        if lin is None:
+            lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
+                                          for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
+            sims += sum(x.simulations for x in lin)
         Pm, grad, pc = joint.prior_system(frame, lnk, r, q, w_eig, V, k_mean)
         obj = sum(x.cost + x.local_cost for x in lin) + pc
         H = Pm.copy()
@@ -212,6 +252,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             nus_now = [round(x.rss_units / max(x.n, 1), 2) for x in trial]
             progress(f"iteration {it}: objective {obj:.6g} -> {obj_t:.6g}, damping {lm:.2g}, q {q:.3g}, "
                      f"misfit/noise {nus_now}")
+        lin = None
         if not accepted:
             notes.append(f"iteration {it}: no step lowered the objective (converged, or the model is off)")
             break
