@@ -147,7 +147,7 @@ Mapper = Callable[[Callable, list], list]
 # sleepers away. So the common offset is first scanned over one sleeper spacing, each shift's
 # objective after one joint Gauss-Newton step from the flat start (on epoch 2 its minimum was at
 # the truth, 3,000 units below the shifts 9 cm either side).
-GRID_SCAN = int(__import__("os").environ.get("TSMA_GRID_SCAN", "6"))  # shifts over one sleeper spacing
+GRID_SCAN = int(__import__("os").environ.get("TSMA_GRID_SCAN", "1"))  # shifts over one sleeper spacing
 
 
 def _grid_scan(mapper, refs, frame, lnk, r, nus, sig, q, w_eig, V, k_mean):
