@@ -205,7 +205,8 @@ def test_store_migrates_version_1_with_unknown_calibration(tmp_path):
     s = store.MapStore(db)
     (p,) = s.passes("T")
     assert p.vehicle_calibration == "unknown"
-    assert s.conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == str(store.SCHEMA_VERSION)
+    version = s.conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0]
+    assert version == str(store.SCHEMA_VERSION)
     s.close()
 
 

@@ -68,6 +68,20 @@ def test_pass_data_round_trips_compactly(track):
     assert joint.pass_config(back) == make_config()
 
 
+def test_a_measured_load_is_kept_with_the_pass(track, tmp_path):
+    """/vehicle/load ([mass_kg, stddev_kg] in vehicle.mc's terms) becomes the pass's load prior."""
+    cfg, prof, level = track
+    mass = cfg.vehicle.mc * 1.2
+    d = synthetic.simulate_drive(prof, cfg, 120.0, 0.0, 3, start_m=20.0, end_m=30.0, noise_abs=2e-3,
+                                 fidelity="inference")
+    synthetic.write_bag(d, prof, tmp_path / "bag", cfg.integrator.dt, measured_load=(mass, 0.05 * mass))
+    from tsma_ros.replay import replay
+
+    s = replay(tmp_path / "bag", tmp_path / "out", cfg, solver="sleepers", progress=False)
+    mu, sd = s.pass_data.load
+    assert mu == pytest.approx(math.log(1.2)) and sd == pytest.approx(0.05)
+
+
 def test_a_windowed_column_is_the_whole_runs_derivative(two_passes):
     """Each column of the Jacobian runs only from the checkpoint before its parameter is felt, on a
     beam of its own, with the vehicle's free response as its tail: it must equal the derivative of
@@ -150,6 +164,22 @@ def test_two_loads_tell_the_support_from_the_rail(two_passes, track, capsys):
     with (work / "export.csv").open() as fh:
         exp = list(csv.DictReader(fh))
     assert len(exp) == len(rows) and {r["passes"] for r in exp} == {"2"}
+    # the report shows the solution in front and the rail's level beside it, drawn by a real browser
+    page = work / "report.html"
+    assert main(["map", "report", str(db), "--track-id", "line-9", "--html", str(page)]) == 0
+    text = page.read_text()
+    assert "the joint solution of 2 passes" in text and '"level": {' in text
+    import shutil
+    import subprocess
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("no chromium installed (apt-get install chromium)")
+    dom = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                          "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                          f"--user-data-dir={work / 'profile'}", "--dump-dom", page.as_uri()],
+                         capture_output=True, text=True, timeout=120).stdout
+    assert 'data-drawn="1"' in dom and dom.count('class="level"') == 1 and dom.count('class="tick"') > 10
 
 
 def test_an_older_map_is_migrated_and_its_passes_are_left_out_with_the_reason(tmp_path, two_passes, capsys):
@@ -178,3 +208,51 @@ def test_an_older_map_is_migrated_and_its_passes_are_left_out_with_the_reason(tm
     assert len(err.strip().splitlines()) == 1
     assert main(["map", "solve", str(db), "--track-id", "old", "--since", "yesterday"]) == 2
     assert "ISO 8601" in capsys.readouterr().err
+
+
+def test_a_worker_lost_mid_solve_fails_it_and_leaves_the_map_as_it_was(two_passes, tmp_path):
+    """`tsma map solve --scheduler` on an external cluster of two workers; one is killed while the
+    solve iterates: exit status 1, one line, and no solution in the map."""
+    import os
+    import shutil
+    import socket
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    work, db0 = two_passes
+    db = tmp_path / "map.sqlite"
+    shutil.copy(db0, db)
+    before = MapStore(db)
+    n_solutions = len(before.solutions("line-9"))
+    before.close()
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    dask = str(Path(sys.executable).with_name("dask"))
+    env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
+    sched = subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--dashboard-address",
+                              ":0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    workers = [subprocess.Popen([dask, "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-nanny",
+                                 "--dashboard-address", ":0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                env=env) for _ in range(2)]
+    try:
+        time.sleep(4.0)
+        solve = subprocess.Popen([sys.executable, "-m", "tsma_ros.cli", "map", "solve", str(db), "--track-id", "line-9",
+                                  "--scheduler", f"tcp://127.0.0.1:{port}"], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, env=env)
+        # wait for the iterations to start (the first progress line), then kill a worker
+        first = solve.stderr.readline()
+        assert "iteration" in first or "scan" in first or first == "", first
+        workers[0].kill()
+        out, err = solve.communicate(timeout=300)
+        assert solve.returncode == 1, (out, err)
+        assert "lost" in err and "Traceback" not in err
+    finally:
+        for p in workers + [sched]:
+            p.kill()
+            p.wait(30)
+    after = MapStore(db)
+    assert len(after.solutions("line-9")) == n_solutions
+    after.close()

@@ -164,13 +164,15 @@ def recorded_from(drive: Drive, metres: float) -> Drive:
 
 def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
               imu_recorded: np.ndarray | None = None, t0_ns: int = T0_NS,
-              odometry: tuple[float, float] = (0.0, 1.0), vehicle_id: str = "") -> None:
+              odometry: tuple[float, float] = (0.0, 1.0), vehicle_id: str = "",
+              measured_load: tuple[float, float] | None = None) -> None:
     """The drive as a rosbag2 bag folder: /bogie/imu 1 kHz, /odom 50 Hz, /tsma/true_stiffness once.
 
     ``imu_recorded`` (bool per sample) leaves out IMU samples, to record a sensor dropout;
     ``t0_ns`` is the recording's first stamp; ``odometry`` (offset m, scale) is the odometer's
     error: it reports (chainage - offset) / scale, and the speed divided by the scale.
-    ``vehicle_id`` is recorded in the bag's custom data.
+    ``vehicle_id`` is recorded in the bag's custom data; ``measured_load`` (mass kg, sd kg, in
+    ``vehicle.mc``'s terms) is written once as the train's load weighing, ``/vehicle/load``.
     """
     offset, scale = odometry
     with BagWriter(out) as bag:
@@ -186,6 +188,10 @@ def write_bag(drive: Drive, profile: Profile, out: str | Path, dt: float,
             irr = drive.irregularity
             bag.write(GEOMETRY_TRUTH_TOPIC, messages.point_array([irr.chainage, irr.level],
                                                                  messages.GEOMETRY_TRUTH_LABELS), t0_ns)
+        if measured_load is not None:
+            bag.add_topic("/vehicle/load", "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
+            bag.write("/vehicle/load", {"layout": {"dim": [], "data_offset": 0},
+                                        "data": [float(measured_load[0]), float(measured_load[1])]}, t0_ns)
         step_ns = int(round(dt * 1e9))
         for i in range(drive.time_s.size):
             t_ns = t0_ns + i * step_ns

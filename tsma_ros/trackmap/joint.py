@@ -269,6 +269,23 @@ class PassResult:
     local_cost: float = 0.0  # the locals' prior term
     simulations: int = 0
     residual: list[np.ndarray] = field(default_factory=list)
+    blocks: tuple | None = None  # (H_gg, H_gl, H_ll, g_g, g_l) before the locals are eliminated
+
+    def reduced(self, damping: float, hold: int = 0
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The normal equations with the pass's own unknowns eliminated, their block damped by
+        ``damping`` (Levenberg-Marquardt: a load or offset step is held back like any other), the
+        first ``hold`` of them (load, offset, scale) held where they are:
+        (H, g, B = H_ll^-1 H_lg, b = H_ll^-1 g_l, H_ll^-1)."""
+        Hgg, Hgl, Hll, gg, gl = self.blocks
+        Hd = Hll + damping * np.diag(np.diag(Hll))
+        if hold:
+            i = np.arange(hold)
+            Hd[i, i] += 1e12 * (np.diag(Hll)[:hold] + 1.0)
+        Hll_inv = np.linalg.inv(Hd)
+        B = Hll_inv @ Hgl.T
+        b = Hll_inv @ gl
+        return Hgg - Hgl @ B, gg - Hgl @ b, B, b, Hll_inv
 
 
 def _local_prior(nu: Nuisance, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -341,13 +358,8 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
         Hll += Jl.T @ Jl
         gg[p] += Jg.T @ e
         gl += Jl.T @ e
-    Hll_inv = np.linalg.inv(Hll)
-    B = Hll_inv @ Hgl.T
-    b = Hll_inv @ gl
     out.idx = np.array(sorted(foot, key=foot.get), dtype=int)
-    out.H = Hgg - Hgl @ B
-    out.g = gg - Hgl @ b
-    out.B, out.b, out.Hll_inv = B, b, Hll_inv
+    out.blocks = (Hgg, Hgl, Hll, gg, gl)  # reduced where they are summed (PassResult.reduced)
     return out
 
 

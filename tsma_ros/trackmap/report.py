@@ -1,8 +1,11 @@
 """`tsma map report`: one self-contained HTML page of a track, for a maintenance engineer.
 
 No network and no library: the data are embedded as JSON and drawn by a few lines of script into
-SVG when the page opens (the fused stiffness with its sigma band and every pass faint behind it, a
-chainage x time picture of each pass's change against the fused map, and the alerts as a table).
+SVG when the page opens: the map as it is now (the latest joint solution, or the passes of the
+latest window fused) with its sigma band, its history faint behind it (the earlier solutions, or
+the all-time fusion and every pass: an all-time line of six passes hid a new 35 % loss), the rail's
+unloaded level beside it where a joint solution gives one, a chainage x time picture of each
+pass's change against the map, and the alerts as a table. Axis ticks sit at round values.
 """
 
 from __future__ import annotations
@@ -27,8 +30,11 @@ svg { border: 1px solid #ddd; background: #fff; }
 </style></head><body>
 <h1>Track __TITLE__</h1>
 <p class="note">__SUMMARY__</p>
-<h2>Fused stiffness along the track (MN/m): &plusmn;1&sigma; band, each pass faint behind it</h2>
+<h2>Stiffness along the track now (MN/m): __NOW__, &plusmn;1&sigma; band; its history faint behind it</h2>
 <svg id="profile" width="1000" height="320"></svg>
+<h2>The rail's unloaded level (mm, positive down), &plusmn;1&sigma;</h2>
+<svg id="level" width="1000" height="200"></svg>
+<p class="note" id="level-note"></p>
 <h2>Change of each pass against the fused map (chainage &times; time)</h2>
 <svg id="change" width="1000" height="__CH__"></svg>
 <p class="note">Blue: stiffer than the map, red: softer (&plusmn;30 % at full colour).</p>
@@ -52,6 +58,28 @@ function path(xs, ys, sx, sy) {
   }
   return d;
 }
+function niceStep(span, n) {
+  const raw = span / n, p = Math.pow(10, Math.floor(Math.log10(raw)));
+  for (const m of [1, 2, 5, 10]) if (m * p >= raw) return m * p;
+  return 10 * p;
+}
+function ticks(lo, hi, n) {
+  const st = niceStep(hi - lo, n), out = [];
+  for (let v = Math.ceil(lo / st) * st; v <= hi + 1e-9 * st; v += st) out.push(Math.round(v / st) * st);
+  return {values: out, step: st};
+}
+function axes(svg, xs, ys, sx, sy, H, unit) {
+  const ty = ticks(ys[0], ys[1], 5), tx = ticks(xs[0], xs[1], 8);
+  const dy = ty.step < 1 ? Math.max(0, -Math.floor(Math.log10(ty.step))) : 0;
+  for (const y of ty.values) {
+    el(svg, "line", {x1: 55, x2: 60, y1: sy(y), y2: sy(y), stroke: "#555", class: "tick"});
+    el(svg, "text", {x: 5, y: sy(y) + 4, "font-size": 11}).textContent = y.toFixed(dy);
+  }
+  for (const x of tx.values) {
+    el(svg, "line", {x1: sx(x), x2: sx(x), y1: H - 30, y2: H - 25, stroke: "#555", class: "tick"});
+    el(svg, "text", {x: sx(x) - 15, y: H - 8, "font-size": 11}).textContent = x.toFixed(0) + (unit || "");
+  }
+}
 const W = 1000, H = 320, L = 60, R = 10, T = 10, B = 30;
 const c = D.fused.chainage, lo = D.fused.lo, hi = D.fused.hi, k = D.fused.k;
 const all = k.concat(lo, hi).filter(v => v !== null);
@@ -59,6 +87,8 @@ const ymin = Math.min(...all) * 0.95, ymax = Math.max(...all) * 1.05;
 const sx = x => L + (x - c[0]) / (c[c.length - 1] - c[0]) * (W - L - R);
 const sy = y => T + (ymax - y) / (ymax - ymin) * (H - T - B);
 const svg = document.getElementById("profile");
+for (const h of D.history) el(svg, "path", {d: path(h.c, h.k, sx, sy), fill: "none", stroke: "#2c6fbb",
+                                            "stroke-opacity": 0.45, "stroke-width": 1.0, class: "history"});
 let band = "";
 for (let i = 0; i < c.length; i++) if (hi[i] !== null) band += (band ? "L" : "M") + sx(c[i]) + "," + sy(hi[i]);
 for (let i = c.length - 1; i >= 0; i--) if (lo[i] !== null) band += "L" + sx(c[i]) + "," + sy(lo[i]);
@@ -66,11 +96,21 @@ el(svg, "path", {d: band + "Z", fill: "#f4a460", "fill-opacity": 0.35, stroke: "
 for (const p of D.passes) el(svg, "path", {d: path(p.c, p.k, sx, sy), fill: "none", stroke: "#888",
                                            "stroke-opacity": 0.35, "stroke-width": 0.8, class: "pass"});
 el(svg, "path", {d: path(c, k, sx, sy), fill: "none", stroke: "#c0392b", "stroke-width": 1.6, class: "fused"});
-for (let t = 0; t <= 5; t++) {
-  const y = ymin + t * (ymax - ymin) / 5;
-  el(svg, "text", {x: 5, y: sy(y) + 4, "font-size": 11}).textContent = y.toFixed(0);
-  const x = c[0] + t * (c[c.length - 1] - c[0]) / 5;
-  el(svg, "text", {x: sx(x) - 15, y: H - 8, "font-size": 11}).textContent = x.toFixed(0) + " m";
+axes(svg, [c[0], c[c.length - 1]], [ymin, ymax], sx, sy, H, " m");
+const lv = document.getElementById("level");
+if (D.level) {
+  const g = D.level, H2 = 200;
+  const vals = g.lo.concat(g.hi);
+  const l0 = Math.min(...vals), l1 = Math.max(...vals), pad = 0.05 * (l1 - l0 + 1e-9);
+  const gy = y => T + (l1 + pad - y) / (l1 - l0 + 2 * pad) * (H2 - T - B);
+  let gb = "";
+  for (let i = 0; i < g.c.length; i++) gb += (gb ? "L" : "M") + sx(g.c[i]) + "," + gy(g.hi[i]);
+  for (let i = g.c.length - 1; i >= 0; i--) gb += "L" + sx(g.c[i]) + "," + gy(g.lo[i]);
+  el(lv, "path", {d: gb + "Z", fill: "#9bc", "fill-opacity": 0.4, stroke: "none"});
+  el(lv, "path", {d: path(g.c, g.level, sx, gy), fill: "none", stroke: "#246", "stroke-width": 1.2, class: "level"});
+  axes(lv, [c[0], c[c.length - 1]], [l0 - pad, l1 + pad], sx, gy, H2, " m");
+} else {
+  document.getElementById("level-note").textContent = "No joint solution yet (tsma map solve): the level is not known.";
 }
 const ch = document.getElementById("change"), rowH = 14;
 D.passes.forEach((p, j) => {
@@ -87,7 +127,7 @@ D.passes.forEach((p, j) => {
 const tab = document.getElementById("alerts");
 for (const a of D.alerts) {
   const tr = document.createElement("tr");
-  for (const v of [a.kind, a.chainage_m.toFixed(2), a.start_m.toFixed(2), a.end_m.toFixed(2),
+  for (const v of [a.kind, a.chainage_m.toFixed(3), a.start_m.toFixed(3), a.end_m.toFixed(3),
                    (100 * a.change_fraction).toFixed(0) + " %", a.z === null ? "" : a.z.toFixed(1),
                    a.first_seen_utc, a.last_seen_utc]) {
     const td = document.createElement("td"); td.textContent = v; tr.appendChild(td);
@@ -104,7 +144,34 @@ def _list(a: np.ndarray, scale: float = 1.0) -> list:
 
 
 def write(store: MapStore, track_id: str, spacing: float, path: str | Path) -> Path:
-    f = service.fused(store, track_id, spacing)
+    import datetime as dt
+
+    sols = store.solutions(track_id)
+    history: list[dict] = []
+    level = None
+    if sols:
+        f = service.solution_profile(store, sols[-1])
+        now = (f"the joint solution of {sols[-1]['passes']} passes, {sols[-1]['first_pass_utc'][:10]} to "
+               f"{sols[-1]['last_pass_utc'][:10]}")
+        for s_ in sols[:-1]:
+            h = service.solution_profile(store, s_)
+            history.append({"c": _list(h.chainage), "k": _list(h.stiffness, 1e-6)})
+        g = store.solution_geometry(int(sols[-1]["id"]))
+        if g.shape[0]:
+            level = {"c": _list(g[:, 0]), "level": _list(g[:, 1], 1e3), "lo": _list(g[:, 1] - g[:, 2], 1e3),
+                     "hi": _list(g[:, 1] + g[:, 2], 1e3)}
+    else:
+        f = service.fused(store, track_id, spacing)
+        now = "all passes fused"
+        fused_passes = [p for p in store.passes(track_id) if p.fused]
+        if fused_passes:
+            last = dt.datetime.fromisoformat(fused_passes[-1].start_utc)
+            cut = (last - dt.timedelta(days=service.WINDOW_DAYS)).isoformat(timespec="seconds")
+            if any(p.start_utc <= cut for p in fused_passes):  # an earlier history: the latest window in front
+                recent = service.fused(store, track_id, spacing, since=cut)
+                history.append({"c": _list(f.chainage), "k": _list(f.stiffness, 1e-6)})
+                f = recent
+                now = f"the passes of the last {service.WINDOW_DAYS:g} days fused"
     alerts = service.refresh_alerts(store, track_id, spacing)
     passes = []
     for p in store.passes(track_id):
@@ -112,16 +179,18 @@ def write(store: MapStore, track_id: str, spacing: float, path: str | Path) -> P
             continue
         rows = np.array(store.estimates(p.id), dtype=float).reshape(-1, 4)
         c = p.scale * rows[:, 0] + p.shift_m
-        ref = np.interp(c, f.chainage, np.where(np.isfinite(f.stiffness), f.stiffness, np.nan))
+        ok = np.isfinite(f.stiffness)
+        ref = np.interp(c, f.chainage[ok], f.stiffness[ok], left=np.nan, right=np.nan) if ok.any() else c * np.nan
         passes.append({"start": p.start_utc, "c": _list(c), "k": _list(rows[:, 1], 1e-6),
                        "rel": _list(rows[:, 1] / ref - 1.0)})
-    data = {"spacing": spacing, "passes": passes, "alerts": [{k: (None if isinstance(v, float) and not np.isfinite(v)
-                                                                 else v) for k, v in a.items()} for a in alerts],
+    clean = [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in a.items()} for a in alerts]
+    data = {"spacing": spacing, "passes": passes, "history": history, "level": level, "alerts": clean,
             "fused": {"chainage": _list(f.chainage), "k": _list(f.stiffness, 1e-6),
                       "lo": _list(f.stiffness - f.stddev, 1e-6), "hi": _list(f.stiffness + f.stddev, 1e-6)}}
     summary = (f"{len(passes)} fused passes of {len(store.passes(track_id))}, {int(np.sum(f.passes > 0))} sleepers, "
                f"{len(alerts)} alerts; generated by tsma_ros from {store.path.name}")
     page = (_PAGE.replace("__TITLE__", html.escape(track_id)).replace("__SUMMARY__", html.escape(summary))
+            .replace("__NOW__", html.escape(now))
             .replace("__CH__", str(max(40, 14 * len(passes) + 4)))
             .replace("__DATA__", json.dumps(data).replace("</", "<\\/")))
     out = Path(path)

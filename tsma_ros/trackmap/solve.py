@@ -22,6 +22,7 @@ from .passdata import PassData
 MAX_ITERATIONS = 10
 TOL = 5e-3  # relative change of the objective that ends the iterations
 ANNEAL = True
+WATCH_S = 2.0  # s between checks that every worker of the solve is still there
 EM_MISFIT = 50.0
 ALIGN_HIGHPASS_M = 3.0  # the loaded levels are compared less their running mean over this
 ALIGN_SHIFT_M = 3.0
@@ -144,34 +145,12 @@ Mapper = Callable[[Callable, list], list]
 # phase in it is not known. The data know it well (on epoch 2 of study 4.11 the objective, the
 # level and the support refitted, rose by 2,200 chi-square units for 5 cm), but only within about
 # a tenth of a sleeper: a solve started 0.3 m off fitted the data with the hanging sleeper two
-# sleepers away. So the common offset is first scanned over one sleeper spacing, each shift's
-# objective after one joint Gauss-Newton step from the flat start (on epoch 2 its minimum was at
-# the truth, 3,000 units below the shifts 9 cm either side).
-GRID_SCAN = int(__import__("os").environ.get("TSMA_GRID_SCAN", "1"))  # shifts over one sleeper spacing
-
-
-def _grid_scan(mapper, refs, frame, lnk, r, nus, sig, q, w_eig, V, k_mean):
-    """The common offset (m) whose one-step objective is lowest, its linearisation, simulations."""
-    if GRID_SCAN <= 1:
-        return None, 0.0, 0
-    Pm, grad, pc = joint.prior_system(frame, lnk, r, q, w_eig, V, k_mean)
-    best = None
-    sims = 0
-    for j in range(GRID_SCAN):
-        shift = frame.spacing * ((j + GRID_SCAN // 2) % GRID_SCAN - GRID_SCAN // 2) / GRID_SCAN
-        cand = [joint.Nuisance(nu.offset + shift, nu.scale, nu.load, nu.modes, nu.load_prior, nu.offset_prior,
-                               nu.scale_prior) for nu in nus]
-        lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s, True) for ref, nu, s in zip(refs, cand, sig,
-                                                                                                strict=True)])
-        sims += sum(x.simulations for x in lin)
-        H, g = Pm.copy(), grad.copy()
-        for x in lin:
-            H[np.ix_(x.idx, x.idx)] += x.H
-            g[x.idx] += x.g
-        obj = sum(x.cost + x.local_cost for x in lin) + pc - float(g @ np.linalg.solve(H, g))
-        if best is None or obj < best[0]:
-            best = (obj, shift, lin)
-    return best[2], best[1], sims
+# sleepers away. So the converged solution is tried at GRID_SCAN shifts over one sleeper spacing,
+# each iterated SCAN_ITERATIONS times from it, and the one whose data fit best is kept. (Chosen
+# from the flat start, by the objective after one step or three, the scan picked grids 0.16 and
+# 0.24 m off on epoch 1, whose start was 0.07 m off: far from the fit the shifts rank otherwise.)
+GRID_SCAN = 3  # shifts over one sleeper spacing: 0 and +-Ls/3
+SCAN_ITERATIONS = 4
 
 
 def serial_map(fn: Callable, args: list) -> list:
@@ -204,89 +183,125 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
         _, _, pc = joint.prior_system(frame, lnk_, r_, q_, w_eig, V, k_mean)
         return sum(x.cost + x.local_cost for x in results) + pc
 
-    lm = 1e-3
-    obj = None
-    last_trial = []
-    it = 0
-    H = None
-    lin, shift, scan = _grid_scan(mapper, refs, frame, lnk, r, nus, sig, q, w_eig, V, k_mean)
-    sims += scan
-    if shift:
-        nus = [joint.Nuisance(nu.offset + shift, nu.scale, nu.load, nu.modes, nu.load_prior, nu.offset_prior,
-                              nu.scale_prior) for nu in nus]
-        notes.append(f"the sleeper grid's phase: the passes' mean odometry moved {1e3 * shift:+.0f} mm")
-    for it in range(1, max_iterations + 1):
-        if lin is None:
+    def iterate(st: dict, first: int, last: int) -> dict:
+        """Gauss-Newton iterations first..last on the state st (lnk, r, nus, q, lm, nu_ratio, ...)."""
+        lnk, r, nus, q, lm, nu_ratio = st["lnk"], st["r"], st["nus"], st["q"], st["lm"], st["nu_ratio"]
+        sims_ = 0
+        for it in range(first, last + 1):
+            st["it"] = it
             lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
                                           for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
-            sims += sum(x.simulations for x in lin)
-        Pm, grad, pc = joint.prior_system(frame, lnk, r, q, w_eig, V, k_mean)
-        obj = sum(x.cost + x.local_cost for x in lin) + pc
-        H = Pm.copy()
-        g = grad.copy()
-        for x in lin:
-            H[np.ix_(x.idx, x.idx)] += x.H
-            g[x.idx] += x.g
-        accepted = False
-        # the first step is the level's alone (and the passes' own): from a flat support and a
-        # smooth rail, the support's columns are taken where the wheel force has none of the
-        # level's dynamic part, and a joint first step sent the support 60 % off
-        free = np.arange(frame.size) if it > 1 else np.arange(frame.n_s, frame.size)
-        for _ in range(8):
-            D = np.diag(H).copy()
-            step = np.zeros(frame.size)
-            Hf = H[np.ix_(free, free)] + lm * np.diag(D[free])
-            step[free] = -np.linalg.solve(Hf, g[free])
-            lnk_t, r_t = lnk + step[: frame.n_s], r + step[frame.n_s :]
-            nus_t = [nu.updated(-x.b - x.B @ step[x.idx]) for nu, x in zip(nus, lin, strict=True)]
-            trial = mapper(joint.evaluate, [(ref, frame, lnk_t, r_t, nu, s * math.sqrt(v), False)
-                                            for ref, nu, s, v in zip(refs, nus_t, sig, nu_ratio, strict=True)])
-            sims += sum(x.simulations for x in trial)
-            obj_t = objective(trial, lnk_t, r_t, q)
-            if obj_t < obj:
-                accepted = True
-                lm = max(lm / 3.0, 1e-6)
+            sims_ += sum(x.simulations for x in lin)
+            Pm, grad, pc = joint.prior_system(frame, lnk, r, q, w_eig, V, k_mean)
+            obj = sum(x.cost + x.local_cost for x in lin) + pc
+            accepted = False
+            # the first step is the level's alone (and the passes' own): from a flat support and a
+            # smooth rail, the support's columns are taken where the wheel force has none of the
+            # level's dynamic part, and a joint first step sent the support 60 % off (a first step
+            # that also moved the loads took all three of epoch 2 to -95 %: they are held too)
+            free = np.arange(frame.size) if it > 1 else np.arange(frame.n_s, frame.size)
+            for _ in range(8):
+                H = Pm.copy()
+                g = grad.copy()
+                red = [x.reduced(lm, 0 if it > 1 else 3) for x in lin]
+                for x, (Hx, gx, _, _, _) in zip(lin, red, strict=True):
+                    H[np.ix_(x.idx, x.idx)] += Hx
+                    g[x.idx] += gx
+                D = np.diag(H).copy()
+                step = np.zeros(frame.size)
+                Hf = H[np.ix_(free, free)] + lm * np.diag(D[free])
+                step[free] = -np.linalg.solve(Hf, g[free])
+                lnk_t, r_t = lnk + step[: frame.n_s], r + step[frame.n_s :]
+                nus_t = [nu.updated(-b - B @ step[x.idx])
+                         for nu, x, (_, _, B, b, _) in zip(nus, lin, red, strict=True)]
+                trial = mapper(joint.evaluate, [(ref, frame, lnk_t, r_t, nu, s * math.sqrt(v), False)
+                                                for ref, nu, s, v in zip(refs, nus_t, sig, nu_ratio, strict=True)])
+                sims_ += sum(x.simulations for x in trial)
+                obj_t = objective(trial, lnk_t, r_t, q)
+                if obj_t < obj:
+                    accepted = True
+                    lm = max(lm / 3.0, 1e-6)
+                    break
+                lm *= 10.0
+            if progress is not None:
+                nus_now = [round(x.rss_units / max(x.n, 1), 2) for x in trial]
+                loads_now = [round(100 * (math.exp(n.load) - 1), 1) for n in nus_t]
+                progress(f"iteration {it}: objective {obj:.6g} -> {obj_t:.6g}, damping {lm:.2g}, q {q:.3g}, "
+                         f"misfit/noise {nus_now}, loads {loads_now} %")
+            if not accepted:
+                st["notes"].append(f"iteration {it}: no step lowered the objective (converged, or the model is off)")
+                st["done"] = True
                 break
-            lm *= 10.0
-        if progress is not None:
-            nus_now = [round(x.rss_units / max(x.n, 1), 2) for x in trial]
-            progress(f"iteration {it}: objective {obj:.6g} -> {obj_t:.6g}, damping {lm:.2g}, q {q:.3g}, "
-                     f"misfit/noise {nus_now}")
-        lin = None
-        if not accepted:
-            notes.append(f"iteration {it}: no step lowered the objective (converged, or the model is off)")
-            break
-        rel = (obj - obj_t) / max(abs(obj), 1e-30)
-        lnk, r, nus = lnk_t, r_t, nus_t
-        last_trial = trial
-        # the passes' weight: their noise floors, inflated by their common misfit (annealing: while
-        # the model is far off, the priors keep the level from taking up the support's signal; one
-        # common factor, since a pass weighted by its own misfit was left out and stayed unfitted)
-        common = sum(x.rss_units for x in trial) / max(sum(x.n for x in trial), 1)
-        if ANNEAL:
-            nu_ratio = [max(common, 1.0)] * len(passes)
-        # the level's amplitude: one EM step on the posterior at the new iterate
-        if common < EM_MISFIT:  # the level's amplitude, once the fit is near the noise
-            cov = np.linalg.inv(H)
-            q = joint.em_amplitude(frame, r, cov[frame.n_s :, frame.n_s :], q, w_eig, V)
-        obj = obj_t
-        if rel < TOL:
-            break
+            rel = (obj - obj_t) / max(abs(obj), 1e-30)
+            lnk, r, nus = lnk_t, r_t, nus_t
+            st["last_trial"] = trial
+            # the passes' weight: their noise floors, inflated by their common misfit (annealing:
+            # while the model is far off, the priors keep the level from taking up the support's
+            # signal; one common factor, since a pass weighted by its own misfit was left out and
+            # stayed unfitted)
+            common = sum(x.rss_units for x in trial) / max(sum(x.n for x in trial), 1)
+            st["misfit"] = common
+            if ANNEAL:
+                nu_ratio = [max(common, 1.0)] * len(passes)
+            if common < EM_MISFIT:  # the level's amplitude (EM), once the fit is near the noise
+                cov = np.linalg.inv(H)
+                q = joint.em_amplitude(frame, r, cov[frame.n_s :, frame.n_s :], q, w_eig, V)
+            st["obj"] = obj_t
+            if rel < TOL:
+                st["done"] = True
+                break
+        st.update(lnk=lnk, r=r, nus=nus, q=q, lm=lm, nu_ratio=nu_ratio)
+        st["sims"] += sims_
+        return st
+
+    start = {"lnk": lnk, "r": r, "nus": nus, "q": q, "lm": 1e-3, "nu_ratio": nu_ratio, "it": 0, "sims": 0,
+             "notes": notes, "last_trial": [], "obj": float("nan"), "misfit": float("inf"), "done": False}
+    st = iterate(start, 1, max_iterations)
+    if GRID_SCAN > 1:
+        # the sleeper grid's phase (see GRID_SCAN): the converged solution moved by a fraction of a
+        # sleeper each way (the passes, the support and the level with them) and iterated again;
+        # the one whose data fit best is the solution
+        base = st
+        for j in range(1, GRID_SCAN):
+            shift = frame.spacing * ((j + GRID_SCAN // 2) % GRID_SCAN - GRID_SCAN // 2) / GRID_SCAN
+            cs, cn = frame.sleeper_chainage(), frame.node_chainage()
+            cand = dict(base, lnk=np.interp(cs - shift, cs, base["lnk"]), r=np.interp(cn - shift, cn, base["r"]),
+                        nus=[joint.Nuisance(nu.offset + shift, nu.scale, nu.load, [m.copy() for m in nu.modes],
+                                            nu.load_prior, nu.offset_prior, nu.scale_prior) for nu in base["nus"]],
+                        notes=list(base["notes"]), sims=0, lm=1e-3, done=False, shift=shift)
+            cand = iterate(cand, 2, 1 + SCAN_ITERATIONS)
+            st["sims"] += cand["sims"]
+            if progress is not None:
+                progress(f"grid phase {1e3 * shift:+.0f} mm: misfit {cand['misfit']:.3f} (solution "
+                         f"{st['misfit']:.3f})")
+            if cand["misfit"] < st["misfit"]:
+                cand["sims"] = st["sims"]
+                st = cand
+        if st is not base:
+            st["notes"].append(f"the sleeper grid's phase: moved {1e3 * st['shift']:+.0f} mm from where the passes' "
+                               "mean odometry led")
+            if not st["done"]:
+                st = iterate(st, st["it"] + 1, st["it"] + max_iterations // 2)
+    sims += st["sims"]
+    lnk, r, nus, q, nu_ratio, notes = st["lnk"], st["r"], st["nus"], st["q"], st["nu_ratio"], st["notes"]
+    last_trial, obj, it = st["last_trial"], st["obj"], st["it"]
     # the posterior at the solution: one more linearisation, each pass weighted by its noise floor
     # inflated by its own misfit there (the model's error; while iterating, a pass not yet fitted
     # so weighted was left out of the fit and stayed unfitted)
-    nu_ratio = [max(x.rss_units / max(x.n, 1), 1.0) for x in last_trial]
+    nu_ratio = ([max(x.rss_units / max(x.n, 1), 1.0) for x in last_trial] if last_trial
+                else [1.0] * len(passes))
     lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
                                   for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
     sims += sum(x.simulations for x in lin)
     Pm, _, _ = joint.prior_system(frame, lnk, r, q, w_eig, V, k_mean)
     H = Pm
-    for x in lin:
-        H[np.ix_(x.idx, x.idx)] += x.H
+    red = [x.reduced(0.0) for x in lin]
+    for x, (Hx, _, _, _, _) in zip(lin, red, strict=True):
+        H[np.ix_(x.idx, x.idx)] += Hx
     cov = np.linalg.inv(H)
     nus_sd = []
-    for x in lin:
-        C = x.Hll_inv + x.B @ cov[np.ix_(x.idx, x.idx)] @ x.B.T
+    for x, (_, _, B, _, Hll_inv) in zip(lin, red, strict=True):
+        C = Hll_inv + B @ cov[np.ix_(x.idx, x.idx)] @ B.T
         nus_sd.append(np.sqrt(np.maximum(np.diag(C)[:3], 0.0)))
     return Solution(frame, lnk, r, np.diag(cov).copy(), cov[frame.n_s :, frame.n_s :].copy(), q, nus, nus_sd,
                     [x.rss_units / max(x.n, 1) for x in lin], it, float(obj), time.perf_counter() - t_start, sims,
@@ -317,6 +332,37 @@ class MapSolve:
         if s.get("separation"):
             text += "; " + s["separation"]
         return text
+
+
+def _onto_track_frame(store, track_id: str, sol: Solution) -> str:
+    """Put a solution onto the track's frame: the latest stored solution's, by whole sleepers.
+
+    A window's own frame is its passes' mean odometry, which can be a metre off (epoch 2 of study
+    4.11: 0.86 m); the data fix the sleeper grid's phase in it to a centimetre (the grid scan),
+    not which sleeper is which. The first solution of a track sets its frame; a later one is
+    matched to it by its ln k's shape (trackmap/fusion.align) and moved by the nearest whole
+    number of sleepers, so that the solutions of successive windows compare sleeper by sleeper."""
+    from . import fusion
+
+    sols = store.solutions(track_id)
+    if not sols:
+        return ""
+    prev = store.solution_rows(int(sols[-1]["id"]))
+    if prev.shape[0] < 40:
+        return ""
+    c = sol.frame.sleeper_chainage()
+    al = fusion.align(c, sol.stiffness, prev[:, 0], prev[:, 1], sol.frame.spacing, max_shift_m=3.0,
+                      max_scale=0.004)
+    if not al.ok:
+        return f"not matched to solution {sols[-1]['id']}'s frame ({al.reason}): its own passes' frame"
+    mid = float(np.median(c))
+    n = int(round((al.scale * mid + al.shift_m - mid) / sol.frame.spacing))
+    if n:
+        sol.frame = joint.Frame(sol.frame.origin, sol.frame.spacing, sol.frame.s_lo + n, sol.frame.n_s,
+                                sol.frame.m_lo + n * joint.LEVEL_PER_BAY, sol.frame.n_m)
+        for nu in sol.nuisances:
+            nu.offset += n * sol.frame.spacing
+    return f"onto solution {sols[-1]['id']}'s frame: {n:+d} sleepers (correlation {al.correlation:.2f})"
 
 
 def _task(pd, frame, lnk, r, nu, sigma, jacobian):
@@ -408,9 +454,23 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
                                    dashboard_address=None)
             client = Client(cluster)
         refs = client.scatter(pds, broadcast=False)
+        n_workers = len(client.scheduler_info()["workers"])
 
         def mapper(fn, args):
+            from distributed import wait
+
             futs = [client.submit(_task, *a, pure=False) for a in args]
+            while True:
+                try:
+                    wait(futs, timeout=WATCH_S)
+                    break
+                except TimeoutError:
+                    pass
+                # a worker gone takes its passes' data with it: the solve fails rather than wait or
+                # go on without them
+                have = len(client.scheduler_info()["workers"])
+                if have < n_workers:
+                    raise SolveError(f"a worker was lost mid-solve ({n_workers} -> {have}): nothing was stored")
             return client.gather(futs)
 
         try:
@@ -427,6 +487,9 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
             client.close()
         if cluster is not None:
             cluster.close()
+    frame_note = _onto_track_frame(store, track_id, sol)
+    if frame_note:
+        sol.notes.append(frame_note)
     # what the passes' data cover (the margins hold only the priors)
     lo = min(float(np.min(pd.runs[0].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
     hi = max(float(np.max(pd.runs[-1].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
