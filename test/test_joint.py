@@ -164,7 +164,16 @@ def test_two_loads_tell_the_support_from_the_rail(two_passes, track, capsys):
     with (work / "export.csv").open() as fh:
         exp = list(csv.DictReader(fh))
     assert len(exp) == len(rows) and {r["passes"] for r in exp} == {"2"}
-    # the report shows the solution in front and the rail's level beside it, drawn by a real browser
+
+
+def test_the_report_shows_the_solution_in_front_and_the_level_beside_it(two_passes):
+    """The report page of a map with a joint solution, drawn by a real browser."""
+    work, db = two_passes
+    store = MapStore(db)
+    solved = bool(store.solutions("line-9"))
+    store.close()
+    if not solved:
+        assert main(["map", "solve", str(db), "--track-id", "line-9", "--workers", "1", "--quiet"]) == 0
     page = work / "report.html"
     assert main(["map", "report", str(db), "--track-id", "line-9", "--html", str(page)]) == 0
     text = page.read_text()

@@ -722,6 +722,7 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
         pads = {} if quick else pad_study(Path(tmp), base, quick)
         lags = lag_study(Path(tmp), base, quick)
         uneven = uneven_study(Path(tmp), base, quick)
+        joint_rows = joint_study(Path(tmp), base, quick)
     total = time.perf_counter() - t_all
     studies: dict[str, list[Case]] = {}
     for cs in cases:
@@ -733,7 +734,7 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
                 _plot(mine, figs / f"eval-{study.split()[0]}{'' if solver == 'ce' else '-sleepers'}.png",
                       f"{study} ({solver})")
     md = (_markdown(cases, studies, quick, total) + _passes_markdown(passes) + _calibration_markdown(calib)
-          + _pad_markdown(pads) + _uneven_markdown(uneven) + _lag_markdown(lags, base))
+          + _pad_markdown(pads) + _uneven_markdown(uneven) + _joint_markdown(joint_rows) + _lag_markdown(lags, base))
     path = out / "evaluation.md"
     path.write_text(md)
     print(f"wrote {path} ({len(cases)} cases, {total / 60:.1f} min)")
@@ -931,3 +932,177 @@ def _ideal_features(case: Case) -> list[tuple[str, float, float, bool]]:
         j = np.flatnonzero(near)[np.argmax(r["k"][near])]
         out.append((f.kind, f.chainage_m, abs(r["c"][j] - f.chainage_m) / case.profile.sleeper_spacing, True))
     return out
+
+
+# -- study 4.11: many passes, the joint solve (issue 26) -----------------------------------------
+
+# The linearised bound filed with issue 26 (one 22 m window, the low spectrum x0.5, 1.4e-3 m/s^2):
+# relative error per 3 sleepers
+JOINT_BOUND = {"one": 0.30, "same": 0.27, "two loads": 0.052, "two loads, 10 %": 0.079, "six": 0.016}
+JOINT_SPEEDS = (100.0, 140.0, 116.0, 124.0, 108.0, 132.0, 104.0, 136.0, 120.0)
+JOINT_LOADS = (-0.08, 0.30, 0.05, 0.20, -0.02, 0.12, 0.25, -0.05, 0.10)
+
+
+def joint_study(work: Path, base_cfg: Config, quick: bool = False) -> list[dict]:
+    """Study 4.11 (issue 26): passes over one uneven track solved jointly, as a user runs them
+    (`tsma batch` into a map, then `tsma map solve`). Field-like-7 (75 m), the low spectrum at half
+    its amplitude, converged truth, an accelerometer floor of 2e-3 m/s^2 RMS, carriage loads -8 to
+    +30 % not given, odometry offsets up to 1.3 m and scale errors up to 0.2 %. Cases: one pass;
+    two of one load and speed; two loads; epoch 1 (six passes) and epoch 2 (three more after a new
+    35 % loss over 3 sleepers, its alerts); on smooth rail four passes, the fusion against the solve.
+    Scored against the truth's frame."""
+    from .trackmap import batch, service
+    from .trackmap import solve as jsolve
+    from .trackmap.store import MapStore
+
+    prof = profiles.field_like(base_cfg.track, length_m=75.0, seed=7)
+    level = irr_generate(prof)
+    rng = np.random.default_rng(5)
+    offs, scales = rng.uniform(-1.3, 1.3, 9), 1.0 + rng.uniform(-0.002, 0.002, 9)
+    c_loss = float(prof.chainage[int(0.6 * prof.n_sleepers)])
+    k2 = prof.stiffness.copy()
+    k2[np.abs(prof.chainage - c_loss) <= 1.01 * prof.sleeper_spacing] *= 0.65
+    prof2 = dataclasses.replace(prof, stiffness=k2)
+    day = 86_400 * 10**9
+
+    def bag(i: int, p, smooth: bool = False, load: float | None = None, speed: float | None = None) -> Path:
+        ld = JOINT_LOADS[i] if load is None else load
+        cfg = base_cfg.replace(vehicle={"mc": base_cfg.vehicle.mc * (1.0 + ld)})
+        d = synthetic.simulate_drive(p, cfg, JOINT_SPEEDS[i] if speed is None else speed, 0.0, 100 + i,
+                                     irregularity=None if smooth else level, noise_abs=2e-3)
+        out = work / f"joint-{'smooth' if smooth else 'uneven'}-{i}-{ld:+.2f}-{p is prof2}"
+        if out.exists():  # the same pass serves several cases
+            return out
+        t0 = synthetic.T0_NS + i * day + (40 * day if i >= 6 else 0)
+        synthetic.write_bag(d, p, out, base_cfg.integrator.dt, t0_ns=int(t0), odometry=(float(offs[i]),
+                                                                                     float(scales[i])))
+        return out
+
+    def run(name: str, bags: list[Path], truth_k: np.ndarray, db: Path, bound: str, since: str | None = None,
+            smooth: bool = False) -> dict:
+        t = time.perf_counter()
+        res, _ = batch.run([str(b) for b in bags], str(db), "T", workers=2, progress=False)
+        t_batch = time.perf_counter() - t
+        store = MapStore(db)
+        fused = None
+        if smooth:
+            f = service.fused(store, "T", prof.sleeper_spacing)
+            ok = f.passes > 0
+            fused = _joint_scores(f.chainage[ok], f.stiffness[ok], f.stddev[ok], prof.chainage, truth_k)
+        t = time.perf_counter()
+        ms = jsolve.solve_map(store, "T", since=since, workers=2, max_iterations=jsolve.MAX_ITERATIONS)
+        t_solve = time.perf_counter() - t
+        rows = store.solution_rows(ms.solution_id)
+        geo = store.solution_geometry(ms.solution_id)
+        alerts = service.refresh_alerts(store, "T", prof.sleeper_spacing)
+        store.close()
+        row = {"name": name, "passes": len(ms.used), "bound": JOINT_BOUND.get(bound, float("nan")),
+               "batch_s": t_batch, "solve_s": t_solve, "loads": [p["load"] for p in ms.summary["passes"]],
+               "load_sd": [p["load_sd"] for p in ms.summary["passes"]], "fused": fused,
+               **_joint_scores(rows[:, 0], rows[:, 1], rows[:, 2], prof.chainage, truth_k)}
+        if not smooth and geo.shape[0] > 40:
+            from .model import irregularity as irr
+
+            tl = np.interp(geo[:, 0], level.chainage, level.level)
+            eb, tb = (irr.band_passed(irr.Irregularity(geo[:, 0], y)) for y in (geo[:, 1], tl))
+            inner = slice(12, -12)
+            row["corr"] = float(np.corrcoef(eb[inner], tb[inner])[0, 1])
+            row["err"] = float(np.std(eb[inner] - tb[inner]) / np.std(tb[inner]))
+        real = [f.chainage_m for f in prof.features if f.size < 0]
+        row["spots"] = [(a["chainage_m"], a["kind"]) for a in alerts]
+        row["real_features"] = real
+        return row
+
+    rows = []
+    rows.append(run("one pass", [bag(0, prof)], prof.stiffness, work / "j1.sqlite", "one"))
+    same = [bag(0, prof), bag(1, prof, load=JOINT_LOADS[0], speed=JOINT_SPEEDS[0])]
+    rows.append(run("two, one load and speed", same, prof.stiffness, work / "j2s.sqlite", "same"))
+    rows.append(run("two loads (-8, +30 %)", [bag(0, prof), bag(1, prof)], prof.stiffness, work / "j2.sqlite",
+                    "two loads, 10 %"))
+    if not quick:
+        db = work / "j6.sqlite"
+        e1 = run("epoch 1: six passes", [bag(i, prof) for i in range(6)], prof.stiffness, db, "six")
+        rows.append(e1)
+        since = service.utc(synthetic.T0_NS + 30 * day)
+        e2 = run("epoch 2: three passes after a new loss", [bag(i, prof2) for i in range(6, 9)], k2, db, "",
+                 since=since)
+        e2["loss_at"] = c_loss
+        rows.append(e2)
+        rows.append(run("smooth rail: four passes", [bag(i, prof, smooth=True) for i in range(4)], prof.stiffness,
+                        work / "js.sqlite", "", smooth=True))
+    return rows
+
+
+def irr_generate(prof):
+    from .model import irregularity as irr
+
+    return irr.generate("low", float(prof.chainage[0]) - 4.0, float(prof.chainage[-1]) + 4.0, seed=1, scale=0.5)
+
+
+def _joint_scores(c: np.ndarray, k: np.ndarray, sd: np.ndarray, tc: np.ndarray, tk: np.ndarray) -> dict:
+    kt = np.interp(c, tc, tk)
+    m3 = np.ones(3) / 3.0
+    return {"rel": metrics.relative_rms(kt, k),
+            "rel3": metrics.relative_rms(np.convolve(kt, m3, "valid"), np.convolve(k, m3, "valid")),
+            "cov1": float(np.mean(np.abs(k - kt) <= sd)), "cov2": float(np.mean(np.abs(k - kt) <= 2 * sd)),
+            "sd": float(np.median(sd / k)), "sleepers": int(c.size)}
+
+
+def _joint_markdown(rows: list[dict]) -> str:
+    if not rows:
+        return ""
+    lines = ["", "## Study 4.11: uneven rail, many passes, the joint solve (issue 26)", "",
+             "Field-like-7 (75 m), the low spectrum ×0.5 (seed 1), converged truth, accelerometer noise 2e-3 m/s² "
+             "RMS, 100-140 km/h, carriage loads -8 to +30 % not given to the product, odometry offsets up to 1.3 m "
+             "and scale errors up to 0.2 %; `tsma batch` then `tsma map solve` on 2 workers, scored against the "
+             "truth's frame. The bound is the linearised one filed with the issue (per 3 sleepers; its loads known "
+             "to 10 % where it says so). docs/joint.md has the method.", "",
+             "| case | passes | per sleeper | 3-sleeper means | bound | ±1σ | ±2σ | median σ | loads (est.) | "
+             "level D1 corr / err | batch + solve |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        loads = ", ".join(f"{100 * v:+.0f}" for v in r["loads"]) + " %"
+        geo = f"{r['corr']:.2f} / {r['err']:.2f}" if "corr" in r else "–"
+        b = f"{100 * r['bound']:.1f} %" if np.isfinite(r["bound"]) else "–"
+        lines.append(f"| {r['name']} | {r['passes']} | {100 * r['rel']:.2f} % | {100 * r['rel3']:.2f} % | {b} | "
+                     f"{100 * r['cov1']:.0f} % | {100 * r['cov2']:.0f} % | {100 * r['sd']:.1f} % | {loads} | {geo} | "
+                     f"{r['batch_s']:.0f} + {r['solve_s']:.0f} s |")
+    lines.append("")
+    for r in rows:
+        if r.get("fused") is not None:
+            f = r["fused"]
+            lines.append(f"- {r['name']}: the fusion of the per-pass profiles {100 * f['rel']:.2f} % per sleeper "
+                         f"({100 * f['rel3']:.2f} % as 3-sleeper means, ±1σ {100 * f['cov1']:.0f} %), the joint "
+                         f"solve {100 * r['rel']:.2f} % ({100 * r['rel3']:.2f} %, ±1σ {100 * r['cov1']:.0f} %). "
+                         "The passes' loads differ (-8 to +30 %), which the per-pass solver takes for nominal.")
+        if "loss_at" in r:
+            al = ", ".join(f"{kind} at {c:.3f} m" for c, kind in r["spots"]) or "none"
+            lines.append(f"- {r['name']}: the new loss is at {r['loss_at']:.3f} m (±1 sleeper); the map's alerts: "
+                         f"{al}.")
+        elif r["name"].startswith("epoch 1"):
+            al = ", ".join(f"{kind} at {c:.3f} m" for c, kind in r["spots"]) or "none"
+            real = ", ".join(f"{c:.2f} m" for c in r["real_features"])
+            lines.append(f"- {r['name']}: alerts {al}; the profile's soft spots and hanging sleepers are at {real}.")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate_joint(out: Path = Path("docs"), quick: bool = False) -> Path:
+    """Study 4.11 alone, its section of docs/evaluation.md replaced (the other studies take 40 min)."""
+    base = make_config()
+    with tempfile.TemporaryDirectory(prefix="tsma-eval-joint-") as tmp:
+        rows = joint_study(Path(tmp), base, quick)
+    md = _joint_markdown(rows)
+    path = out / "evaluation.md"
+    text = path.read_text() if path.exists() else ""
+    head = "## Study 4.11"
+    if head in text:
+        a = text.index(head)
+        b = text.find("\n## ", a + len(head))
+        text = text[:a].rstrip("\n") + "\n" + md + (text[b:] if b >= 0 else "")
+    else:
+        marker = "\n## 4.12"
+        i = text.find(marker)
+        text = (text[:i] + "\n" + md + text[i:]) if i >= 0 else text + md
+    path.write_text(text)
+    print(f"wrote study 4.11 into {path}")
+    return path

@@ -479,7 +479,9 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
         except (OSError, TimeoutError) as exc:
             raise SolveError(f"the solve lost its cluster: {exc}") from None
         except Exception as exc:
-            if type(exc).__name__ in ("KilledWorker", "CommClosedError", "FutureCancelledError", "CancelledError"):
+            if (type(exc).__module__.startswith("distributed") or type(exc).__name__ in (
+                    "KilledWorker", "CommClosedError", "FutureCancelledError", "FuturesCancelledError",
+                    "CancelledError")):
                 raise SolveError(f"a worker was lost mid-solve ({type(exc).__name__}): nothing was stored") from None
             raise
     finally:
