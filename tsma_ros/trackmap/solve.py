@@ -529,8 +529,9 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
                   [[f"{a:.3f}", f"{b:.9g}", f"{e:.6g}"] for a, b, e in rows])
         write_csv(out / "geometry.csv", ["chainage_m", "level_m", "stddev_m"],
                   [[f"{a:.3f}", f"{b:.6e}", f"{e:.3e}"] for a, b, e in geometry])
-        write_csv(out / "passes.csv", list(per_pass[0]) if per_pass else ["pass_id"],
-                  [list(p.values()) for p in per_pass] + [[i, "", "", "", "", "", "", f"left out: {why}"]
-                                                          for i, why in left])
+        cols = ["pass_id", "start_utc", "load", "load_sd", "offset_m", "offset_sd_m", "scale", "misfit"]
+        write_csv(out / "passes.csv", cols + ["note"],
+                  [[p[c] for c in cols] + [""] for p in per_pass]
+                  + [[i] + [""] * (len(cols) - 1) + [f"left out: {why}"] for i, why in left])
     sid = store.add_solution(rec, rows, geometry)
     return MapSolve(sol, sid, [p.id for p in used], left, summary)
