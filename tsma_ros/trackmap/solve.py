@@ -331,6 +331,9 @@ class MapSolve:
                 f"{s.get('iterations', 0)} iterations, {s.get('wall_s', 0.0):.1f} s")
         if s.get("separation"):
             text += "; " + s["separation"]
+        if "frame_sd_m" in s:
+            text += (f"; the track's frame (which sleeper is which) is the passes' mean odometry, "
+                     f"+-{s['frame_sd_m']:.2f} m, not in the sigmas")
         return text
 
 
@@ -489,9 +492,19 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
             client.close()
         if cluster is not None:
             cluster.close()
+    had_frame = bool(store.solutions(track_id))
     frame_note = _onto_track_frame(store, track_id, sol)
     if frame_note:
         sol.notes.append(frame_note)
+    # which sleeper is which: the frame is the first window's mean odometry, known to the spread of
+    # its passes' offsets over the square root of their number (the sigmas above are given it)
+    offs = np.array([n.offset for n in sol.nuisances])
+    frame_sd = float(np.std(offs, ddof=1) / math.sqrt(offs.size)) if offs.size > 1 else joint.OFFSET_PRIOR_SD
+    if had_frame and frame_note.startswith("onto"):  # the track's frame: its first solution's
+        import json as _json
+
+        first = _json.loads(store.solutions(track_id)[0]["summary"])
+        frame_sd = float(first.get("frame_sd_m", frame_sd))
     # what the passes' data cover (the margins hold only the priors)
     lo = min(float(np.min(pd.runs[0].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
     hi = max(float(np.max(pd.runs[-1].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
@@ -516,7 +529,8 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
                "q": sol.q, "iterations": sol.iterations, "wall_s": round(sol.wall_s, 2),
                "simulations": sol.simulations, "sleepers": len(rows), "notes": sol.notes,
                "misfit": float(np.average(sol.nu, weights=[pd.samples for pd in pds])),
-               "loads": ", ".join(f"{100 * v:+.0f} %" for v in loads), "separation": sep}
+               "loads": ", ".join(f"{100 * v:+.0f} %" for v in loads), "separation": sep,
+               "frame_sd_m": round(frame_sd, 3)}
     rec = {"track_id": track_id, "since_utc": since or "", "until_utc": until or "",
            "first_pass_utc": used[0].start_utc, "last_pass_utc": used[-1].start_utc,
            "created_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "passes": len(used),
