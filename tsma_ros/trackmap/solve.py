@@ -22,6 +22,7 @@ from .passdata import PassData
 MAX_ITERATIONS = 10
 TOL = 5e-3  # relative change of the objective that ends the iterations
 ANNEAL = True
+UNEVEN_Q = 0.1**2  # the level's amplitude^2 (of the spectrum's) above which the rail is uneven (issue 25's)
 WATCH_S = 2.0  # s between checks that every worker of the solve is still there
 EM_MISFIT = 50.0
 ALIGN_HIGHPASS_M = 3.0  # the loaded levels are compared less their running mean over this
@@ -518,7 +519,8 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
     loads = [math.exp(n.load) - 1.0 for n in sol.nuisances]
     spread = max(loads) - min(loads)
     sep = ""
-    if len(pds) < 2 or spread < 0.05:
+    # only where the rail is uneven does the support need the loads' spread to be told from the level
+    if (len(pds) < 2 or spread < 0.05) and sol.q > UNEVEN_Q:
         sep = (f"the passes' loads span {100 * spread:.0f} %: the support cannot be told from the rail's level, "
                "and its sigma says so")
     per_pass = [{"pass_id": p.id, "start_utc": p.start_utc, "load": round(ld, 4), "load_sd": round(float(s[0]), 4),
