@@ -32,3 +32,19 @@ def make_bag(path: Path, profile=None, noise=0.01, seed=0, corrupt=None, speed_k
     mask = corrupt(drive) if corrupt else None
     synthetic.write_bag(drive, prof, path, cfg.integrator.dt, mask)
     return prof, drive
+
+
+def browser_dom(page: Path, profile_dir: Path) -> str:
+    """The page's DOM after its scripts ran, in a real headless chromium (the test skips without one)."""
+    import shutil
+    import subprocess
+
+    import pytest
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("no chromium installed (apt-get install chromium)")
+    return subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                           f"--user-data-dir={profile_dir}", "--dump-dom", page.as_uri()],
+                          capture_output=True, text=True, timeout=120).stdout

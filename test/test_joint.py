@@ -12,6 +12,7 @@ import sqlite3
 
 import numpy as np
 import pytest
+from helpers import browser_dom
 
 from tsma_ros import profiles, synthetic
 from tsma_ros.cli import main
@@ -178,16 +179,7 @@ def test_the_report_shows_the_solution_in_front_and_the_level_beside_it(two_pass
     assert main(["map", "report", str(db), "--track-id", "line-9", "--html", str(page)]) == 0
     text = page.read_text()
     assert "the joint solution of 2 passes" in text and '"level": {' in text
-    import shutil
-    import subprocess
-
-    browser = shutil.which("chromium") or shutil.which("chromium-browser")
-    if browser is None:
-        pytest.skip("no chromium installed (apt-get install chromium)")
-    dom = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                          "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                          f"--user-data-dir={work / 'profile'}", "--dump-dom", page.as_uri()],
-                         capture_output=True, text=True, timeout=120).stdout
+    dom = browser_dom(page, work / "profile")
     assert 'data-drawn="1"' in dom and dom.count('class="level"') == 1 and dom.count('class="tick"') > 10
 
 

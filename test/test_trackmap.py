@@ -5,7 +5,7 @@ import sqlite3
 
 import numpy as np
 import pytest
-from helpers import dip_profile, make_bag
+from helpers import browser_dom, dip_profile, make_bag
 
 from tsma_ros import profiles
 from tsma_ros.cli import main
@@ -221,8 +221,6 @@ def test_batch_runs_on_an_external_scheduler(three_bags, tmp_path):
 
 
 def test_the_report_is_one_page_that_a_real_browser_draws(tmp_path, truth):
-    import shutil
-    import subprocess
 
     s = MapStore(tmp_path / "m.sqlite")
     rng = np.random.default_rng(4)
@@ -233,13 +231,7 @@ def test_the_report_is_one_page_that_a_real_browser_draws(tmp_path, truth):
     assert main(["map", "report", str(tmp_path / "m.sqlite"), "--track-id", "line-1", "--html", str(page)]) == 0
     text = page.read_text()
     assert "http://" not in text.replace("http://www.w3.org/2000/svg", "") and "https://" not in text  # offline
-    browser = shutil.which("chromium") or shutil.which("chromium-browser")
-    if browser is None:
-        pytest.skip("no chromium installed (apt-get install chromium)")
-    dom = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                          "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                          f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", page.as_uri()],
-                         capture_output=True, text=True, timeout=120).stdout
+    dom = browser_dom(page, tmp_path / "profile")
     assert 'data-drawn="1"' in dom  # the script ran to its end
     assert dom.count('class="pass"') == 3 and dom.count('class="cell"') > 100
     fused_d = dom.split('class="fused"')[0].rsplit("<path", 1)[1]

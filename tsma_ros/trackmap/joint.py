@@ -17,15 +17,16 @@ The unknowns, in the track's frame (sleeper s at ``sleeper_offset + s Ls``, leve
   x_ref)``), its carriage load (ln of the factor on ``vehicle.mc``: a measured load is its prior),
   and per segment its vehicle's start state (the start-state modes of inference/initial_state).
 
-Gauss-Newton with Levenberg damping on the data of every pass (weighted by its own noise floor,
-inflated by its misfit), re-linearised at every iterate. A pass's contribution to the normal
-equations is computed where the pass lies (``linearise``: a dask task per pass in
-trackmap/solve.py), its own nuisances eliminated there (a Schur complement), and the client sums
-the reduced systems. The residuals are the inference model's; the Jacobian is its one-step
-linearisation model's, by finite differences, each column run only from the checkpoint before
-the wheel first feels its parameter until its effect has decayed (DECAY_M), so a column costs
-about 20 m of simulation instead of the pass's length. The response is exactly linear in r (the
-contact is a linear spring), and each level column is the response to one node's hat.
+Gauss-Newton with Levenberg damping on the data of every pass (trackmap/solve.py), re-linearised
+at every iterate. A pass's normal equations are computed where the pass lies (``evaluate``: a
+dask task per pass); the client eliminates the pass's own unknowns (a Schur complement,
+``PassResult.reduced``) and sums. The residuals are the inference model's; the Jacobian is its
+one-step linearisation model's, by finite differences, each column run only from the checkpoint
+before the wheel first feels its parameter until DECAY_M after the wheels have left it, on a beam
+of the rail near the wheels, and continued as the vehicle's free response from its state there:
+a column costs about 10 m of simulation on a 20 m beam instead of the pass on its whole beam. The
+response is exactly linear in r (the contact is a linear spring), and each level column is the
+response to one node's hat.
 
 A pass is cut into segments of at most SEGMENT_M of data, each simulated on its own beam from
 LEAD_M before its first sample (the lead-in's data are the segment before's), so a pass costs in
@@ -153,12 +154,9 @@ def _loaded(cfg: Config, load: float) -> Config:
     return cfg.replace(vehicle={"mc": cfg.vehicle.mc * math.exp(load)})
 
 
-EXACT_JACOBIAN = False
-
-
 def _lin(cfg: Config) -> Config:
-    if EXACT_JACOBIAN:
-        return cfg
+    """The linearisation model: the inference model on fewer steps a sample (the Jacobian on the
+    model itself converged no faster, at twice the cost)."""
     it = cfg.integrator
     sub = it.linearisation_substeps or it.substeps
     return cfg if sub == it.substeps else cfg.replace(integrator={"substeps": sub})
@@ -255,17 +253,12 @@ def _start(k: np.ndarray, sm: _Seg, cfg: Config, level: tuple, delta: np.ndarray
 
 @dataclass
 class PassResult:
-    """One pass's contribution: its misfit, and (``jacobian``) its reduced normal equations."""
+    """One pass's contribution: its misfit, and (``jacobian``) its normal equations."""
 
     cost: float  # sum of squared weighted residuals
     n: int  # weighted samples
     rss_units: float  # sum of squared residuals over the noise floor's variance (for the pass's nu)
     idx: np.ndarray | None = None  # (F,) global indices of the footprint
-    H: np.ndarray | None = None  # (F, F) reduced
-    g: np.ndarray | None = None  # (F,)
-    B: np.ndarray | None = None  # (L, F): H_ll^-1 H_lg
-    b: np.ndarray | None = None  # (L,): H_ll^-1 g_l (with the locals' prior)
-    Hll_inv: np.ndarray | None = None  # (L, L)
     local_cost: float = 0.0  # the locals' prior term
     simulations: int = 0
     residual: list[np.ndarray] = field(default_factory=list)
@@ -401,24 +394,19 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
 
     # the parameters and where each is first felt / forgotten (track-frame chainage of the lead wheel)
     params = []  # (kind, beam index / point index, global index, first, last)
-    for i in range(sm.n_b):
-        s = sm.s_b0 + i
-        gi = s - frame.s_lo
-        if not 0 <= gi < frame.n_s:
-            continue
-        y = frame.origin + s * Ls
-        if y - FELT_SLEEPERS * Ls > xt[-1] or y + FELT_SLEEPERS * Ls + behind < xt[0]:
-            continue
-        params.append(("k", i, gi, y - FELT_SLEEPERS * Ls, y + FELT_SLEEPERS * Ls))
-    for i in range(sm.n_pts):
-        m = sm.m0 + i
-        gi = m - frame.m_lo
-        if not 0 <= gi < frame.n_m:
-            continue
-        y = frame.origin + m * h
-        if y - h > xt[-1] or y + h + behind < xt[0]:
-            continue
-        params.append(("r", i, frame.n_s + gi, y - h, y + h))
+    # a sleeper is felt FELT_SLEEPERS before it, a level node one node before; the global index of
+    # a level node follows the sleepers'
+    for kind, count, first, lo, n, pitch, reach, g0 in (
+            ("k", sm.n_b, sm.s_b0, frame.s_lo, frame.n_s, Ls, FELT_SLEEPERS * Ls, 0),
+            ("r", sm.n_pts, sm.m0, frame.m_lo, frame.n_m, h, h, frame.n_s)):
+        for i in range(count):
+            gi = first + i - lo
+            if not 0 <= gi < n:
+                continue
+            y = frame.origin + (first + i) * pitch
+            if y - reach > xt[-1] or y + reach + behind < xt[0]:
+                continue
+            params.append((kind, i, g0 + gi, y - reach, y + reach))
     groups: dict[int, list] = {}
     for p in params:
         groups.setdefault(start_index(p[3]), []).append(p)

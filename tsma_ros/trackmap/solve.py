@@ -73,16 +73,13 @@ def _highpass(c: np.ndarray, y: np.ndarray, width: float) -> tuple[np.ndarray, n
     return c, y - mean
 
 
-def align(passes: list[PassData], reference: np.ndarray | None = None) -> list[tuple[float, float, str]]:
+def align(passes: list[PassData]) -> list[tuple[float, float, str]]:
     """Each pass's (offset, scale) against the first pass's odometry, from its loaded level
     (geometry.csv): the level's short waves are the same under every pass, the support's
     deflection only a small part of them. Then shifted so the passes' mean offset and scale are
     the track frame's (each odometer's error is its own, their mean the best guess of none).
-    With ``reference`` (chainage, level: an earlier solution's unloaded level) every pass is
-    aligned to it instead, so that the solutions of successive windows share one frame (a window's
-    own mean odometry moved the sleepers of the next by one, and its alerts with them).
     A pass without a level keeps its odometry, with the reason."""
-    ref = None if reference is None else _highpass(reference[:, 0], reference[:, 1], ALIGN_HIGHPASS_M)
+    ref = None
     out = []
     for pd in passes:
         g = pd.geometry
@@ -97,9 +94,7 @@ def align(passes: list[PassData], reference: np.ndarray | None = None) -> list[t
         rc, ry = ref
         pivot = pd.runs[0].chainage[0]
         best = (-np.inf, 0.0, 1.0)
-        # against an earlier solution, its frame's own scale error adds to the pass's
-        span = ALIGN_SCALE if reference is None else 2 * ALIGN_SCALE
-        for sc in 1.0 + np.arange(-span, span + 1e-12, 5e-4):
+        for sc in 1.0 + np.arange(-ALIGN_SCALE, ALIGN_SCALE + 1e-12, 5e-4):
             for sh in np.arange(-ALIGN_SHIFT_M, ALIGN_SHIFT_M + 1e-9, 0.02):
                 cm = c + sh + (sc - 1.0) * (c - pivot)
                 inside = (cm > rc[0] + 1.0) & (cm < rc[-1] - 1.0)
@@ -115,7 +110,7 @@ def align(passes: list[PassData], reference: np.ndarray | None = None) -> list[t
         out.append((best[1], best[2], note))
     offs = np.array([o for o, _, n in out if not n.startswith("no")])
     scs = np.array([s for _, s, n in out if not n.startswith("no")])
-    if offs.size and reference is None:
+    if offs.size:
         mo, ms = float(np.mean(offs)), float(np.mean(scs))
         out = [(o - mo, s - (ms - 1.0), n) if not n.startswith("no") else (o, s, n) for o, s, n in out]
     return out
@@ -377,25 +372,19 @@ def _task(pd, frame, lnk, r, nu, sigma, jacobian):
     return joint.evaluate(pd, frame, lnk, r, nu, sigma, jacobian)
 
 
-def _initial(store, track_id, pass_recs, pds) -> list[joint.Nuisance]:
-    """Each pass's starting offset and scale: its loaded level's match to the latest solution's
-    unloaded level (the track's frame, once there is one), or to the others'; where it has no
-    level, the fusion's alignment (c_map = scale c + shift), else its odometry. With a frame, the
-    offsets' and scales' priors are centred where the alignment put them."""
-    # Aligning a later window's passes to the latest solution's level (``align(pds, reference)``)
-    # put them in its frame, but its frame's own scale error (-0.4 % on six passes) took the start
-    # half a sleeper off at the far end and the solve diverged (loads -70..-80 %). Each window keeps
-    # its own passes' mean odometry; solutions are matched to each other where they are compared.
-    reference = None
+def _initial(pass_recs, pds) -> list[joint.Nuisance]:
+    """Each pass's starting offset and scale: its loaded level's match to the other passes'; where
+    it has no level, the fusion's alignment (c_map = scale c + shift), else its odometry. (Aligned
+    to the latest solution's level instead, a later window's passes took that frame's own scale
+    error, -0.4 % on six passes, and the solve diverged with loads of -70..-80 %: each window keeps
+    its own passes' mean odometry, and its solution is matched to the track's frame after.)"""
     nus = []
-    for (o, s, note), rec, pd in zip(align(pds, reference), pass_recs, pds, strict=True):
+    for (o, s, note), rec, pd in zip(align(pds), pass_recs, pds, strict=True):
         if note.startswith("no ") and rec.shift_m is not None and rec.scale is not None:
             x_ref = pd.runs[0].chainage[0]
             o, s = rec.shift_m + (rec.scale - 1.0) * x_ref, rec.scale
         prior = pd.load if pd.load is not None else (0.0, joint.LOAD_PRIOR_SD)
-        framed = reference is not None and not note.startswith("no ")
-        nus.append(joint.Nuisance(offset=o, scale=s, load_prior=prior, load=prior[0],
-                                  offset_prior=o if framed else 0.0, scale_prior=s if framed else 1.0))
+        nus.append(joint.Nuisance(offset=o, scale=s, load_prior=prior, load=prior[0]))
     return nus
 
 
@@ -445,7 +434,7 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
 
         raise StoreError(f"track '{track_id}' has no pass with measurements from {window}"
                          + (f" ({len(left)} left out: {left[0][1]})" if left else ""))
-    nus = _initial(store, track_id, used, pds)
+    nus = _initial(used, pds)
     k_mean = joint.pass_config(pds[0]).ce.D_mean
     client = cluster = None
     try:
