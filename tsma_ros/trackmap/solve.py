@@ -21,10 +21,10 @@ from .passdata import PassData
 
 MAX_ITERATIONS = 10
 TOL = 5e-3  # relative change of the objective that ends the iterations
-ANNEAL = True
+ANNEAL = True  # weight the passes by their common misfit while far from the fit (see iterate)
 UNEVEN_Q = 0.1**2  # the level's amplitude^2 (of the spectrum's) above which the rail is uneven (issue 25's)
 WATCH_S = 2.0  # s between checks that every worker of the solve is still there
-EM_MISFIT = 50.0
+EM_MISFIT = 50.0  # the level's amplitude is re-read (EM) once the misfit is below this (noise variances)
 ALIGN_HIGHPASS_M = 3.0  # the loaded levels are compared less their running mean over this
 ALIGN_SHIFT_M = 3.0
 ALIGN_SCALE = 3e-3
