@@ -414,15 +414,12 @@ def uneven_study(work: Path, base_cfg: Config, quick: bool = False) -> list[dict
 def _uneven_row(prof: profiles.Profile, level, bag: Path, base_cfg: Config, solver: str, scale: float,
                 rail_seed: int) -> dict:
     """One replay of study 4.10, scored."""
-    from .model import irregularity as irr
     from .trackmap.fusion import soft_spot_zones
 
     out = bag.with_name(f"{bag.name}-{solver}-out")
     summary = replay(bag, out, base_cfg, solver=solver, progress=False)
     data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
     c, k, sd = (np.atleast_1d(data[n]) for n in ("chainage_m", "stiffness_n_per_m", "stddev_n_per_m"))
-    kt = np.interp(c, prof.chainage, prof.stiffness)
-    m3 = np.ones(3) / 3.0
     spots = soft_spot_zones(k, sd, 0.7)
     real = [f.chainage_m for f in prof.features if f.size < 0]
     false = [float(c[j]) for _, _, j, _, _ in spots
@@ -430,17 +427,11 @@ def _uneven_row(prof: profiles.Profile, level, bag: Path, base_cfg: Config, solv
     geo = np.genfromtxt(out / "geometry.csv", delimiter=",", names=True)
     gc, gl = np.atleast_1d(geo["chainage_m"]), np.atleast_1d(geo["level_m"])
     truth = synthetic.loaded_level(prof, base_cfg, level, gc)
-    eb, tb = (irr.band_passed(irr.Irregularity(gc, y)) for y in (gl, truth))
     inner = (gc > gc[0] + 3.0) & (gc < gc[-1] - 3.0)  # the band-pass's edges left out
-    return {
-        "solver": solver, "scale": scale, "seed": rail_seed, "rel": metrics.relative_rms(kt, k),
-        "rel3": metrics.relative_rms(np.convolve(kt, m3, "valid"), np.convolve(k, m3, "valid")),
-        "cov1": float(np.mean(np.abs(k - kt) <= sd)), "cov2": float(np.mean(np.abs(k - kt) <= 2 * sd)),
-        "sd": float(np.median(sd / k)), "false_spots": false,
-        "corr": float(np.corrcoef(eb[inner], tb[inner])[0, 1]),
-        "err": float(np.std(eb[inner] - tb[inner]) / np.std(tb[inner])),
-        "d1_mm": 1e3 * float(np.std(tb[inner])), "rtf": summary.rtf,
-    }
+    scores = _profile_scores(c, k, sd, prof.chainage, prof.stiffness)
+    del scores["sleepers"]
+    return {"solver": solver, "scale": scale, "seed": rail_seed, **scores, "false_spots": false,
+            **_level_scores(gc, gl, truth, inner), "rtf": summary.rtf}
 
 
 def _uneven_markdown(rows: list[dict]) -> str:
@@ -988,7 +979,7 @@ def joint_study(work: Path, base_cfg: Config, quick: bool = False) -> list[dict]
         if smooth:
             f = service.fused(store, "T", prof.sleeper_spacing)
             ok = f.passes > 0
-            fused = _joint_scores(f.chainage[ok], f.stiffness[ok], f.stddev[ok], prof.chainage, truth_k)
+            fused = _profile_scores(f.chainage[ok], f.stiffness[ok], f.stddev[ok], prof.chainage, truth_k)
         t = time.perf_counter()
         ms = jsolve.solve_map(store, "T", since=since, workers=2, max_iterations=jsolve.MAX_ITERATIONS)
         t_solve = time.perf_counter() - t
@@ -999,15 +990,13 @@ def joint_study(work: Path, base_cfg: Config, quick: bool = False) -> list[dict]
         row = {"name": name, "passes": len(ms.used), "bound": JOINT_BOUND.get(bound, float("nan")),
                "batch_s": t_batch, "solve_s": t_solve, "loads": [p["load"] for p in ms.summary["passes"]],
                "load_sd": [p["load_sd"] for p in ms.summary["passes"]], "fused": fused,
-               **_joint_scores(rows[:, 0], rows[:, 1], rows[:, 2], prof.chainage, truth_k)}
+               **_profile_scores(rows[:, 0], rows[:, 1], rows[:, 2], prof.chainage, truth_k)}
         if not smooth and geo.shape[0] > 40:
-            from .model import irregularity as irr
 
             tl = np.interp(geo[:, 0], level.chainage, level.level)
-            eb, tb = (irr.band_passed(irr.Irregularity(geo[:, 0], y)) for y in (geo[:, 1], tl))
-            inner = slice(12, -12)
-            row["corr"] = float(np.corrcoef(eb[inner], tb[inner])[0, 1])
-            row["err"] = float(np.std(eb[inner] - tb[inner]) / np.std(tb[inner]))
+            inner = np.zeros(geo.shape[0], bool)
+            inner[12:-12] = True  # 3 m at each end: the band-pass's edges
+            row.update(_level_scores(geo[:, 0], geo[:, 1], tl, inner))
         real = [f.chainage_m for f in prof.features if f.size < 0]
         row["spots"] = [(a["chainage_m"], a["kind"]) for a in alerts]
         row["real_features"] = real
@@ -1039,7 +1028,19 @@ def irr_generate(prof):
     return irr.generate("low", float(prof.chainage[0]) - 4.0, float(prof.chainage[-1]) + 4.0, seed=1, scale=0.5)
 
 
-def _joint_scores(c: np.ndarray, k: np.ndarray, sd: np.ndarray, tc: np.ndarray, tk: np.ndarray) -> dict:
+def _level_scores(c: np.ndarray, level: np.ndarray, truth: np.ndarray, inner: np.ndarray) -> dict:
+    """A level against the truth in EN 13848's D1 band, over ``inner``: correlation, error std over
+    the truth's, the truth's std (mm)."""
+    from .model import irregularity as irr
+
+    eb, tb = (irr.band_passed(irr.Irregularity(c, y)) for y in (level, truth))
+    return {"corr": float(np.corrcoef(eb[inner], tb[inner])[0, 1]),
+            "err": float(np.std(eb[inner] - tb[inner]) / np.std(tb[inner])), "d1_mm": 1e3 * float(np.std(tb[inner]))}
+
+
+def _profile_scores(c: np.ndarray, k: np.ndarray, sd: np.ndarray, tc: np.ndarray, tk: np.ndarray) -> dict:
+    """A profile against the truth (tc, tk): relative RMS per sleeper and as 3-sleeper means, the
+    sigma's +-1 and +-2 coverage, its median relative size."""
     kt = np.interp(c, tc, tk)
     m3 = np.ones(3) / 3.0
     return {"rel": metrics.relative_rms(kt, k),

@@ -261,7 +261,6 @@ class PassResult:
     idx: np.ndarray | None = None  # (F,) global indices of the footprint
     local_cost: float = 0.0  # the locals' prior term
     simulations: int = 0
-    residual: list[np.ndarray] = field(default_factory=list)
     blocks: tuple | None = None  # (H_gg, H_gl, H_ll, g_g, g_l) before the locals are eliminated
 
     def reduced(self, damping: float, hold: int = 0
@@ -294,7 +293,7 @@ def _local_prior(nu: Nuisance, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance, sigma: float,
-             jacobian: bool = False, keep_residual: bool = False) -> PassResult:
+             jacobian: bool = False) -> PassResult:
     """The pass's weighted misfit on the inference model at (lnk, r, nu); with ``jacobian`` its
     normal equations in the global unknowns with its own eliminated."""
     cfg0 = pass_config(pd)
@@ -304,7 +303,6 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
     if len(nu.modes) != len(segs):
         nu.modes = [np.zeros(len(modes)) for _ in segs]
     cost, n, sims = 0.0, 0, 0
-    res_list = []
     L = 3 + sum(m.size for m in nu.modes)
     foot: dict[int, int] = {}
     blocks = []  # (global indices, J_g (T, f), J_l (T, L), e (T,))
@@ -320,8 +318,6 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
         e = sm.w * (acc[0] - sm.target)
         cost += float(e @ e)
         n += int(np.count_nonzero(sm.w))
-        if keep_residual:
-            res_list.append(np.column_stack([sm.xt[1:], acc[0], sm.target, sm.w > 0]))
         if not jacobian:
             continue
         Jg, gidx, Jl_seg, s_sims = _segment_jacobian(pd, seg, si, frame, lnk, r, nu, cfg0, sm, k, level, sigma)
@@ -335,7 +331,7 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
                 foot[gi] = len(foot)
         blocks.append((gidx, Jg, Jl, e))
     rss_units = cost * sigma**2 / max(float(pd.noise_sd) ** 2, 1e-30)
-    out = PassResult(cost, n, rss_units, simulations=sims, residual=res_list)
+    out = PassResult(cost, n, rss_units, simulations=sims)
     prec_l, mean_l = _local_prior(nu, cfg)
     dl = nu.vector() - mean_l
     out.local_cost = float(np.sum(prec_l * dl**2))

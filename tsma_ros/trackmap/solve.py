@@ -64,13 +64,14 @@ class Solution:
         return np.column_stack([g, np.interp(g, c, self.r), np.interp(g, c, sd)])
 
 
-def _highpass(c: np.ndarray, y: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+def _highpass(c: np.ndarray, y: np.ndarray, width: float) -> np.ndarray:
+    """y less its running mean over ``width`` m (c: its chainage, evenly spaced)."""
     step = float(np.median(np.diff(c))) if c.size > 1 else 0.25
     n = max(int(round(width / step)) | 1, 3)
     pad = n // 2
     yp = np.pad(y, pad, mode="edge")
     mean = np.convolve(yp, np.ones(n) / n, mode="valid")
-    return c, y - mean
+    return y - mean
 
 
 def align(passes: list[PassData]) -> list[tuple[float, float, str]]:
@@ -86,7 +87,7 @@ def align(passes: list[PassData]) -> list[tuple[float, float, str]]:
         if g.shape[0] < 40:
             out.append((0.0, 1.0, "no loaded level stored: aligned by its odometry"))
             continue
-        c, y = _highpass(g[:, 0], g[:, 1], ALIGN_HIGHPASS_M)
+        c, y = g[:, 0], _highpass(g[:, 0], g[:, 1], ALIGN_HIGHPASS_M)
         if ref is None:
             ref = (c, y)
             out.append((0.0, 1.0, ""))
@@ -491,9 +492,7 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
     offs = np.array([n.offset for n in sol.nuisances])
     frame_sd = float(np.std(offs, ddof=1) / math.sqrt(offs.size)) if offs.size > 1 else joint.OFFSET_PRIOR_SD
     if had_frame and frame_note.startswith("onto"):  # the track's frame: its first solution's
-        import json as _json
-
-        first = _json.loads(store.solutions(track_id)[0]["summary"])
+        first = json.loads(store.solutions(track_id)[0]["summary"])
         frame_sd = float(first.get("frame_sd_m", frame_sd))
     # what the passes' data cover (the margins hold only the priors)
     lo = min(float(np.min(pd.runs[0].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
