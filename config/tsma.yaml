@@ -113,4 +113,5 @@ tsma_node:
       max_odom_gap_s: 0.5  # skip a phase with an odometry silence longer than this, s
       lag: 0  # smoother lag: a sleeper is final (published) this many phases after the phase that kept it
       deadline_margin: 0.25  # fraction of the train's time over a phase kept back from the solver's deadline
+      work_budget: 400.0  # a phase's work in runs of its objective: grid refits and trials only within it
       deadline: true  # live phases must be solved before the next is due (false: no deadline, as offline)

@@ -220,3 +220,25 @@ def test_a_fit_linearised_on_a_longer_step_converges_on_the_model_itself(cfg):
     assert err["both"] < 0.5 * err["one"], err
     # and its residuals are the 2-step model's
     np.testing.assert_allclose(both.residual, residuals(both.u[None, :], fine)[0], rtol=0, atol=1e-9)
+
+
+def test_a_fit_on_a_reused_jacobian_converges_where_a_fresh_one_each_iteration_does(cfg):
+    """The chord iteration (the Jacobian kept while its linear model predicts the steps) fits the
+    same data to the same profile as a Gauss-Newton that linearises at every iterate, in fewer
+    linearised batches: its fixed point is the model's, moved only by the Jacobian's error times
+    residuals at the noise level."""
+    k = _field_section(cfg)
+    residuals, n, _ = _phase(cfg, k, 0.03, seed=4)
+    u0 = np.full(30, np.log(60e6))
+    sims = {}
+    fits = {}
+    for reuse in (True, False):
+        fits[reuse] = sleepers.fit(residuals, u0, n, np.log(k[14]), reuse_jacobian=reuse, max_iterations=12)
+        sims[reuse] = fits[reuse].simulations
+    a, b = np.exp(fits[True].u[:22]), np.exp(fits[False].u[:22])
+    truth = k[15:37]
+    err = {r: float(np.sqrt(np.mean((np.exp(fits[r].u[:22]) / truth - 1) ** 2))) for r in (True, False)}
+    assert float(np.max(np.abs(a / b - 1))) < 0.02
+    assert err[True] < err[False] + 0.003
+    assert fits[True].misfit / n < 1.15
+    assert sims[True] < sims[False]

@@ -150,3 +150,24 @@ def test_with_the_single_sleeper_starts_ce_finds_it(hanging_runs):
         j = int(np.argmin(k))
         assert abs(c[j] - 50 * 0.545) <= 0.545 + 1e-9, depth
         assert metrics.relative_rms(np.interp(c, prof.chainage, prof.stiffness), k) < 0.03, depth
+
+
+def test_a_secant_recentring_is_exact_at_its_new_centre_and_along_its_step(cfg):
+    """surrogate.recentred moves the model onto a simulated winner without a new Jacobian: its
+    value there is the simulation's, and along the step it reproduces both ends exactly."""
+    rng = np.random.default_rng(0)
+    T, n = 40, 6
+    J = rng.standard_normal((T, n))
+    u_c = rng.standard_normal(n)
+    r_c = rng.standard_normal(T)
+    model = surrogate.LinearModel(u_c, r_c, J, J.T @ r_c, J.T @ J)
+    u_new = u_c + 0.3 * rng.standard_normal(n)
+    r_new = r_c + J @ (u_new - u_c) + 0.05 * rng.standard_normal(T)  # the truth is not linear
+    moved = surrogate.recentred(model, u_new, r_new)
+    assert np.allclose(moved.residuals(u_new[None, :])[0], r_new)
+    assert np.allclose(moved.residuals(u_c[None, :])[0], r_c)
+    assert moved.centre_objective == pytest.approx(float(r_new @ r_new))
+    # directions across the step keep the old Jacobian
+    d = rng.standard_normal(n)
+    d -= (d @ (u_new - u_c)) / float((u_new - u_c) @ (u_new - u_c)) * (u_new - u_c)
+    assert np.allclose(moved.jac @ d, J @ d)

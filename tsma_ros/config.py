@@ -329,6 +329,13 @@ class Phases:
     # one phase less this fraction (for recording, publishing and the rest of the computer's work),
     # and returns its best so far when that runs out (phases.csv's reason says how far it got).
     deadline_margin: float = 0.25
+    # The work one phase may do, in runs of its own objective on the inference model (model steps
+    # counted by simulation.WorkMeter, the same on every machine and in every replay): its fit (and
+    # on uneven rail the level's exact responses and refit) always runs; a refit on a moved grid and
+    # the grid trials only within what is left, each one left out said in phases.csv
+    # (inference/budget.py). 400 holds the trials of a run's first phase on smooth rail (measured
+    # 295 runs; a later phase 50-105, one on uneven rail 280-450): docs/performance.md.
+    work_budget: float = 400.0
     # False gives live phases no deadline (a bag fed faster than real time, or a test comparing
     # live with offline phase for phase: offline there is none).
     deadline: bool = True
@@ -412,6 +419,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError("phases.grid_trial_m and phases.grid_trial_phases must be >= 0")
     if cfg.phases.window_extra > cfg.phases.lookahead - 6:
         raise ConfigError("phases.window_extra must leave at least 6 sleepers of rail ahead of the wheel")
+    if not cfg.phases.work_budget > 0:
+        raise ConfigError(f"phases.work_budget must be > 0, got {cfg.phases.work_budget}")
     if not 0 <= cfg.phases.deadline_margin < 1:
         raise ConfigError(f"phases.deadline_margin must be in [0, 1), got {cfg.phases.deadline_margin}")
     if cfg.ce.elite > cfg.ce.population:

@@ -93,6 +93,7 @@ DESCRIPTIONS = {
     "phases.max_odom_gap_s": "skip a phase with an odometry silence longer than this, s",
     "phases.lag": "smoother lag: a sleeper is final (published) this many phases after the phase that kept it",
     "phases.deadline_margin": "fraction of the train's time over a phase kept back from the solver's deadline",
+    "phases.work_budget": "a phase's work in runs of its objective: grid refits and trials only within it",
     "phases.deadline": "live phases must be solved before the next is due (false: no deadline, as offline)",
     "phases.new_run_after_s": "stamps jumping back by more than this (s) start a new run (a looped bag)",
 }

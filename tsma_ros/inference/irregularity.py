@@ -117,15 +117,14 @@ def impulse_responses(level: float, cfg: Config, speed: float, length_m: float,
     end = start + length_m + Ls
     steps = max(int((end - start) / (speed * dt)), 2)
     x = start + speed * dt * np.arange(steps + 1)
-    K = np.full((1, n_sl), level)
-    smooth, _ = simulation.simulate_batch(K, x, cfg)
-    out, tops = np.zeros((per_bay, steps)), np.zeros(per_bay)
-    for m in range(per_bay):
-        top = first + m * step
-        bump = (np.array([top - step, top, top + step]), np.array([0.0, BUMP_M, 0.0]))
-        rough, _ = simulation.simulate_batch(K, x, cfg, None, bump)
-        out[m], tops[m] = (rough[0] - smooth[0]) / BUMP_M, (top - start) / speed
-    return out, tops, dt
+    # the smooth run and every bump's as one batch (one level row each, on shared points: a hat
+    # at each place in the bay)
+    tops_x = first + step * np.arange(per_bay)
+    points = np.concatenate([[first - step], tops_x, [tops_x[-1] + step]])
+    levels = np.zeros((per_bay + 1, points.size))
+    levels[1 + np.arange(per_bay), 1 + np.arange(per_bay)] = BUMP_M
+    acc, _ = simulation.simulate_batch(np.full((per_bay + 1, n_sl), level), x, cfg, None, (points, levels))
+    return (acc[1:] - acc[:1]) / BUMP_M, (tops_x - start) / speed, dt
 
 
 @dataclass

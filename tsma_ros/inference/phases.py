@@ -26,6 +26,7 @@ from ..config import SOLVERS, Config
 from ..io.measurements import Measurements
 from ..model import simulation
 from . import calibration, metrics
+from .budget import PhaseBudget
 from .irregularity import RailLevel, RandomInput, refined
 from .problem import PhaseProblem
 from .solve_sleepers import Final, SleepersSolver
@@ -133,6 +134,7 @@ class PhaseStepper:
         self._trial_phases = 0
         self._score = 0.0
         self._forced_shift: float | None = None  # a trial's grid, set by the stepper it runs beside
+        self._budget: PhaseBudget | None = None  # a trial's: the budget the main fit gave it
         self._template = TemplateSolver(seed)  # the ce and lsq solvers' state along the run
         self._state: np.ndarray | None = None  # (3, n) at grid sample _state_j, for model start _state_s0
         self._state_j = -1
@@ -229,10 +231,14 @@ class PhaseStepper:
             flushed = self.flush()
         try:
             self._check(sp, meas, j_state)
+            budget = self._budget if self._budget is not None else PhaseBudget.for_phase(
+                ph.work_budget, sp.j_obj1 - j_state - 1, self.cfg.integrator.substeps, deadline)
             before = self._trial_start()
-            self._fit(sp, meas, j_state, carried, res, deadline)
+            self._fit(sp, meas, j_state, carried, res, budget)
             res.status = "inferred"
-            res = self._run_trials(before, sp, meas, res, deadline, time.perf_counter() - t_start)
+            res = self._run_trials(before, sp, meas, res, budget)
+            if budget.note() and self._budget is None:
+                res.reason = "; ".join(x for x in (res.reason, budget.note()) if x)
         except PhaseError as exc:
             res.status, res.reason = "skipped", str(exc)
             self._state = None  # the next phase restarts from static equilibrium
@@ -261,7 +267,7 @@ class PhaseStepper:
         return copy.deepcopy(self)
 
     def _run_trials(self, before: PhaseStepper | None, sp: PhaseSpec, meas: Measurements, res: PhaseResult,
-                    deadline: float | None, took: float) -> PhaseResult:
+                    budget: PhaseBudget) -> PhaseResult:
         """Fit this phase on each trial grid (the main fit's grid moved by +-grid_trial_m) at the
         main fit's smoothing weight; go on with a trial whose score, summed over the run's phases so
         far, is lower by more than one noise energy. Returns the result to publish for this phase."""
@@ -271,8 +277,8 @@ class PhaseStepper:
         if before is not None:
             self._trials = [[copy.deepcopy(before), b, 0.0] for b in (-ph.grid_trial_m, ph.grid_trial_m)]
             self._score = 0.0
-        if deadline is not None and deadline - time.perf_counter() < 1.2 * took * len(self._trials):
-            self._trials, self._trial_phases = [], ph.grid_trial_phases  # no time: the main fit stands
+        if not budget.allows(1.2 * budget.spent * len(self._trials), "the grid trials"):
+            self._trials, self._trial_phases = [], ph.grid_trial_phases  # no room: the main fit stands
             return res
         self._trial_phases += 1
         self._score += res.score
@@ -283,8 +289,9 @@ class PhaseStepper:
             st, bias = trial[0], trial[1]
             st._forced_shift = res.grid_shift_m + bias
             st._trial_phases = ph.grid_trial_phases  # a trial runs no trials of its own
-            r = st.run(sp, meas, cfg=fixed, deadline=deadline)
-            st._forced_shift = None
+            st._budget = PhaseBudget(float("inf"), budget.deadline)  # already paid for
+            r = st.run(sp, meas, cfg=fixed, deadline=budget.deadline)
+            st._forced_shift, st._budget = None, None
             trial[2] += r.score if r.status == "inferred" and math.isfinite(r.score) else float("inf")
             if trial[2] < self._score - 1.0 and (best is None or trial[2] < best[0][2]):
                 best = (trial, r)
@@ -308,7 +315,7 @@ class PhaseStepper:
         return final
 
     def _fit(self, sp_global: PhaseSpec, meas: Measurements, j_state_global: int, carried: bool,
-             res: PhaseResult, deadline: float | None = None) -> None:
+             res: PhaseResult, budget: PhaseBudget) -> None:
         cfg, ph = self.cfg, self.cfg.phases
         sp, j_state = _local(sp_global, meas), j_state_global - meas.j_base
         s_model = np.arange(sp.s0, sp.s0 + ph.model_sleepers)
@@ -351,12 +358,14 @@ class PhaseStepper:
                   if estimate or rough is not None else None)
         while True:
             x_local = x_odo - shift
-            t0 = time.perf_counter()
+            w0 = simulation.WORK.steps
             if rough is not None and q > 0 and not rough.exact:
                 # on uneven rail the level's response at every node, on the profile it is linearised at
+                # (not within the budget's choice: with the impulse responses alone study 4.10's rail
+                # came out 0.5 to 1.7 times the truth off, against 0.17)
                 rough = refined(rough, lin_k, x_local, state, mask, sigma2, cfg, self._level.responses)
             pb = PhaseProblem(cfg, self.lin_cfg, s_model, known, x_local, target, mask, state, sigma2, correct,
-                              sp.j_win1 - j_state - 1, deadline, self._grid_sd() if ph.sleeper_phase else 0.0,
+                              sp.j_win1 - j_state - 1, budget.deadline, self._grid_sd() if ph.sleeper_phase else 0.0,
                               white=None if rough is None else rough.whitening(q, nu))
             floor = pb.floor
             sol, fit_state, objective_value, sims = self._solve(sp, pb)
@@ -388,7 +397,12 @@ class PhaseStepper:
             # a grid that moved by more than REGRID, or a rail level whose amplitude the fit found far
             # from the one it used, is fitted once more, from the solvers' state before this phase,
             # if the deadline leaves the time the first fit took
-            if refits or not (grid_moved or level_refit) or pb.time_left() < 1.5 * (time.perf_counter() - t0):
+            # A refit at the rail level the fit found is not a refinement: a phase fitted as on
+            # smooth rail where the rail is uneven took the level's response for support (measured:
+            # 11.5 times the truth on study 4.10's rail once it was left out), so it always runs. A
+            # refit on a moved grid runs within the phase's budget.
+            if refits or not (grid_moved or level_refit) or not (level_refit or budget.allows(
+                    1.2 * (simulation.WORK.steps - w0), "a refit on the moved grid")):
                 break
             self._sleepers, self._template = copy.deepcopy(before[0]), copy.deepcopy(before[1])
             if grid_moved:

@@ -34,6 +34,10 @@ from dataclasses import dataclass
 import numpy as np
 
 PENALTIES = ("huber", "tv", "quadratic")
+# the Jacobian is taken again when a step gained less than this fraction of the misfit its linear
+# model promised, or moved some ln k this far from where it was taken (10 %)
+RELINEARISE = 0.8
+RELINEARISE_STEP = 0.1
 TV_DELTA = 1.0e-3  # a smoothed total variation: Huber with this delta
 
 
@@ -178,18 +182,31 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
     # (a Jacobian one small step behind the solution saves a whole batch of perturbed runs)
     J_sol = r_sol = None
     settled = False
+    # The Jacobian is reused over the iterations while its linear model predicts what the steps do
+    # (a chord iteration: every iterate's residuals are still the model's own, so the fixed point
+    # moves only by the Jacobian's error times residuals at the noise level, a second-order amount,
+    # as with the cheap model's Jacobian): the first iteration linearises; a later one does again
+    # only where the last step gained less than RELINEARISE of what the linear model promised, moved
+    # ln k by more than RELINEARISE_STEP from where the Jacobian was taken, or stalled on it.
+    fresh_jacobian, u_lin, shift, at_u = True, u, 0.0, None
     for _ in range(max_iterations):
         if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
             settled = True  # anytime: the best iterate so far, with what is known about it
             break
         iterations += 1
-        r, J, shift = linearised(u)
+        if fresh_jacobian or not reuse_jacobian:
+            r, J, shift = linearised(u)
+            sims += per_iteration
+            u_lin, fresh = u, True
+        else:
+            r, shift = at_u
+            fresh = False
         J_sol, r_sol = J, r
-        sims += per_iteration
         misfit = float(r @ r)
         lams, U, targets = _candidates(u, r, J, Dm, c, penalty, delta, (Lp, ep), cols_i, lam_grid, lam, tau,
                                        n_data, removed, dof)
-        Rc = residuals_batch(U) + shift
+        cheap = residuals_batch(U)
+        Rc = cheap + shift
         sims += U.shape[0]
         mis = np.sum(Rc**2, axis=1)
         # the largest lam that meets its target; if none does (the noise estimate is a few percent
@@ -199,12 +216,27 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         pick = int(ok[np.argmax(lams[ok])])
         target = float(targets[pick])
         if mis[pick] >= misfit and misfit_prev <= misfit * (1 + 1e-9) and misfit > target:
+            if not fresh:  # stalled on an old Jacobian: linearise here before calling it converged
+                fresh_jacobian = True
+                continue
             settled = True
             break  # no candidate fits better than where we stand: converged as far as the data allow
         lam_prev, lam, u_new = lam, float(lams[pick]), U[pick]
         moved = float(np.max(np.abs(u_new - u)))
+        predicted = float(np.sum((r + J @ (u_new - u)) ** 2))
+        gain = (misfit - float(mis[pick])) / max(misfit - predicted, 1e-300) if misfit > predicted else 1.0
         u, misfit_prev = u_new, float(mis[pick])
         r_sol = Rc[pick]  # the residuals at the new u (the model's own, by the defect correction)
+        if exact is not None and reuse_jacobian:
+            # the model's own residuals at the new u, and the two models' difference there, for the
+            # next iteration on this Jacobian
+            r_exact = exact(u[None, :])[0]
+            sims += 1
+            at_u, r_sol = (r_exact, r_exact - cheap[pick]), r_exact
+            misfit_prev = float(r_exact @ r_exact)
+        else:
+            at_u = (r_sol, shift)
+        fresh_jacobian = gain < RELINEARISE or float(np.max(np.abs(u - u_lin))) > RELINEARISE_STEP
         # converged when lam has settled and the misfit no longer moves (the data are so sensitive
         # that a step of 1e-3 in ln k can still be worth a noise energy: the misfit is the measure)
         if moved < step_tol or (lam == lam_prev and abs(misfit - misfit_prev) < 1e-3 * target):
@@ -216,10 +248,10 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         sims += cols_i.size + 1
     elif settled and J_sol is not None and reuse_jacobian:
         J = J_sol
-        # the residuals at u: the candidate's were the cheap model's shifted by the two models'
-        # difference one step back; the published misfit is the model's own
-        r = r_sol if exact is None else exact(u[None, :])[0]
-        sims += 0 if exact is None else 1
+        # the residuals at u: the model's own (computed after the last step)
+        r = at_u[0] if at_u is not None and iterations and r_sol is at_u[0] else (
+            r_sol if exact is None else exact(u[None, :])[0])
+        sims += 0 if exact is None or (at_u is not None and r is at_u[0]) else 1
     else:
         r, J, _ = linearised(u)
         sims += per_iteration

@@ -19,6 +19,10 @@ from . import cross_entropy, initial_state, least_squares, surrogate, template
 from .problem import PhaseProblem
 from .solve_sleepers import Solution
 
+# the surrogate is re-centred on its winner by a secant update (surrogate.recentred) while its last
+# step gained at least this fraction of what it promised; else it is linearised afresh there
+SECANT_TRUST = 0.5
+
 if TYPE_CHECKING:
     from .phases import PhaseSpec
 
@@ -333,7 +337,7 @@ class TemplateSolver:
         best, best_true = None, np.inf
         gens = evals = 0
         notes: list[str] = []
-        linearisations = 1
+        linearisations, secants = 1, 0
         cut = False
         for _ in range(ce.surrogate_iterations):
             if best is not None and cross_entropy.past(self._deadline):
@@ -344,7 +348,9 @@ class TemplateSolver:
                 lambda P, m=model: m.residuals(free(f.sanitize(P))), None if best is None else best[0].best)
             notes = more or notes
             evals, gens = evals + n_eval, gens + n_gen
-            true = float(f.objective(result.best[None, :])[0])
+            u_best = free(result.best[None, :])[0]
+            r_best = exact(u_best[None, :])[0] if exact is not None else residuals_u(u_best[None, :])[0]
+            true = float(r_best @ r_best) + float(f.prior(result.best[None, :])[0])
             sims += 1
             if true >= best_true:
                 break  # no better than the last winner: the model has nothing more to give
@@ -358,13 +364,21 @@ class TemplateSolver:
             if cross_entropy.past(self._deadline):
                 cut = True
                 break
-            # (a winner worse than its centre means the model misled far from it: start again there)
-            model = surrogate.linearise(residuals_u, free(result.best[None, :])[0], exact=exact)
+            # (a winner worse than its centre means the model misled far from it: start again
+            # there). Every other re-centring is a secant update on the winner just simulated; a
+            # fresh Jacobian is taken where the secant model promised much more than it gave
+            promised = centre_objective - float(model.objective(u_best[None, :])[0] + f.prior(result.best[None, :])[0])
+            if gain >= SECANT_TRUST * promised:
+                model = surrogate.recentred(model, u_best, r_best)
+                secants += 1
+            else:
+                model = surrogate.linearise(residuals_u, u_best, exact=exact)
+                sims += n_cols + 1
+                linearisations += 1
             centre_objective = true
-            sims += n_cols + 1
-            linearisations += 1
         result, param_std, notes = best
-        notes = notes + [f"surrogate: {linearisations} linearisation(s), {evals} model evaluations"]
+        notes = notes + [f"surrogate: {linearisations} linearisation(s) and {secants} secant update(s), "
+                         f"{evals} model evaluations"]
         if cut or cross_entropy.past(self._deadline):
             notes.append(f"deadline: stopped after {linearisations} linearisation(s), {gens} generations")
         return result, param_std, sims, gens, notes

@@ -78,3 +78,15 @@ def linearise(residuals_batch: Callable[[np.ndarray], np.ndarray], u_c: np.ndarr
     if exact is not None:
         r_c = exact(np.asarray(u_c, dtype=float)[None, :])[0]
     return LinearModel(np.asarray(u_c, dtype=float).copy(), r_c, J, J.T @ r_c, J.T @ J)
+
+
+def recentred(model: LinearModel, u_new: np.ndarray, r_new: np.ndarray) -> LinearModel:
+    """The model moved to a new centre u_new whose residuals r_new were simulated, without a new
+    Jacobian: Broyden's rank-one update, the least change of J that makes the model exact along
+    the step (J' du = r_new - r_c). The centre's value stays the simulation's, so the loop's fixed
+    point is unchanged; only the curvature away from it is the older linearisation's."""
+    du = np.asarray(u_new, dtype=float) - model.u_c
+    nn = float(du @ du)
+    J = model.jac if nn == 0.0 else model.jac + np.outer(r_new - model.r_c - model.jac @ du, du) / nn
+    return LinearModel(np.asarray(u_new, dtype=float).copy(), r_new, J, J.T @ r_new, J.T @ J)
+

@@ -21,6 +21,18 @@ class SimulationError(RuntimeError):
     """The simulation was asked for something outside the model (vehicle off the beam, bad k)."""
 
 
+class WorkMeter:
+    """The model steps run so far, one per candidate per step (a batch of P over T samples at
+    s steps a sample is P T s): the unit in which a phase's work is budgeted (phases.work_budget),
+    the same on any machine, so that the train's plan and an offline replay's are one plan."""
+
+    def __init__(self) -> None:
+        self.steps = 0
+
+
+WORK = WorkMeter()
+
+
 @lru_cache(maxsize=32)
 def _vehicle(v: Vehicle) -> vehicle.VehicleModel:
     vm = vehicle.model(v)
@@ -178,6 +190,7 @@ def simulate(k: np.ndarray, x: np.ndarray, cfg: Config, state: np.ndarray | None
     c_sup = np.full(k.size, cfg.track.support_damping)
     vm = _vehicle(cfg.vehicle)
     kb = np.ascontiguousarray(substructure(k, cfg.track), dtype=float)
+    WORK.steps += T * cfg.integrator.substeps
     kernel.run_one(kb, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.sensor, vm.kH, x, *_mesh(cfg.track),
                    *_irr(irregularity), *_layers(cfg.track), *_scheme(cfg), st, acc, rec)
     return Run(acc, rec[:, :4].copy(), rec[:, 4].copy(), st)
@@ -234,6 +247,7 @@ def simulate_batch(
     iy = np.ascontiguousarray(np.atleast_2d(iy) if iy.size else np.zeros((1, 0)), dtype=float)
     if iy.shape[0] not in (1, P):
         raise ValueError(f"{iy.shape[0]} rail levels for {P} candidates (give one, or one per candidate)")
+    WORK.steps += P * (x.size - 1) * cfg.integrator.substeps
     kernel.run_batch(Kb_sub, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.wheel_loads, vm.sensor, vm.kH, x,
                      *_mesh(cfg.track), ix, iy, *_layers(cfg.track), *_scheme(cfg), st, static, acc)
     return acc, st

@@ -23,7 +23,8 @@ dask task per pass); the client eliminates the pass's own unknowns (a Schur comp
 ``PassResult.reduced``) and sums. The residuals are the inference model's; the Jacobian is its
 one-step linearisation model's, by finite differences, each column run only from the checkpoint
 before the wheel first feels its parameter until DECAY_M after the wheels have left it, on a beam
-of the rail near the wheels, and continued as the vehicle's free response from its state there:
+of the rail near the wheels, and continued as the vehicle's free response from its state there
+(model/sensitivity.py, which the train's phase solvers share):
 a column costs about 10 m of simulation on a 20 m beam instead of the pass on its whole beam. The
 response is exactly linear in r (the contact is a linear spring), and each level column is the
 response to one node's hat.
@@ -42,13 +43,10 @@ import numpy as np
 
 from ..config import Config
 from ..inference import initial_state
-from ..model import simulation
+from ..model import sensitivity, simulation
 from .passdata import PassData
 
 LEVEL_PER_BAY = 10  # level nodes per sleeper bay: 5 left 1.4 noise sigmas of misfit, 10 0.13 (issue 25)
-FELT_SLEEPERS = 5  # the rail spreads a wheel load over +-3 sleepers: a sleeper is felt from 5 before
-DECAY_M = 4.0  # m after the wheels leave a parameter: the track has settled; the vehicle goes on as its free response
-CHECKPOINT_M = 1.0  # m of travel between the base run's saved states (a column starts at one)
 SEGMENT_M = 120.0  # m of data per segment
 LEAD_M = 6.0  # m simulated before a segment's first datum (the bogie's memory of the level behind)
 BEHIND_SLEEPERS = 6  # beam sleepers behind the rearmost wheelset at a segment's start
@@ -231,21 +229,6 @@ def modes_prior(cfg: Config) -> np.ndarray:
     return np.concatenate([CARRIAGE_PRIOR, initial_state.prior_scale(initial_state.modes_for(cfg.vehicle))])
 
 
-SUB_BEAM_M = 6.0  # m of rail kept beyond the wheels for a column's run (END_M of issue 25)
-
-
-def _sub_state(state: np.ndarray, i0: int, i1: int, n_b: int, cfg: Config) -> np.ndarray:
-    """The state of the beam's sleepers i0..i1 alone: the vehicle's DOFs, the rail's nodes over
-    them, their sleepers (two-layer)."""
-    nv = simulation.vehicle_dofs(cfg.vehicle)
-    m = cfg.track.elements_per_bay
-    nt = 2 * ((n_b - 1) * m + 1)
-    parts = [state[:, :nv], state[:, nv + 2 * i0 * m : nv + 2 * (i1 * m + 1)]]
-    if cfg.track.model == "two_layer":
-        parts.append(state[:, nv + nt + i0 : nv + nt + i1 + 1])
-    return np.ascontiguousarray(np.concatenate(parts, axis=1))
-
-
 def _start(k: np.ndarray, sm: _Seg, cfg: Config, level: tuple, delta: np.ndarray) -> np.ndarray:
     st = simulation.static_state(k, float(sm.x[0]), cfg, level)
     return initial_state.perturbed(st, delta, modes_of(cfg))
@@ -364,102 +347,28 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
     delta = nu.modes[si]
     Ls, h = frame.spacing, frame.step
     behind = _behind(cfg)
-    sims = 0
     st0 = _start(k, sm, lin, level, delta)
-    # the base run on the linearisation model, its state saved at every checkpoint
-    n_ck = max(int(round(CHECKPOINT_M / max(abs(sm.x[-1] - sm.x[0]) / T, 1e-9))), 1)
-    cks = list(range(0, T, n_ck))
-    states = {}
-    st = st0
-    base = np.zeros(T)
-    for a in cks:
-        b = min(a + n_ck, T)
-        states[a] = st
-        acc, fin = simulation.simulate_batch(k[None, :], sm.x[a : b + 1], lin, st, level)
-        base[a:b] = acc[0]
-        st = fin[0]
-        sims += 1
-    xt = sm.xt
-
-    def start_index(pos: float) -> int:
-        j = int(np.searchsorted(xt, pos, side="right")) - 1
-        return max(min((j // n_ck) * n_ck, cks[-1]), 0)
-
-    def end_index(pos: float) -> int:
-        return min(int(np.searchsorted(xt, pos + behind + DECAY_M)) + 1, T)
-
-    # the parameters and where each is first felt / forgotten (track-frame chainage of the lead wheel)
-    params = []  # (kind, beam index / point index, global index, first, last)
-    # a sleeper is felt FELT_SLEEPERS before it, a level node one node before; the global index of
-    # a level node follows the sleepers'
-    for kind, count, first, lo, n, pitch, reach, g0 in (
-            ("k", sm.n_b, sm.s_b0, frame.s_lo, frame.n_s, Ls, FELT_SLEEPERS * Ls, 0),
-            ("r", sm.n_pts, sm.m0, frame.m_lo, frame.n_m, h, h, frame.n_s)):
+    # the parameters, in the beam's and the level points' indices, with their global indices: a
+    # level node's global index follows the sleepers'
+    params, gidx = [], []
+    xt, x_lo = sm.xt, frame.origin + sm.s_b0 * Ls  # the model frame's origin in the track's
+    for kind, count, first, lo, n, pitch, g0 in (("k", sm.n_b, sm.s_b0, frame.s_lo, frame.n_s, Ls, 0),
+                                                 ("r", sm.n_pts, sm.m0, frame.m_lo, frame.n_m, h, frame.n_s)):
         for i in range(count):
             gi = first + i - lo
             if not 0 <= gi < n:
                 continue
-            y = frame.origin + (first + i) * pitch
-            if y - reach > xt[-1] or y + reach + behind < xt[0]:
+            y = frame.origin + (first + i) * pitch - x_lo
+            p = sensitivity.sleeper_local((i,), lin) if kind == "k" else sensitivity.level_local(i, y, h)
+            if p.first > xt[-1] - x_lo or p.last + behind < xt[0] - x_lo:
                 continue
-            params.append((kind, i, g0 + gi, y - reach, y + reach))
-    groups: dict[int, list] = {}
-    for p in params:
-        groups.setdefault(start_index(p[3]), []).append(p)
-    J = np.zeros((T, len(params)))
-    col_of = {p[2]: c for c, p in enumerate(params)}
-    # the vehicle's free response from a unit displacement and velocity of each of its DOFs (its
-    # modes are the same anywhere along the segment): a column's tail beyond its horizon, from the
-    # vehicle's state difference there (the carriage's bounce lasts seconds)
-    nv = simulation.vehicle_dofs(cfg.vehicle)
-    tail_modes = tuple((row, dof) for dof in range(nv) for row in (0, 1))
-    unit_step = np.array([1e-5 if row == 0 else 1e-4 for row, _ in tail_modes])
-    starts = [st0] + [initial_state.perturbed(st0, [u], (m,)) for u, m in zip(unit_step, tail_modes, strict=True)]
-    free = simulation.simulate_batch(np.repeat(k[None, :], len(starts), axis=0), sm.x, lin, np.stack(starts),
-                                     level)[0]
-    free = (free[1:] - free[:1]) / unit_step[:, None]
-    sims += len(starts)
-    rows_t = np.array([row for row, _ in tail_modes])
-    dofs_t = np.array([dof for _, dof in tail_modes])
-    for a, ps in sorted(groups.items()):
-        b = max(end_index(p[4]) for p in ps)
-        b = min(-(-b // n_ck) * n_ck, T)  # on a checkpoint, whose base state is saved
-        if b <= a:
-            continue
-        P = len(ps)
-        K = np.repeat(k[None, :], P, axis=0)
-        Y = np.repeat(level[1][None, :], P, axis=0)
-        for c, (kind, i, _, _, _) in enumerate(ps):
-            if kind == "k":
-                K[c, i] *= math.exp(H_LNK)
-            else:
-                Y[c, i] += H_LEVEL
-        if a == 0:
-            # at the start the static state depends on the parameter: each candidate's own
-            sts = np.stack([_start(K[c], sm, lin, (level[0], Y[c]), delta) for c in range(P)])
-            acc, fin = simulation.simulate_batch(K, sm.x[a : b + 1], lin, sts, (level[0], Y))
-            ref, ref_state = base[a:b], states.get(b)
-        else:
-            # on a beam of its own: the rail within SUB_BEAM_M of the wheels while the column runs
-            # (the rest of the rail is at rest for it), with the unperturbed run as its reference
-            i0 = max(int(math.floor((sm.x[a] - behind - SUB_BEAM_M) / Ls)), 0)
-            i1 = min(int(math.ceil((sm.x[b] + SUB_BEAM_M) / Ls)), sm.n_b - 1)
-            sub = _sub_state(states[a], i0, i1, sm.n_b, lin)
-            Ks = np.concatenate([k[None, i0 : i1 + 1], K[:, i0 : i1 + 1]])
-            Ys = np.concatenate([level[1][None, :], Y])
-            acc_s, fin = simulation.simulate_batch(Ks, sm.x[a : b + 1] - i0 * Ls, lin, sub,
-                                                   (level[0] - i0 * Ls, Ys))
-            ref, ref_state, acc, fin = acc_s[0], fin[0], acc_s[1:], fin[1:]
-            sims += 1
-        sims += P
-        tail = b < T and ref_state is not None
-        for c, p in enumerate(ps):
-            step = H_LNK if p[0] == "k" else H_LEVEL
-            col = col_of[p[2]]
-            J[a:b, col] = (acc[c] - ref) / step
-            if tail:
-                du = (fin[c, rows_t, dofs_t] - ref_state[rows_t, dofs_t]) / step
-                J[b:, col] = du @ free[:, : T - b]
+            params.append(p)
+            gidx.append(g0 + gi)
+
+    def start(K: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        return _start(K, sm, lin, (level[0], Y), delta)
+
+    base, J, sims = sensitivity.jacobian(k, sm.x, lin, st0, level, params, {"k": H_LNK, "r": H_LEVEL}, start)
     # the locals: load, offset, scale and the start-state modes, over the whole segment
     Jl = np.zeros((T, 3 + len(modes)))
     lin_l = _lin(_loaded(cfg0, nu.load + H_LOAD))
@@ -483,7 +392,6 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
     sims += len(modes) + 1
     Jl[:, 3:] = G
     w = sm.w[:, None]
-    gidx = [p[2] for p in params]
     return J * w, gidx, Jl * w, sims
 
 

@@ -1,0 +1,193 @@
+"""A run's derivatives in its local parameters, each column run only where its parameter acts.
+
+A sleeper's support, or the rail's level at one node, moves the vehicle only while the wheels are
+near it: the rail spreads a wheel load over about +-3 sleepers, and once the wheels have left a
+parameter by DECAY_M the track under them has settled and the vehicle goes on as its own free
+response. So a column of the Jacobian (the acceleration's derivative in one parameter) is run by
+finite differences only from the base run's checkpoint before the wheels first feel its parameter
+until DECAY_M after they have left it, on a beam of the rail within SUB_BEAM_M of the wheels (the
+rest of the rail is at rest for the difference), and continued beyond as the vehicle's free
+response from its state difference there. Before the checkpoint the column is zero.
+
+The same pieces serve the track map's joint solve (trackmap/joint.py: a pass's segments) and the
+train's phase solvers (inference/solve_sleepers.py: a phase's sleepers; inference/irregularity.py:
+the level's exact responses), so that the two schedules of one problem share one linearisation.
+Every shortcut is tested against the brute-force derivative (test_sensitivity.py).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import Config
+from . import simulation
+
+FELT_SLEEPERS = 5  # the rail spreads a wheel load over +-3 sleepers: a sleeper is felt from 5 before
+DECAY_M = 4.0  # m after the wheels leave a parameter: the track has settled; the vehicle goes on as its free response
+CHECKPOINT_M = 1.0  # m of travel between the base run's saved states (a column starts at one)
+SUB_BEAM_M = 6.0  # m of rail kept beyond the wheels for a column's run (END_M of issue 25)
+
+
+@dataclass(frozen=True)
+class Local:
+    """One parameter of the run: ``kind`` "k" scales the support of the beam's sleepers ``index``
+    by exp(step) (one ln k), "r" raises the level at its points ``index`` by step (m); it is felt
+    while the leading wheelset is between ``first`` and ``last`` (model-frame positions, m)."""
+
+    kind: str
+    index: tuple[int, ...]
+    first: float
+    last: float
+
+
+def behind_of(cfg: Config) -> float:
+    """How far the rearmost wheelset runs behind the leading one (m)."""
+    return cfg.vehicle.wheelbase if cfg.vehicle.model == "bogie" else 0.0
+
+
+def sleeper_local(sleepers: tuple[int, ...], cfg: Config) -> Local:
+    """The ln k of the beam's ``sleepers`` (together), felt FELT_SLEEPERS before the first."""
+    Ls = cfg.track.sleeper_spacing
+    reach = FELT_SLEEPERS * Ls
+    return Local("k", tuple(int(i) for i in sleepers), min(sleepers) * Ls - reach, max(sleepers) * Ls + reach)
+
+
+def level_local(point: int, position: float, step: float) -> Local:
+    """The level at one point (a hat one node wide on each side), felt one node before it."""
+    return Local("r", (int(point),), position - step, position + step)
+
+
+def sub_state(state: np.ndarray, i0: int, i1: int, n_b: int, cfg: Config) -> np.ndarray:
+    """The state of the beam's sleepers i0..i1 alone: the vehicle's DOFs, the rail's nodes over
+    them, their sleepers (two-layer)."""
+    nv = simulation.vehicle_dofs(cfg.vehicle)
+    m = cfg.track.elements_per_bay
+    nt = 2 * ((n_b - 1) * m + 1)
+    parts = [state[..., :nv], state[..., nv + 2 * i0 * m : nv + 2 * (i1 * m + 1)]]
+    if cfg.track.model == "two_layer":
+        parts.append(state[..., nv + nt + i0 : nv + nt + i1 + 1])
+    return np.ascontiguousarray(np.concatenate(parts, axis=-1))
+
+
+def free_response(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
+                  level: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vehicle's free response from a unit displacement and velocity of each of its DOFs
+    (T, as rows): what a column continues as beyond its horizon; and the rows and DOFs of it."""
+    nv = simulation.vehicle_dofs(cfg.vehicle)
+    modes = tuple((row, dof) for dof in range(nv) for row in (0, 1))
+    unit = np.array([1e-5 if row == 0 else 1e-4 for row, _ in modes])
+    starts = [st0]
+    for u, (row, dof) in zip(unit, modes, strict=True):
+        s = np.array(st0, dtype=float, copy=True)
+        s[row, dof] += u
+        starts.append(s)
+    free = simulation.simulate_batch(np.repeat(k[None, :], len(starts), axis=0), x, cfg, np.stack(starts), level)[0]
+    return (free[1:] - free[:1]) / unit[:, None], np.array([m[0] for m in modes]), np.array([m[1] for m in modes])
+
+
+def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
+             level: tuple[np.ndarray, np.ndarray] | None, params: list[Local], steps: dict[str, float],
+             start: Callable[[np.ndarray, np.ndarray | None], np.ndarray] | None = None,
+             base: tuple[np.ndarray, dict[int, np.ndarray], int] | None = None
+             ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The acceleration (T,) of profile k from state st0 over positions x[0..T] on ``level``
+    (points, heights; None: smooth, and no "r" parameters), and its derivatives (T, len(params))
+    in each parameter, by finite differences of ``steps[kind]``; and the simulations run.
+
+    ``start(K, Y)`` is the state a column's candidate starts from when it starts at the run's first
+    sample (a static start depends on the parameter); None: st0 for every one (a carried state).
+    ``base`` is a base run already made (acc, the states at its checkpoints, their spacing in
+    samples), from ``checkpoints``."""
+    T = x.size - 1
+    sims = 0
+    Ls = cfg.track.sleeper_spacing
+    behind = behind_of(cfg)
+    if base is None:
+        base = checkpoints(k, x, cfg, st0, level)
+        sims += len(base[1])
+    acc0, states, n_ck = base
+    cks = sorted(a for a in states if a < T)
+    J = np.zeros((T, len(params)))
+    if not params:
+        return acc0, J, sims
+
+    def start_index(pos: float) -> int:
+        j = int(np.searchsorted(x, pos, side="right")) - 1
+        return max(min((j // n_ck) * n_ck, cks[-1]), 0)
+
+    def end_index(pos: float) -> int:
+        return min(int(np.searchsorted(x, pos + behind + DECAY_M)) + 1, T)
+
+    groups: dict[int, list[int]] = {}
+    for c, p in enumerate(params):
+        groups.setdefault(start_index(p.first), []).append(c)
+    free = rows_t = dofs_t = None
+    n_b = k.size
+    ix, iy = level if level is not None else (np.zeros(0), np.zeros(0))
+    for a, cs in sorted(groups.items()):
+        b = max(end_index(params[c].last) for c in cs)
+        b = min(-(-b // n_ck) * n_ck, T)  # on a checkpoint, whose base state is saved
+        if b <= a:
+            continue
+        P = len(cs)
+        K = np.repeat(k[None, :], P, axis=0)
+        Y = np.repeat(iy[None, :], P, axis=0)
+        for j, c in enumerate(cs):
+            p = params[c]
+            if p.kind == "k":
+                K[j, list(p.index)] *= math.exp(steps["k"])
+            else:
+                Y[j, list(p.index)] += steps["r"]
+        lv = (ix, Y) if level is not None else None
+        if a == 0:
+            sts = (np.stack([start(K[j], Y[j] if level is not None else None) for j in range(P)])
+                   if start is not None else st0)
+            acc, fin = simulation.simulate_batch(K, x[: b + 1], cfg, sts, lv)
+            ref, ref_state = acc0[:b], states.get(b)
+        else:
+            # on a beam of its own: the rail within SUB_BEAM_M of the wheels while the column runs
+            # (the rest of the rail is at rest for it), with the unperturbed run as its reference
+            i0 = max(int(math.floor((x[a] - behind - SUB_BEAM_M) / Ls)), 0)
+            i1 = min(int(math.ceil((x[b] + SUB_BEAM_M) / Ls)), n_b - 1)
+            sub = sub_state(states[a], i0, i1, n_b, cfg)
+            Ks = np.concatenate([k[None, i0 : i1 + 1], K[:, i0 : i1 + 1]])
+            Ys = np.concatenate([iy[None, :], Y])
+            lv_s = (ix - i0 * Ls, Ys) if level is not None else None
+            acc_s, fin = simulation.simulate_batch(Ks, x[a : b + 1] - i0 * Ls, cfg, sub, lv_s)
+            ref, ref_state, acc, fin = acc_s[0], fin[0], acc_s[1:], fin[1:]
+            sims += 1
+        sims += P
+        tail = b < T and ref_state is not None
+        if tail and free is None:
+            free, rows_t, dofs_t = free_response(k, x, cfg, st0, level)
+            sims += free.shape[0] + 1
+        for j, c in enumerate(cs):
+            step = steps[params[c].kind]
+            J[a:b, c] = (acc[j] - ref) / step
+            if tail:
+                du = (fin[j, rows_t, dofs_t] - ref_state[rows_t, dofs_t]) / step
+                J[b:, c] = du @ free[:, : T - b]
+    return acc0, J, sims
+
+
+def checkpoints(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
+                level: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, dict[int, np.ndarray], int]:
+    """The base run of profile k, its state saved every CHECKPOINT_M of travel: (acc (T,), the
+    state at each checkpoint's first sample, the checkpoints' spacing in samples)."""
+    T = x.size - 1
+    n_ck = max(int(round(CHECKPOINT_M / max(abs(float(x[-1] - x[0])) / T, 1e-9))), 1)
+    states: dict[int, np.ndarray] = {}
+    acc = np.zeros(T)
+    st = st0
+    for a in range(0, T, n_ck):
+        b = min(a + n_ck, T)
+        states[a] = st
+        out, fin = simulation.simulate_batch(k[None, :], x[a : b + 1], cfg, st, level)
+        acc[a:b] = out[0]
+        st = fin[0]
+    states[T] = st
+    return acc, states, n_ck
