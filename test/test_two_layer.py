@@ -166,7 +166,9 @@ def test_grid_trials_keep_the_level_at_160_kmh(tmp_path):
     """At 160 km/h on a two-layer track the ripple's first harmonic no longer tells the level, and
     the grid read from its phase set the first phases (and every later one) on a wrong level:
     field-like-7 was 30 % off. Fitted beside grids 5 mm either way over the first phases, the run
-    goes on with the one its phases fit best (measured 7.9 %)."""
+    goes on with the one its phases fit best (measured 7.9 %). Since the fit keeps its Jacobian
+    while it predicts the steps (issue 32), the run without trials reads 8.3 % and with them 7.2 %:
+    the trials must still keep the level, and not make it worse."""
     from tsma_ros.replay import replay
 
     cfg = make_config()
@@ -181,7 +183,7 @@ def test_grid_trials_keep_the_level_at_160_kmh(tmp_path):
         d = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
         kt = np.interp(d["chainage_m"], prof.chainage, prof.stiffness)
         errs[trial] = float(np.sqrt(np.mean((d["stiffness_n_per_m"] / kt - 1) ** 2)))
-    assert errs[0.0] > 0.2 and errs[cfg.phases.grid_trial_m] < 0.1, errs
+    assert errs[cfg.phases.grid_trial_m] < 0.1 and errs[cfg.phases.grid_trial_m] <= errs[0.0] + 0.005, errs
 
 
 @pytest.mark.parametrize("text", ["track: {pad_stiffness: 0}", "track: {sleeper_mass: .inf}",
