@@ -247,11 +247,9 @@ def fit(residuals_batch: Callable[[np.ndarray], np.ndarray], u0: np.ndarray, n_d
         r, J = jacobian(exact, u, fd_step, cols)
         sims += cols_i.size + 1
     elif settled and J_sol is not None and reuse_jacobian:
-        J = J_sol
-        # the residuals at u: the model's own (computed after the last step)
-        r = at_u[0] if at_u is not None and iterations and r_sol is at_u[0] else (
-            r_sol if exact is None else exact(u[None, :])[0])
-        sims += 0 if exact is None or (at_u is not None and r is at_u[0]) else 1
+        # r_sol is the model's own residuals at u: the linearisation's there, or those computed
+        # after the last step
+        J, r = J_sol, r_sol
     else:
         r, J, _ = linearised(u)
         sims += per_iteration
