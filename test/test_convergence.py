@@ -184,22 +184,22 @@ def test_the_sleeper_grid_is_found_from_the_ripple_when_the_odometry_is_off(offs
 
 
 def test_the_sleeper_grid_follows_an_odometer_scale_error_and_one_bad_estimate_does_not_tilt_it():
-    """_grid_track: a 0.3 % scale error drifts the grid by 1.6 mm a sleeper; the track follows the
+    """SleeperGrid.track: a 0.3 % scale error drifts the grid by 1.6 mm a sleeper; the track follows the
     drift from four estimates on, and one phase's estimate 100 mm off (a feature in its window)
     among them moves it by under 5 mm."""
-    from tsma_ros.inference.phases import PhaseStepper
+    from tsma_ros.inference.grid import SleeperGrid
 
     cfg = make_config()
     drift = 0.003 * cfg.track.sleeper_spacing  # m per sleeper
     starts = np.arange(0, 15 * 8, 15)  # phase start sleepers, one phase each
     true = -0.10 + drift * starts
-    st = PhaseStepper(cfg, solver="sleepers")
-    got = [st._grid_track(float(s), float(t)) for s, t in zip(starts, true, strict=True)]
+    st = SleeperGrid(cfg)
+    got = [st.track(float(s), float(t)) for s, t in zip(starts, true, strict=True)]
     # from the fourth phase on, the line (a median of five would lag by two phases, 49 mm)
     assert np.max(np.abs(np.array(got[3:]) - true[3:])) < 1e-3
-    bad = PhaseStepper(cfg, solver="sleepers")
+    bad = SleeperGrid(cfg)
     raw = true.copy()
     raw[3] -= 0.10
-    out = [bad._grid_track(float(s), float(t)) for s, t in zip(starts, raw, strict=True)]
+    out = [bad.track(float(s), float(t)) for s, t in zip(starts, raw, strict=True)]
     assert abs(out[3] - true[3]) < 5e-3, out[3] - true[3]  # the fourth estimate is the bad one
     assert np.max(np.abs(np.array(out[4:]) - true[4:])) < 5e-3

@@ -13,6 +13,7 @@ from tsma_ros import profiles, synthetic
 from tsma_ros.cli import main
 from tsma_ros.config import ConfigError, make_config
 from tsma_ros.inference import irregularity as ri
+from tsma_ros.inference.rail_level import RailLevel
 from tsma_ros.io.bag_reader import read_bag
 from tsma_ros.model import irregularity as spectra
 from tsma_ros.model import simulation
@@ -110,7 +111,7 @@ def test_an_amplitude_the_data_cannot_tell_keeps_the_prior_with_a_reason():
     rough, rng = _random_input()
     quiet = ri.RandomInput(rough.nodes, rough.Gw * 1e-9, rough.C0, rough.A * 1e-9, rough.P, rough.d * 1e-18)
     cfg = make_config({"track": {"irregularity_scale": 0.5}})
-    level = ri.RailLevel(cfg)
+    level = RailLevel(cfg)
     sigma2 = 1.0
     q, nu, refit, note = level.after_fit(quiet, rng.standard_normal(rough.Gw.shape[0]), np.ones(rough.Gw.shape[0]),
                                          sigma2, 0.25)

@@ -231,7 +231,7 @@ def loaded_level(profile: Profile, cfg: Config, irregularity: Irregularity | Non
     """The true loaded longitudinal level at ``chainage`` (m, positive down): the rail's own level
     plus the rail top's static deflection under the leading wheelset's static load, on the true
     support and the model of ``fidelity`` (what geometry.csv estimates)."""
-    from .inference.irregularity import static_deflection
+    from .inference.rail_level import static_deflection
 
     sim_cfg = reference_config(cfg) if fidelity == "reference" else cfg
     x = np.asarray(chainage, float) - profile.sleeper_offset

@@ -24,7 +24,7 @@ from .solve_sleepers import Solution
 SECANT_TRUST = 0.5
 
 if TYPE_CHECKING:
-    from .phases import PhaseSpec
+    from .phase import PhaseSpec
 
 # what an optimiser returns: the result, the parameters' covariance (lsq) or None, simulations,
 # generations (or iterations), notes

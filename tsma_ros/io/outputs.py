@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import VEHICLE_PROPERTIES, Track, Vehicle, vehicle_label
-from ..inference.phases import PhaseResult
+from ..inference.phase import PhaseResult
 from ..model import rail
 from . import messages
 from .bag_reader import BagError, read_bag
