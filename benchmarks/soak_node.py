@@ -47,8 +47,21 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def accelerated(n_phases: int, solver: str, profile: str) -> int:
+def drive_of(profile: str, rail: str, cfg):
+    """The drive a soak repeats: converged two-layer truth at 120 km/h; on smooth rail 3 % noise, on
+    uneven rail the low spectrum x0.5 ('good') with an accelerometer's 2e-3 m/s^2 floor."""
     from tsma_ros import profiles, synthetic
+    from tsma_ros.model import irregularity
+
+    prof = profiles.resolve(profile, cfg.track)
+    if rail == "smooth":
+        return prof, synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 0)
+    irr = irregularity.resolve("good", float(prof.chainage[0]) - 1.0, float(prof.chainage[-1]) + 1.0, seed=0)
+    return prof, synthetic.simulate_drive(prof, cfg, 120.0, 0.0, 0, irregularity=irr, noise_abs=2e-3)
+
+
+def accelerated(n_phases: int, solver: str, profile: str, rail: str = "smooth") -> int:
+    from tsma_ros import synthetic
     from tsma_ros.config import GRAVITY, make_config
     from tsma_ros.inference.phases import first_sleeper, spec
     from tsma_ros.io.outputs import OutputDir
@@ -57,8 +70,7 @@ def accelerated(n_phases: int, solver: str, profile: str) -> int:
 
     defaults = {p.name: p.default for p in node_params()}
     cfg = make_config()
-    prof = profiles.resolve(profile, cfg.track)
-    drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 0)
+    prof, drive = drive_of(profile, rail, cfg)
     lap = drive.measured_acc
     dt = cfg.integrator.dt
     step_ns = int(round(dt * 1e9))
@@ -122,31 +134,32 @@ def main() -> int:
     ap.add_argument("--solver", default="ce", help="the node's solver (its default: ce)")
     ap.add_argument("--profile", default="idealised-140m", help="a profile name or CSV, as tsma simulate takes")
     ap.add_argument("--domain", type=int, default=90 + os.getpid() % 10)
+    ap.add_argument("--rail", choices=("smooth", "uneven"), default="smooth",
+                    help="uneven: the low spectrum x0.5 and a 2e-3 m/s^2 sensor floor (smooth: 3 % noise)")
     ap.add_argument("--accelerated", action="store_true", help="feed the node's core in-process, as fast as it goes")
     ap.add_argument("--phases", type=int, default=10_000, help="phases of the accelerated soak")
     args = ap.parse_args()
     if args.accelerated:
-        return accelerated(args.phases, args.solver, args.profile)
+        return accelerated(args.phases, args.solver, args.profile, args.rail)
 
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
-    from tsma_ros import profiles, synthetic
+    from tsma_ros import synthetic
     from tsma_ros.config import GRAVITY, make_config
     from tsma_ros.inference.phases import first_sleeper, spec
 
     cfg = make_config()
-    prof = profiles.resolve(args.profile, cfg.track)
-    drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 0)
+    prof, drive = drive_of(args.profile, args.rail, cfg)
     lap_n = drive.time_s.size
     n_total = int(args.minutes * 60 / cfg.integrator.dt)
     reps = -(-n_total // lap_n)
     acc = np.tile(drive.measured_acc[:lap_n], reps)[:n_total]
     x = (drive.chainage[0] + drive.speed * cfg.integrator.dt * np.arange(n_total))
-    print(f"soak: {args.minutes:g} min drive of {prof.name}, {n_total} IMU samples, {x[-1] - x[0]:.0f} m, "
-          f"solver {args.solver}, "
+    print(f"soak: {args.minutes:g} min drive of {prof.name} ({args.rail} rail), {n_total} IMU samples, "
+          f"{x[-1] - x[0]:.0f} m, solver {args.solver}, "
           f"ROS_DOMAIN_ID {args.domain}", flush=True)
     s_first = first_sleeper(float(x[0]), cfg)
     expected = 0
@@ -253,8 +266,8 @@ def main() -> int:
     slope = np.polyfit(t[half], r_mb[half], 1)[0] * 60 if half.sum() >= 2 else float("nan")
     print()
     cut = sum("deadline:" in r["reason"] for r in rows if r["status"] == "inferred")
-    print(f"drive: {args.minutes:g} min of {prof.name}, {x[-1] - x[0]:.0f} m at 120 km/h, solver {args.solver}, "
-          f"{os.cpu_count()} cores; player finished {late:+.1f} s from real time")
+    print(f"drive: {args.minutes:g} min of {prof.name} ({args.rail} rail), {x[-1] - x[0]:.0f} m at 120 km/h, "
+          f"solver {args.solver}, {os.cpu_count()} cores; player finished {late:+.1f} s from real time")
     print(f"callbacks lost: IMU {sent_imu - got_imu} of {sent_imu}, odometry {sent_odom - got_odom} of {sent_odom}")
     print(f"phases accounted for: {len(rows)} of {expected} ({status['inferred']} inferred, {status['skipped']} "
           f"skipped, {status['failed']} failed){'; skipped: ' + str(reasons) if reasons else ''}; "

@@ -14,6 +14,7 @@ tsma_node:
     map_db: ""  # ingest each inferred phase into this track map (SQLite: tsma_map.sqlite; '' off)
     track_id: ""  # the track the node's passes belong to (with map_db)
     vehicle_id: ""  # this vehicle's id, recorded with its passes in the track map
+    pass_spool: ""  # write each pass's measurements for the track map into this folder, a segment of 10 phases per file (`tsma map ingest` takes them in; '' off)
     vehicle_file: ""  # a YAML with a vehicle section (what `tsma calibrate` writes; a track section too when the pad or sleeper mass was calibrated); its values take the place of the vehicle.* (and those track.*) parameters ('' uses them)
     poll_period: 0.05  # seconds between checks for a complete phase
     vehicle:

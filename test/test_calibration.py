@@ -173,8 +173,9 @@ def test_calibrate_bad_input(loaded_passes, tmp_path, capsys):
         vehicle_section(bad)
 
 
-def test_mixed_vehicles_are_accepted_when_meant(loaded_passes, tmp_path):
-    """--mixed lets bags of two vehicle ids through (here: the same bag under another id)."""
+def test_mixed_vehicles_are_accepted_when_meant(loaded_passes, tmp_path, monkeypatch):
+    """--mixed lets bags of two vehicle ids through to the calibration (here: the same bag under
+    another id); the calibration itself is the other tests' (a run of it here took 47 s of CI)."""
     _, bags, _ = loaded_passes
     import shutil
 
@@ -183,8 +184,22 @@ def test_mixed_vehicles_are_accepted_when_meant(loaded_passes, tmp_path):
     meta = twin / "metadata.yaml"
     meta.write_text(meta.read_text().replace("unit-7", "unit-8"))
     assert cal_cmd.vehicle_id(twin) == "unit-8"
-    assert main(["calibrate", bags[0], str(twin), "--mixed", "--free", "mc", "--workers", "1", "--quiet",
-                 "--out", str(tmp_path / "v.yaml")]) == 0
+    given = []
+
+    class Reached(Exception):
+        pass
+
+    def calibrate(b, *a, **k):
+        given.append(list(b))
+        raise Reached
+
+    monkeypatch.setattr(cal_cmd, "calibrate", calibrate)
+    argv = ["calibrate", bags[0], str(twin), "--free", "mc", "--workers", "1", "--quiet",
+            "--out", str(tmp_path / "v.yaml")]
+    assert main(argv) == 2 and not given  # refused before any work without --mixed
+    with pytest.raises(Reached):
+        main(argv + ["--mixed"])
+    assert given == [[str(bags[0]), str(twin)]]
 
 
 def test_store_migrates_version_1_with_unknown_calibration(tmp_path):

@@ -125,7 +125,7 @@ def test_in_process_round_trip(tmp_path, bag, solver):
     if solver == "ce":
         db.write_text("not a database\n")
     maps = [Parameter("map_db", value=str(db)), Parameter("track_id", value="line-1"),
-            Parameter("vehicle_id", value="unit-7")]
+            Parameter("vehicle_id", value="unit-7"), Parameter("pass_spool", value=str(tmp_path / "spool"))]
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=next(_domains))
     try:
@@ -195,6 +195,19 @@ def test_in_process_round_trip(tmp_path, bag, solver):
             assert p.fused and p.vehicle_id == "unit-7" and p.vehicle_calibration == "calibration-test"
             est = np.array(store.estimates(p.id))
             assert est.shape[0] == 30 and np.allclose(np.diff(est[:, 0]), 0.545)
+            store.close()
+            # the pass recorded for the map's joint solve (pass_spool), taken in by `tsma map ingest`
+            from tsma_ros.cli import main
+
+            sp = [s for d in got["diag"] for s in d.status if s.name == "tsma_node: pass spool"][-1]
+            assert sp.level == sp.OK
+            assert main(["map", "ingest", str(tmp_path / "spool"), "--map", str(tmp_path / "m2.sqlite"),
+                         "--track-id", "line-1"]) == 0
+            store = MapStore(tmp_path / "m2.sqlite", create=False)
+            (p2,) = store.passes("line-1")
+            assert p2.vehicle_id == "unit-7" and store.has_data([p2.id]) == {p2.id}
+            got_rows = np.array([r[:3] for r in store.estimates(p2.id)], float)
+            assert np.allclose(got_rows, np.array([r[:3] for r in est], float))
             store.close()
         ex.shutdown()
         for n in (node, feeder, listener):

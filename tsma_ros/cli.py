@@ -109,11 +109,33 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_map_ingest(args: argparse.Namespace) -> int:
+    from .trackmap import spool
+
+    if not args.map:
+        raise UsageError("tsma map ingest needs --map DB (the track map the spooled passes go into)")
+    try:
+        res, total = spool.ingest(args.paths, args.map, args.track_id, args.vehicle_id)
+    except FileNotFoundError as exc:
+        raise UsageError(str(exc)) from None
+    for note in res.notes:
+        print(f"tsma map ingest: warning: {note}", file=sys.stderr)
+    for name, why in res.failed:  # a pass that cannot be read is bad input; the others are in
+        print(f"tsma map ingest: {name}: failed: {why}", file=sys.stderr)
+    print(res.line(total))
+    return EXIT_USAGE if res.failed else EXIT_OK
+
+
 def cmd_map(args: argparse.Namespace) -> int:
     from .config import Track
     from .trackmap import service
     from .trackmap.store import PASS_COLUMNS, MapStore
 
+    if args.what == "ingest":
+        return cmd_map_ingest(args)
+    if len(args.paths) != 1:
+        raise UsageError(f"tsma map {args.what} takes one track map (DB), got {len(args.paths)} paths")
+    args.db = args.paths[0]
     if args.what not in ("report", "solve") and not args.out:
         raise UsageError(f"tsma map {args.what} needs --out CSV")
     if args.what == "solve" and args.workers < 1:
@@ -329,10 +351,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_calibrate)
 
-    mp = sub.add_parser("map", help="read the track map: passes, the fused profile, alerts")
-    mp.add_argument("what", choices=["passes", "export", "alerts", "report", "solve"])
-    mp.add_argument("db")
+    mp = sub.add_parser("map", help="the track map: passes, the fused profile, alerts, the joint solve; the node's "
+                        "spooled passes in")
+    mp.add_argument("what", choices=["passes", "export", "alerts", "report", "solve", "ingest"])
+    mp.add_argument("paths", nargs="+", metavar="DB | SPOOL",
+                    help="the track map (SQLite); ingest: the node's pass_spool folders or segment files")
     mp.add_argument("--track-id", required=True)
+    mp.add_argument("--map", default=None, help="ingest: the track map (SQLite) the spooled passes go into")
+    mp.add_argument("--vehicle-id", default=None, help="ingest: the vehicle (default: the one the node recorded)")
     mp.add_argument("--out", default=None, help="the CSV (passes, export, alerts)")
     mp.add_argument("--html", default=None, help="report: the page to write")
     mp.add_argument("--since", default=None, help="export: passes from this UTC time (ISO 8601)")

@@ -24,6 +24,7 @@ from .io import messages
 from .io.bag_reader import BagError
 from .io.measurements import MAX_ABS_SPECIFIC_FORCE, Measurements, clean, to_grid
 from .io.outputs import OutputDir, ProfileStore
+from .io.spool import SpoolWriter
 from .pipeline import Pipeline
 
 
@@ -182,8 +183,13 @@ class LiveInference:
 
     def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, backlog: int = 4, solver: str = "ce",
                  on_result: Callable[[PhaseResult, tuple[dict, dict] | None], None] | None = None,
-                 degrade_at: int = 2, profile_window_m: float | None = None) -> None:
+                 degrade_at: int = 2, profile_window_m: float | None = None, spool: SpoolWriter | None = None
+                 ) -> None:
         self.cfg = cfg
+        # the passes recorded for the track map (pass_spool): samples as phases are queued, the
+        # sleepers as they are published
+        self.spool = spool
+        self._last_meas: tuple[int, Measurements] | None = None  # the latest snapshot: a pass's tail
         self.pipeline = Pipeline(cfg, out, seed=seed, solver=solver, keep_results=False)
         self.backlog = backlog
         self.degrade_at = degrade_at
@@ -219,6 +225,7 @@ class LiveInference:
     def poll(self, inp: LiveInput) -> int:
         """Queue every phase whose data are complete; returns how many were queued."""
         if inp.run != self._run:  # the stamps jumped back: a new run, on a new grid
+            self._spool_tail()
             self._run = inp.run
             self._run_notes[inp.run] = inp.run_note
             self._t0_ns = None
@@ -231,9 +238,12 @@ class LiveInference:
             return 0
         if self._t0_ns is None:
             self._t0_ns = meas.t0_ns
+        self._last_meas = (run, meas)
         queued = 0
         while (sp := self.pipeline.ready(meas)) is not None:
             self.pipeline.take(sp)
+            if self.spool is not None:
+                self.spool.samples(run, meas, sp.j_obj1)
             self._enqueue(run, sp, meas)
             queued += 1
             self._next_end_m = self._end_of(sp)
@@ -285,8 +295,10 @@ class LiveInference:
             try:
                 note = ""
                 if run != self._worker_run:  # the first phase of a new run starts afresh
-                    self._worker_run = run
                     self._finish(self._last_t_ns)
+                    if self.spool is not None:
+                        self.spool.end_pass(self._worker_run)
+                    self._worker_run = run
                     self.pipeline.reset_stepper()
                     note = self._run_notes.pop(run, "")
                 cheap = self.degrade_at > 0 and behind + 1 >= self.degrade_at
@@ -335,6 +347,8 @@ class LiveInference:
                 self.output_error = f"cannot write outputs: {exc.strerror or exc}"
             if r.chainage.size:
                 self._published.add(r)
+                if self.spool is not None:
+                    self.spool.result(self._worker_run, r.chainage, r.stiffness, r.stddev, r.geometry)
                 if msgs is None:
                     msgs = (messages.stiffness_array(r.chainage, r.stiffness, r.stddev),
                             messages.stiffness_array(*self._published.arrays()))
@@ -360,8 +374,9 @@ class LiveInference:
                 self._cv.wait(left)
         return True
 
-    def stop(self, timeout: float = 30.0) -> None:
-        """Finish the phase in progress; record every phase still pending as skipped."""
+    def stop(self, timeout: float = 30.0, inp: LiveInput | None = None) -> None:
+        """Finish the phase in progress; record every phase still pending as skipped. ``inp``, the
+        input, gives the pass spool the samples after the last phase."""
         with self._cv:
             pending = list(self._queue)
             self._queue.clear()
@@ -371,4 +386,20 @@ class LiveInference:
         for _, sp, _, _ in pending:
             self._record(self._dropped_result(sp, "node shut down before this phase was inferred"), None)
         self._finish(self._last_t_ns)
+        if self.spool is not None:
+            if inp is not None:
+                run, meas = inp.snapshot(self.cfg.integrator.dt, self._t0_ns)
+                if meas is not None and run == self._run:
+                    self._last_meas = (run, meas)
+            self._spool_tail()
+            for run in {self._worker_run, self._run}:
+                self.spool.end_pass(run)
+
+    def _spool_tail(self) -> None:
+        """The samples after the run's last phase, as far as the data went (a replay's pass data
+        hold them too). A run that ends by its stamps jumping back has had its buffer cleared: its
+        pass ends at the last phase's data."""
+        if self.spool is not None and self._last_meas is not None:
+            run, meas = self._last_meas
+            self.spool.samples(run, meas, meas.j_base + meas.n)
 

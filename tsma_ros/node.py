@@ -100,11 +100,19 @@ class TsmaNode(Node):
             from .trackmap.service import LiveIngest
 
             self.map = LiveIngest(g("map_db").value, g("track_id").value, g("vehicle_id").value, solver, self.cfg)
+        spool = None
+        if g("pass_spool").value:
+            from .io.spool import SpoolWriter
+
+            try:
+                spool = SpoolWriter(g("pass_spool").value, self.cfg, g("vehicle_id").value, solver)
+            except OSError as exc:
+                raise StartupError(f"cannot open pass_spool '{g('pass_spool').value}': {exc.strerror or exc}") from None
         self.input = LiveInput(g("imu_frame").value, self.cfg.phases.new_run_after_s)
         self.live = LiveInference(self.cfg, self.out, seed=int(g("seed").value), backlog=int(g("backlog").value),
                                   solver=solver, on_result=self._on_result,
                                   degrade_at=int(g("degrade_backlog").value),
-                                  profile_window_m=float(g("profile_window_m").value))
+                                  profile_window_m=float(g("profile_window_m").value), spool=spool)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         sensor_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -271,6 +279,13 @@ class TsmaNode(Node):
                             ("sleepers_written", m.written), ("phases_pending", len(m.pending)),
                             ("fused", m.fused)])
             arr.status.append(st)
+        sp = self.live.spool
+        if sp is not None:
+            st = DiagnosticStatus(level=DiagnosticStatus.ERROR if sp.error else DiagnosticStatus.OK,
+                                  name="tsma_node: pass spool", hardware_id=str(sp.dir),
+                                  message=sp.error or f"{sp.segments} segments written")
+            st.values = kv([("segments_written", sp.segments)])
+            arr.status.append(st)
         for ch, k, med, a, b, n in self._spots:
             st = DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"tsma_node: soft spot at {ch:.2f} m",
                                   hardware_id="track",
@@ -295,7 +310,7 @@ class TsmaNode(Node):
             self.live.poll(self.input)
         except Exception as exc:  # the stop must go on: say why those phases are not recorded
             self.get_logger().error(f"stopping: the last data could not be cut into phases: {exc}")
-        self.live.stop()
+        self.live.stop(inp=self.input)
         self.out.close()
         if self.map is not None:
             self.map.close()

@@ -134,6 +134,8 @@ def node_params(cfg: Config | None = None) -> list[NodeParam]:
         NodeParam("map_db", "", "ingest each inferred phase into this track map (SQLite: tsma_map.sqlite; '' off)"),
         NodeParam("track_id", "", "the track the node's passes belong to (with map_db)"),
         NodeParam("vehicle_id", "", "this vehicle's id, recorded with its passes in the track map"),
+        NodeParam("pass_spool", "", "write each pass's measurements for the track map into this folder, a segment of "
+                                    "10 phases per file (`tsma map ingest` takes them in; '' off)"),
         NodeParam("vehicle_file", "", "a YAML with a vehicle section (what `tsma calibrate` writes; a track section "
                   "too when the pad or sleeper mass was calibrated); its values take the place of the "
                   "vehicle.* (and those track.*) parameters ('' uses them)"),
