@@ -21,6 +21,14 @@ $(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
 	$(BIN)/python -c "import tsma_ros.model.kernel"  # compile and cache the kernel once
 	touch $(STAMP)
 
+# colcon in a venv of its own: test/test_colcon.py builds the package as a train's computer does
+COLCON_VENV := .venv-colcon
+COLCON_STAMP := $(COLCON_VENV)/.installed
+$(COLCON_STAMP): requirements-colcon.txt constraints-colcon.txt
+	test -x $(COLCON_VENV)/bin/python || $(PY) -m venv $(COLCON_VENV)
+	$(COLCON_VENV)/bin/python -m pip install --quiet --disable-pip-version-check -c constraints-colcon.txt -r requirements-colcon.txt
+	touch $(COLCON_STAMP)
+
 demo: venv
 	$(BIN)/python -m tsma_ros.cli simulate --profile idealised-140m --speed-kmh 120 --noise 0.03 --seed 0 \
 		--out demo_out/drive --plot demo_out/drive.png --force
@@ -29,7 +37,7 @@ demo: venv
 lint: venv
 	$(BIN)/ruff check tsma_ros test benchmarks
 
-test: venv lint
+test: venv $(COLCON_STAMP) lint
 	$(BIN)/python -m pytest -q test
 
 evaluate: venv
@@ -41,4 +49,4 @@ benchmark: venv
 	$(BIN)/python benchmarks/bench_model.py
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache
+	rm -rf $(VENV) $(COLCON_VENV) demo_out .pytest_cache
