@@ -714,6 +714,9 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
         lags = lag_study(Path(tmp), base, quick)
         uneven = uneven_study(Path(tmp), base, quick)
         joint_rows = joint_study(Path(tmp), base, quick)
+    from .studies import change_bound
+
+    change = change_bound.compute()
     total = time.perf_counter() - t_all
     studies: dict[str, list[Case]] = {}
     for cs in cases:
@@ -725,7 +728,8 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
                 _plot(mine, figs / f"eval-{study.split()[0]}{'' if solver == 'ce' else '-sleepers'}.png",
                       f"{study} ({solver})")
     md = (_markdown(cases, studies, quick, total) + _passes_markdown(passes) + _calibration_markdown(calib)
-          + _pad_markdown(pads) + _uneven_markdown(uneven) + _joint_markdown(joint_rows) + _lag_markdown(lags, base))
+          + _pad_markdown(pads) + _uneven_markdown(uneven) + _joint_markdown(joint_rows) + _lag_markdown(lags, base)
+          + change_bound.markdown(change))
     path = out / "evaluation.md"
     path.write_text(md)
     print(f"wrote {path} ({len(cases)} cases, {total / 60:.1f} min)")

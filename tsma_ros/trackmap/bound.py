@@ -1,0 +1,74 @@
+"""What one more pass can tell against the map: the linearised bound, before any method is chosen.
+
+The map's belief after its passes is Gaussian in the shared unknowns x (ln k per sleeper, the rail's
+unloaded level), with precision H (the prior's plus each pass's normal equations with its own
+unknowns, its load, odometry and start state, eliminated: ``joint.PassResult.reduced``). A new pass
+of Fisher information F (its own unknowns eliminated likewise) tests a change a d of ln k (d: the
+zone's shape, e.g. 1 on three sleepers) through its innovation, the data less what the belief
+predicts, whose covariance is the noise's plus the belief's carried through the pass's Jacobian.
+By Woodbury, the information the innovation holds on a is
+
+    I(d) = d^T (F - F (H + F)^-1 F) d,      z(a) = a sqrt(I(d)),
+
+the belief's uncertainty marginalised. A search over zones of 1-5 sleepers along a line makes many
+tests: for at most ``false_per_100km`` false alerts per 100 km of unchanged track each test needs
+a threshold z* from the Gaussian tail (Bonferroni over the zones; the tests overlap, so this is on
+the safe side), and a change is found with probability p where z(a) >= z* + Phi^-1(p).
+The bound leaves out the model's own error; a live test has to add what it measures.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import norm
+
+from .joint import Frame, Nuisance, PassData, evaluate
+
+
+def pass_information(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance,
+                     sigma: float) -> np.ndarray:
+    """(n, n) a pass's normal equations in the frame's unknowns, its own unknowns eliminated,
+    linearised at (lnk, r, nu)."""
+    res = evaluate(pd, frame, lnk, r, nu, sigma, jacobian=True)
+    H, _, _, _, _ = res.reduced(0.0)
+    out = np.zeros((frame.size, frame.size))
+    out[np.ix_(res.idx, res.idx)] = H
+    return out
+
+
+def innovation_information(H: np.ndarray, F: np.ndarray, d: np.ndarray) -> float:
+    """d^T (F - F (H + F)^-1 F) d: what a new pass of information F says about a change along d
+    that the belief of precision H does not expect."""
+    Fd = F @ d
+    return float(d @ Fd - Fd @ np.linalg.solve(H + F, Fd))
+
+
+def threshold(tests_per_100km: float, false_per_100km: float = 1.0, two_sided: bool = True) -> float:
+    """z* for at most ``false_per_100km`` false alerts among ``tests_per_100km`` tests (Bonferroni)."""
+    p = false_per_100km / tests_per_100km / (2.0 if two_sided else 1.0)
+    return float(norm.isf(p))
+
+
+@dataclass
+class ChangeBound:
+    width: int  # sleepers in the zone
+    z_35: float  # the z of a 35 % loss over the zone
+    smallest_loss: float  # the smallest loss found with probability ``power`` (fraction)
+    z_star: float
+
+
+def change_bound(H: np.ndarray, F: np.ndarray, frame: Frame, centre: int, width: int, spacing: float,
+                 power: float = 0.95, false_per_100km: float = 1.0, widths: tuple[int, ...] = (1, 2, 3, 4, 5)
+                 ) -> ChangeBound:
+    """The bound for a loss over ``width`` sleepers centred on frame sleeper ``centre``."""
+    d = np.zeros(frame.size)
+    lo = centre - width // 2
+    d[lo : lo + width] = 1.0
+    s = math.sqrt(max(innovation_information(H, F, d), 0.0))
+    tests = len(widths) * 100_000.0 / spacing
+    zs = threshold(tests, false_per_100km)
+    a_min = (zs + float(norm.ppf(power))) / s if s > 0 else float("inf")
+    return ChangeBound(width, -math.log(0.65) * s, 1.0 - math.exp(-a_min), zs)
