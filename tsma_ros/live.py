@@ -160,6 +160,29 @@ class LiveInput:
         return len(self._it)
 
 
+def _malloc_trim() -> Callable[[], None]:
+    """glibc's malloc_trim(0), or a no-op where there is none.
+
+    Measured (benchmarks/soak_node.py --accelerated, sleepers, 400 phases): the node's RSS grew by
+    45 KB a phase (11 MB a minute at 120 km/h) while Python's own heap (tracemalloc) did not: the
+    worker thread's and the kernel's threads' malloc arenas keep the pages of every phase's freed
+    arrays. With one arena (MALLOC_ARENA_MAX=1) it grew by 1.5 KB a phase. Handing the free pages
+    back after each phase does the same without serialising the threads' allocations."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return lambda: None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return lambda: trim(0)
+
+
+release_memory = _malloc_trim()
+
+
 def degraded_config(cfg: Config, solver: str) -> Config:
     """The cheaper solve a phase gets when inference falls behind: the same model (so the carried
     state and the known sleepers stay valid) and the same uncertainty terms, less search. Sleepers:
@@ -322,6 +345,7 @@ class LiveInference:
             except Exception as exc:  # the worker must outlive any fault in recording
                 self.output_error = f"{exc.__class__.__name__}: {exc}"
             finally:
+                release_memory()  # the phase's freed arrays back to the system (_malloc_trim)
                 with self._cv:
                     self._busy = False
                     self._cv.notify_all()
