@@ -160,27 +160,34 @@ class LiveInput:
         return len(self._it)
 
 
-def _malloc_trim() -> Callable[[], None]:
-    """glibc's malloc_trim(0), or a no-op where there is none.
+M_MMAP_THRESHOLD, M_ARENA_MAX = -3, -8  # glibc's mallopt parameters
+MMAP_THRESHOLD = 128 * 1024  # glibc's initial threshold, fixed
 
-    Measured (benchmarks/soak_node.py --accelerated, sleepers, 400 phases): the node's RSS grew by
-    45 KB a phase (11 MB a minute at 120 km/h) while Python's own heap (tracemalloc) did not: the
-    worker thread's and the kernel's threads' malloc arenas keep the pages of every phase's freed
-    arrays. With one arena (MALLOC_ARENA_MAX=1) it grew by 1.5 KB a phase. Handing the free pages
-    back after each phase does the same without serialising the threads' allocations."""
+
+def _bounded_malloc() -> Callable[[], None]:
+    """Hold the process's malloc to a day of phases; returns glibc's malloc_trim(0) (a no-op where
+    there is no glibc).
+
+    Measured (benchmarks/soak_node.py --accelerated, sleepers, field-like-7, smooth rail): the
+    node's RSS grew by 45 KB a phase (11 MB a minute at 120 km/h) while Python's own heap
+    (tracemalloc) did not, and malloc_trim after each phase alone did not change it. glibc raises
+    its mmap threshold each time a large block is freed, so the next phases' arrays come from the
+    threads' malloc arenas, which fragment and keep their pages: with the threshold fixed at its
+    initial 128 KB, 7-11 KB a phase; with one arena as well, 2.3 KB a phase over phases 400-800
+    (0.56 MB a minute at 120 km/h), at no cost in wall time (0.23 s a phase against 0.26-0.32)."""
     import ctypes
     import ctypes.util
 
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        trim = libc.malloc_trim
+        trim, mallopt = libc.malloc_trim, libc.mallopt
     except (OSError, AttributeError):
         return lambda: None
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+    mallopt(M_ARENA_MAX, 1)
     trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
     return lambda: trim(0)
-
-
-release_memory = _malloc_trim()
 
 
 def degraded_config(cfg: Config, solver: str) -> Config:
@@ -209,6 +216,7 @@ class LiveInference:
                  degrade_at: int = 2, profile_window_m: float | None = None, spool: SpoolWriter | None = None
                  ) -> None:
         self.cfg = cfg
+        self._release = _bounded_malloc()  # a day in service: see its measurement
         # the passes recorded for the track map (pass_spool): samples as phases are queued, the
         # sleepers as they are published
         self.spool = spool
@@ -345,7 +353,7 @@ class LiveInference:
             except Exception as exc:  # the worker must outlive any fault in recording
                 self.output_error = f"{exc.__class__.__name__}: {exc}"
             finally:
-                release_memory()  # the phase's freed arrays back to the system (_malloc_trim)
+                self._release()  # the phase's freed pages back to the system (_bounded_malloc)
                 with self._cv:
                     self._busy = False
                     self._cv.notify_all()
