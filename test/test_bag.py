@@ -95,3 +95,20 @@ def test_noise_level_is_a_fraction_of_the_signal_rms(cfg):
     assert np.std(resid) == pytest.approx(0.05 * np.sqrt(np.mean(d.clean_acc**2)), rel=0.08)
     snr = 20 * np.log10(1 / 0.03)
     assert snr == pytest.approx(30.5, abs=0.1)
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 3000])
+def test_the_float64_multiarray_fast_encoder_is_the_general_ones_bytes(n):
+    """io/bag_writer: the block encoder of Float64MultiArray gives the bytes mcap_ros2's encoder gives."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    from tsma_ros.io import messages
+    from tsma_ros.io.bag_writer import FLOAT64_MULTIARRAY, _float64_multiarray
+    from tsma_ros.io.msgdefs import MSGDEFS
+
+    general = serialize_dynamic(FLOAT64_MULTIARRAY, MSGDEFS[FLOAT64_MULTIARRAY])[FLOAT64_MULTIARRAY]
+    rng = np.random.default_rng(n)
+    for msg in (messages.stiffness_array(*rng.standard_normal((3, n))),
+                messages.point_array(list(rng.standard_normal((3, n))), messages.GEOMETRY_LABELS),
+                messages.point_array(list(rng.standard_normal((2, n))), "ab")):
+        assert _float64_multiarray(general)(msg) == general(msg)

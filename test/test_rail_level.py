@@ -228,3 +228,21 @@ def test_smooth_rail_reads_smooth_and_the_fit_is_the_one_without_the_level(tmp_p
             assert (out / "geometry.csv").read_text().strip() == "chainage_m,level_m,stddev_m"
     assert np.allclose(got["auto"], got["none"], rtol=1e-9)
     assert math.isfinite(float(got["auto"][0]))
+
+
+def test_the_thin_svd_from_the_gram_matrix_is_the_svd():
+    """irregularity.thin_svd: the squared singular values and the column space of numpy's SVD."""
+    rng = np.random.default_rng(4)
+    # a response-like matrix: decaying singular values over twelve decades, and exact zeros
+    U, _ = np.linalg.qr(rng.standard_normal((360, 165)))
+    V, _ = np.linalg.qr(rng.standard_normal((165, 165)))
+    s = np.logspace(2, -10, 165)
+    s[-20:] = 0.0
+    A = (U * s) @ V.T
+    P, d = ri.thin_svd(A)
+    Pn, sv, _ = np.linalg.svd(A, full_matrices=False)
+    assert abs(d.size - int(np.sum(sv**2 > 1e-10 * sv[0] ** 2))) <= 1  # the cut, up to the one at it
+    k = int(np.sum(sv**2 > 1e-8 * sv[0] ** 2))
+    np.testing.assert_allclose(d[:k], sv[:k] ** 2, rtol=1e-6)
+    np.testing.assert_allclose(P.T @ P, np.eye(d.size), atol=1e-5)
+    np.testing.assert_allclose(P[:, :k] @ P[:, :k].T, Pn[:, :k] @ Pn[:, :k].T, atol=1e-6)

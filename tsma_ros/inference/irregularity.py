@@ -214,6 +214,23 @@ class RandomInput:
         return mean + K @ (ew - self.Gw @ mean), C - K @ GC
 
 
+# squared singular values below this fraction of the largest carry no level the data can see
+THIN_RTOL = 1e-10
+
+
+def thin_svd(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, d): the left singular vectors of A (T x n, n <= T) and the squared singular values, of
+    those above THIN_RTOL of the largest, from the eigen-decomposition of the n x n Gram matrix.
+    Measured: an SVD of the 360 x 165 matrix of a phase at 120 km/h took 18 ms, a sixth of the
+    phase's Python time; this is a few. The directions left out have d below THIN_RTOL of the
+    largest, q d far below the noise: the likelihood treats them as the noise alone, as it did.
+    (The whitening and the level's posterior mean use A itself.)"""
+    w, V = np.linalg.eigh(A.T @ A)
+    keep = w > THIN_RTOL * max(float(w[-1]), 1e-300)
+    w, V = w[keep][::-1], V[:, keep][:, ::-1]
+    return (A @ V) / np.sqrt(w)[None, :], w
+
+
 @lru_cache(maxsize=8)
 def _prior(n: int, step: float, spectrum: str) -> tuple[np.ndarray, np.ndarray]:
     """The prior's covariance at n nodes and a square root of it (the same for every phase of a
@@ -256,8 +273,8 @@ def build(x_local: np.ndarray, mask: np.ndarray, sigma2: float, level: float, cf
     Gw = G * (np.sqrt(mask) / math.sqrt(sigma2))[:, None]
     C0, root = _prior(nodes.size, step, spectrum)
     A = Gw @ root
-    P, sv, _ = np.linalg.svd(A, full_matrices=False)
-    return RandomInput(nodes, Gw, C0, A, P, sv**2, spectrum)
+    P, d = thin_svd(A)
+    return RandomInput(nodes, Gw, C0, A, P, d, spectrum)
 
 
 def refined(rough: RandomInput, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None,
@@ -286,8 +303,8 @@ def refined(rough: RandomInput, k: np.ndarray, x_local: np.ndarray, state: np.nd
     Gw[:, j] = ((acc - base[None, :]) / BUMP_M * (np.sqrt(mask) / math.sqrt(sigma2))[None, :]).T
     _, root = _prior(rough.nodes.size, float(rough.nodes[1] - rough.nodes[0]), rough.spectrum)
     A = Gw @ root
-    P, sv, _ = np.linalg.svd(A, full_matrices=False)
-    return RandomInput(rough.nodes, Gw, rough.C0, A, P, sv**2, rough.spectrum, True)
+    P, d = thin_svd(A)
+    return RandomInput(rough.nodes, Gw, rough.C0, A, P, d, rough.spectrum, True)
 
 
 class ResponseCache:

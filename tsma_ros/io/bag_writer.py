@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import os
 import shutil
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
@@ -48,6 +50,29 @@ class Qos:
 SENSOR_QOS = Qos(reliable=False, depth=5)
 RELIABLE_QOS = Qos(reliable=True, depth=100)
 LATCHED_QOS = Qos(reliable=True, transient_local=True, depth=1)
+
+
+FLOAT64_MULTIARRAY = "std_msgs/msg/Float64MultiArray"
+
+
+def _float64_multiarray(encoder):
+    """A Float64MultiArray encoder whose data go as one block: the layout by the general encoder
+    (with no data), then the sequence's length, CDR's alignment to 8 (counted from after the
+    4-byte encapsulation header) and the doubles. mcap_ros2's encoder packs them one by one in
+    Python: for the node's 2 km /tsma/geometry window, 24,000 of them, 15 ms of every phase."""
+
+    def encode(message: dict) -> bytes:
+        data = np.ascontiguousarray(message["data"], dtype="<f8").ravel()
+        head = encoder({**message, "data": []})
+        if data.size == 0:
+            return head
+        body = bytearray(head[:-4])  # the empty sequence's length is the last 4 bytes
+        body += struct.pack("<I", data.size)
+        body += b"\0" * ((-(len(body) - 4)) % 8)
+        body += data.tobytes()
+        return bytes(body)
+
+    return encode
 
 
 class BagWriter:
@@ -91,7 +116,8 @@ class BagWriter:
             self._schemas[msgtype] = self._writer.register_schema(
                 name=msgtype, encoding=SchemaEncoding.ROS2, data=text.encode()
             )
-            self._encoders[msgtype] = serialize_dynamic(msgtype, text)[msgtype]
+            enc = serialize_dynamic(msgtype, text)[msgtype]
+            self._encoders[msgtype] = _float64_multiarray(enc) if msgtype == FLOAT64_MULTIARRAY else enc
         cid = self._writer.register_channel(
             topic=topic,
             message_encoding=MessageEncoding.CDR,

@@ -174,6 +174,10 @@ class OutputDir:
         self._profile_every_ns = None if profile_every_s is None else int(profile_every_s * 1e9)
         self._profile_last_ns: int | None = None
         self._profile_pending: tuple[dict, int] | None = None
+        # /tsma/geometry, the loaded level's window, is recorded as /tsma/profile is: at most once a
+        # period (each phase's 2 km window was 24,000 numbers: 0.8 MB a second at 120 km/h)
+        self._geometry_last_ns: int | None = None
+        self._geometry_pending: tuple[dict, int] | None = None
         self.recovered = self._recover()
         two = self.track.model == "two_layer"
         self._profile_csv = _CsvAppender(self.path / "profile.csv",
@@ -280,8 +284,13 @@ class OutputDir:
             for c, z, s in r.geometry:
                 self.geometry.add_row(c, z, s)
             self.last_geometry = self.geometry.message()
-            self._bag.write(GEOMETRY_TOPIC, self.last_geometry, time_ns)
-            self._bag.flush()
+            every, last = self._profile_every_ns, self._geometry_last_ns
+            if every is None or last is None or time_ns - last >= every:
+                self._bag.write(GEOMETRY_TOPIC, self.last_geometry, time_ns)
+                self._geometry_last_ns, self._geometry_pending = time_ns, None
+                self._bag.flush()
+            else:
+                self._geometry_pending = (self.last_geometry, time_ns)
         return self.sleepers_done(r.chainage, r.stiffness, r.stddev, time_ns)
 
     def sleepers_done(self, chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndarray,
@@ -314,6 +323,9 @@ class OutputDir:
         if self._profile_pending is not None:  # the last profile is always recorded
             self._bag.write(PROFILE_TOPIC, *self._profile_pending)
             self._profile_pending = None
+        if self._geometry_pending is not None:  # and the last level
+            self._bag.write(GEOMETRY_TOPIC, *self._geometry_pending)
+            self._geometry_pending = None
         self._bag.close()
 
 
