@@ -216,6 +216,16 @@ def test_in_process_round_trip(tmp_path, bag, solver):
         rclpy.try_shutdown(context=ctx)
 
 
+def _heard(listener: subprocess.Popen, settle: float = 1.5) -> str:
+    """What the listener printed: it is stopped once the node has ended and its last messages
+    have had ``settle`` seconds to arrive (not at the end of its own time, which is the longest a
+    test may need)."""
+    time.sleep(settle)
+    listener.terminate()
+    out, _ = listener.communicate(timeout=30)
+    return out
+
+
 def _listen(domain: int, seconds: float) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, str(ROOT / "test" / "listener.py"), str(seconds)], env=_env(domain),
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -241,8 +251,7 @@ def test_dds_round_trip_across_processes_and_live_equals_offline(tmp_path, bag):
     time.sleep(2.5)  # one more diagnostics period
     node.send_signal(signal.SIGINT)
     assert node.wait(timeout=30) == 0
-    listener.wait(timeout=60)
-    msgs = [json.loads(line) for line in listener.stdout.read().splitlines() if line.startswith("{")]
+    msgs = [json.loads(line) for line in _heard(listener).splitlines() if line.startswith("{")]
     stiff = [m for m in msgs if m["topic"] == "/tsma/stiffness"]
     prof = [m for m in msgs if m["topic"] == "/tsma/profile"]
     diag = [m for m in msgs if m["topic"] == "/diagnostics"]
@@ -330,8 +339,7 @@ def test_use_sim_time_follows_the_bag_clock(tmp_path, bag):
     assert played.returncode == 0, played.stderr
     node.send_signal(signal.SIGINT)
     assert node.wait(timeout=60) == 0
-    listener.wait(timeout=60)
-    diag = [json.loads(line) for line in listener.stdout.read().splitlines() if '"/diagnostics"' in line]
+    diag = [json.loads(line) for line in _heard(listener).splitlines() if '"/diagnostics"' in line]
     assert diag, "no diagnostics on sim time"
     bag_t0 = 1_767_225_600  # the simulated recording's first stamp (2026-01-01)
     assert all(bag_t0 - 1 <= d["stamp"] <= bag_t0 + 60 for d in diag)

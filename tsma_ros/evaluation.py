@@ -714,9 +714,10 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
         lags = lag_study(Path(tmp), base, quick)
         uneven = uneven_study(Path(tmp), base, quick)
         joint_rows = joint_study(Path(tmp), base, quick)
-    from .studies import change_bound
+    from .studies import change_bound, level_bound
 
     change = change_bound.compute()
+    level = level_bound.compute()
     total = time.perf_counter() - t_all
     studies: dict[str, list[Case]] = {}
     for cs in cases:
@@ -729,7 +730,7 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
                       f"{study} ({solver})")
     md = (_markdown(cases, studies, quick, total) + _passes_markdown(passes) + _calibration_markdown(calib)
           + _pad_markdown(pads) + _uneven_markdown(uneven) + _joint_markdown(joint_rows) + _lag_markdown(lags, base)
-          + change_bound.markdown(change))
+          + change_bound.markdown(change) + level_bound.markdown(level))
     path = out / "evaluation.md"
     path.write_text(md)
     print(f"wrote {path} ({len(cases)} cases, {total / 60:.1f} min)")

@@ -1,0 +1,97 @@
+"""The limit before the target (issue 35): how well can one pass, and how well can 2, 4 and 6,
+tell the rail's longitudinal level in the D1 band (3-25 m, EN 13848's)?
+
+Passes over a 60 m window of uniform 60 MN/m support on the two-layer track, on a rail level drawn
+from the low spectrum at half its amplitude, at 100-140 km/h with carriage loads -8 to +30 % (not
+given), a 2e-3 m/s^2 sensor floor. The shared unknowns are the track frame's (trackmap/joint.py):
+ln k per sleeper (prior: ce.D_mean +- LNK_PRIOR) and the unloaded level at ten nodes a bay (prior:
+the spectrum's); each pass's load, odometry and start state are eliminated (trackmap/bound.py),
+linearised at the truth. The level's posterior covariance then bounds any estimate's D1 error: the
+band-passed error's variance over the band-passed level's, over the window's inner 40 m (the D1
+filter's edges and the data's ends out), and the correlation an estimate at the bound reaches,
+sqrt(1 - that). The unloaded level is bounded; the loaded one that geometry.csv gives adds the
+static deflection on the support, which varies along the track by far less than the level does.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..config import make_config
+from ..model.irregularity import D1_M
+from ..trackmap import bound, joint
+from ..trackmap.passdata import PassData, Run
+from ..trackmap.solve import frame_for
+
+SPEEDS = (120.0, 100.0, 140.0, 116.0, 124.0, 108.0)
+LOADS = (0.10, -0.08, 0.30, 0.05, 0.20, -0.02)
+SIGMA = 2e-3
+Q = 0.5**2
+X0, X1 = 10.0, 70.0
+INNER_M = 10.0  # m left out at each end of the window
+
+
+@dataclass
+class Row:
+    passes: int
+    error_ratio: float  # D1 error std over the D1 level's std, at the bound
+    correlation: float  # the D1 correlation an estimate at the bound reaches
+
+
+def band_operator(n: int, step: float, band_m: tuple[float, float] = D1_M) -> np.ndarray:
+    """(n, n) the ideal FFT band-pass of model/irregularity.band_passed, as a matrix."""
+    eye = np.eye(n) - 1.0 / n  # the mean taken out, as band_passed does
+    spec = np.fft.rfft(eye, axis=0)
+    f = np.fft.rfftfreq(n, step)
+    lam = np.divide(1.0, f, out=np.full(f.size, np.inf), where=f > 0)
+    spec[(lam < band_m[0]) | (lam > band_m[1])] = 0.0
+    return np.fft.irfft(spec, n, axis=0)
+
+
+def compute() -> list[Row]:
+    cfg = make_config()
+    dt = cfg.integrator.dt
+    passes, nus = [], []
+    for v_kmh, ld in zip(SPEEDS, LOADS, strict=True):
+        v = v_kmh / 3.6
+        x = X0 + v * dt * np.arange(int((X1 - X0) / (v * dt)))
+        passes.append(PassData(asdict(cfg), SIGMA, [Run(0, dt, x, np.zeros(x.size), np.ones(x.size, bool))]))
+        nus.append(joint.Nuisance(load=math.log(1.0 + ld)))
+    frame = frame_for(passes, nus, cfg.track.sleeper_offset, cfg.track.sleeper_spacing)
+    lnk = np.full(frame.n_s, math.log(cfg.ce.D_mean))
+    w, V = joint.level_prior(frame, Q)
+    r = V @ (np.sqrt(Q * w) * np.random.default_rng(3).standard_normal(w.size))
+    prior, _, _ = joint.prior_system(frame, lnk, r, Q, w, V, cfg.ce.D_mean)
+    F = [bound.pass_information(pd, frame, lnk, r, nu, SIGMA) for pd, nu in zip(passes, nus, strict=True)]
+    B = band_operator(frame.n_m, frame.step)
+    c = frame.node_chainage()
+    inner = (c >= X0 + INNER_M) & (c <= X1 - INNER_M)
+    Bi = B[inner]
+    ns = frame.n_s
+    prior_rr = (V * (Q * w + joint.NUGGET_M**2)[None, :]) @ V.T
+    truth_var = float(np.trace(Bi @ prior_rr @ Bi.T))
+    rows = []
+    for n in (1, 2, 4, 6):
+        post = np.linalg.inv(prior + sum(F[:n]))[ns:, ns:]
+        ratio = float(np.trace(Bi @ post @ Bi.T)) / truth_var
+        rows.append(Row(n, math.sqrt(ratio), math.sqrt(max(1.0 - ratio, 0.0))))
+    return rows
+
+
+def markdown(rows: list[Row]) -> str:
+    lines = ["", "## The rail's level from one pass and from many: the bound (issue 35: the limit first)", "",
+             "The linearised bound (`tsma_ros/studies/level_bound.py`): a 60 m window of the two-layer track "
+             "(60 MN/m), the low spectrum x0.5, 100-140 km/h, loads -8 to +30 % not given, a 2e-3 m/s^2 sensor "
+             "floor; each pass's load, odometry and start state and the support marginalised. The D1 band "
+             f"({D1_M[0]:g}-{D1_M[1]:g} m) over the window's inner {X1 - X0 - 2 * INNER_M:g} m. The issue's targets "
+             "for one pass: correlation >= 0.9, error std <= 0.35 of the truth's.", "",
+             "| passes | D1 error std / truth's, at the bound | D1 correlation at the bound |", "|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.passes} | {r.error_ratio:.3f} | {r.correlation:.3f} |")
+    lines += ["", "Measured beside it (issue 35's figures, one pass through `tsma replay`: the level stitched from "
+              "12 m windows): correlation 0.34, error std 0.99 of the truth's; the joint solve of six passes "
+              "(study 4.11): 0.97 and 0.38 as scored there.", ""]
+    return "\n".join(lines)
