@@ -112,9 +112,17 @@ def test_phase_evidence_gradient_matches_the_objective(loaded_passes):
 KNOWN_GRID = {"phases": {"sleeper_phase": False}}
 
 
-def test_calibration_recovers_the_loaded_carriage(loaded_passes):
+@pytest.fixture(scope="module")
+def known_grid_fit(loaded_passes):
+    """The carriage's mass calibrated from the two passes with their sleeper grid known: the
+    calibration the two tests below read (the command test through the command line)."""
+    _, bags, _ = loaded_passes
+    return cal_cmd.calibrate(bags, make_config(KNOWN_GRID), free=("mc",), workers=1, progress=False)
+
+
+def test_calibration_recovers_the_loaded_carriage(loaded_passes, known_grid_fit):
     _, bags, truth = loaded_passes
-    res = cal_cmd.calibrate(bags, make_config(KNOWN_GRID), free=("mc",), workers=1, progress=False)
+    res = known_grid_fit
     est, sd = res.value["mc"], res.std["mc"]
     assert abs(est - truth.vehicle.mc) <= 2 * sd, (est, sd)
     assert abs(est / truth.vehicle.mc - 1) < 0.015  # 8 % off before
@@ -127,13 +135,21 @@ def test_calibration_recovers_the_loaded_carriage(loaded_passes):
     assert abs(found.value["mc"] - truth.vehicle.mc) <= 2 * found.std["mc"], (found.value["mc"], found.std["mc"])
 
 
-def test_calibrate_command_writes_a_config_that_replay_takes(loaded_passes, capsys):
+def test_calibrate_command_writes_a_config_that_replay_takes(loaded_passes, known_grid_fit, capsys, monkeypatch):
     d, bags, truth = loaded_passes
     out = d / "vehicle.yaml"
     start = d / "start.yaml"
     start.write_text(yaml.safe_dump(KNOWN_GRID))
+    asked = []
+
+    def calibrate(b, cfg, **kw):  # the calibration the fixture made of the same passes and settings
+        asked.append((list(b), cfg, kw["free"], kw["prior_std"]))
+        return known_grid_fit
+
+    monkeypatch.setattr(cal_cmd, "calibrate", calibrate)
     assert main(["calibrate", *bags, "--out", str(out), "--free", "mc", "--workers", "1", "--quiet",
                  "--config", str(start)]) == 0
+    assert asked == [(list(bags), make_config(KNOWN_GRID), ("mc",), 0.10)]
     line = capsys.readouterr().out
     assert "mc +" in line and "calibrated calibration-" in line
     text = out.read_text()

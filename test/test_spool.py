@@ -20,7 +20,7 @@ def passes(tmp_path_factory):
     """One drive through the batch path and through the node's core with a spool (no deadline, so
     that the live solve is the replay's)."""
     d = tmp_path_factory.mktemp("spool")
-    make_bag(d / "bag", dip_profile(n=110, centre=55.0), noise=0.02)  # 4 phases
+    make_bag(d / "bag", dip_profile(n=90, centre=45.0), noise=0.02)  # 3 phases
     cfg = make_config({"phases": {"deadline": False}})
     r = batch._infer(str(d / "bag"), cfg, "sleepers", 0, None)
     assert "error" not in r, r
@@ -35,7 +35,7 @@ def passes(tmp_path_factory):
                      map(dec_i, data.topics["/bogie/imu"].payloads)]
                     + [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, 1, m) for m in
                        map(dec_o, data.topics["/odom"].payloads)], key=lambda e: (e[0], e[1]))
-    writer = SpoolWriter(d / "spool", cfg, "unit-7", "sleepers", segment_phases=2)
+    writer = SpoolWriter(d / "spool", cfg, "unit-7", "sleepers", segment_phases=1)
     live = LiveInference(cfg, None, solver="sleepers", backlog=100, degrade_at=0, spool=writer)
     inp = LiveInput()
     for i, (t, kind, m) in enumerate(events):  # fed as it comes, polled every 0.1 s of stamps
