@@ -47,26 +47,11 @@ def test_one_pass_over_uneven_rail_cannot_tell_the_support_and_two_loads_can():
     """The lever the map stands on, in the linearised bound: over the low spectrum x0.5 one pass
     (or two of one load) leaves 3-sleeper means of ln k at >10 % sigma; two loads bring it under 1 %."""
     import math
-    from dataclasses import asdict
 
     from tsma_ros.config import make_config
-    from tsma_ros.trackmap import joint
-    from tsma_ros.trackmap.passdata import PassData, Run
-    from tsma_ros.trackmap.solve import frame_for
 
-    cfg = make_config()
-    dt, q = cfg.integrator.dt, 0.25
-    passes, nus = [], []
-    for v_kmh, ld in ((100.0, -0.08), (140.0, 0.30)):
-        x = 10.0 + v_kmh / 3.6 * dt * np.arange(int(20.0 / (v_kmh / 3.6 * dt)))
-        passes.append(PassData(asdict(cfg), 2e-3, [Run(0, dt, x, np.zeros(x.size), np.ones(x.size, bool))]))
-        nus.append(joint.Nuisance(load=math.log(1.0 + ld)))
-    frame = frame_for(passes, nus, 0.0, cfg.track.sleeper_spacing)
-    lnk = np.full(frame.n_s, math.log(cfg.ce.D_mean))
-    w, V = joint.level_prior(frame, q)
-    r = V @ (np.sqrt(q * w) * np.random.default_rng(3).standard_normal(w.size))
-    prior, _, _ = joint.prior_system(frame, lnk, r, q, w, V, cfg.ce.D_mean)
-    F = [bound.pass_information(pd, frame, lnk, r, nu, 2e-3) for pd, nu in zip(passes, nus, strict=True)]
+    lp = bound.linearised_passes(make_config(), (100.0, 140.0), (-0.08, 0.30), 10.0, 30.0, 2e-3, 0.25)
+    frame, prior, F = lp.frame, lp.prior, lp.info
     c = int(round(20.0 / frame.spacing)) - frame.s_lo
     d = np.zeros(frame.size)
     d[c - 1 : c + 2] = 1.0 / 3.0

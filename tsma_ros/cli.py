@@ -122,7 +122,7 @@ def cmd_map_ingest(args: argparse.Namespace) -> int:
         print(f"tsma map ingest: warning: {note}", file=sys.stderr)
     for name, why in res.failed:  # a pass that cannot be read is bad input; the others are in
         print(f"tsma map ingest: {name}: failed: {why}", file=sys.stderr)
-    print(res.line(total))
+    print(res.line(total, "map ingest", "spooled passes"))
     return EXIT_USAGE if res.failed else EXIT_OK
 
 

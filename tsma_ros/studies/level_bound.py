@@ -16,15 +16,13 @@ static deflection on the support, which varies along the track by far less than 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..config import make_config
 from ..model.irregularity import D1_M
 from ..trackmap import bound, joint
-from ..trackmap.passdata import PassData, Run
-from ..trackmap.solve import frame_for
 
 SPEEDS = (120.0, 100.0, 140.0, 116.0, 124.0, 108.0)
 LOADS = (0.10, -0.08, 0.30, 0.05, 0.20, -0.02)
@@ -52,20 +50,8 @@ def band_operator(n: int, step: float, band_m: tuple[float, float] = D1_M) -> np
 
 
 def compute() -> list[Row]:
-    cfg = make_config()
-    dt = cfg.integrator.dt
-    passes, nus = [], []
-    for v_kmh, ld in zip(SPEEDS, LOADS, strict=True):
-        v = v_kmh / 3.6
-        x = X0 + v * dt * np.arange(int((X1 - X0) / (v * dt)))
-        passes.append(PassData(asdict(cfg), SIGMA, [Run(0, dt, x, np.zeros(x.size), np.ones(x.size, bool))]))
-        nus.append(joint.Nuisance(load=math.log(1.0 + ld)))
-    frame = frame_for(passes, nus, cfg.track.sleeper_offset, cfg.track.sleeper_spacing)
-    lnk = np.full(frame.n_s, math.log(cfg.ce.D_mean))
-    w, V = joint.level_prior(frame, Q)
-    r = V @ (np.sqrt(Q * w) * np.random.default_rng(3).standard_normal(w.size))
-    prior, _, _ = joint.prior_system(frame, lnk, r, Q, w, V, cfg.ce.D_mean)
-    F = [bound.pass_information(pd, frame, lnk, r, nu, SIGMA) for pd, nu in zip(passes, nus, strict=True)]
+    lp = bound.linearised_passes(make_config(), SPEEDS, LOADS, X0, X1, SIGMA, Q)
+    frame, prior, F, w, V = lp.frame, lp.prior, lp.info, lp.level_w, lp.level_V
     B = band_operator(frame.n_m, frame.step)
     c = frame.node_chainage()
     inner = (c >= X0 + INNER_M) & (c <= X1 - INNER_M)

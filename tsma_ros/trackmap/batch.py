@@ -23,14 +23,17 @@ from .store import MapStore, content_hash
 
 @dataclass
 class BatchResult:
+    """What a batch (or `tsma map ingest`) put into the map."""
+
     ingested: int = 0
     already: int = 0
     not_fused: int = 0
     failed: list[tuple[str, str]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # warnings about passes that went in
 
-    def line(self, total: int) -> str:
-        return (f"batch: {total} bags: {self.ingested} ingested ({self.not_fused} not fused), {self.already} already "
-                f"in the map, {len(self.failed)} failed")
+    def line(self, total: int, what: str = "batch", items: str = "bags") -> str:
+        return (f"{what}: {total} {items}: {self.ingested} ingested ({self.not_fused} not fused), {self.already} "
+                f"already in the map, {len(self.failed)} failed")
 
 
 def bags_in(paths: list[str]) -> list[Path]:
@@ -96,6 +99,9 @@ def run(bags: list[str], map_db: str, track_id: str, vehicle_id: str = "", solve
             res.already += 1
         else:
             todo.append((p, h))
+    if not todo:  # every bag is in the map already: no cluster to start
+        store.close()
+        return res, len(paths)
     cluster = None
     if scheduler:
         client = Client(scheduler, timeout="30s")

@@ -20,12 +20,15 @@ The bound leaves out the model's own error; a live test has to add what it measu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.stats import norm
 
+from ..config import Config
+from . import joint
 from .joint import Frame, Nuisance, PassData, evaluate
+from .passdata import Run
 
 
 def pass_information(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance,
@@ -72,3 +75,41 @@ def change_bound(H: np.ndarray, F: np.ndarray, frame: Frame, centre: int, width:
     zs = threshold(tests, false_per_100km)
     a_min = (zs + float(norm.ppf(power))) / s if s > 0 else float("inf")
     return ChangeBound(width, -math.log(0.65) * s, 1.0 - math.exp(-a_min), zs)
+
+
+@dataclass
+class Linearised:
+    """Passes over one window, linearised at a truth: the frame, the truth, the prior's precision
+    and each pass's information (its own unknowns eliminated)."""
+
+    frame: Frame
+    lnk: np.ndarray
+    r: np.ndarray
+    prior: np.ndarray
+    info: list[np.ndarray]
+    level_w: np.ndarray  # the level prior's eigenvalues at unit amplitude (joint.level_prior)
+    level_V: np.ndarray
+
+
+def linearised_passes(cfg: Config, speeds_kmh: tuple[float, ...], loads: tuple[float, ...], x0: float, x1: float,
+                      sigma: float, q: float, seed: int = 3) -> Linearised:
+    """Passes of the vehicle at ``speeds_kmh`` with carriage loads ``loads`` (relative, not given)
+    over [x0, x1) on uniform ce.D_mean support and a rail level drawn from the spectrum at
+    amplitude^2 q, seen with a sensor floor ``sigma``. The Jacobian needs where the wheel is, not
+    what it measured: the passes carry no data."""
+    dt = cfg.integrator.dt
+    passes, nus = [], []
+    for v_kmh, ld in zip(speeds_kmh, loads, strict=True):
+        v = v_kmh / 3.6
+        x = x0 + v * dt * np.arange(int((x1 - x0) / (v * dt)))
+        passes.append(PassData(asdict(cfg), sigma, [Run(0, dt, x, np.zeros(x.size), np.ones(x.size, bool))]))
+        nus.append(Nuisance(load=math.log(1.0 + ld)))
+    from .solve import frame_for
+
+    frame = frame_for(passes, nus, cfg.track.sleeper_offset, cfg.track.sleeper_spacing)
+    lnk = np.full(frame.n_s, math.log(cfg.ce.D_mean))
+    w, V = joint.level_prior(frame, q)
+    r = V @ (np.sqrt(q * w) * np.random.default_rng(seed).standard_normal(w.size))
+    prior, _, _ = joint.prior_system(frame, lnk, r, q, w, V, cfg.ce.D_mean)
+    info = [pass_information(pd, frame, lnk, r, nu, sigma) for pd, nu in zip(passes, nus, strict=True)]
+    return Linearised(frame, lnk, r, prior, info, w, V)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,20 +22,8 @@ from ..io.measurements import Measurements
 from ..io.outputs import ProfileStore
 from ..io.spool import read_segment
 from . import passdata, service
+from .batch import BatchResult
 from .store import MapStore
-
-
-@dataclass
-class IngestResult:
-    ingested: int = 0
-    already: int = 0
-    not_fused: int = 0
-    failed: list[tuple[str, str]] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-
-    def line(self, total: int) -> str:
-        return (f"map ingest: {total} spooled passes: {self.ingested} ingested ({self.not_fused} not fused), "
-                f"{self.already} already in the map, {len(self.failed)} failed")
 
 
 def segments_in(paths: list[str]) -> list[Path]:
@@ -114,10 +102,10 @@ def assemble(name: str, files: list[Path]) -> SpooledPass:
     return SpooledPass(name, head, runs, c, k, sd, geo, "spool:" + digest.hexdigest(), notes)
 
 
-def ingest(paths: list[str], map_db: str, track_id: str, vehicle_id: str | None = None) -> tuple[IngestResult, int]:
+def ingest(paths: list[str], map_db: str, track_id: str, vehicle_id: str | None = None) -> tuple[BatchResult, int]:
     """Every spooled pass in ``paths`` into track ``track_id`` of ``map_db``."""
     by_pass: dict[str, list[Path]] = defaultdict(list)
-    res = IngestResult()
+    res = BatchResult()
     for f in segments_in(paths):
         name = f.name.rsplit(".", 2)[0] if f.name.count(".") >= 2 else f.stem
         by_pass[name].append(f)
