@@ -11,11 +11,11 @@ export MPLBACKEND ?= Agg
 
 venv: $(STAMP)
 
-# Reinstall only when the dependency lists or the package metadata change. --no-compile: Python
+# Reinstall only when the dependency lists or the package metadata change.: Python
 # compiles what is imported when it is first imported, not every module of every package at install.
 $(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-compile -c constraints.txt -r requirements.txt
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -r requirements.txt
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	# setup.cfg puts the scripts where `ros2 run` looks (lib/tsma_ros); link them onto the venv's PATH too
 	for s in tsma tsma_node; do ln -sf ../lib/tsma_ros/$$s $(BIN)/$$s; done
@@ -27,7 +27,7 @@ COLCON_VENV := .venv-colcon
 COLCON_STAMP := $(COLCON_VENV)/.installed
 $(COLCON_STAMP): requirements-colcon.txt constraints-colcon.txt
 	test -x $(COLCON_VENV)/bin/python || $(PY) -m venv $(COLCON_VENV)
-	$(COLCON_VENV)/bin/python -m pip install --quiet --disable-pip-version-check --no-compile -c constraints-colcon.txt -r requirements-colcon.txt
+	$(COLCON_VENV)/bin/python -m pip install --quiet --disable-pip-version-check -c constraints-colcon.txt -r requirements-colcon.txt
 	touch $(COLCON_STAMP)
 
 demo: venv

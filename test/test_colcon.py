@@ -76,7 +76,7 @@ def test_the_installed_node_runs_on_a_bag(installed, tmp_path):
                 time.sleep(0.1)
         assert "listening on" in log, log
         played = subprocess.run([sys.executable, str(installed / "lib" / "tsma_ros" / "tsma"), "play",
-                                 str(tmp_path / "bag"), "--rate", "0.5"], env=env, cwd=tmp_path,
+                                 str(tmp_path / "bag")], env=env, cwd=tmp_path,
                                 capture_output=True, text=True, timeout=120)
         assert played.returncode == 0, played.stderr
         end = time.monotonic() + 60

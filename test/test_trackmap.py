@@ -190,7 +190,6 @@ def test_batch_runs_on_an_external_scheduler(three_bags, tmp_path):
     import socket
     import subprocess
     import sys
-    import time
     from pathlib import Path
 
     with socket.socket() as sk:
@@ -204,8 +203,7 @@ def test_batch_runs_on_an_external_scheduler(three_bags, tmp_path):
     worker = subprocess.Popen([dask, "worker", f"tcp://127.0.0.1:{port}", "--nworkers", "1", "--nthreads", "1",
                                "--dashboard-address", ":0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               env=env)
-    try:
-        time.sleep(3.0)
+    try:  # no wait for the worker: the batch's tasks queue on the scheduler until it joins
         db = tmp_path / "map.sqlite"
         bags = [str(three_bags / "pass-0"), str(three_bags / "pass-1")]
         code = main(["batch", *bags, "--map", str(db), "--track-id", "T", "--scheduler", f"tcp://127.0.0.1:{port}",
