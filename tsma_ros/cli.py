@@ -17,6 +17,7 @@ from .config import SOLVERS, ConfigError, load_config, validate
 from .io.bag_reader import BagError
 from .model.irregularity import IrregularityError
 from .profiles import ProfileError
+from .trackmap.prior import PriorError
 from .trackmap.store import StoreError
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
@@ -26,7 +27,7 @@ class UsageError(ValueError):
     """A command-line mistake: reported in one line, exit status 2."""
 
 
-USER_ERRORS = (UsageError, ProfileError, BagError, ConfigError, StoreError, IrregularityError)
+USER_ERRORS = (UsageError, ProfileError, BagError, ConfigError, StoreError, IrregularityError, PriorError)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -97,6 +98,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.population is not None:
         cfg = cfg.replace(ce={"population": args.population})
         validate(cfg)
+    if args.map_prior and args.solver not in (None, "sleepers"):
+        raise UsageError(f"--map-prior checks the pass sleeper by sleeper: it needs --solver sleepers, "
+                         f"not {args.solver}")
+    args.solver = args.solver or ("sleepers" if args.map_prior else "ce")
     out = Path(args.out)
     if out.exists() and args.force:
         shutil.rmtree(out)
@@ -104,7 +109,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise UsageError("--force starts again and --resume continues: give one of them")
     summary = replay(args.bag, out, cfg, seed=args.seed, imu_topic=args.imu_topic, odom_topic=args.odom_topic,
                      solver=args.solver, progress=not args.quiet, resume=args.resume, imu_frame=args.imu_frame,
-                     map_db=args.map, track_id=args.track_id, vehicle_id=args.vehicle_id)
+                     map_db=args.map, track_id=args.track_id, vehicle_id=args.vehicle_id, map_prior=args.map_prior)
     print(summary.line())
     return EXIT_OK
 
@@ -169,7 +174,20 @@ def cmd_map(args: argparse.Namespace) -> int:
         if args.what == "passes":
             rows = [[getattr(p, c) for c in PASS_COLUMNS] for p in store.passes(args.track_id)]
             service.write_csv(args.out, PASS_COLUMNS, rows)
+        elif args.what == "export" and args.prior:
+            from .trackmap import prior
+
+            try:
+                mp = prior.export(store, args.track_id, spacing, args.start_m, args.end_m)
+            except prior.PriorError as exc:
+                raise UsageError(str(exc)) from None
+            mp.save(args.out)
+            print(f"tsma map export: the prior of {args.track_id} (solution {mp.solution_id}, {mp.passes} passes to "
+                  f"{mp.solution_utc}): {mp.ln_k.size} sleepers {mp.span[0]:.1f}..{mp.span[1]:.1f} m, "
+                  f"{mp.level_m.size} level nodes")
         elif args.what == "export":
+            if args.start_m is not None or args.end_m is not None:
+                raise UsageError("--start-m/--end-m window a prior: give them with --prior")
             sol = service.latest_solution(store, args.track_id, args.until)
             if sol is not None:  # the joint solution of the latest window (tsma map solve)
                 f = service.solution_profile(store, sol)
@@ -305,9 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--imu-topic", default="/bogie/imu")
     r.add_argument("--odom-topic", default="/odom")
     r.add_argument("--imu-frame", default=None, help="accept IMU samples of this frame_id only (default: any)")
-    r.add_argument("--solver", default="ce", choices=list(SOLVERS),
+    r.add_argument("--solver", default=None, choices=list(SOLVERS),
                    help="ce: the paper's cross-entropy (default); lsq: trust-region least squares on the template, "
-                        "CE fallback; sleepers: one stiffness per sleeper")
+                        "CE fallback; sleepers: one stiffness per sleeper (the default with --map-prior)")
     r.add_argument("--config", default=None)
     r.add_argument("--force", action="store_true", help="start again in an existing output folder")
     r.add_argument("--resume", action="store_true",
@@ -316,6 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--map", default=None, help="ingest the pass into this track map (SQLite, e.g. tsma_map.sqlite)")
     r.add_argument("--track-id", default=None, help="the track the pass belongs to (with --map)")
     r.add_argument("--vehicle-id", default="", help="the vehicle that recorded the pass (with --map)")
+    r.add_argument("--map-prior", default=None,
+                   help="a track map's prior (tsma map export --prior): check the pass against it, alerts.csv")
     r.set_defaults(func=cmd_replay)
 
     b = sub.add_parser("batch", help="many bags as tasks on dask.distributed, into the track map")
@@ -361,6 +381,10 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--vehicle-id", default=None, help="ingest: the vehicle (default: the one the node recorded)")
     mp.add_argument("--out", default=None, help="the CSV (passes, export, alerts)")
     mp.add_argument("--html", default=None, help="report: the page to write")
+    mp.add_argument("--prior", action="store_true",
+                    help="export: the latest solution as a train's map prior (.npz) for the node and replay")
+    mp.add_argument("--start-m", type=float, default=None, help="export --prior: from this chainage")
+    mp.add_argument("--end-m", type=float, default=None, help="export --prior: up to this chainage")
     mp.add_argument("--since", default=None, help="export: passes from this UTC time (ISO 8601)")
     mp.add_argument("--until", default=None, help="export: passes up to this UTC time (ISO 8601)")
     mp.add_argument("--workers", type=int, default=2, help="solve: local worker processes (a LocalCluster)")

@@ -275,6 +275,10 @@ class Sleepers:
     # converged model", benchmarks/bench_model.py). It is propagated into the published standard
     # deviation like a vehicle property, not used in the fit; 0 trusts the model exactly.
     model_error: float = 0.0075
+    # With a track map's prior (map_prior, tsma replay --map-prior): the map's sigma of ln k is
+    # taken this many times wider, for what a single pass's model and frame add to it (the change
+    # test's z is against it: inference/map_prior.py, docs/evaluation.md).
+    map_inflation: float = 1.0
 
 
 @dataclass(frozen=True)

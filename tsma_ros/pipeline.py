@@ -14,10 +14,12 @@ import numpy as np
 
 from .config import Config
 from .inference import calibration, metrics
+from .inference.map_prior import RunPrior
 from .inference.phases import SOLVERS, PhaseResult, PhaseSpec, PhaseStepper, first_sleeper, spec
 from .io.measurements import Measurements
 from .io.outputs import OutputDir
 from .model import simulation
+from .trackmap.prior import MapPrior
 
 
 @dataclass
@@ -40,6 +42,7 @@ class Summary:
     mean_speed: float | None = None  # m/s over the recording
     vehicle: str = ""  # the drift monitor's word when the vehicle no longer matches its parameters
     pass_data: object | None = None  # the replay's measurements for the track map (trackmap/passdata.py)
+    alerts: int | None = None  # with a track map's prior: the zones found changed against it
 
     @property
     def rtf(self) -> float:
@@ -53,6 +56,8 @@ class Summary:
             parts.append(f"E_RSS {self.e_rss:,.0f} N/m/m, relative RMS {100 * self.rel_rms:.2f}%")
         parts.append(f"wall {self.wall_s:.1f} s")
         parts.append(f"real-time factor {self.rtf:.2f}")
+        if self.alerts is not None:
+            parts.append(f"{self.alerts} change alert{'s' if self.alerts != 1 else ''} against the map")
         if self.runs > 1:
             parts.append(f"{self.runs} runs (stamps jumped back)")
         if self.already_done:
@@ -76,11 +81,14 @@ class Pipeline:
     """
 
     def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, solver: str = "ce",
-                 keep_results: bool = True, collect_vehicle: bool = False) -> None:
+                 keep_results: bool = True, collect_vehicle: bool = False, map_prior: MapPrior | None = None,
+                 map_inflation: float = 1.0) -> None:
         """``keep_results`` keeps every PhaseResult (with its fitted acceleration) in ``results``,
         for replay's plot; the node, which runs all day, keeps only the summary. ``collect_vehicle``
         has every sleepers phase give its vehicle evidence (calibration) even when the vehicle's
-        uncertainty terms are off."""
+        uncertainty terms are off. ``map_prior`` (trackmap/prior.py, the sleepers solver) is the
+        track map's: each phase is checked against it (inference/map_prior.py), its sigma taken
+        ``map_inflation`` times wider."""
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver '{solver}' (known: {', '.join(SOLVERS)})")
         self.cfg = cfg
@@ -95,6 +103,11 @@ class Pipeline:
         self._done_until_ns = rec.last_time_ns if rec is not None else None
         self._done_spans = list(rec.spans) if rec is not None else []
         self.collect_vehicle = collect_vehicle
+        if map_prior is not None and solver != "sleepers":
+            raise ValueError("a track map's prior is the sleepers solver's (its unknowns are the map's sleepers)")
+        self.map_prior, self.map_inflation = map_prior, map_inflation
+        if map_prior is not None:
+            self.summary.alerts = 0
         # does the vehicle still match its parameters (the node's /diagnostics, replay's summary)
         self.drift = calibration.DriftMonitor()
         self.reset_stepper()
@@ -123,6 +136,8 @@ class Pipeline:
     def reset_stepper(self) -> None:
         self.stepper = PhaseStepper(self.cfg, self.seed, self.solver)
         self.stepper.collect_vehicle = self.collect_vehicle
+        if self.map_prior is not None:  # a new run finds its frame in the map again
+            self.stepper.map = RunPrior(self.map_prior, self.cfg, self.map_inflation)
 
     def ready(self, meas: Measurements) -> PhaseSpec | None:
         """The next phase if the measurements reach the end of its window, else None."""
@@ -166,6 +181,8 @@ class Pipeline:
         if r.status == "inferred":
             self.drift.add(r.objective, r.noise_floor, r.vehicle_evidence)
         s = self.summary
+        if s.alerts is not None:
+            s.alerts += len(r.alerts)
         s.phases += 1
         s.wall_s += r.wall_s
         s.sleepers += int(r.stiffness.size)

@@ -48,11 +48,12 @@ def load(bag: str | Path, cfg: Config, imu_topic: str, odom_topic: str, imu_fram
 def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_topic: str = "/bogie/imu",
            odom_topic: str = "/odom", solver: str = "ce", progress: bool = True, resume: bool = False,
            imu_frame: str | None = None, map_db: str | Path | None = None, track_id: str | None = None,
-           vehicle_id: str = "") -> Summary:
+           vehicle_id: str = "", map_prior: str | Path | None = None) -> Summary:
     """Infer a bag into ``out``. With ``resume`` an output folder left by an interrupted replay
     of the same bag is continued: phases it holds are not recorded again. With ``map_db`` the
     pass is ingested into the track map under ``track_id`` when the replay ends (one transaction:
-    the pass is the bag)."""
+    the pass is the bag). With ``map_prior`` (a file of ``tsma map export --prior``) each phase is
+    checked against the track map, and its change alerts go to alerts.csv."""
     store = None
     if map_db is not None:
         from .trackmap.store import MapStore, StoreError
@@ -64,11 +65,24 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
     if out.exists() and any(out.iterdir()) and not resume:
         raise bag_reader.BagError(f"output folder '{out}' is not empty (use --force to start again, "
                                   "--resume to continue it)")
+    mp = None
+    if map_prior is not None:
+        from .trackmap import prior as map_prior_file
+
+        mp = map_prior_file.load(map_prior)  # PriorError: one line, exit status 2
     data, runs = load(bag, cfg, imu_topic, odom_topic, imu_frame)
-    od = OutputDir(out, vehicle=cfg.vehicle, track=cfg.track)
+    if mp is not None:
+        lo, hi = mp.span
+        c0 = min(float(m.chainage[0]) for m in runs)
+        c1 = max(float(np.max(m.chainage)) for m in runs)
+        if c1 < lo - 3.0 or c0 > hi + 3.0:  # another track, or another frame
+            print(f"tsma replay: warning: the map prior of '{mp.track_id}' covers {lo:.1f}..{hi:.1f} m and the "
+                  f"pass {c0:.1f}..{c1:.1f} m: no overlap, inferred without it", file=sys.stderr)
+            mp = None
+    od = OutputDir(out, vehicle=cfg.vehicle, track=cfg.track, alerts=mp is not None)
     for note in od.recovered.notes:
         print(f"tsma replay: warning: {note}", file=sys.stderr)
-    pipe = Pipeline(cfg, od, seed=seed, solver=solver)
+    pipe = Pipeline(cfg, od, seed=seed, solver=solver, map_prior=mp, map_inflation=cfg.sleepers.map_inflation)
     pipe.summary.rejected = {}
     for meas in runs:
         for k, v in meas.rejected.items():
@@ -95,6 +109,9 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
                 pipe.new_run(note)
             while (sp := pipe.ready(meas)) is not None:
                 r = pipe.run(sp, meas)
+                for a in r.alerts:
+                    print(f"tsma replay: alert: {100 * a.change:+.0f} % stiffness over {a.length_m:.2f} m at "
+                          f"{a.chainage_m:.2f} m against the map (z {a.z:+.1f})", file=sys.stderr)
                 if r.status != "inferred":
                     print(f"tsma replay: warning: phase {r.index} {r.status}: {r.reason}", file=sys.stderr)
                 if bar is not None:

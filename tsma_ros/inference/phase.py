@@ -60,6 +60,8 @@ class PhaseResult:
     lam_relative: float = float("nan")  # sleepers: the smoothing weight it chose
     # the loaded longitudinal level over the kept sleepers: rows (chainage m, level m, stddev m)
     geometry: np.ndarray | None = None
+    # the track map's test of the sleepers this phase made final: rows of inference/map_prior.Alert
+    alerts: list = field(default_factory=list)
 
 
 class PhaseError(RuntimeError):

@@ -25,6 +25,26 @@ def stiffness_array(chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndar
     }
 
 
+ALERT_LABELS = "chainage_m,length_m,change,z"
+
+
+def alert_array(rows: list[list[float]]) -> dict:
+    """Float64MultiArray of N alerts x (chainage_m, length_m, change, z), row-major (/tsma/alerts):
+    a zone of the track map's sleepers this pass finds changed (inference/map_prior.py)."""
+    n = len(rows)
+    data = np.asarray(rows, dtype=float).ravel() if n else np.zeros(0)
+    return {
+        "layout": {
+            "dim": [
+                {"label": "alert", "size": n, "stride": 4 * n},
+                {"label": ALERT_LABELS, "size": 4, "stride": 4},
+            ],
+            "data_offset": 0,
+        },
+        "data": data.tolist(),
+    }
+
+
 GEOMETRY_TRUTH_LABELS = "chainage_m,level_m"
 GEOMETRY_LABELS = "chainage_m,level_m,stddev_m"
 

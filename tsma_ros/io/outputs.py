@@ -32,6 +32,9 @@ SUBSTRUCTURE_COLUMN = "substructure_n_per_m"
 PHASE_COLUMNS = ["phase", "start_m", "end_m", "status", "reason", "objective", "generations", "simulations",
                  "wall_s", "vehicle_calibration"]
 STIFFNESS_TOPIC, PROFILE_TOPIC, GEOMETRY_TOPIC = "/tsma/stiffness", "/tsma/profile", "/tsma/geometry"
+ALERTS_TOPIC = "/tsma/alerts"
+# with a track map's prior: the zones the pass finds changed against it (inference/map_prior.py)
+ALERT_COLUMNS = ["chainage_m", "length_m", "change", "z"]
 # the loaded longitudinal level under the pass's static wheel load, every 0.25 m (positive down)
 GEOMETRY_COLUMNS = ["chainage_m", "level_m", "stddev_m"]
 GEOMETRY_LABELS = ",".join(GEOMETRY_COLUMNS)
@@ -153,7 +156,7 @@ class OutputDir:
 
     def __init__(self, path: str | Path, profile_window_m: float | None = None,
                  profile_every_s: float | None = None, vehicle: Vehicle | None = None,
-                 track: Track | None = None) -> None:
+                 track: Track | None = None, alerts: bool = False) -> None:
         """Open the folder, new or not. What it already holds is kept and appended to: a node
         restarted after a crash (or a resumed replay) continues the same files, the phase numbers
         go on from the last one, and ``recovered.last_time_ns`` tells the pipeline which data are
@@ -164,7 +167,8 @@ class OutputDir:
         stiffness.mcap at most once per that many seconds of stamps (and at close), instead of
         after every phase. Both are the node's, for a day of service; replay keeps everything.
         ``vehicle`` is recorded as provenance: its calibration id in every phases.csv row, and its
-        id and values in stiffness.mcap's custom data."""
+        id and values in stiffness.mcap's custom data. ``alerts`` (a run with a track map's prior)
+        writes alerts.csv, with its header from the start, and records /tsma/alerts."""
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         self.track = track or Track()
@@ -184,6 +188,7 @@ class OutputDir:
                                          PROFILE_COLUMNS + ([SUBSTRUCTURE_COLUMN] if two else []))
         self._phases_csv = _CsvAppender(self.path / "phases.csv", PHASE_COLUMNS)
         self._geometry_csv = _CsvAppender(self.path / "geometry.csv", GEOMETRY_COLUMNS)
+        self._alerts_csv = _CsvAppender(self.path / "alerts.csv", ALERT_COLUMNS) if alerts else None
         old = self._old_messages()
         self._bag = BagWriter(self.path, atomic=False, chunk_size=64 * 1024, file_name="stiffness.mcap")
         self.vehicle_calibration = vehicle_label(vehicle or Vehicle())
@@ -193,6 +198,8 @@ class OutputDir:
         self._bag.add_topic(STIFFNESS_TOPIC, "std_msgs/msg/Float64MultiArray", RELIABLE_QOS)
         self._bag.add_topic(PROFILE_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
         self._bag.add_topic(GEOMETRY_TOPIC, "std_msgs/msg/Float64MultiArray", LATCHED_QOS)
+        if alerts or any(t == ALERTS_TOPIC for t, _, _ in old or []):
+            self._bag.add_topic(ALERTS_TOPIC, "std_msgs/msg/Float64MultiArray", RELIABLE_QOS)
         if old is not None:
             for topic, t_ns, data in old:
                 self._bag.write_raw(topic, data, t_ns)
@@ -263,7 +270,7 @@ class OutputDir:
             self.recovered.notes += ("stiffness.mcap of the earlier run was unreadable and is not carried over",)
             return []
         old = []
-        for topic in (STIFFNESS_TOPIC, PROFILE_TOPIC, GEOMETRY_TOPIC):
+        for topic in (STIFFNESS_TOPIC, PROFILE_TOPIC, GEOMETRY_TOPIC, ALERTS_TOPIC):
             td = data.topics.get(topic)
             if td is not None:
                 old += [(topic, t, p) for t, p in zip(td.log_times, td.payloads, strict=True)]
@@ -279,6 +286,10 @@ class OutputDir:
         self._phases_csv.rows([[r.index, _fmt(r.start_m), _fmt(r.end_m), r.status, r.reason, _fmt(r.objective),
                                 r.generations, r.simulations, f"{r.wall_s:.3f}", self.vehicle_calibration]])
         self.last_geometry = None
+        if r.alerts and self._alerts_csv is not None:
+            rows = [a.row() for a in r.alerts]
+            self._alerts_csv.rows([[f"{c:.3f}", f"{n:.3f}", f"{d:.4f}", f"{z:.2f}"] for c, n, d, z in rows])
+            self._bag.write(ALERTS_TOPIC, messages.alert_array(rows), time_ns)
         if r.geometry is not None and r.geometry.size:
             self._geometry_csv.rows([[_fmt(c), _fmt(z), _fmt(s)] for c, z, s in r.geometry])
             for c, z, s in r.geometry:
@@ -320,6 +331,8 @@ class OutputDir:
         self._profile_csv.close()
         self._phases_csv.close()
         self._geometry_csv.close()
+        if self._alerts_csv is not None:
+            self._alerts_csv.close()
         if self._profile_pending is not None:  # the last profile is always recorded
             self._bag.write(PROFILE_TOPIC, *self._profile_pending)
             self._profile_pending = None

@@ -28,6 +28,9 @@ EM_MISFIT = 50.0  # the level's amplitude is re-read (EM) once the misfit is bel
 ALIGN_HIGHPASS_M = 3.0  # the loaded levels are compared less their running mean over this
 ALIGN_SHIFT_M = 3.0
 ALIGN_SCALE = 3e-3
+# the level at its nodes is stored this far beyond what the passes cover: a train's map prior rides
+# on it from the frame's bounce's reach behind its first sample (inference/irregularity.LEAD_M)
+LEVEL_MARGIN_M = 6.0
 
 
 @dataclass
@@ -504,6 +507,10 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
     geo = sol.geometry()
     gin = (geo[:, 0] >= lo) & (geo[:, 0] <= hi)
     geometry = [tuple(map(float, g)) for g in geo[gin]]
+    nodes = sol.frame.node_chainage()
+    nin = (nodes >= lo - LEVEL_MARGIN_M) & (nodes <= hi + LEVEL_MARGIN_M)
+    level_sd = np.sqrt(np.maximum(np.diag(sol.cov_rr), 0.0))
+    level = [(float(a), float(b), float(e)) for a, b, e in zip(nodes[nin], sol.r[nin], level_sd[nin], strict=True)]
     loads = [math.exp(n.load) - 1.0 for n in sol.nuisances]
     spread = max(loads) - min(loads)
     sep = ""
@@ -537,5 +544,5 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
         write_csv(out / "passes.csv", cols + ["note"],
                   [[p[c] for c in cols] + [""] for p in per_pass]
                   + [[i] + [""] * (len(cols) - 1) + [f"left out: {why}"] for i, why in left])
-    sid = store.add_solution(rec, rows, geometry)
+    sid = store.add_solution(rec, rows, geometry, level)
     return MapSolve(sol, sid, [p.id for p in used], left, summary)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 DEFAULT_DB = "tsma_map.sqlite"
 
 
@@ -111,8 +111,21 @@ CREATE TABLE solution_geometry (
 CREATE INDEX solution_geometry_solution ON solution_geometry(solution_id);
 """
 
+# Version 4 (issue 34): a solution's unloaded level at the solve's own nodes (ten a bay), which a
+# train's map prior rides on: solution_geometry's 0.25 m rows lose the level's short waves, whose
+# response is the largest part of the bogie's on uneven rail. Earlier solutions have none.
+_V3_TO_V4 = """
+CREATE TABLE solution_level (
+    solution_id INTEGER NOT NULL REFERENCES solutions(id) ON DELETE CASCADE,
+    chainage_m REAL NOT NULL,
+    level_m REAL NOT NULL,
+    stddev_m REAL NOT NULL
+);
+CREATE INDEX solution_level_solution ON solution_level(solution_id)
+"""
+
 # version -> the SQL that takes a store from the version before to it
-MIGRATIONS = {1: _SCHEMA_V1, 2: _V1_TO_V2, 3: _V2_TO_V3}
+MIGRATIONS = {1: _SCHEMA_V1, 2: _V1_TO_V2, 3: _V2_TO_V3, 4: _V3_TO_V4}
 
 
 @dataclass
@@ -310,8 +323,10 @@ class MapStore:
                                                      pass_ids)}
 
     def add_solution(self, rec: dict, rows: list[tuple[float, float, float]],
-                     geometry: list[tuple[float, float, float]]) -> int:
-        """A joint solution, its sleepers and its level, in one transaction (all or nothing)."""
+                     geometry: list[tuple[float, float, float]],
+                     level: list[tuple[float, float, float]] | None = None) -> int:
+        """A joint solution, its sleepers and its level (every 0.25 m, and at the solve's nodes),
+        in one transaction (all or nothing)."""
         cols = ["track_id", "since_utc", "until_utc", "first_pass_utc", "last_pass_utc", "created_utc", "passes",
                 "left_out", "summary"]
         self.conn.execute("BEGIN IMMEDIATE")
@@ -321,6 +336,7 @@ class MapStore:
             sid = int(cur.lastrowid)
             self.conn.executemany("INSERT INTO solution_rows VALUES (?, ?, ?, ?)", [(sid, *r) for r in rows])
             self.conn.executemany("INSERT INTO solution_geometry VALUES (?, ?, ?, ?)", [(sid, *g) for g in geometry])
+            self.conn.executemany("INSERT INTO solution_level VALUES (?, ?, ?, ?)", [(sid, *g) for g in level or []])
             self.conn.execute("COMMIT")
             return sid
         except BaseException:
@@ -342,5 +358,12 @@ class MapStore:
 
     def solution_geometry(self, solution_id: int) -> np.ndarray:
         rows = self.conn.execute("SELECT chainage_m, level_m, stddev_m FROM solution_geometry WHERE solution_id=? "
+                                 "ORDER BY chainage_m", (solution_id,)).fetchall()
+        return np.array(rows, dtype=float).reshape(-1, 3)
+
+    def solution_level(self, solution_id: int) -> np.ndarray:
+        """The solution's unloaded level at its nodes (chainage, level m positive down, sd m);
+        empty for a solution stored before schema version 4."""
+        rows = self.conn.execute("SELECT chainage_m, level_m, stddev_m FROM solution_level WHERE solution_id=? "
                                  "ORDER BY chainage_m", (solution_id,)).fetchall()
         return np.array(rows, dtype=float).reshape(-1, 3)
