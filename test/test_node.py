@@ -126,6 +126,8 @@ def test_in_process_round_trip(tmp_path, bag, solver):
         db.write_text("not a database\n")
     maps = [Parameter("map_db", value=str(db)), Parameter("track_id", value="line-1"),
             Parameter("vehicle_id", value="unit-7"), Parameter("pass_spool", value=str(tmp_path / "spool"))]
+    if solver == "ce":  # a map prior that is not there: one WARN, and the node runs without it, as today
+        maps.append(Parameter("map_prior", value=str(tmp_path / "no-such-prior.npz")))
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=next(_domains))
     try:
@@ -183,6 +185,10 @@ def test_in_process_round_trip(tmp_path, bag, solver):
         tm = [s for d in got["diag"] for s in d.status if s.name == "tsma_node: track map"][-1]
         node.shutdown()
         if solver == "ce":
+            assert node.map_prior is None and node.live.pipeline.solver == "ce"
+            mp = [s for d in got["diag"] for s in d.status if s.name == "tsma_node: map prior"][-1]
+            assert mp.level == mp.WARN and "does not exist" in mp.message
+            assert not (tmp_path / "out" / "alerts.csv").exists()
             assert tm.level == tm.ERROR and "cannot be written" in tm.message
             assert len(_phases(tmp_path / "out")) == 2  # inferred and recorded all the same
             assert node.map.pending and len(node.map.pending) == 2  # kept for a store that comes back

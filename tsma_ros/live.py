@@ -26,6 +26,7 @@ from .io.measurements import MAX_ABS_SPECIFIC_FORCE, Measurements, clean, to_gri
 from .io.outputs import OutputDir, ProfileStore
 from .io.spool import SpoolWriter
 from .pipeline import Pipeline
+from .trackmap.prior import MapPrior
 
 
 @dataclass
@@ -213,15 +214,16 @@ class LiveInference:
 
     def __init__(self, cfg: Config, out: OutputDir | None, seed: int = 0, backlog: int = 4, solver: str = "ce",
                  on_result: Callable[[PhaseResult, tuple[dict, dict] | None], None] | None = None,
-                 degrade_at: int = 2, profile_window_m: float | None = None, spool: SpoolWriter | None = None
-                 ) -> None:
+                 degrade_at: int = 2, profile_window_m: float | None = None, spool: SpoolWriter | None = None,
+                 map_prior: MapPrior | None = None) -> None:
         self.cfg = cfg
         self._release = _bounded_malloc()  # a day in service: see its measurement
         # the passes recorded for the track map (pass_spool): samples as phases are queued, the
         # sleepers as they are published
         self.spool = spool
         self._last_meas: tuple[int, Measurements] | None = None  # the latest snapshot: a pass's tail
-        self.pipeline = Pipeline(cfg, out, seed=seed, solver=solver, keep_results=False)
+        self.pipeline = Pipeline(cfg, out, seed=seed, solver=solver, keep_results=False, map_prior=map_prior,
+                                 map_inflation=cfg.sleepers.map_inflation)
         self.backlog = backlog
         self.degrade_at = degrade_at
         self._degraded_cfg = degraded_config(cfg, solver)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 
 import numpy as np
 import rclpy
@@ -31,6 +32,7 @@ from .params import NodeParam, node_params
 from .pipeline import SOLVERS
 
 BIG = 1e300
+ALERTS_SHOWN = 20  # the latest change alerts kept on /diagnostics
 
 
 class StartupError(RuntimeError):
@@ -86,10 +88,13 @@ class TsmaNode(Node):
         if solver not in SOLVERS:
             raise StartupError(f"solver must be one of {', '.join(SOLVERS)}, got '{solver}'")
         self.soft_fraction = float(g("soft_spot_fraction").value)
+        self.map_prior, self.map_prior_note = self._map_prior(g("map_prior").value, solver)
+        if self.map_prior is not None:
+            solver = "sleepers"
         try:
             self.out = OutputDir(g("output_dir").value, profile_window_m=float(g("profile_window_m").value),
                                  profile_every_s=float(g("profile_record_s").value), vehicle=self.cfg.vehicle,
-                                 track=self.cfg.track)
+                                 track=self.cfg.track, alerts=self.map_prior is not None)
         except OSError as exc:
             raise StartupError(f"cannot open output_dir '{g('output_dir').value}': {exc.strerror or exc}") from None
         self.map = None
@@ -112,7 +117,8 @@ class TsmaNode(Node):
         self.live = LiveInference(self.cfg, self.out, seed=int(g("seed").value), backlog=int(g("backlog").value),
                                   solver=solver, on_result=self._on_result,
                                   degrade_at=int(g("degrade_backlog").value),
-                                  profile_window_m=float(g("profile_window_m").value), spool=spool)
+                                  profile_window_m=float(g("profile_window_m").value), spool=spool,
+                                  map_prior=self.map_prior)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         sensor_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -128,6 +134,10 @@ class TsmaNode(Node):
         self.pub_geometry = self.create_publisher(
             Float64MultiArray, "/tsma/geometry",
             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.pub_alerts = self.create_publisher(
+            Float64MultiArray, "/tsma/alerts",
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
+        self._alerts: deque = deque(maxlen=ALERTS_SHOWN)  # the latest, for /diagnostics
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(float(g("poll_period").value), self._poll)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -194,10 +204,39 @@ class TsmaNode(Node):
     def _poll(self) -> None:
         self.live.poll(self.input)
 
+    def _map_prior(self, path: str, solver: str) -> tuple[object | None, str]:
+        """The route's map prior, or None with the reason (one WARN: the node runs without it)."""
+        if not path:
+            return None, ""
+        from .trackmap.prior import PriorError, load
+
+        try:
+            mp = load(path)
+        except PriorError as exc:
+            self.get_logger().warning(f"{exc}: running without a map prior")
+            return None, str(exc)
+        if solver != "sleepers":
+            self.get_logger().info(f"map_prior: the {solver} solver gives way to the sleepers solver (the map's "
+                                   "unknowns are its sleepers)")
+        lo, hi = mp.span
+        self.get_logger().info(f"map prior of '{mp.track_id}': solution {mp.solution_id} ({mp.passes} passes to "
+                               f"{mp.solution_utc}), {lo:.1f}..{hi:.1f} m")
+        return mp, ""
+
     # -- output -----------------------------------------------------------------------------
     def _on_result(self, r: PhaseResult, msgs: tuple[dict, dict] | None) -> None:
         if r.status != "inferred":
             self.get_logger().warning(f"phase {r.index} ({r.start_m:.1f}-{r.end_m:.1f} m) {r.status}: {r.reason}")
+        if r.alerts:  # the files have them already (alerts.csv, stiffness.mcap)
+            for a in r.alerts:
+                self.get_logger().warning(f"change against the map: {100 * a.change:+.0f} % stiffness over "
+                                          f"{a.length_m:.2f} m at {a.chainage_m:.2f} m (z {a.z:+.1f})")
+                self._alerts.append(a)
+            if self.context.ok():
+                try:
+                    self.pub_alerts.publish(to_ros_array(messages.alert_array([a.row() for a in r.alerts])))
+                except RCLError as exc:
+                    self.get_logger().warning(f"phase {r.index}: alerts not published: {exc}")
         geometry, self.out.last_geometry = self.out.last_geometry, None
         if geometry is not None and self.context.ok():
             try:
@@ -285,6 +324,25 @@ class TsmaNode(Node):
                                   name="tsma_node: pass spool", hardware_id=str(sp.dir),
                                   message=sp.error or f"{sp.segments} segments written")
             st.values = kv([("segments_written", sp.segments)])
+            arr.status.append(st)
+        if self.map_prior is not None or self.map_prior_note:
+            mp = self.map_prior
+            st = DiagnosticStatus(level=DiagnosticStatus.OK, name="tsma_node: map prior", hardware_id="track_map")
+            if mp is None:
+                st.level, st.message = DiagnosticStatus.WARN, f"not used: {self.map_prior_note}"
+            else:
+                st.message = f"{len(self._alerts)} changes against solution {mp.solution_id} of '{mp.track_id}'"
+                st.values = kv([("track_id", mp.track_id), ("solution_id", mp.solution_id),
+                                ("solution_utc", mp.solution_utc), ("start_m", f"{mp.span[0]:.3f}"),
+                                ("end_m", f"{mp.span[1]:.3f}"), ("alerts", s.alerts or 0)])
+            arr.status.append(st)
+        for a in self._alerts:  # each change the map's prior did not expect, a WARN while it is recent
+            st = DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"tsma_node: change at {a.chainage_m:.2f} m",
+                                  hardware_id="track",
+                                  message=f"{100 * a.change:+.0f} % stiffness over {a.length_m:.2f} m against the map "
+                                          f"(z {a.z:+.1f})")
+            st.values = kv([("chainage_m", f"{a.chainage_m:.3f}"), ("length_m", f"{a.length_m:.3f}"),
+                            ("change", f"{a.change:.4f}"), ("z", f"{a.z:.2f}")])
             arr.status.append(st)
         for ch, k, med, a, b, n in self._spots:
             st = DiagnosticStatus(level=DiagnosticStatus.WARN, name=f"tsma_node: soft spot at {ch:.2f} m",

@@ -136,6 +136,9 @@ def node_params(cfg: Config | None = None) -> list[NodeParam]:
         NodeParam("vehicle_id", "", "this vehicle's id, recorded with its passes in the track map"),
         NodeParam("pass_spool", "", "write each pass's measurements for the track map into this folder, a segment of "
                                     "10 phases per file (`tsma map ingest` takes them in; '' off)"),
+        NodeParam("map_prior", "", "a track map's prior for this route (`tsma map export --prior`): each phase is "
+                                   "checked against it, changes go to /tsma/alerts; needs the sleepers solver "
+                                   "('' off; a prior that cannot be used: one WARN, and the node runs without it)"),
         NodeParam("vehicle_file", "", "a YAML with a vehicle section (what `tsma calibrate` writes; a track section "
                   "too when the pad or sleeper mass was calibrated); its values take the place of the "
                   "vehicle.* (and those track.*) parameters ('' uses them)"),

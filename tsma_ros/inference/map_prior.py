@@ -12,8 +12,8 @@ the map left unexplained, and each sleeper enters with the map's ln k and sigma 
 
 The train's odometry is not the map's frame: offsets of metres and scale errors of 0.2 % are the
 normal case, and the level's response moves by a tenth of itself for a centimetre at the short
-waves. So each phase fits the frame, map chainage = c + offset + scale (c - c_mid), by two
-Gauss-Newton steps on the level's response alone (the support's is a few percent of it), from a
+waves. So each phase fits the frame, map chainage = c + offset + scale (c - c_mid), by a
+Gauss-Newton step on the level's response alone (the support's is a few percent of it), from a
 search over +-``SEARCH_M`` in the run's first phase. Both are carried along the run.
 
 Alerts: with the map's prior u ~ N(mu, P) on the window's ln k and the phase's posterior (mean m,
@@ -39,8 +39,9 @@ from ..trackmap.bound import threshold
 from ..trackmap.prior import MapPrior
 from .irregularity import END_M
 
-LEAD_M = 10.0  # the level's response is simulated from this far behind the phase: the frame's bounce
-# decays to 1e-2 in 10 m at 120 km/h, and the response is ten to sixty times the support's
+# the level's response is simulated from static equilibrium this far behind the phase: against a whole
+# run on the same model it was 3-4 % off from 10 m, 1.8-2 % from 20 m (test_map_prior)
+LEAD_M = 20.0
 SEARCH_M = 3.0  # the run's first phase searches its frame this far each way (odometry up to 2 m off)
 SEARCH_STEP_M = 0.01
 FRAME_H = 1e-3  # m: the offset's derivative is taken over this
@@ -63,7 +64,7 @@ class Alert:
 
 @dataclass
 class FrameFit:
-    offset: float  # map chainage of the train's chainage c: c + offset + scale (c - c_mid)
+    offset: float  # map chainage of the train's chainage c: c + offset + scale (c - c_ref)
     scale: float
     note: str
 
@@ -77,6 +78,7 @@ class RunPrior:
     inflation: float = 1.0  # the map's sigma is taken this many times wider (its own model error)
     offset: float | None = None  # None: not yet found (the run's first phase searches)
     scale: float = 0.0
+    c_ref: float = 0.0  # the train's chainage the scale is about: map = c + offset + scale (c - c_ref)
     alerts: list[Alert] = field(default_factory=list)
     _tested: int = -(10**9)  # the last global sleeper a zone has started at
 
@@ -95,12 +97,19 @@ class RunPrior:
         pad = 0.0 if self.offset is not None else SEARCH_M
         return c0 + off >= lo - pad and c1 + off <= hi + pad
 
+    def to_map(self, c):
+        """The map's chainage of the train's c, in the frame as last found."""
+        return c + (self.offset or 0.0) + self.scale * (c - self.c_ref)
+
+    def from_map(self, m):
+        return (m - (self.offset or 0.0) + self.scale * self.c_ref) / (1.0 + self.scale)
+
     # -- the stiffness prior ----------------------------------------------------------------------
     def stiffness(self, sleepers: np.ndarray, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """The map's ln k and sigma (inflated) at the run's global sleepers on a grid ``shift``
         from the odometry's (NaN beyond the map)."""
         tr = self.cfg.track
-        c = tr.chainage(np.asarray(sleepers, dtype=float)) + shift + (self.offset or 0.0)
+        c = self.to_map(tr.chainage(np.asarray(sleepers, dtype=float)) + shift)
         sc = self.prior.sleeper_chainage_m
         i = np.clip(np.searchsorted(sc, c), 1, sc.size - 1)
         i = np.where(np.abs(sc[i - 1] - c) < np.abs(sc[i] - c), i - 1, i)
@@ -119,7 +128,7 @@ class RunPrior:
         them instead (the level at a point is the map's where that row's frame puts the wheel)."""
         tr = cfg.track
         Ls = tr.sleeper_spacing
-        c_mid = 0.5 * (float(c[0]) + float(c[-1]))
+        c_mid = self.c_ref
         o0, s0 = frames[0]
         m0 = c + o0 + s0 * (c - c_mid)
         behind = cfg.vehicle.wheelbase if cfg.vehicle.model == "bogie" else 0.0
@@ -150,6 +159,7 @@ class RunPrior:
         tail = j_state - j_a  # the phase's samples are the responses' [tail:]
         note = ""
         if self.offset is None:
+            self.c_ref, self.scale = float(c[tail]), 0.0
             self.offset, note = self._search(c, y, ok, tail, cfg), "searched"
         # one Gauss-Newton step on (offset, scale), the map's whole track against the data, from the
         # frame carried (it moves by millimetres a phase); the level's response at the new frame is
@@ -173,10 +183,10 @@ class RunPrior:
         within half a bay): the map's sleepers are the track's."""
         tr = self.cfg.track
         Ls = tr.sleeper_spacing
-        m = c + (self.offset or 0.0)
+        m = self.to_map(c)
         sc = self.prior.sleeper_chainage_m
         i = int(np.clip(np.searchsorted(sc, m), 0, sc.size - 1))
-        train_c = sc[i] - (self.offset or 0.0)  # a map sleeper in the train's chainage
+        train_c = self.from_map(sc[i])  # a map sleeper in the train's chainage
         return float((train_c - tr.sleeper_offset + 0.5 * Ls) % Ls - 0.5 * Ls)
 
     def _search(self, c: np.ndarray, y: np.ndarray, ok: np.ndarray, tail: int, cfg: Config) -> float:
@@ -235,7 +245,7 @@ class RunPrior:
             if taken[i : i + wdt].any():
                 continue
             taken[max(i - SEPARATION, 0) : i + wdt + SEPARATION] = True
-            centre = float(tr.chainage(sleepers[i] + 0.5 * (wdt - 1))) + shift + (self.offset or 0.0)
+            centre = float(self.to_map(tr.chainage(sleepers[i] + 0.5 * (wdt - 1)) + shift))
             found.append(Alert(centre, wdt * tr.sleeper_spacing, math.expm1(score[j] / info[j, j]), float(z[j])))
         self.alerts.extend(found)
         return found
