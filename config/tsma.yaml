@@ -15,6 +15,7 @@ tsma_node:
     track_id: ""  # the track the node's passes belong to (with map_db)
     vehicle_id: ""  # this vehicle's id, recorded with its passes in the track map
     pass_spool: ""  # write each pass's measurements for the track map into this folder, a segment of 10 phases per file (`tsma map ingest` takes them in; '' off)
+    map_prior: ""  # a track map's prior for this route (`tsma map export --prior`): each phase is checked against it, changes go to /tsma/alerts; needs the sleepers solver ('' off; a prior that cannot be used: one WARN, and the node runs without it)
     vehicle_file: ""  # a YAML with a vehicle section (what `tsma calibrate` writes; a track section too when the pad or sleeper mass was calibrated); its values take the place of the vehicle.* (and those track.*) parameters ('' uses them)
     poll_period: 0.05  # seconds between checks for a complete phase
     vehicle:
@@ -97,6 +98,7 @@ tsma_node:
       vehicle_uncertainty: 0.03  # relative std of each vehicle property, propagated into the published std (0 off)
       track_uncertainty: 0.0  # relative std of the pad stiffness and sleeper mass, propagated likewise (0 off)
       model_error: 0.0075  # relative error of the model's sleeper-passing ripple, propagated into the published std
+      map_inflation: 1.0  # sleepers setting map_inflation (see docs/method.md)
     phases:
       known: 15  # sleepers behind the fitted section, from earlier phases
       kept: 15  # sleepers kept per phase (the step)

@@ -201,7 +201,7 @@ def test_an_older_map_is_migrated_and_its_passes_are_left_out_with_the_reason(tm
     conn.commit()
     conn.close()
     store = MapStore(db)
-    assert store._version() == 3 and store.has_data([1]) == set()
+    assert store._version() == 4 and store.has_data([1]) == set()
     store.close()
     assert main(["map", "solve", str(db), "--track-id", "old", "--quiet"]) == 2
     err = capsys.readouterr().err
