@@ -9,20 +9,23 @@ from .bag_writer import stamp
 STIFFNESS_LABELS = "chainage_m,stiffness_n_per_m,stddev_n_per_m"
 
 
-def stiffness_array(chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndarray) -> dict:
-    """Float64MultiArray of N sleepers x (chainage, stiffness, stddev), row-major."""
-    n = int(len(chainage))
-    data = np.column_stack([chainage, stiffness, stddev]).astype(float).ravel()
+def table_array(columns: list[np.ndarray], row_label: str, labels: str) -> dict:
+    """Float64MultiArray of N rows x len(columns), row-major: dim[0] ``row_label``, dim[1] the
+    column labels (every array of the contract)."""
+    n, m = int(len(columns[0])), len(columns)
+    data = np.column_stack(columns).astype(float).ravel() if n else np.zeros(0)
     return {
         "layout": {
-            "dim": [
-                {"label": "sleeper", "size": n, "stride": 3 * n},
-                {"label": STIFFNESS_LABELS, "size": 3, "stride": 3},
-            ],
+            "dim": [{"label": row_label, "size": n, "stride": m * n}, {"label": labels, "size": m, "stride": m}],
             "data_offset": 0,
         },
         "data": data.tolist(),
     }
+
+
+def stiffness_array(chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndarray) -> dict:
+    """Float64MultiArray of N sleepers x (chainage, stiffness, stddev), row-major."""
+    return table_array([chainage, stiffness, stddev], "sleeper", STIFFNESS_LABELS)
 
 
 ALERT_LABELS = "chainage_m,length_m,change,z"
@@ -31,18 +34,8 @@ ALERT_LABELS = "chainage_m,length_m,change,z"
 def alert_array(rows: list[list[float]]) -> dict:
     """Float64MultiArray of N alerts x (chainage_m, length_m, change, z), row-major (/tsma/alerts):
     a zone of the track map's sleepers this pass finds changed (inference/map_prior.py)."""
-    n = len(rows)
-    data = np.asarray(rows, dtype=float).ravel() if n else np.zeros(0)
-    return {
-        "layout": {
-            "dim": [
-                {"label": "alert", "size": n, "stride": 4 * n},
-                {"label": ALERT_LABELS, "size": 4, "stride": 4},
-            ],
-            "data_offset": 0,
-        },
-        "data": data.tolist(),
-    }
+    cols = np.asarray(rows, dtype=float).reshape(-1, 4).T
+    return table_array(list(cols), "alert", ALERT_LABELS)
 
 
 GEOMETRY_TRUTH_LABELS = "chainage_m,level_m"
@@ -52,15 +45,7 @@ GEOMETRY_LABELS = "chainage_m,level_m,stddev_m"
 def point_array(columns: list[np.ndarray], labels: str) -> dict:
     """Float64MultiArray of N points x len(columns), row-major: dim[0] 'point', dim[1] the labels
     (/tsma/true_geometry, /tsma/geometry)."""
-    n, m = int(len(columns[0])), len(columns)
-    data = np.column_stack(columns).astype(float).ravel() if n else np.zeros(0)
-    return {
-        "layout": {
-            "dim": [{"label": "point", "size": n, "stride": m * n}, {"label": labels, "size": m, "stride": m}],
-            "data_offset": 0,
-        },
-        "data": data.tolist(),
-    }
+    return table_array(columns, "point", labels)
 
 
 def parse_stiffness_array(layout_dims: list, data: np.ndarray) -> np.ndarray:
