@@ -85,8 +85,9 @@ def test_a_measured_load_is_kept_with_the_pass(track, tmp_path):
 
 def test_a_windowed_column_is_the_whole_runs_derivative(two_passes):
     """Each column of the Jacobian runs only from the checkpoint before its parameter is felt, on a
-    beam of its own, with the vehicle's free response as its tail: it must equal the derivative of
-    the whole run on the whole beam (an independent, brute-force solve)."""
+    beam of its own, with the vehicle's free response as its tail, carried from the next handover
+    point on as one state chain (sensitivity.Chain): it must equal the derivative of the whole run
+    on the whole beam (an independent, brute-force solve)."""
     work, db = two_passes
     store = MapStore(db)
     rec = store.passes("line-9")[0]
@@ -104,7 +105,8 @@ def test_a_windowed_column_is_the_whole_runs_derivative(two_passes):
     seg = joint.segments(pd)[0]
     sm = joint._segment_model(pd, seg, fr, nu, cfg, pd.noise_sd)
     k, level = joint._beam_k(sm, fr, lnk), joint._beam_level(sm, fr, r)
-    J, gidx, _, _ = joint._segment_jacobian(pd, seg, 0, fr, lnk, r, nu, cfg, sm, k, level, pd.noise_sd)
+    J, gidx, _, _, chain = joint._segment_jacobian(pd, seg, 0, fr, lnk, r, nu, cfg, sm, k, level, pd.noise_sd)
+    J = chain.expand(J, sm.w)  # the tails carried along the vehicle's state chain
     lin = joint._lin(joint._loaded(cfg, nu.load))
     st0 = joint._start(k, sm, lin, level, nu.modes[0])
     base = simulation.simulate_batch(k[None], sm.x, lin, st0, level)[0][0]
@@ -120,6 +122,54 @@ def test_a_windowed_column_is_the_whole_runs_derivative(two_passes):
         whole = (simulation.simulate_batch(K[None], sm.x, lin, st, (level[0], Y))[0][0] - base) / h * sm.w
         col = J[:, gidx.index(gi)]
         assert np.linalg.norm(col - whole) <= 0.01 * np.linalg.norm(whole), gi
+
+
+def test_the_banded_normal_equations_are_the_dense_ones(two_passes):
+    """A pass's normal equations as the map's sparse solve keeps them (its columns' tails handed to
+    a state chain, banded along the track, the pass's own unknowns a border), with its own
+    unknowns eliminated, against those of its dense Jacobian (every tail to the run's end)."""
+    work, db = two_passes
+    store = MapStore(db)
+    pd = passdata.PassData.from_blob(store.pass_data(store.passes("line-9")[0].id))
+    store.close()
+    cfg = joint.pass_config(pd)
+    nu = joint.Nuisance(load=math.log(1 + LOADS[0]))
+    from tsma_ros.trackmap.solve import frame_for
+
+    fr = frame_for([pd], [nu], cfg.track.sleeper_offset, cfg.track.sleeper_spacing)
+    lnk = np.full(fr.n_s, math.log(60e6))
+    r = 1e-3 * np.sin(2 * np.pi * fr.node_chainage() / 5.0)
+    res = joint.evaluate(pd, fr, lnk, r, nu, float(pd.noise_sd), True)
+    assert res.band.shape[0] < 0.7 * res.band.shape[1]  # banded, not dense
+    H, g, *_ = res.reduced(0.0)
+    cfg_l = joint._loaded(cfg, nu.load)
+    seg = joint.segments(pd)[0]
+    sm = joint._segment_model(pd, seg, fr, nu, cfg_l, float(pd.noise_sd))
+    k, level = joint._beam_k(sm, fr, lnk), joint._beam_level(sm, fr, r)
+    saved = joint.HANDOVER_M
+    joint.HANDOVER_M = None  # every tail to the run's end
+    try:
+        J, gidx, Jl, _, chain = joint._segment_jacobian(pd, seg, 0, fr, lnk, r, nu, cfg, sm, k, level,
+                                                        float(pd.noise_sd))
+    finally:
+        joint.HANDOVER_M = saved
+    assert chain is None and len(joint.segments(pd)) == 1
+    acc, _ = simulation.simulate_batch(k[None], sm.x, cfg_l, joint._start(k, sm, cfg_l, level, nu.modes[0]), level)
+    e = sm.w * (acc[0] - sm.target)
+    prec, mean = joint._local_prior(nu, cfg_l)
+    F = len(gidx)
+    Ja = np.hstack([J, Jl])
+    Hd, gd = Ja.T @ Ja, Ja.T @ e
+    Hd[F:, F:] += np.diag(prec)
+    gd[F:] += prec * (nu.vector() - mean)
+    Href = Hd[:F, :F] - Hd[:F, F:] @ np.linalg.solve(Hd[F:, F:], Hd[F:, :F])
+    gref = gd[:F] - Hd[:F, F:] @ np.linalg.solve(Hd[F:, F:], gd[F:])
+    o = np.argsort(gidx)
+    assert np.array_equal(np.asarray(gidx)[o], res.idx)
+    Href, gref = Href[np.ix_(o, o)], gref[o]
+    assert np.abs(H - Href).max() <= 3e-3 * np.abs(Href).max()
+    assert np.abs(g - gref).max() <= 3e-3 * np.abs(gref).max()
+    np.testing.assert_allclose(np.diag(H), np.diag(Href), rtol=0.03)  # a column to 1 %: its square to 2
 
 
 def test_two_loads_tell_the_support_from_the_rail(two_passes, track, capsys):

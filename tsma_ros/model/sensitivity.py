@@ -89,11 +89,40 @@ def free_response(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
     return (free[1:] - free[:1]) / unit[:, None], np.array([m[0] for m in modes]), np.array([m[1] for m in modes])
 
 
+def free_chain(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
+               level: tuple[np.ndarray, np.ndarray] | None, n_ck: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """free_response over x, and its state (the vehicle's DOFs, displacement and velocity) after
+    each n_ck samples: Phi^m (nd, nd), m = 0.. (the state's own transition, on a settled track)."""
+    nv = simulation.vehicle_dofs(cfg.vehicle)
+    modes = tuple((row, dof) for dof in range(nv) for row in (0, 1))
+    unit = np.array([1e-5 if row == 0 else 1e-4 for row, _ in modes])
+    rows = np.array([m[0] for m in modes])
+    dofs = np.array([m[1] for m in modes])
+    st = [np.array(st0, dtype=float, copy=True)]
+    for u, (row, dof) in zip(unit, modes, strict=True):
+        s_ = np.array(st0, dtype=float, copy=True)
+        s_[row, dof] += u
+        st.append(s_)
+    S = np.stack(st)
+    K = np.repeat(k[None, :], S.shape[0], axis=0)
+    T = x.size - 1
+    acc = np.zeros((S.shape[0], T))
+    powers = [np.eye(len(modes))]
+    for a in range(0, T, n_ck):
+        b = min(a + n_ck, T)
+        out, S = simulation.simulate_batch(K, x[a : b + 1], cfg, S, level)
+        acc[:, a:b] = out
+        if b - a == n_ck:
+            powers.append(((S[1:, rows, dofs] - S[:1, rows, dofs]) / unit[:, None]).T)
+    return (acc[1:] - acc[:1]) / unit[:, None], rows, dofs, powers
+
+
 def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
              level: tuple[np.ndarray, np.ndarray] | None, params: list[Local], steps: dict[str, float],
              start: Callable[[np.ndarray, np.ndarray | None], np.ndarray] | None = None,
-             base: tuple[np.ndarray, dict[int, np.ndarray], int] | None = None
-             ) -> tuple[np.ndarray, np.ndarray, int]:
+             base: tuple[np.ndarray, dict[int, np.ndarray], int] | None = None,
+             handover_m: float | None = None) -> tuple:
     """The acceleration (T,) of profile k from state st0 over positions x[0..T] on ``level``
     (points, heights; None: smooth, and no "r" parameters), and its derivatives (T, len(params))
     in each parameter, by finite differences of ``steps[kind]``; and the simulations run.
@@ -101,7 +130,12 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
     ``start(K, Y)`` is the state a column's candidate starts from when it starts at the run's first
     sample (a static start depends on the parameter); None: st0 for every one (a carried state).
     ``base`` is a base run already made (acc, the states at its checkpoints, their spacing in
-    samples), from ``checkpoints``."""
+    samples), from ``checkpoints``.
+
+    ``handover_m``: each column's tail runs only to the next of the points every ``handover_m``
+    of travel, where its vehicle state is handed over to a chain (``Chain``, returned fourth): the
+    tails of every column continue from there as one state carried along the run. The normal
+    equations then stay banded along the track (the map's sparse solve, trackmap/joint.py)."""
     T = x.size - 1
     sims = 0
     Ls = cfg.track.sleeper_spacing
@@ -126,6 +160,10 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
     for c, p in enumerate(params):
         groups.setdefault(start_index(p.first), []).append(c)
     free = rows_t = dofs_t = None
+    chain = None
+    if handover_m is not None:
+        n_z = max(int(round(handover_m / CHECKPOINT_M)), 1) * n_ck
+        chain = Chain(n_z, [])
     n_b = k.size
     ix, iy = level if level is not None else (np.zeros(0), np.zeros(0))
     for a, cs in sorted(groups.items()):
@@ -163,15 +201,73 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
         sims += P
         tail = b < T and ref_state is not None
         if tail and free is None:
-            free, rows_t, dofs_t = free_response(k, x, cfg, st0, level)
+            if chain is None:
+                free, rows_t, dofs_t = free_response(k, x, cfg, st0, level)
+            else:
+                free, rows_t, dofs_t, chain.powers = free_chain(k, x[: min(chain.spacing, T) + 1], cfg, st0, level,
+                                                                n_ck)
+                chain.f = free
             sims += free.shape[0] + 1
         for j, c in enumerate(cs):
             step = steps[params[c].kind]
             J[a:b, c] = (acc[j] - ref) / step
             if tail:
                 du = (fin[j, rows_t, dofs_t] - ref_state[rows_t, dofs_t]) / step
-                J[b:, c] = du @ free[:, : T - b]
+                if chain is None:
+                    J[b:, c] = du @ free[:, : T - b]
+                    continue
+                h = -(-b // chain.spacing) * chain.spacing  # the next handover point
+                if h >= T:
+                    J[b:, c] = du @ free[:, : T - b]
+                    continue
+                J[b:h, c] = du @ free[:, : h - b]
+                chain.handovers.append((c, h // chain.spacing, chain.power((h - b) // n_ck) @ du))
+    if chain is not None:
+        chain.T = T
+        return acc0, J, sims, chain
     return acc0, J, sims
+
+
+@dataclass
+class Chain:
+    """The columns' tails as one vehicle state carried along the run: z_i at the handover points
+    i * spacing (samples), z_i = Phi z_(i-1) + the state differences of the columns handed over at
+    i (per unit of their parameter), and the acceleration over the samples from point i to the
+    next is z_i applied to f (nd, spacing). A linear chain: in the normal equations it is a banded
+    block beside the parameters it came from, where the tails themselves coupled every parameter
+    with every later one."""
+
+    spacing: int  # samples between handover points
+    handovers: list  # (column, point index, state difference (nd,))
+    f: np.ndarray | None = None  # (nd, spacing) the free response from a unit of each state
+    powers: list | None = None  # Phi^m over m checkpoints, m = 0..spacing / checkpoint
+    T: int = 0
+
+    def power(self, m: int) -> np.ndarray:
+        return self.powers[m]
+
+    @property
+    def phi(self) -> np.ndarray:
+        return self.powers[-1]
+
+    @property
+    def points(self) -> int:
+        """The handover points 0..points-1 cover the run (point 0, its start, gets none)."""
+        return -(-self.T // self.spacing)
+
+    def expand(self, J: np.ndarray, weight: np.ndarray | float = 1.0) -> np.ndarray:
+        """The columns with their tails carried along the chain: the dense Jacobian it stands for
+        (J's rows weighted by ``weight``)."""
+        out = J.copy()
+        wt = np.broadcast_to(np.asarray(weight, dtype=float), (self.T,))
+        sp, T = self.spacing, self.T
+        for c, i, du in self.handovers:
+            z = du
+            for p in range(i, self.points):
+                t = np.arange(p * sp, min((p + 1) * sp, T))
+                out[t, c] += wt[t] * (z @ self.f[:, t - p * sp])
+                z = self.phi @ z
+        return out
 
 
 def checkpoints(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,

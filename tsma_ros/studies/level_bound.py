@@ -22,7 +22,7 @@ import numpy as np
 
 from ..config import make_config
 from ..model.irregularity import D1_M
-from ..trackmap import bound, joint
+from ..trackmap import bound
 
 SPEEDS = (120.0, 100.0, 140.0, 116.0, 124.0, 108.0)
 LOADS = (0.10, -0.08, 0.30, 0.05, 0.20, -0.02)
@@ -51,13 +51,12 @@ def band_operator(n: int, step: float, band_m: tuple[float, float] = D1_M) -> np
 
 def compute() -> list[Row]:
     lp = bound.linearised_passes(make_config(), SPEEDS, LOADS, X0, X1, SIGMA, Q)
-    frame, prior, F, w, V = lp.frame, lp.prior, lp.info, lp.level_w, lp.level_V
+    frame, prior, F, prior_rr = lp.frame, lp.prior, lp.info, lp.level_cov
     B = band_operator(frame.n_m, frame.step)
     c = frame.node_chainage()
     inner = (c >= X0 + INNER_M) & (c <= X1 - INNER_M)
     Bi = B[inner]
     ns = frame.n_s
-    prior_rr = (V * (Q * w + joint.NUGGET_M**2)[None, :]) @ V.T
     truth_var = float(np.trace(Bi @ prior_rr @ Bi.T))
     rows = []
     for n in (1, 2, 4, 6):

@@ -87,8 +87,7 @@ class Linearised:
     r: np.ndarray
     prior: np.ndarray
     info: list[np.ndarray]
-    level_w: np.ndarray  # the level prior's eigenvalues at unit amplitude (joint.level_prior)
-    level_V: np.ndarray
+    level_cov: np.ndarray  # the level's prior covariance at amplitude^2 q (joint.level_precision's inverse)
 
 
 def linearised_passes(cfg: Config, speeds_kmh: tuple[float, ...], loads: tuple[float, ...], x0: float, x1: float,
@@ -108,8 +107,13 @@ def linearised_passes(cfg: Config, speeds_kmh: tuple[float, ...], loads: tuple[f
 
     frame = frame_for(passes, nus, cfg.track.sleeper_offset, cfg.track.sleeper_spacing)
     lnk = np.full(frame.n_s, math.log(cfg.ce.D_mean))
-    w, V = joint.level_prior(frame, q)
-    r = V @ (np.sqrt(q * w) * np.random.default_rng(seed).standard_normal(w.size))
-    prior, _, _ = joint.prior_system(frame, lnk, r, q, w, V, cfg.ce.D_mean)
+    from ..inference.level_prior import dense
+
+    Q = dense(joint.level_precision(frame)) / q
+    cov = np.linalg.inv(Q)
+    r = np.linalg.cholesky(cov) @ np.random.default_rng(seed).standard_normal(frame.n_m)
+    prior = np.zeros((frame.size, frame.size))
+    prior[np.arange(frame.n_s), np.arange(frame.n_s)] = 1.0 / joint.LNK_PRIOR**2
+    prior[frame.n_s :, frame.n_s :] = Q
     info = [pass_information(pd, frame, lnk, r, nu, sigma) for pd, nu in zip(passes, nus, strict=True)]
-    return Linearised(frame, lnk, r, prior, info, w, V)
+    return Linearised(frame, lnk, r, prior, info, cov)

@@ -11,23 +11,30 @@ The unknowns, in the track's frame (sleeper s at ``sleeper_offset + s Ls``, leve
 
 - shared: ln k of every sleeper any pass's model touches, and the rail top's unloaded level r at
   every node any wheelset crosses (positive down), with priors ln k ~ N(ln ce.D_mean,
-  LNK_PRIOR^2) and r ~ N(0, q C0 + eps I), C0 the German spectrum's covariance at unit amplitude
-  (inference/irregularity.prior_covariance), q its amplitude^2 read by EM from the posterior;
+  LNK_PRIOR^2) and r ~ N(0, q Q0^-1), Q0 the German spectrum's precision at unit amplitude, banded
+  (inference/level_prior.py), q its amplitude^2 read by EM from the posterior;
 - per pass: its chainage offset and scale against the track frame (``c = x + o + (s - 1)(x -
   x_ref)``), its carriage load (ln of the factor on ``vehicle.mc``: a measured load is its prior),
   and per segment its vehicle's start state (the start-state modes of inference/initial_state).
 
 Gauss-Newton with Levenberg damping on the data of every pass (trackmap/solve.py), re-linearised
 at every iterate. A pass's normal equations are computed where the pass lies (``evaluate``: a
-dask task per pass); the client eliminates the pass's own unknowns (a Schur complement,
-``PassResult.reduced``) and sums. The residuals are the inference model's; the Jacobian is its
+dask task per pass), banded along the track with the pass's own unknowns as a border; the client
+sums them into one banded system with a border (``Assembly``, trackmap/banded.py): memory and
+work linear in the track's length, where the dense system grew with its square and cube. The
+residuals are the inference model's; the Jacobian is its
 one-step linearisation model's, by finite differences, each column run only from the checkpoint
 before the wheel first feels its parameter until DECAY_M after the wheels have left it, on a beam
 of the rail near the wheels, and continued as the vehicle's free response from its state there
 (model/sensitivity.py, which the train's phase solvers share):
 a column costs about 10 m of simulation on a 20 m beam instead of the pass on its whole beam. The
 response is exactly linear in r (the contact is a linear spring), and each level column is the
-response to one node's hat.
+response to one node's hat. A column's tail, the vehicle's free response after its horizon, lasts
+the whole segment (the carriage's bounce, 2 % damped, for seconds): it would couple every
+parameter with every later one. So it is handed over, at the next of the points every HANDOVER_M,
+to one chain of vehicle states carried along the segment (sensitivity.Chain, the state's
+transition between points, the free response from each): auxiliary unknowns of the linearisation,
+banded, held to their transitions by rows CHAIN_WEIGHT times what they do to the data.
 
 A pass is cut into segments of at most SEGMENT_M of data, each simulated on its own beam from
 LEAD_M before its first sample (the lead-in's data are the segment before's), so a pass costs in
@@ -52,7 +59,6 @@ LEAD_M = 6.0  # m simulated before a segment's first datum (the bogie's memory o
 BEHIND_SLEEPERS = 6  # beam sleepers behind the rearmost wheelset at a segment's start
 AHEAD_SLEEPERS = 12  # ... and ahead of the leading one at its end (END_M of issue 25: free end 6 m off)
 LNK_PRIOR = 20.0 / 60.0  # the paper's ce.D_std over ce.D_mean, per sleeper (ln k)
-NUGGET_M = 2e-6  # m: the level's variance floor at every node (keeps the prior's precision finite)
 LOAD_PRIOR_SD = 0.15  # ln: a carriage's load not measured (empty to crush load is -10..+40 %)
 OFFSET_PRIOR_SD = 2.0  # m: an odometer's offset against the track
 SCALE_PRIOR_SD = 3e-3  # an odometer's scale error
@@ -61,6 +67,10 @@ H_LEVEL = 1e-4  # m of level (the response is linear: any step is exact but for 
 H_LOAD = 1e-2  # ln of the load,
 H_OFFSET = 2e-3  # m of offset,
 H_SCALE = 2e-4  # of scale
+HANDOVER_M = 4.0  # m between the points where the columns' tails are handed to one chain (sensitivity.Chain)
+# how hard the chain holds: its rows weigh a state's disagreement CHAIN_WEIGHT times what that state
+# does to the data over one handover interval (so the chain is the tails to 1e-6 of their cost)
+CHAIN_WEIGHT = 1e3
 
 
 @dataclass
@@ -234,33 +244,73 @@ def _start(k: np.ndarray, sm: _Seg, cfg: Config, level: tuple, delta: np.ndarray
     return initial_state.perturbed(st, delta, modes_of(cfg))
 
 
+# the order of the banded unknowns along the track (trackmap/banded.py): by chainage, then kind
+# (a sleeper and the level node at it share a chainage), then index; the client orders every
+# pass's unknowns with the shared ones by the same keys, so a pass's band is a part of the whole's
+RANK_SLEEPER, RANK_NODE, RANK_CHAIN = 0, 1, 2
+N_GLOBAL = 3  # a pass's unknowns over its whole length (the border): load, offset, scale
+
+
+def band_order(keys: np.ndarray, ranks: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    return np.lexsort((idx, ranks, keys))
+
+
 @dataclass
 class PassResult:
-    """One pass's contribution: its misfit, and (``jacobian``) its normal equations."""
+    """One pass's contribution: its misfit, and (``jacobian``) its normal equations.
+
+    The normal equations are over the pass's local unknowns u: the shared ones its data touch
+    (``idx``, global shared indices) and its segments' chain states, in band order
+    (``band_order`` of ``keys``, ``ranks``, ``uidx``), then its border unknowns:
+    H = [[A (lower band ``band``), B], [B^T, D]], gradient (g_u, g_b); the border is the pass's load,
+    offset and scale and its segments' start-state modes (Nuisance.vector's order)."""
 
     cost: float  # sum of squared weighted residuals
     n: int  # weighted samples
     rss_units: float  # sum of squared residuals over the noise floor's variance (for the pass's nu)
-    idx: np.ndarray | None = None  # (F,) global indices of the footprint
+    idx: np.ndarray | None = None  # (F,) global shared indices of the footprint
     local_cost: float = 0.0  # the locals' prior term
     simulations: int = 0
-    blocks: tuple | None = None  # (H_gg, H_gl, H_ll, g_g, g_l) before the locals are eliminated
+    keys: np.ndarray | None = None  # (n_u,) chainage key of each local unknown, in band order
+    ranks: np.ndarray | None = None
+    uidx: np.ndarray | None = None  # shared: global shared index; chain state: its index in the pass
+    band: np.ndarray | None = None  # (w + 1, n_u) lower band of A
+    border: tuple | None = None  # (B (n_u, nb), D (nb, nb), g_u (n_u,), g_b (nb,))
+    damp: np.ndarray | None = None  # (n_u,) the data's diagonal in the unknowns (0 for the chains' states)
+
+    @property
+    def n_shared(self) -> int:
+        return 0 if self.idx is None else int(self.idx.size)
+
+    def dense(self) -> tuple[np.ndarray, np.ndarray]:
+        """The full H and g over u then the border (small windows: the bound's)."""
+        from ..inference.level_prior import dense
+
+        B, D, gu, gb = self.border
+        A = dense(self.band)
+        return np.block([[A, B], [B.T, D]]), np.concatenate([gu, gb])
 
     def reduced(self, damping: float, hold: int = 0
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The normal equations with the pass's own unknowns eliminated, their block damped by
-        ``damping`` (Levenberg-Marquardt: a load or offset step is held back like any other), the
-        first ``hold`` of them (load, offset, scale) held where they are:
-        (H, g, B = H_ll^-1 H_lg, b = H_ll^-1 g_l, H_ll^-1)."""
-        Hgg, Hgl, Hll, gg, gl = self.blocks
+        """The normal equations in the shared footprint ``idx`` with the pass's own unknowns (its
+        modes and border) eliminated, their block damped by ``damping``, the first ``hold`` of
+        the border held: (H, g, B = H_ll^-1 H_lg, b = H_ll^-1 g_l, H_ll^-1), dense (the bound's
+        small windows; the solve itself keeps them banded)."""
+        H, g = self.dense()
+        nbp = self.border[1].shape[0]
+        shared = np.flatnonzero(self.ranks != RANK_CHAIN)
+        own = np.concatenate([np.flatnonzero(self.ranks == RANK_CHAIN), self.ranks.size + np.arange(nbp)])
+        # the footprint in idx's order
+        shared = shared[np.argsort(self.uidx[shared])]
+        Hgg, Hgl, Hll = H[np.ix_(shared, shared)], H[np.ix_(shared, own)], H[np.ix_(own, own)].copy()
         Hd = Hll + damping * np.diag(np.diag(Hll))
         if hold:
-            i = np.arange(hold)
-            Hd[i, i] += 1e12 * (np.diag(Hll)[:hold] + 1.0)
+            i = own.size - nbp + np.arange(hold)
+            Hd[i, i] += 1e12 * (np.diag(Hll)[i] + 1.0)
         Hll_inv = np.linalg.inv(Hd)
-        B = Hll_inv @ Hgl.T
-        b = Hll_inv @ gl
-        return Hgg - Hgl @ B, gg - Hgl @ b, B, b, Hll_inv
+        Bm = Hll_inv @ Hgl.T
+        b = Hll_inv @ g[own]
+        return Hgg - Hgl @ Bm, g[shared] - Hgl @ b, Bm, b, Hll_inv
 
 
 def _local_prior(nu: Nuisance, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -275,20 +325,25 @@ def _local_prior(nu: Nuisance, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     return np.array(prec), np.array(mean)
 
 
+def shared_keys(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+    """The shared unknowns' band keys (chainage) and ranks, in the shared vector's order."""
+    return (np.concatenate([frame.sleeper_chainage(), frame.node_chainage()]),
+            np.concatenate([np.full(frame.n_s, RANK_SLEEPER), np.full(frame.n_m, RANK_NODE)]))
+
+
 def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance, sigma: float,
              jacobian: bool = False) -> PassResult:
     """The pass's weighted misfit on the inference model at (lnk, r, nu); with ``jacobian`` its
-    normal equations in the global unknowns with its own eliminated."""
+    normal equations (PassResult), banded along the track with its border."""
     cfg0 = pass_config(pd)
     cfg = _loaded(cfg0, nu.load)
     segs = segments(pd)
     modes = modes_of(cfg)
+    nm = len(modes)
     if len(nu.modes) != len(segs):
-        nu.modes = [np.zeros(len(modes)) for _ in segs]
+        nu.modes = [np.zeros(nm) for _ in segs]
     cost, n, sims = 0.0, 0, 0
-    L = 3 + sum(m.size for m in nu.modes)
-    foot: dict[int, int] = {}
-    blocks = []  # (global indices, J_g (T, f), J_l (T, L), e (T,))
+    blocks = []  # (si, global shared indices, J_g (T, f), J_l (T, 3 + modes), e (T,), mode key)
     for si, seg in enumerate(segs):
         if seg.jb - seg.j0 < 2:
             continue
@@ -303,16 +358,10 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
         n += int(np.count_nonzero(sm.w))
         if not jacobian:
             continue
-        Jg, gidx, Jl_seg, s_sims = _segment_jacobian(pd, seg, si, frame, lnk, r, nu, cfg0, sm, k, level, sigma)
+        Jg, gidx, Jl_seg, s_sims, chain = _segment_jacobian(pd, seg, si, frame, lnk, r, nu, cfg0, sm, k, level,
+                                                             sigma)
         sims += s_sims
-        Jl = np.zeros((e.size, L))
-        Jl[:, :3] = Jl_seg[:, :3]
-        off = 3 + sum(m.size for m in nu.modes[:si])
-        Jl[:, off : off + len(modes)] = Jl_seg[:, 3:]
-        for gi in gidx:
-            if gi not in foot:
-                foot[gi] = len(foot)
-        blocks.append((gidx, Jg, Jl, e))
+        blocks.append((si, np.asarray(gidx, dtype=int), Jg, Jl_seg, e, chain, sm))
     rss_units = cost * sigma**2 / max(float(pd.noise_sd) ** 2, 1e-30)
     out = PassResult(cost, n, rss_units, simulations=sims)
     prec_l, mean_l = _local_prior(nu, cfg)
@@ -320,18 +369,112 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
     out.local_cost = float(np.sum(prec_l * dl**2))
     if not jacobian:
         return out
-    F = len(foot)
-    Hgg, Hgl, Hll = np.zeros((F, F)), np.zeros((F, L)), np.diag(prec_l)
-    gg, gl = np.zeros(F), prec_l * dl
-    for gidx, Jg, Jl, e in blocks:
-        p = np.array([foot[i] for i in gidx])
-        Hgg[np.ix_(p, p)] += Jg.T @ Jg
-        Hgl[p] += Jg.T @ Jl
-        Hll += Jl.T @ Jl
-        gg[p] += Jg.T @ e
-        gl += Jl.T @ e
-    out.idx = np.array(sorted(foot, key=foot.get), dtype=int)
-    out.blocks = (Hgg, Hgl, Hll, gg, gl)  # reduced where they are summed (PassResult.reduced)
+    return _normal_equations(out, blocks, frame, prec_l, dl, nm, len(segs))
+
+
+def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.ndarray, dl: np.ndarray, nm: int,
+                      n_segs: int) -> PassResult:
+    """The pass's normal equations from its segments' weighted Jacobians: the design matrix sparse
+    (a column is non-zero only where its parameter acts, its tail handed to the segment's chain),
+    the band over the shared unknowns and the chains' states, the border over the pass's own."""
+    from scipy import sparse
+
+    foot = np.unique(np.concatenate([b[1] for b in blocks])) if blocks else np.zeros(0, dtype=int)
+    sk, sr = shared_keys(frame)
+    # the chains' states: every segment's handover points 1.., nd each, at their chainage
+    z_keys, z_first = [], []
+    nz = 0
+    for _, _, _, _, _, ch, sm in blocks:
+        nd = ch.f.shape[0] if ch is not None and ch.f is not None else 0
+        pts = np.arange(1, ch.points) if nd else np.zeros(0, dtype=int)
+        z_first.append((nz, nd))
+        for i in pts:
+            z_keys += [float(sm.xt[i * ch.spacing])] * nd
+        nz += pts.size * nd
+    n_sh = foot.size
+    n_u = n_sh + nz
+    nbp = N_GLOBAL + n_segs * nm
+    keys = np.concatenate([sk[foot], np.array(z_keys)])
+    ranks = np.concatenate([sr[foot], np.full(nz, RANK_CHAIN)])
+    uidx = np.concatenate([foot, np.arange(nz)])
+    col_of = {g: i for i, g in enumerate(foot.tolist())}
+    H = sparse.csr_matrix((n_u + nbp, n_u + nbp))
+    g = np.zeros(n_u + nbp)
+    damp = np.zeros(n_u)  # the data's own diagonal, for Levenberg's scaling (the chain rows left out)
+    for (si, gidx, Jg, Jl, e, ch, sm), (z0, nd) in zip(blocks, z_first, strict=True):
+        T = e.size
+        rows, cols, vals = [], [], []
+        # the parameters' own part
+        r_, c_ = np.nonzero(Jg)
+        rows.append(r_)
+        cols.append(np.array([col_of[i] for i in gidx.tolist()], dtype=int)[c_])
+        vals.append(Jg[r_, c_])
+        np.add.at(damp, cols[-1], vals[-1] ** 2)
+        # the border: load, offset, scale, then this segment's modes
+        bc = np.concatenate([np.arange(N_GLOBAL), N_GLOBAL + si * nm + np.arange(nm)])
+        rr = np.repeat(np.arange(T), bc.size)
+        rows.append(rr)
+        cols.append(n_u + np.tile(bc, T))
+        vals.append(Jl.ravel())
+        n_rows = T
+        if nd:
+            # the chain's states act on the data from their point to the next (the weighted free
+            # response), and are held to their transition and handovers by rows of their own
+            sp = ch.spacing
+            wt = sm.w
+            for i in range(1, ch.points):
+                t = np.arange(i * sp, min((i + 1) * sp, T))
+                zc = n_sh + z0 + (i - 1) * nd + np.arange(nd)
+                rows.append(np.repeat(t, nd))
+                cols.append(np.tile(zc, t.size))
+                vals.append((wt[t, None] * ch.f[:, t - i * sp].T).ravel())
+            scale = CHAIN_WEIGHT * np.sqrt(np.sum((np.median(wt) * ch.f) ** 2, axis=1))
+            phi = ch.phi
+            for i in range(1, ch.points):
+                zc = n_sh + z0 + (i - 1) * nd + np.arange(nd)
+                rr = n_rows + np.arange(nd)
+                rows.append(rr)
+                cols.append(zc)
+                vals.append(scale)
+                if i > 1:
+                    zp = zc - nd
+                    rows.append(np.repeat(rr, nd))
+                    cols.append(np.tile(zp, nd))
+                    vals.append((-scale[:, None] * phi).ravel())
+                n_rows += nd
+            by_point: dict[int, list] = {}
+            for c, i, du in ch.handovers:
+                by_point.setdefault(i, []).append((c, du))
+            for i, items in by_point.items():
+                rr = T + (i - 1) * nd + np.arange(nd)
+                for c, du in items:
+                    rows.append(rr)
+                    cols.append(np.full(nd, col_of[int(gidx[c])]))
+                    vals.append(-scale * du)
+        Dm = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                               shape=(n_rows, n_u + nbp))
+        H = H + (Dm.T @ Dm).tocsr()
+        g[: n_u + nbp] += Dm.T @ np.concatenate([e, np.zeros(n_rows - T)])
+    # the pass's own unknowns' prior
+    Hb = H[n_u:, n_u:].toarray() + np.diag(prec_l)
+    g[n_u:] += prec_l * dl
+    order = band_order(keys, ranks, uidx)
+    pos = np.empty(n_u, dtype=int)
+    pos[order] = np.arange(n_u)
+    A = H[:n_u, :n_u].tocoo()
+    pi, pj = pos[A.row], pos[A.col]
+    low = pi >= pj
+    wbw = int(np.max(pi[low] - pj[low])) if np.any(low) else 0
+    ab = np.zeros((wbw + 1, n_u))
+    np.add.at(ab, (pi[low] - pj[low], pj[low]), A.data[low])
+    B = np.zeros((n_u, nbp))
+    B[pos] = H[:n_u, n_u:].toarray()
+    gu = np.zeros(n_u)
+    gu[pos] = g[:n_u]
+    out.damp = np.zeros(n_u)
+    out.damp[pos] = damp
+    out.idx, out.keys, out.ranks, out.uidx = foot, keys[order], ranks[order], uidx[order]
+    out.band, out.border = ab, (B, Hb, gu, g[n_u:])
     return out
 
 
@@ -368,7 +511,10 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
     def start(K: np.ndarray, Y: np.ndarray) -> np.ndarray:
         return _start(K, sm, lin, (level[0], Y), delta)
 
-    base, J, sims = sensitivity.jacobian(k, sm.x, lin, st0, level, params, {"k": H_LNK, "r": H_LEVEL}, start)
+    out = sensitivity.jacobian(k, sm.x, lin, st0, level, params, {"k": H_LNK, "r": H_LEVEL}, start,
+                               handover_m=HANDOVER_M)
+    base, J, sims = out[:3]
+    chain = out[3] if len(out) > 3 else None
     # the locals: load, offset, scale and the start-state modes, over the whole segment
     Jl = np.zeros((T, 3 + len(modes)))
     lin_l = _lin(_loaded(cfg0, nu.load + H_LOAD))
@@ -392,44 +538,153 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
     sims += len(modes) + 1
     Jl[:, 3:] = G
     w = sm.w[:, None]
-    return J * w, gidx, Jl * w, sims
+    return J * w, gidx, Jl * w, sims, chain
 
 
 # -- the client's side: sum, solve, iterate ---------------------------------------------------
 
 
-def level_prior(frame: Frame, q: float, spectrum: str = "low") -> tuple[np.ndarray, np.ndarray]:
-    """The level's prior covariance's eigen-decomposition at unit amplitude: (w, V)."""
-    from ..inference.irregularity import PRIOR_BAND_M, prior_covariance
+def level_precision(frame: Frame, spectrum: str = "low") -> np.ndarray:
+    """The level's prior precision at unit amplitude, banded (inference/level_prior.py)."""
+    from ..inference.level_prior import precision_band
 
-    C0 = prior_covariance(frame.n_m, frame.step, spectrum, PRIOR_BAND_M)
-    w, V = np.linalg.eigh(C0)
-    return np.maximum(w, 0.0), V
+    return precision_band(frame.n_m, frame.step, spectrum)
 
 
-def prior_system(frame: Frame, lnk: np.ndarray, r: np.ndarray, q: float, w: np.ndarray, V: np.ndarray,
-                 k_mean: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """The shared unknowns' prior: precision (n, n), gradient at (lnk, r), and its cost."""
-    n = frame.size
-    Pm = np.zeros((n, n))
-    ns = frame.n_s
-    Pm[np.arange(ns), np.arange(ns)] = 1.0 / LNK_PRIOR**2
-    lam = 1.0 / (q * w + NUGGET_M**2)
-    Pr = (V * lam[None, :]) @ V.T
-    Pm[ns:, ns:] = Pr
-    d = np.concatenate([lnk - math.log(k_mean), r])
-    grad = Pm @ d
-    return Pm, grad, float(d @ grad)
+def prior_terms(frame: Frame, lnk: np.ndarray, r: np.ndarray, q: float, Q0: np.ndarray,
+                k_mean: float) -> tuple[np.ndarray, float]:
+    """The shared unknowns' prior: its gradient at (lnk, r) and its cost (ln k ~ N(ln k_mean,
+    LNK_PRIOR^2) per sleeper; r ~ N(0, q Q0^-1))."""
+    dk = lnk - math.log(k_mean)
+    Qr = _band_matvec(Q0, r) / q
+    return np.concatenate([dk / LNK_PRIOR**2, Qr]), float(dk @ dk) / LNK_PRIOR**2 + float(r @ Qr)
 
 
-def em_amplitude(frame: Frame, r_mean: np.ndarray, cov_rr: np.ndarray, q: float, w: np.ndarray,
-                 V: np.ndarray) -> float:
-    """The level's amplitude^2 by one EM step: the posterior's second moment in the prior's
-    significant eigen-directions, over their unit-amplitude variances."""
-    use = q * w > 100.0 * NUGGET_M**2
-    if not np.any(use):
-        return q
-    Vu = V[:, use]
-    a = Vu.T @ r_mean
-    c = np.einsum("ij,jk,ki->i", Vu.T, cov_rr, Vu)
-    return float(np.mean((a**2 + c) / w[use]))
+def _band_matvec(Q: np.ndarray, x: np.ndarray) -> np.ndarray:
+    out = Q[0] * x
+    n = x.size
+    for k in range(1, Q.shape[0]):
+        out[k:] += Q[k, : n - k] * x[: n - k]
+        out[: n - k] += Q[k, : n - k] * x[k:]
+    return out
+
+
+class Assembly:
+    """The passes' normal equations and the shared prior summed on the client, banded along the
+    track with each pass's own unknowns as the border (trackmap/banded.py).
+
+    The band's unknowns: the shared ones (ln k per sleeper, the level per node) and every pass's
+    chain states, ordered by chainage (PassResult's keys); the border: each pass's load, offset,
+    scale and its segments' start-state modes."""
+
+    def __init__(self, frame: Frame, lin: list[PassResult], lnk: np.ndarray, r: np.ndarray, q: float,
+                 Q0: np.ndarray, k_mean: float) -> None:
+        self.frame = frame
+        n_sh = frame.size
+        sk, sr = shared_keys(frame)
+        self.z_off, keys, ranks, idx, owner = [], [sk], [sr], [np.arange(n_sh)], [np.full(n_sh, -1)]
+        off = n_sh
+        for p, x in enumerate(lin):
+            m = x.ranks == RANK_CHAIN
+            nz = int(np.count_nonzero(m))
+            zk = np.zeros(nz)
+            zk[x.uidx[m]] = x.keys[m]
+            self.z_off.append(off)
+            keys.append(zk)
+            ranks.append(np.full(nz, RANK_CHAIN))
+            idx.append(np.arange(nz))
+            owner.append(np.full(nz, p))
+            off += nz
+        order = np.lexsort((np.concatenate(idx), np.concatenate(owner), np.concatenate(ranks), np.concatenate(keys)))
+        self.n = off
+        self.pos = np.empty(off, dtype=int)
+        self.pos[order] = np.arange(off)
+        # each pass's border: load, offset, scale, then its segments' start-state modes
+        sizes = [x.border[1].shape[0] for x in lin]
+        self.b_off = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        self.nb = int(self.b_off[-1])
+        # each pass's local positions in the whole band
+        self.local = []
+        for p, x in enumerate(lin):
+            m = x.ranks == RANK_CHAIN
+            g = np.where(m, self.z_off[p] + x.uidx, x.uidx)
+            self.local.append(self.pos[g])
+        nodes = self.pos[frame.n_s + np.arange(frame.n_m)]
+        w = max([int(np.max(nodes[k:] - nodes[: nodes.size - k])) for k in range(1, Q0.shape[0])] + [0])
+        for x, G in zip(lin, self.local, strict=True):
+            for k in range(1, x.band.shape[0]):
+                if G.size > k:
+                    w = max(w, int(np.max(G[k:] - G[: G.size - k])))
+        ab = np.zeros((w + 1, self.n))
+        B, D = np.zeros((self.n, self.nb)), np.zeros((self.nb, self.nb))
+        ga, gb = np.zeros(self.n), np.zeros(self.nb)
+        dd = np.zeros(self.n)
+        for p, (x, G) in enumerate(zip(lin, self.local, strict=True)):
+            for k in range(x.band.shape[0]):
+                j = np.arange(G.size - k)
+                np.add.at(ab, (G[j + k] - G[j], G[j]), x.band[k, : G.size - k])
+            Bp, Dp, gu, gbp = x.border
+            sl = slice(self.b_off[p], self.b_off[p + 1])
+            B[G, sl] += Bp
+            D[sl, sl] += Dp
+            np.add.at(ga, G, gu)
+            gb[sl] += gbp
+            np.add.at(dd, G, x.damp)
+        # the shared prior
+        ns = frame.n_s
+        ab[0, self.pos[:ns]] += 1.0 / LNK_PRIOR**2
+        dd[self.pos[:ns]] += 1.0 / LNK_PRIOR**2
+        dd[nodes] += Q0[0] / q
+        for k in range(Q0.shape[0]):
+            a_, b_ = nodes[k:], nodes[: nodes.size - k]
+            np.add.at(ab, (a_ - b_, b_), Q0[k, : nodes.size - k] / q)
+        gp, self.prior_cost = prior_terms(frame, lnk, r, q, Q0, k_mean)
+        ga[self.pos[:n_sh]] += gp
+        self.ab, self.B, self.D, self.ga, self.gb = ab, B, D, ga, gb
+        self.Q0, self.nodes, self.dd = Q0, nodes, dd
+
+    def factor(self, damping: float = 0.0, hold_sleepers: bool = False, hold_border: bool = False):
+        from .banded import Bordered
+
+        ab, D = self.ab.copy(), self.D.copy()
+        # Levenberg's damping, scaled by the data's and the prior's own diagonal: not the system's,
+        # in which the chains' rows (CHAIN_WEIGHT^2 harder than the data) weigh on every parameter
+        # with a tail, and not on the chains' states, auxiliaries of the linearisation (damped so,
+        # the tails were held back and the steps came out short)
+        ab[0] += damping * self.dd
+        D[np.diag_indices_from(D)] += damping * np.diag(self.D)
+        if hold_sleepers:
+            i = self.pos[: self.frame.n_s]
+            ab[0, i] += 1e12 * (self.ab[0, i] + 1.0)
+        if hold_border:  # each pass's load, offset and scale (its modes stay free)
+            i = np.concatenate([self.b_off[p] + np.arange(N_GLOBAL) for p in range(self.b_off.size - 1)])
+            D[i, i] += 1e12 * (np.diag(self.D)[i] + 1.0)
+        return Bordered(ab, self.B, D)
+
+    def step(self, fac) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The Gauss-Newton step: the shared unknowns' (frame.size,), and each pass's own
+        (load, offset, scale, then its modes: Nuisance.vector's order)."""
+        xa, xb = fac.solve(-self.ga, -self.gb)
+        shared = xa[self.pos[: self.frame.size]]
+        return shared, [xb[self.b_off[p] : self.b_off[p + 1]] for p in range(self.b_off.size - 1)]
+
+    def variances(self, fac) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The posterior variance of every shared unknown, and of each pass's border unknowns."""
+        da, _ = fac.diag()
+        Sb = fac.border_inverse()
+        return da[self.pos[: self.frame.size]], [np.diag(Sb)[self.b_off[p] : self.b_off[p] + N_GLOBAL]
+                                                 for p in range(self.b_off.size - 1)]
+
+    def em_amplitude(self, fac, r: np.ndarray) -> float:
+        """The level's amplitude^2 by one EM step: E[r^T Q0 r] / n over the posterior, from the
+        selected inverse within Q0's band (its entries are all inside the system's band)."""
+        from ..inference.level_prior import quadratic
+
+        sb = fac.selected()
+        nodes, Q0 = self.nodes, self.Q0
+        tr = 0.0
+        for k in range(Q0.shape[0]):
+            a_, b_ = nodes[k:], nodes[: nodes.size - k]
+            sig = sb[a_ - b_, b_]
+            tr += (1.0 if k == 0 else 2.0) * float(Q0[k, : nodes.size - k] @ sig)
+        return (quadratic(Q0, r) + tr) / r.size

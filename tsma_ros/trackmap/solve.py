@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import joint
+from .banded import NotPositiveDefinite
 from .passdata import PassData
 
 MAX_ITERATIONS = 10
@@ -38,8 +39,7 @@ class Solution:
     frame: joint.Frame
     lnk: np.ndarray
     r: np.ndarray
-    cov_diag: np.ndarray  # posterior variance of every shared unknown
-    cov_rr: np.ndarray  # the level's posterior covariance
+    cov_diag: np.ndarray  # posterior variance of every shared unknown (ln k, then the level)
     q: float
     nuisances: list[joint.Nuisance]
     nuisance_sd: list[np.ndarray]  # posterior sd of each pass's load, offset, scale
@@ -58,12 +58,16 @@ class Solution:
     def stddev(self) -> np.ndarray:
         return np.exp(self.lnk) * np.sqrt(self.cov_diag[: self.frame.n_s])
 
+    @property
+    def level_sd(self) -> np.ndarray:
+        return np.sqrt(np.maximum(self.cov_diag[self.frame.n_s :], 0.0))
+
     def geometry(self, step: float = 0.25) -> np.ndarray:
         """The unloaded level every ``step`` m: chainage, level (m, positive down), sd."""
         c = self.frame.node_chainage()
         first, last = math.ceil(c[0] / step - 1e-9), math.floor(c[-1] / step + 1e-9)
         g = np.arange(first, last + 1) * step
-        sd = np.sqrt(np.maximum(np.diag(self.cov_rr), 0.0))
+        sd = self.level_sd
         return np.column_stack([g, np.interp(g, c, self.r), np.interp(g, c, sd)])
 
 
@@ -173,14 +177,14 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     lnk = np.full(frame.n_s, math.log(k_mean))
     r = np.zeros(frame.n_m)
     q = q0
-    w_eig, V = joint.level_prior(frame, q, spectrum)
+    Q0 = joint.level_precision(frame, spectrum)
     sig = [float(pd.noise_sd) for pd in passes]
     nu_ratio = [1.0] * len(passes)
     sims = 0
     notes: list[str] = []
 
     def objective(results, lnk_, r_, q_) -> float:
-        _, _, pc = joint.prior_system(frame, lnk_, r_, q_, w_eig, V, k_mean)
+        _, pc = joint.prior_terms(frame, lnk_, r_, q_, Q0, k_mean)
         return sum(x.cost + x.local_cost for x in results) + pc
 
     def iterate(st: dict, first: int, last: int) -> dict:
@@ -192,28 +196,22 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
                                           for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
             sims_ += sum(x.simulations for x in lin)
-            Pm, grad, pc = joint.prior_system(frame, lnk, r, q, w_eig, V, k_mean)
-            obj = sum(x.cost + x.local_cost for x in lin) + pc
-            accepted = False
+            asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean)
+            obj = sum(x.cost + x.local_cost for x in lin) + asm.prior_cost
+            accepted, trial, obj_t, nus_t = False, [], obj, nus
             # the first step is the level's alone (and the passes' own): from a flat support and a
             # smooth rail, the support's columns are taken where the wheel force has none of the
             # level's dynamic part, and a joint first step sent the support 60 % off (a first step
             # that also moved the loads took all three of epoch 2 to -95 %: they are held too)
-            free = np.arange(frame.size) if it > 1 else np.arange(frame.n_s, frame.size)
             for _ in range(8):
-                H = Pm.copy()
-                g = grad.copy()
-                red = [x.reduced(lm, 0 if it > 1 else 3) for x in lin]
-                for x, (Hx, gx, _, _, _) in zip(lin, red, strict=True):
-                    H[np.ix_(x.idx, x.idx)] += Hx
-                    g[x.idx] += gx
-                D = np.diag(H).copy()
-                step = np.zeros(frame.size)
-                Hf = H[np.ix_(free, free)] + lm * np.diag(D[free])
-                step[free] = -np.linalg.solve(Hf, g[free])
+                try:
+                    fac = asm.factor(lm, hold_sleepers=it == 1, hold_border=it == 1)
+                except NotPositiveDefinite:
+                    lm *= 10.0
+                    continue
+                step, own = asm.step(fac)
                 lnk_t, r_t = lnk + step[: frame.n_s], r + step[frame.n_s :]
-                nus_t = [nu.updated(-b - B @ step[x.idx])
-                         for nu, x, (_, _, B, b, _) in zip(nus, lin, red, strict=True)]
+                nus_t = [nu.updated(o) for nu, o in zip(nus, own, strict=True)]
                 trial = mapper(joint.evaluate, [(ref, frame, lnk_t, r_t, nu, s * math.sqrt(v), False)
                                                 for ref, nu, s, v in zip(refs, nus_t, sig, nu_ratio, strict=True)])
                 sims_ += sum(x.simulations for x in trial)
@@ -244,8 +242,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             if ANNEAL:
                 nu_ratio = [max(common, 1.0)] * len(passes)
             if common < EM_MISFIT:  # the level's amplitude (EM), once the fit is near the noise
-                cov = np.linalg.inv(H)
-                q = joint.em_amplitude(frame, r, cov[frame.n_s :, frame.n_s :], q, w_eig, V)
+                q = asm.em_amplitude(fac, r)
             st["obj"] = obj_t
             if rel < TOL:
                 st["done"] = True
@@ -293,17 +290,10 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
                                   for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
     sims += sum(x.simulations for x in lin)
-    Pm, _, _ = joint.prior_system(frame, lnk, r, q, w_eig, V, k_mean)
-    H = Pm
-    red = [x.reduced(0.0) for x in lin]
-    for x, (Hx, _, _, _, _) in zip(lin, red, strict=True):
-        H[np.ix_(x.idx, x.idx)] += Hx
-    cov = np.linalg.inv(H)
-    nus_sd = []
-    for x, (_, _, B, _, Hll_inv) in zip(lin, red, strict=True):
-        C = Hll_inv + B @ cov[np.ix_(x.idx, x.idx)] @ B.T
-        nus_sd.append(np.sqrt(np.maximum(np.diag(C)[:3], 0.0)))
-    return Solution(frame, lnk, r, np.diag(cov).copy(), cov[frame.n_s :, frame.n_s :].copy(), q, nus, nus_sd,
+    asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean)
+    var, border_var = asm.variances(asm.factor(0.0))
+    nus_sd = [np.sqrt(np.maximum(v, 0.0)) for v in border_var]
+    return Solution(frame, lnk, r, var, q, nus, nus_sd,
                     [x.rss_units / max(x.n, 1) for x in lin], it, float(obj), time.perf_counter() - t_start, sims,
                     notes)
 
@@ -509,7 +499,7 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
     geometry = [tuple(map(float, g)) for g in geo[gin]]
     nodes = sol.frame.node_chainage()
     nin = (nodes >= lo - LEVEL_MARGIN_M) & (nodes <= hi + LEVEL_MARGIN_M)
-    level_sd = np.sqrt(np.maximum(np.diag(sol.cov_rr), 0.0))
+    level_sd = sol.level_sd
     level = [(float(a), float(b), float(e)) for a, b, e in zip(nodes[nin], sol.r[nin], level_sd[nin], strict=True)]
     loads = [math.exp(n.load) - 1.0 for n in sol.nuisances]
     spread = max(loads) - min(loads)

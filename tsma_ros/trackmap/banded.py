@@ -1,0 +1,144 @@
+"""The joint solve's normal equations as a banded system with a border.
+
+Along the track every unknown but a few reaches only its neighbours: a sleeper's support and the
+level at a node move the wheels within about 20 m, a segment's start state its own segment, and
+the level's prior is banded (inference/level_prior.py). In the order of their chainage these form
+a banded matrix A. Each pass's load, odometry offset and scale act on the whole pass: they are the
+border (B, D), a few columns per pass. So
+
+    H = [[A, B], [B^T, D]],
+
+factored as A = L L^T (LAPACK's banded Cholesky: n w^2 work and n w memory for n unknowns of
+bandwidth w, where the dense system took n^3 and n^2), the border by its Schur complement
+S = D - B^T A^-1 B (nb x nb, nb = 3 a pass). The posterior's variances are selected entries of
+H^-1: those of A^-1 within its band by Takahashi's recurrence on L (n w^2, never the dense
+inverse), and the border's share, W W^T with W = A^-1 B chol(S)^-T, row by row.
+
+Chosen by measurement (docs/scaling.md): the band comes straight from the chainage order and
+LAPACK's banded routines need nothing beyond scipy. A general sparse Cholesky (CHOLMOD) orders
+fill by itself, but needs SuiteSparse on the train's and the map's machines, and has no selected
+inverse in its Python binding.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, cho_solve_banded, cholesky_banded, solve_triangular
+
+
+class NotPositiveDefinite(ValueError):
+    """The system is not positive definite (a damping too small for a far iterate)."""
+
+
+def band_add(ab: np.ndarray, rows: np.ndarray, cols: np.ndarray, vals: np.ndarray) -> None:
+    """ab[i - j, j] += v for each entry (i, j, v) of a symmetric matrix given in full (both
+    triangles): the lower triangle's entries are kept, the upper's are their mirror."""
+    low = rows >= cols
+    np.add.at(ab, (rows[low] - cols[low], cols[low]), vals[low])
+
+
+def bandwidth(rows: np.ndarray, cols: np.ndarray) -> int:
+    return int(np.max(np.abs(rows - cols))) if rows.size else 0
+
+
+@numba.njit(cache=True)
+def _takahashi_t(lt: np.ndarray) -> np.ndarray:
+    """A^-1 within the band of A = L L^T, from L stored by columns (lt[j, d] = L[j + d, j]): S L =
+    L^-T, whose strict lower triangle is zero, solved column by column from the last. Both S and
+    L are read along their columns (contiguous in d)."""
+    n, w1 = lt.shape
+    w = w1 - 1
+    st = np.zeros_like(lt)
+    s = np.zeros(w1)
+    for j in range(n - 1, -1, -1):
+        ljj = lt[j, 0]
+        top = min(n - 1, j + w)
+        m = top - j  # rows below the diagonal in the band
+        for i in range(m + 1):
+            s[i] = 0.0
+        # s[i - j] = sum_k S[i, k] L[k, j], k = j+1..top: the k <= i part along S's column k ...
+        for k in range(j + 1, top + 1):
+            lk = lt[j, k - j]
+            for i in range(k, top + 1):
+                s[i - j] += st[k, i - k] * lk
+        # ... and the k > i part along S's column i
+        for i in range(j + 1, top + 1):
+            acc = 0.0
+            for d in range(1, top - i + 1):
+                acc += st[i, d] * lt[j, i + d - j]
+            s[i - j] += acc
+        diag = 1.0 / (ljj * ljj)
+        for i in range(1, m + 1):
+            st[j, i] = -s[i] / ljj
+            diag -= lt[j, i] * st[j, i] / ljj
+        st[j, 0] = diag
+    return st
+
+
+def _takahashi(lb: np.ndarray) -> np.ndarray:
+    """A^-1 within A's band, lower banded storage in and out (lb[i - j, j] = L[i, j])."""
+    return np.ascontiguousarray(_takahashi_t(np.ascontiguousarray(lb.T)).T)
+
+
+class Bordered:
+    """H = [[A, B], [B^T, D]] factored: A (n, n) as its lower band ab (w + 1, n), B (n, nb), D (nb, nb)."""
+
+    def __init__(self, ab: np.ndarray, B: np.ndarray, D: np.ndarray) -> None:
+        try:
+            self.L = cholesky_banded(ab, lower=True)
+        except np.linalg.LinAlgError as exc:
+            raise NotPositiveDefinite(str(exc)) from None
+        self.B = B
+        self.Z = cho_solve_banded((self.L, True), B) if B.size else np.zeros_like(B)
+        S = D - B.T @ self.Z
+        try:
+            self.S = cho_factor(S, lower=True) if S.size else None
+        except np.linalg.LinAlgError as exc:
+            raise NotPositiveDefinite(str(exc)) from None
+        self._sel = None
+
+    @property
+    def n(self) -> int:
+        return self.L.shape[1]
+
+    def solve(self, ga: np.ndarray, gb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x = H^-1 [ga; gb]."""
+        ya = cho_solve_banded((self.L, True), ga)
+        if self.S is None:
+            return ya, np.zeros(0)
+        xb = cho_solve(self.S, gb - self.B.T @ ya)
+        return ya - self.Z @ xb, xb
+
+    def _w(self) -> np.ndarray:
+        """W = Z chol(S)^-T (n, nb): the border's share of A's block of H^-1 is W W^T."""
+        if self.S is None:
+            return np.zeros((self.n, 0))
+        Ls = np.tril(self.S[0])
+        return solve_triangular(Ls, self.Z.T, lower=True).T
+
+    def selected(self) -> np.ndarray:
+        """H^-1's A block within A's band, lower banded storage (Takahashi, and the border's share)."""
+        if self._sel is None:
+            sb = _takahashi(np.ascontiguousarray(self.L))
+            W = self._w()
+            if W.shape[1]:
+                for k in range(sb.shape[0]):
+                    sb[k, : self.n - k] += np.einsum("ij,ij->i", W[k:], W[: self.n - k])
+            self._sel = sb
+        return self._sel
+
+    def diag(self) -> tuple[np.ndarray, np.ndarray]:
+        """The diagonal of H^-1: (A's unknowns, the border's)."""
+        da = self.selected()[0].copy()
+        if self.S is None:
+            return da, np.zeros(0)
+        Ls = np.tril(self.S[0])
+        Li = solve_triangular(Ls, np.eye(Ls.shape[0]), lower=True)
+        return da, np.einsum("ij,ij->j", Li, Li)
+
+    def border_inverse(self) -> np.ndarray:
+        """H^-1's border block, S^-1."""
+        if self.S is None:
+            return np.zeros((0, 0))
+        return cho_solve(self.S, np.eye(self.S[0].shape[0]))
