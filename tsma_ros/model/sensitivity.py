@@ -206,7 +206,7 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
             else:
                 free, rows_t, dofs_t, chain.powers = free_chain(k, x[: min(chain.spacing, T) + 1], cfg, st0, level,
                                                                 n_ck)
-                chain.f = free
+                chain.f, chain.rows, chain.dofs = free, rows_t, dofs_t
             sims += free.shape[0] + 1
         for j, c in enumerate(cs):
             step = steps[params[c].kind]
@@ -242,6 +242,8 @@ class Chain:
     f: np.ndarray | None = None  # (nd, spacing) the free response from a unit of each state
     powers: list | None = None  # Phi^m over m checkpoints, m = 0..spacing / checkpoint
     T: int = 0
+    rows: np.ndarray | None = None  # the state's (row, DOF) of each of its nd entries
+    dofs: np.ndarray | None = None
 
     def power(self, m: int) -> np.ndarray:
         return self.powers[m]

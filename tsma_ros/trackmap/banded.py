@@ -81,22 +81,38 @@ def _takahashi(lb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(_takahashi_t(np.ascontiguousarray(lb.T)).T)
 
 
-class Bordered:
-    """H = [[A, B], [B^T, D]] factored: A (n, n) as its lower band ab (w + 1, n), B (n, nb), D (nb, nb)."""
+CHUNK = 64  # border columns carried through A^-1 at a time: memory n * CHUNK, not n * nb
 
-    def __init__(self, ab: np.ndarray, B: np.ndarray, D: np.ndarray) -> None:
+
+class Bordered:
+    """H = [[A, B], [B^T, D]] factored: A (n, n) as its lower band ab (w + 1, n), B (n, nb) (dense or
+    scipy.sparse: a pass's segment's modes touch only that segment), D (nb, nb).
+
+    A^-1 B is never held whole: the border's Schur complement and the border's share of the
+    variances are taken CHUNK columns at a time."""
+
+    def __init__(self, ab: np.ndarray, B, D: np.ndarray) -> None:
+        from scipy import sparse
+
         try:
             self.L = cholesky_banded(ab, lower=True)
         except np.linalg.LinAlgError as exc:
             raise NotPositiveDefinite(str(exc)) from None
-        self.B = B
-        self.Z = cho_solve_banded((self.L, True), B) if B.size else np.zeros_like(B)
-        S = D - B.T @ self.Z
+        self.B = sparse.csc_matrix(B)
+        self.nb = self.B.shape[1]
+        S = np.array(D, dtype=float, copy=True)
+        for c0 in range(0, self.nb, CHUNK):
+            Zc = self._ainv(self.B[:, c0 : c0 + CHUNK].toarray())
+            S[:, c0 : c0 + CHUNK] -= (self.B.T @ Zc)
+        S = 0.5 * (S + S.T)
         try:
             self.S = cho_factor(S, lower=True) if S.size else None
         except np.linalg.LinAlgError as exc:
             raise NotPositiveDefinite(str(exc)) from None
         self._sel = None
+
+    def _ainv(self, x: np.ndarray) -> np.ndarray:
+        return cho_solve_banded((self.L, True), x)
 
     @property
     def n(self) -> int:
@@ -104,27 +120,28 @@ class Bordered:
 
     def solve(self, ga: np.ndarray, gb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x = H^-1 [ga; gb]."""
-        ya = cho_solve_banded((self.L, True), ga)
+        ya = self._ainv(ga)
         if self.S is None:
             return ya, np.zeros(0)
         xb = cho_solve(self.S, gb - self.B.T @ ya)
-        return ya - self.Z @ xb, xb
+        return self._ainv(ga - self.B @ xb), xb
 
-    def _w(self) -> np.ndarray:
-        """W = Z chol(S)^-T (n, nb): the border's share of A's block of H^-1 is W W^T."""
-        if self.S is None:
-            return np.zeros((self.n, 0))
+    def _w_chunks(self):
+        """W = A^-1 B chol(S)^-T (n, nb), CHUNK columns at a time: the border's share of A's block
+        of H^-1 is W W^T."""
         Ls = np.tril(self.S[0])
-        return solve_triangular(Ls, self.Z.T, lower=True).T
+        Li_T = solve_triangular(Ls, np.eye(self.nb), lower=True).T  # chol(S)^-T
+        for c0 in range(0, self.nb, CHUNK):
+            yield self._ainv(np.asarray(self.B @ Li_T[:, c0 : c0 + CHUNK]))
 
     def selected(self) -> np.ndarray:
         """H^-1's A block within A's band, lower banded storage (Takahashi, and the border's share)."""
         if self._sel is None:
             sb = _takahashi(np.ascontiguousarray(self.L))
-            W = self._w()
-            if W.shape[1]:
-                for k in range(sb.shape[0]):
-                    sb[k, : self.n - k] += np.einsum("ij,ij->i", W[k:], W[: self.n - k])
+            if self.S is not None:
+                for W in self._w_chunks():
+                    for k in range(sb.shape[0]):
+                        sb[k, : self.n - k] += np.einsum("ij,ij->i", W[k:], W[: self.n - k])
             self._sel = sb
         return self._sel
 
@@ -133,12 +150,10 @@ class Bordered:
         da = self.selected()[0].copy()
         if self.S is None:
             return da, np.zeros(0)
-        Ls = np.tril(self.S[0])
-        Li = solve_triangular(Ls, np.eye(Ls.shape[0]), lower=True)
-        return da, np.einsum("ij,ij->j", Li, Li)
+        return da, np.diag(self.border_inverse()).copy()
 
     def border_inverse(self) -> np.ndarray:
         """H^-1's border block, S^-1."""
         if self.S is None:
             return np.zeros((0, 0))
-        return cho_solve(self.S, np.eye(self.S[0].shape[0]))
+        return cho_solve(self.S, np.eye(self.nb))

@@ -69,8 +69,11 @@ H_OFFSET = 2e-3  # m of offset,
 H_SCALE = 2e-4  # of scale
 HANDOVER_M = 4.0  # m between the points where the columns' tails are handed to one chain (sensitivity.Chain)
 # how hard the chain holds: its rows weigh a state's disagreement CHAIN_WEIGHT times what that state
-# does to the data over one handover interval (so the chain is the tails to 1e-6 of their cost)
-CHAIN_WEIGHT = 1e3
+# does to the data over one handover interval (the tails to 1e-4 of their cost). Harder is not
+# better: the system's condition grows with its square (at 1e4 the eliminated equations were lost
+# to round-off, at 1e3 a pass's smallest diagonals were)
+CHAIN_WEIGHT = 1e2
+MODES_HANDOVER = 2  # the start-state modes' tails join the chain at its second point (8 m on: the track settled)
 
 
 @dataclass
@@ -247,7 +250,7 @@ def _start(k: np.ndarray, sm: _Seg, cfg: Config, level: tuple, delta: np.ndarray
 # the order of the banded unknowns along the track (trackmap/banded.py): by chainage, then kind
 # (a sleeper and the level node at it share a chainage), then index; the client orders every
 # pass's unknowns with the shared ones by the same keys, so a pass's band is a part of the whole's
-RANK_SLEEPER, RANK_NODE, RANK_CHAIN = 0, 1, 2
+RANK_SLEEPER, RANK_NODE, RANK_CHAIN, RANK_MODE = 0, 1, 2, 3
 N_GLOBAL = 3  # a pass's unknowns over its whole length (the border): load, offset, scale
 
 
@@ -260,10 +263,10 @@ class PassResult:
     """One pass's contribution: its misfit, and (``jacobian``) its normal equations.
 
     The normal equations are over the pass's local unknowns u: the shared ones its data touch
-    (``idx``, global shared indices) and its segments' chain states, in band order
+    (``idx``, global shared indices), its segments' chain states and start-state modes, in band order
     (``band_order`` of ``keys``, ``ranks``, ``uidx``), then its border unknowns:
     H = [[A (lower band ``band``), B], [B^T, D]], gradient (g_u, g_b); the border is the pass's load,
-    offset and scale and its segments' start-state modes (Nuisance.vector's order)."""
+    offset and scale."""
 
     cost: float  # sum of squared weighted residuals
     n: int  # weighted samples
@@ -287,6 +290,7 @@ class PassResult:
         from ..inference.level_prior import dense
 
         B, D, gu, gb = self.border
+        B = B.toarray() if hasattr(B, "toarray") else B
         A = dense(self.band)
         return np.block([[A, B], [B.T, D]]), np.concatenate([gu, gb])
 
@@ -298,14 +302,18 @@ class PassResult:
         small windows; the solve itself keeps them banded)."""
         H, g = self.dense()
         nbp = self.border[1].shape[0]
-        shared = np.flatnonzero(self.ranks != RANK_CHAIN)
-        own = np.concatenate([np.flatnonzero(self.ranks == RANK_CHAIN), self.ranks.size + np.arange(nbp)])
+        mine = (self.ranks == RANK_CHAIN) | (self.ranks == RANK_MODE)
+        shared = np.flatnonzero(~mine)
+        # the pass's own: its chains' states, its modes (in Nuisance.vector's order), the border
+        modes = np.flatnonzero(self.ranks == RANK_MODE)
+        modes = modes[np.argsort(self.uidx[modes])]
+        own = np.concatenate([np.flatnonzero(self.ranks == RANK_CHAIN), self.ranks.size + np.arange(nbp), modes])
         # the footprint in idx's order
         shared = shared[np.argsort(self.uidx[shared])]
         Hgg, Hgl, Hll = H[np.ix_(shared, shared)], H[np.ix_(shared, own)], H[np.ix_(own, own)].copy()
         Hd = Hll + damping * np.diag(np.diag(Hll))
         if hold:
-            i = own.size - nbp + np.arange(hold)
+            i = own.size - nbp - modes.size + np.arange(hold)
             Hd[i, i] += 1e12 * (np.diag(Hll)[i] + 1.0)
         Hll_inv = np.linalg.inv(Hd)
         Bm = Hll_inv @ Hgl.T
@@ -376,45 +384,48 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
                       n_segs: int) -> PassResult:
     """The pass's normal equations from its segments' weighted Jacobians: the design matrix sparse
     (a column is non-zero only where its parameter acts, its tail handed to the segment's chain),
-    the band over the shared unknowns and the chains' states, the border over the pass's own."""
+    the band over the shared unknowns, the chains' states and the segments' start-state modes, the
+    border over the pass's load, offset and scale."""
     from scipy import sparse
 
-    foot = np.unique(np.concatenate([b[1] for b in blocks])) if blocks else np.zeros(0, dtype=int)
+    foot = np.unique(np.concatenate([b[1][b[1] >= 0] for b in blocks])) if blocks else np.zeros(0, dtype=int)
     sk, sr = shared_keys(frame)
-    # the chains' states: every segment's handover points 1.., nd each, at their chainage
+    # the chains' states: every segment's handover points 1.., nd each, at their chainage; the
+    # modes at their segment's start
     z_keys, z_first = [], []
     nz = 0
-    for _, _, _, _, _, ch, sm in blocks:
+    mode_keys = np.zeros(n_segs * nm)
+    for si, _, _, _, _, ch, sm in blocks:
         nd = ch.f.shape[0] if ch is not None and ch.f is not None else 0
         pts = np.arange(1, ch.points) if nd else np.zeros(0, dtype=int)
         z_first.append((nz, nd))
         for i in pts:
             z_keys += [float(sm.xt[i * ch.spacing])] * nd
         nz += pts.size * nd
+        mode_keys[si * nm : (si + 1) * nm] = float(sm.xt[0])
     n_sh = foot.size
-    n_u = n_sh + nz
-    nbp = N_GLOBAL + n_segs * nm
-    keys = np.concatenate([sk[foot], np.array(z_keys)])
-    ranks = np.concatenate([sr[foot], np.full(nz, RANK_CHAIN)])
-    uidx = np.concatenate([foot, np.arange(nz)])
+    n_u = n_sh + nz + n_segs * nm
+    nbp = N_GLOBAL
+    keys = np.concatenate([sk[foot], np.array(z_keys), mode_keys])
+    ranks = np.concatenate([sr[foot], np.full(nz, RANK_CHAIN), np.full(n_segs * nm, RANK_MODE)])
+    uidx = np.concatenate([foot, np.arange(nz), np.arange(n_segs * nm)])
     col_of = {g: i for i, g in enumerate(foot.tolist())}
     H = sparse.csr_matrix((n_u + nbp, n_u + nbp))
     g = np.zeros(n_u + nbp)
     damp = np.zeros(n_u)  # the data's own diagonal, for Levenberg's scaling (the chain rows left out)
     for (si, gidx, Jg, Jl, e, ch, sm), (z0, nd) in zip(blocks, z_first, strict=True):
         T = e.size
+        # each column's unknown: a shared one, or (gidx -1 - m) this segment's mode m
+        ucol = np.array([col_of[i] if i >= 0 else n_sh + nz + si * nm + (-1 - i) for i in gidx.tolist()], dtype=int)
         rows, cols, vals = [], [], []
-        # the parameters' own part
         r_, c_ = np.nonzero(Jg)
         rows.append(r_)
-        cols.append(np.array([col_of[i] for i in gidx.tolist()], dtype=int)[c_])
+        cols.append(ucol[c_])
         vals.append(Jg[r_, c_])
         np.add.at(damp, cols[-1], vals[-1] ** 2)
-        # the border: load, offset, scale, then this segment's modes
-        bc = np.concatenate([np.arange(N_GLOBAL), N_GLOBAL + si * nm + np.arange(nm)])
-        rr = np.repeat(np.arange(T), bc.size)
-        rows.append(rr)
-        cols.append(n_u + np.tile(bc, T))
+        # the border: load, offset, scale
+        rows.append(np.repeat(np.arange(T), N_GLOBAL))
+        cols.append(n_u + np.tile(np.arange(N_GLOBAL), T))
         vals.append(Jl.ravel())
         n_rows = T
         if nd:
@@ -437,27 +448,28 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
                 cols.append(zc)
                 vals.append(scale)
                 if i > 1:
-                    zp = zc - nd
                     rows.append(np.repeat(rr, nd))
-                    cols.append(np.tile(zp, nd))
+                    cols.append(np.tile(zc - nd, nd))
                     vals.append((-scale[:, None] * phi).ravel())
                 n_rows += nd
-            by_point: dict[int, list] = {}
             for c, i, du in ch.handovers:
-                by_point.setdefault(i, []).append((c, du))
-            for i, items in by_point.items():
-                rr = T + (i - 1) * nd + np.arange(nd)
-                for c, du in items:
-                    rows.append(rr)
-                    cols.append(np.full(nd, col_of[int(gidx[c])]))
-                    vals.append(-scale * du)
+                rows.append(T + (i - 1) * nd + np.arange(nd))
+                cols.append(np.full(nd, ucol[c]))
+                vals.append(-scale * du)
         Dm = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                                shape=(n_rows, n_u + nbp))
         H = H + (Dm.T @ Dm).tocsr()
-        g[: n_u + nbp] += Dm.T @ np.concatenate([e, np.zeros(n_rows - T)])
-    # the pass's own unknowns' prior
-    Hb = H[n_u:, n_u:].toarray() + np.diag(prec_l)
-    g[n_u:] += prec_l * dl
+        g += Dm.T @ np.concatenate([e, np.zeros(n_rows - T)])
+    # the pass's own unknowns' prior: load, offset, scale on the border, the modes in the band
+    prior = np.zeros(n_u + nbp)
+    prior[n_u:] = prec_l[:N_GLOBAL]
+    prior[n_sh + nz :n_u] = prec_l[N_GLOBAL:]
+    H = H + sparse.diags(prior)
+    gp = np.zeros(n_u + nbp)
+    gp[n_u:] = prec_l[:N_GLOBAL] * dl[:N_GLOBAL]
+    gp[n_sh + nz : n_u] = prec_l[N_GLOBAL:] * dl[N_GLOBAL:]
+    g += gp
+    damp[n_sh + nz :] += prec_l[N_GLOBAL:]
     order = band_order(keys, ranks, uidx)
     pos = np.empty(n_u, dtype=int)
     pos[order] = np.arange(n_u)
@@ -467,14 +479,10 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
     wbw = int(np.max(pi[low] - pj[low])) if np.any(low) else 0
     ab = np.zeros((wbw + 1, n_u))
     np.add.at(ab, (pi[low] - pj[low], pj[low]), A.data[low])
-    B = np.zeros((n_u, nbp))
-    B[pos] = H[:n_u, n_u:].toarray()
-    gu = np.zeros(n_u)
-    gu[pos] = g[:n_u]
-    out.damp = np.zeros(n_u)
-    out.damp[pos] = damp
+    B = H[:n_u, n_u:].tocsr()[order].tocsc()  # rows in band order
     out.idx, out.keys, out.ranks, out.uidx = foot, keys[order], ranks[order], uidx[order]
-    out.band, out.border = ab, (B, Hb, gu, g[n_u:])
+    out.band, out.border = ab, (B, H[n_u:, n_u:].toarray(), g[:n_u][order], g[n_u:])
+    out.damp = damp[order]
     return out
 
 
@@ -531,14 +539,30 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
         Jl[:, col] = (acc2[0] - base) / hh
     sims += 3
 
-    def sim_states(S: np.ndarray) -> np.ndarray:
-        return simulation.simulate_batch(np.repeat(k[None, :], S.shape[0], axis=0), sm.x, lin, S, level)[0]
+    # the start-state modes: columns like the parameters' (marked -1 - mode in gidx), their tails
+    # handed to the chain at its first point (DECAY_M on: the track settled), or whole where there
+    # is no chain
+    nm = len(modes)
+    hp = MODES_HANDOVER
+    if chain is not None and chain.f is not None and T > hp * chain.spacing:
+        h = hp * chain.spacing
+        steps_m = np.array([initial_state._STEP[row] for row, _ in modes])
+        starts = [st0] + [initial_state.perturbed(st0, steps_m[i] * np.eye(nm)[i], modes) for i in range(nm)]
+        acc_h, fin_h = simulation.simulate_batch(np.repeat(k[None, :], nm + 1, axis=0), sm.x[: h + 1], lin,
+                                                 np.stack(starts), level)
+        G = np.zeros((T, nm))
+        G[:h] = ((acc_h[1:] - acc_h[:1]) / steps_m[:, None]).T
+        du = (fin_h[1:][:, chain.rows, chain.dofs] - fin_h[:1][:, chain.rows, chain.dofs]) / steps_m[:, None]
+        f0 = J.shape[1]
+        chain.handovers += [(f0 + m, hp, du[m]) for m in range(nm)]
+    else:
+        def sim_states(S: np.ndarray) -> np.ndarray:
+            return simulation.simulate_batch(np.repeat(k[None, :], S.shape[0], axis=0), sm.x, lin, S, level)[0]
 
-    _, G = initial_state.response(sim_states, st0, np.ones(T), modes)
-    sims += len(modes) + 1
-    Jl[:, 3:] = G
+        _, G = initial_state.response(sim_states, st0, np.ones(T), modes)
+    sims += nm + 1
     w = sm.w[:, None]
-    return J * w, gidx, Jl * w, sims, chain
+    return np.hstack([J, G]) * w, list(gidx) + [-1 - m for m in range(nm)], Jl[:, :N_GLOBAL] * w, sims, chain
 
 
 # -- the client's side: sum, solve, iterate ---------------------------------------------------
@@ -574,40 +598,42 @@ class Assembly:
     track with each pass's own unknowns as the border (trackmap/banded.py).
 
     The band's unknowns: the shared ones (ln k per sleeper, the level per node) and every pass's
-    chain states, ordered by chainage (PassResult's keys); the border: each pass's load, offset,
-    scale and its segments' start-state modes."""
+    chain states and its segments' start-state modes, ordered by chainage (PassResult's keys); the
+    border: each pass's load, offset and scale."""
 
     def __init__(self, frame: Frame, lin: list[PassResult], lnk: np.ndarray, r: np.ndarray, q: float,
                  Q0: np.ndarray, k_mean: float) -> None:
         self.frame = frame
         n_sh = frame.size
         sk, sr = shared_keys(frame)
-        self.z_off, keys, ranks, idx, owner = [], [sk], [sr], [np.arange(n_sh)], [np.full(n_sh, -1)]
+        # every pass's own band unknowns after the shared ones: its chains' states, then its modes
+        self.z_off, self.m_off, keys, ranks, idx, owner = [], [], [sk], [sr], [np.arange(n_sh)], [np.full(n_sh, -1)]
         off = n_sh
         for p, x in enumerate(lin):
-            m = x.ranks == RANK_CHAIN
-            nz = int(np.count_nonzero(m))
-            zk = np.zeros(nz)
-            zk[x.uidx[m]] = x.keys[m]
-            self.z_off.append(off)
-            keys.append(zk)
-            ranks.append(np.full(nz, RANK_CHAIN))
-            idx.append(np.arange(nz))
-            owner.append(np.full(nz, p))
-            off += nz
+            for rank, offs in ((RANK_CHAIN, self.z_off), (RANK_MODE, self.m_off)):
+                m = x.ranks == rank
+                cnt = int(np.count_nonzero(m))
+                kk = np.zeros(cnt)
+                kk[x.uidx[m]] = x.keys[m]
+                offs.append((off, cnt))
+                keys.append(kk)
+                ranks.append(np.full(cnt, rank))
+                idx.append(np.arange(cnt))
+                owner.append(np.full(cnt, p))
+                off += cnt
         order = np.lexsort((np.concatenate(idx), np.concatenate(owner), np.concatenate(ranks), np.concatenate(keys)))
         self.n = off
         self.pos = np.empty(off, dtype=int)
         self.pos[order] = np.arange(off)
-        # each pass's border: load, offset, scale, then its segments' start-state modes
+        # each pass's border: its load, offset and scale
         sizes = [x.border[1].shape[0] for x in lin]
         self.b_off = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
         self.nb = int(self.b_off[-1])
         # each pass's local positions in the whole band
         self.local = []
         for p, x in enumerate(lin):
-            m = x.ranks == RANK_CHAIN
-            g = np.where(m, self.z_off[p] + x.uidx, x.uidx)
+            g = np.where(x.ranks == RANK_CHAIN, self.z_off[p][0] + x.uidx,
+                         np.where(x.ranks == RANK_MODE, self.m_off[p][0] + x.uidx, x.uidx))
             self.local.append(self.pos[g])
         nodes = self.pos[frame.n_s + np.arange(frame.n_m)]
         w = max([int(np.max(nodes[k:] - nodes[: nodes.size - k])) for k in range(1, Q0.shape[0])] + [0])
@@ -615,8 +641,11 @@ class Assembly:
             for k in range(1, x.band.shape[0]):
                 if G.size > k:
                     w = max(w, int(np.max(G[k:] - G[: G.size - k])))
+        from scipy import sparse
+
         ab = np.zeros((w + 1, self.n))
-        B, D = np.zeros((self.n, self.nb)), np.zeros((self.nb, self.nb))
+        D = np.zeros((self.nb, self.nb))
+        b_rows, b_cols, b_vals = [], [], []
         ga, gb = np.zeros(self.n), np.zeros(self.nb)
         dd = np.zeros(self.n)
         for p, (x, G) in enumerate(zip(lin, self.local, strict=True)):
@@ -625,11 +654,17 @@ class Assembly:
                 np.add.at(ab, (G[j + k] - G[j], G[j]), x.band[k, : G.size - k])
             Bp, Dp, gu, gbp = x.border
             sl = slice(self.b_off[p], self.b_off[p + 1])
-            B[G, sl] += Bp
+            Bc = sparse.coo_matrix(Bp)
+            b_rows.append(G[Bc.row])
+            b_cols.append(self.b_off[p] + Bc.col)
+            b_vals.append(Bc.data)
             D[sl, sl] += Dp
             np.add.at(ga, G, gu)
             gb[sl] += gbp
             np.add.at(dd, G, x.damp)
+        B = sparse.csc_matrix((np.concatenate(b_vals) if b_vals else np.zeros(0),
+                               (np.concatenate(b_rows) if b_rows else np.zeros(0, int),
+                                np.concatenate(b_cols) if b_cols else np.zeros(0, int))), shape=(self.n, self.nb))
         # the shared prior
         ns = frame.n_s
         ab[0, self.pos[:ns]] += 1.0 / LNK_PRIOR**2
@@ -656,9 +691,8 @@ class Assembly:
         if hold_sleepers:
             i = self.pos[: self.frame.n_s]
             ab[0, i] += 1e12 * (self.ab[0, i] + 1.0)
-        if hold_border:  # each pass's load, offset and scale (its modes stay free)
-            i = np.concatenate([self.b_off[p] + np.arange(N_GLOBAL) for p in range(self.b_off.size - 1)])
-            D[i, i] += 1e12 * (np.diag(self.D)[i] + 1.0)
+        if hold_border:  # each pass's load, offset and scale (its modes, in the band, stay free)
+            D[np.diag_indices_from(D)] += 1e12 * (np.diag(self.D) + 1.0)
         return Bordered(ab, self.B, D)
 
     def step(self, fac) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -666,7 +700,8 @@ class Assembly:
         (load, offset, scale, then its modes: Nuisance.vector's order)."""
         xa, xb = fac.solve(-self.ga, -self.gb)
         shared = xa[self.pos[: self.frame.size]]
-        return shared, [xb[self.b_off[p] : self.b_off[p + 1]] for p in range(self.b_off.size - 1)]
+        return shared, [np.concatenate([xb[self.b_off[p] : self.b_off[p + 1]], xa[self.pos[o : o + n]]])
+                        for p, (o, n) in enumerate(self.m_off)]
 
     def variances(self, fac) -> tuple[np.ndarray, list[np.ndarray]]:
         """The posterior variance of every shared unknown, and of each pass's border unknowns."""
