@@ -44,9 +44,12 @@ def pass_information(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray,
 
 def innovation_information(H: np.ndarray, F: np.ndarray, d: np.ndarray) -> float:
     """d^T (F - F (H + F)^-1 F) d: what a new pass of information F says about a change along d
-    that the belief of precision H does not expect."""
-    Fd = F @ d
-    return float(d @ Fd - Fd @ np.linalg.solve(H + F, Fd))
+    that the belief of precision H does not expect. Computed as d^T H (H + F)^-1 F d, the same
+    matrix without the difference of two large ones: where the belief is weak (the level's long
+    waves under the spectrum's whole prior) F and F (H + F)^-1 F agree to every digit, and their
+    difference was round-off."""
+    x = np.linalg.solve(H + F, F @ d)
+    return float((H @ d) @ x)
 
 
 def threshold(tests_per_100km: float, false_per_100km: float = 1.0, two_sided: bool = True) -> float:
