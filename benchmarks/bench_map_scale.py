@@ -4,8 +4,8 @@ A pass's normal equations are banded along the track with the pass's own unknown
 (trackmap/joint.py, trackmap/banded.py). Here one real pass's equations over a 120 m segment (the
 two-layer track at 120 km/h, the half-bogie, its Jacobian by the map's own windowed columns and
 state chain, uneven rail) are laid end to end, shifted by whole segments, into passes of 0.5 to
-4 km (each segment with its own load, offset and scale: 3 border unknowns a segment more than a
-real pass has), and P such passes summed as the client sums them: the assembly, one damped factorisation
+4 km (the segments of a pass sharing its load, offset and scale), and P such passes summed as the
+client sums them: the assembly, one damped factorisation
 and step, and the variances (Takahashi's selected inverse and the border's share). Timed, with
 the process's peak memory, against the dense system the solve held before (n^2 numbers, n^3 work:
 its size printed, not run beyond 2,000 unknowns).
@@ -82,14 +82,22 @@ def main() -> None:
             shift_s = int(round(SEGMENT / fr0.spacing))
             fr = joint.Frame(fr0.origin, fr0.spacing, fr0.s_lo, fr0.n_s + (tiles - 1) * shift_s + 2, fr0.m_lo,
                              fr0.n_m + (tiles - 1) * shift_s * joint.LEVEL_PER_BAY + 20)
-            # each segment of each pass as its own entry (its own load, offset and scale: 3 border
-            # unknowns more a segment than a real pass has)
+            # each segment of each pass as its own entry, their borders summed below
             lin = [shifted(res, fr0, fr, t, p) for p in range(P) for t in range(tiles)]
             lnk = np.full(fr.n_s, math.log(60e6))
             r = np.zeros(fr.n_m)
             Q0 = joint.level_precision(fr)
             t0 = time.perf_counter()
             asm = joint.Assembly(fr, lin, lnk, r, 0.25, Q0, 60e6)
+            # each pass's segments share its load, offset and scale: their border columns summed
+            from scipy import sparse
+
+            M = sparse.kron(sparse.kron(sparse.eye(P), np.ones((tiles, 1))), sparse.eye(joint.N_GLOBAL)).tocsc()
+            asm.B, asm.D, asm.gb = (asm.B @ M).tocsc(), (M.T @ asm.D @ M), M.T @ asm.gb
+            asm.b_off = joint.N_GLOBAL * np.arange(P + 1)
+            asm.nb = joint.N_GLOBAL * P
+            asm.m_off = [(asm.m_off[p * tiles][0], sum(n for _, n in asm.m_off[p * tiles : (p + 1) * tiles]))
+                         for p in range(P)]
             t1 = time.perf_counter()
             fac = asm.factor(1e-3)
             asm.step(fac)
