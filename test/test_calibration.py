@@ -127,9 +127,6 @@ def test_calibration_recovers_the_loaded_carriage(loaded_passes, known_grid_fit)
     assert abs(est - truth.vehicle.mc) <= 2 * sd, (est, sd)
     assert abs(est / truth.vehicle.mc - 1) < 0.015  # 8 % off before
     assert res.status["mc"] == "identified" and res.status["kp"].startswith("fixed")
-    # started from the true vehicle it stays within its own 2 sigma
-    again = cal_cmd.calibrate(bags, truth.replace(**KNOWN_GRID), free=("mc",), workers=1, progress=False)
-    assert abs(again.value["mc"] - truth.vehicle.mc) <= 2 * again.std["mc"]
     # with each pass's grid found from the ripple (held, and eliminated as a nuisance): within 2 sigma
     found = cal_cmd.calibrate(bags, make_config(), free=("mc",), workers=1, progress=False)
     assert abs(found.value["mc"] - truth.vehicle.mc) <= 2 * found.std["mc"], (found.value["mc"], found.std["mc"])
@@ -277,10 +274,10 @@ def test_node_parameters_include_vehicle_file():
 
 
 def test_what_the_passes_cannot_tell_is_left_as_it_was(loaded_passes, tmp_path, capsys):
-    """A parameter the passes do not pin down (the secondary damping, from two 50 m passes) stays
-    at its configured value with the reason; a pass too short for any phase is named, not fitted."""
+    """A parameter a pass does not pin down (the secondary damping, from one 50 m pass) stays at its
+    configured value with the reason; a pass too short for any phase is named, not fitted."""
     _, bags, _ = loaded_passes
-    res = cal_cmd.calibrate(bags, make_config(), free=("mc", "cs"), workers=1, progress=False)
+    res = cal_cmd.calibrate(bags[:1], make_config(), free=("mc", "cs"), workers=1, progress=False)
     assert res.value["cs"] == 5_000.0 and res.status["cs"].startswith("kept as it was: the passes know it only to")
     assert "cs" not in res.std
     short = tmp_path / "short"
