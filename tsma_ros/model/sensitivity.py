@@ -73,20 +73,27 @@ def sub_state(state: np.ndarray, i0: int, i1: int, n_b: int, cfg: Config) -> np.
     return np.ascontiguousarray(np.concatenate(parts, axis=-1))
 
 
-def free_response(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
-                  level: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The vehicle's free response from a unit displacement and velocity of each of its DOFs
-    (T, as rows): what a column continues as beyond its horizon; and the rows and DOFs of it."""
+def _unit_states(st0: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """st0 and st0 with a unit displacement and velocity of each vehicle DOF in turn (P, 3, n),
+    the units, and the (row, DOF) of each."""
     nv = simulation.vehicle_dofs(cfg.vehicle)
     modes = tuple((row, dof) for dof in range(nv) for row in (0, 1))
     unit = np.array([1e-5 if row == 0 else 1e-4 for row, _ in modes])
-    starts = [st0]
+    starts = [np.array(st0, dtype=float, copy=True)]
     for u, (row, dof) in zip(unit, modes, strict=True):
         s = np.array(st0, dtype=float, copy=True)
         s[row, dof] += u
         starts.append(s)
-    free = simulation.simulate_batch(np.repeat(k[None, :], len(starts), axis=0), x, cfg, np.stack(starts), level)[0]
-    return (free[1:] - free[:1]) / unit[:, None], np.array([m[0] for m in modes]), np.array([m[1] for m in modes])
+    return np.stack(starts), unit, np.array([m[0] for m in modes]), np.array([m[1] for m in modes])
+
+
+def free_response(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
+                  level: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vehicle's free response from a unit displacement and velocity of each of its DOFs
+    (T, as rows): what a column continues as beyond its horizon; and the rows and DOFs of it."""
+    S, unit, rows, dofs = _unit_states(st0, cfg)
+    free = simulation.simulate_batch(np.repeat(k[None, :], S.shape[0], axis=0), x, cfg, S, level)[0]
+    return (free[1:] - free[:1]) / unit[:, None], rows, dofs
 
 
 def free_chain(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
@@ -94,21 +101,11 @@ def free_chain(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
     """free_response over x, and its state (the vehicle's DOFs, displacement and velocity) after
     each n_ck samples: Phi^m (nd, nd), m = 0.. (the state's own transition, on a settled track)."""
-    nv = simulation.vehicle_dofs(cfg.vehicle)
-    modes = tuple((row, dof) for dof in range(nv) for row in (0, 1))
-    unit = np.array([1e-5 if row == 0 else 1e-4 for row, _ in modes])
-    rows = np.array([m[0] for m in modes])
-    dofs = np.array([m[1] for m in modes])
-    st = [np.array(st0, dtype=float, copy=True)]
-    for u, (row, dof) in zip(unit, modes, strict=True):
-        s_ = np.array(st0, dtype=float, copy=True)
-        s_[row, dof] += u
-        st.append(s_)
-    S = np.stack(st)
+    S, unit, rows, dofs = _unit_states(st0, cfg)
     K = np.repeat(k[None, :], S.shape[0], axis=0)
     T = x.size - 1
     acc = np.zeros((S.shape[0], T))
-    powers = [np.eye(len(modes))]
+    powers = [np.eye(unit.size)]
     for a in range(0, T, n_ck):
         b = min(a + n_ck, T)
         out, S = simulation.simulate_batch(K, x[a : b + 1], cfg, S, level)
