@@ -83,12 +83,19 @@ def precision_band(n: int, step: float, spectrum: str = "low", q: float = 1.0) -
     return Q / q
 
 
+def matvec(Q: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Q x for a symmetric Q in lower banded storage."""
+    out = Q[0] * x
+    n = x.size
+    for k in range(1, Q.shape[0]):
+        out[k:] += Q[k, : n - k] * x[: n - k]
+        out[: n - k] += Q[k, : n - k] * x[k:]
+    return out
+
+
 def quadratic(Q: np.ndarray, r: np.ndarray) -> float:
     """r^T Q r for Q in lower banded storage."""
-    out = float(np.dot(Q[0], r * r))
-    for k in range(1, Q.shape[0]):
-        out += 2.0 * float(np.dot(Q[k, : r.size - k], r[k:] * r[: r.size - k]))
-    return out
+    return float(r @ matvec(Q, r))
 
 
 def dense(Q: np.ndarray) -> np.ndarray:

@@ -51,6 +51,7 @@ import numpy as np
 from ..config import Config
 from ..inference import initial_state
 from ..model import sensitivity, simulation
+from . import banded
 from .passdata import PassData
 
 LEVEL_PER_BAY = 10  # level nodes per sleeper bay: 5 left 1.4 noise sigmas of misfit, 10 0.13 (issue 25)
@@ -475,10 +476,8 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
     pos[order] = np.arange(n_u)
     A = H[:n_u, :n_u].tocoo()
     pi, pj = pos[A.row], pos[A.col]
-    low = pi >= pj
-    wbw = int(np.max(pi[low] - pj[low])) if np.any(low) else 0
-    ab = np.zeros((wbw + 1, n_u))
-    np.add.at(ab, (pi[low] - pj[low], pj[low]), A.data[low])
+    ab = np.zeros((banded.bandwidth(pi, pj) + 1, n_u))
+    banded.band_add(ab, pi, pj, A.data)
     B = H[:n_u, n_u:].tocsr()[order].tocsc()  # rows in band order
     out.idx, out.keys, out.ranks, out.uidx = foot, keys[order], ranks[order], uidx[order]
     out.band, out.border = ab, (B, H[n_u:, n_u:].toarray(), g[:n_u][order], g[n_u:])
@@ -579,18 +578,11 @@ def prior_terms(frame: Frame, lnk: np.ndarray, r: np.ndarray, q: float, Q0: np.n
                 k_mean: float) -> tuple[np.ndarray, float]:
     """The shared unknowns' prior: its gradient at (lnk, r) and its cost (ln k ~ N(ln k_mean,
     LNK_PRIOR^2) per sleeper; r ~ N(0, q Q0^-1))."""
+    from ..inference.level_prior import matvec
+
     dk = lnk - math.log(k_mean)
-    Qr = _band_matvec(Q0, r) / q
+    Qr = matvec(Q0, r) / q
     return np.concatenate([dk / LNK_PRIOR**2, Qr]), float(dk @ dk) / LNK_PRIOR**2 + float(r @ Qr)
-
-
-def _band_matvec(Q: np.ndarray, x: np.ndarray) -> np.ndarray:
-    out = Q[0] * x
-    n = x.size
-    for k in range(1, Q.shape[0]):
-        out[k:] += Q[k, : n - k] * x[: n - k]
-        out[: n - k] += Q[k, : n - k] * x[k:]
-    return out
 
 
 class Assembly:
@@ -679,8 +671,6 @@ class Assembly:
         self.Q0, self.nodes, self.dd = Q0, nodes, dd
 
     def factor(self, damping: float = 0.0, hold_sleepers: bool = False, hold_border: bool = False):
-        from .banded import Bordered
-
         ab, D = self.ab.copy(), self.D.copy()
         # Levenberg's damping, scaled by the data's and the prior's own diagonal: not the system's,
         # in which the chains' rows (CHAIN_WEIGHT^2 harder than the data) weigh on every parameter
@@ -693,7 +683,7 @@ class Assembly:
             ab[0, i] += 1e12 * (self.ab[0, i] + 1.0)
         if hold_border:  # each pass's load, offset and scale (its modes, in the band, stay free)
             D[np.diag_indices_from(D)] += 1e12 * (np.diag(self.D) + 1.0)
-        return Bordered(ab, self.B, D)
+        return banded.Bordered(ab, self.B, D)
 
     def step(self, fac) -> tuple[np.ndarray, list[np.ndarray]]:
         """The Gauss-Newton step: the shared unknowns' (frame.size,), and each pass's own
