@@ -83,3 +83,30 @@ def test_the_banded_precision_is_the_spectrums(step):
     assert level_prior.quadratic(level_prior.precision_band(n, step, q=4.0), r) == pytest.approx(
         float(r @ level_prior.dense(Q) @ r) / 4.0, rel=1e-9)
     assert math.isfinite(float(np.linalg.slogdet(level_prior.dense(Q))[1]))
+
+
+def test_the_blocked_gram_product_is_the_sparse_one():
+    """A design matrix local along the track (each row's columns a short run, drifting with the
+    row, as a pass's samples are) and a dense border: gram_add's band, border and corner against
+    D^T D taken whole."""
+    from scipy import sparse
+
+    rng = np.random.default_rng(3)
+    n_rows, n_band, nb = 1100, 400, 3
+    rows, cols = [], []
+    for i in range(n_rows):
+        c0 = int(i * (n_band - 25) / n_rows)
+        run = np.unique(c0 + rng.integers(0, 25, 12))
+        rows += [i] * run.size
+        cols += run.tolist()
+    Db = sparse.csr_matrix((rng.standard_normal(len(rows)), (rows, cols)), shape=(n_rows, n_band))
+    Dm = sparse.hstack([Db, sparse.csr_matrix(rng.standard_normal((n_rows, nb)))], format="csr")
+    w = banded.row_bandwidth(Dm, n_band)
+    H = (Dm.T @ Dm).toarray()
+    r, c = np.nonzero(H[:n_band, :n_band])
+    assert w == banded.bandwidth(r, c)  # the structural bandwidth, from the rows alone
+    ab, Bu, Dbb = np.zeros((w + 1, n_band)), np.zeros((n_band, nb)), np.zeros((nb, nb))
+    banded.gram_add(ab, Bu, Dbb, Dm, n_band)
+    np.testing.assert_allclose(level_prior.dense(ab), H[:n_band, :n_band], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Bu, H[:n_band, n_band:], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Dbb, H[n_band:, n_band:], rtol=1e-12, atol=1e-12)

@@ -154,6 +154,7 @@ def test_the_banded_normal_equations_are_the_dense_ones(two_passes):
     finally:
         joint.HANDOVER_M = saved
     assert chain is None and len(joint.segments(pd)) == 1
+    J = J.toarray()  # the columns as stored, sparse
     acc, _ = simulation.simulate_batch(k[None], sm.x, cfg_l, joint._start(k, sm, cfg_l, level, nu.modes[0]), level)
     e = sm.w * (acc[0] - sm.target)
     prec, mean = joint._local_prior(nu, cfg_l)

@@ -427,20 +427,29 @@ def run_one(k: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, Mv
 # Candidates stepped together in one loop: every triangular pass is a chain of dependent
 # multiply-adds, so one candidate alone waits on latency; W independent chains side by side fill
 # the vector units (numba vectorises the innermost loop over the lanes).
-LANES = 16  # the widest group; smaller batches use narrower ones (lanes_for)
+# A group of W lanes runs W candidates in step, each inner loop over the lanes. LLVM vectorises
+# those loops 16 at a time (4 doubles a vector, interleaved 4): fewer than 16 lanes fall to its
+# scalar remainder. Measured per candidate on one thread (the default two-layer model, 40 and 100
+# sleepers, both vehicles), against 16 lanes: one alone (run_one) 2.3-2.5, 4 lanes 1.9-3.0, 8 lanes
+# 1.7-2.0, 32 lanes 0.6-0.9. So a group is 16 or 32 lanes wide, or a candidate runs alone.
+NARROW, WIDE = 16, 32  # lanes of a group
+WIDE_COST = 0.8  # per lane of a wide group, against a narrow one's
+ALONE_COST = 2.4  # a candidate alone, against a lane of a narrow group
 
 
 @njit(cache=True, nogil=True)
-def lanes_for(P: int) -> int:
-    """Lanes per group for a batch of P; 1 runs each candidate alone (run_one). Below 8 candidates
-    (a state correction, a line search) padding and the lanes' strided loops cost more than the
-    latency they hide (measured in benchmarks/bench_forward.py)."""
-    if P < 8:
-        return 1
-    w = LANES
-    while P < 2 * w:  # at least two groups, one per core
-        w //= 2
-    return w
+def lanes_for(P: int, threads: int) -> int:
+    """Lanes per group for a batch of P on ``threads`` cores; 1 runs each candidate alone
+    (run_one): the width whose rounds (groups per core) cost least by the measured costs above."""
+    t = max(threads, 1)
+    best_w = 1
+    best = ((P + t - 1) // t) * ALONE_COST
+    for w in (NARROW, WIDE):
+        rounds = ((P + w - 1) // w + t - 1) // t
+        cost = rounds * w * (WIDE_COST if w == WIDE else 1.0)
+        if cost < best:
+            best, best_w = cost, w
+    return best_w
 
 
 @njit(cache=True, nogil=True)
@@ -661,16 +670,16 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
               Cv: np.ndarray, Fv: np.ndarray, wheels: np.ndarray, offsets: np.ndarray, loads: np.ndarray,
               sensor: np.ndarray, kH: float, x: np.ndarray, Le: float, m: int, cflex: float, ix: np.ndarray,
               iy: np.ndarray, kp: float, cp: float, ms: float, dt: float, sub: int, scheme: int, theta: float,
-              states: np.ndarray, static_start: bool, acc: np.ndarray) -> None:
+              states: np.ndarray, static_start: bool, acc: np.ndarray, threads: int) -> None:
     """Run every candidate profile K[p] from states[p] (or from static equilibrium), in groups of
-    lanes_for(P); the last group is padded with copies of the last candidate. iy (R, points) is the
+    lanes_for(P, threads) (threads: numba's, for the groups' rounds); the last group is padded with copies of the last candidate. iy (R, points) is the
     rail level: one row for every candidate (R = 1), or candidate p's own in row p (R = P: the
     response to each of many levels on one profile is one batch)."""
     P = K.shape[0]
     R = iy.shape[0]
     n = states.shape[2]
     T = x.shape[0] - 1
-    W = lanes_for(P)
+    W = lanes_for(P, threads)
     if W == 1:
         rec = np.zeros((0, 5))
         for idx in prange(P):

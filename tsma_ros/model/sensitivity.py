@@ -9,10 +9,8 @@ until DECAY_M after they have left it, on a beam of the rail within SUB_BEAM_M o
 rest of the rail is at rest for the difference), and continued beyond as the vehicle's free
 response from its state difference there. Before the checkpoint the column is zero.
 
-The same pieces serve the track map's joint solve (trackmap/joint.py: a pass's segments) and the
-train's phase solvers (inference/solve_sleepers.py: a phase's sleepers; inference/irregularity.py:
-the level's exact responses), so that the two schedules of one problem share one linearisation.
-Every shortcut is tested against the brute-force derivative (test_sensitivity.py).
+It serves the track map's joint solve (trackmap/joint.py: a pass's segments). Every shortcut is
+tested against the brute-force derivative (test_joint.py).
 """
 
 from __future__ import annotations
@@ -24,10 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import Config
-from . import simulation
+from . import kernel, simulation
 
 FELT_SLEEPERS = 5  # the rail spreads a wheel load over +-3 sleepers: a sleeper is felt from 5 before
-DECAY_M = 4.0  # m after the wheels leave a parameter: the track has settled; the vehicle goes on as its free response
+DECAY_M = 2.0  # m after the wheels leave a parameter: the track has settled (4 m gave the same columns to 0.02 %); the vehicle goes on as its free response
 CHECKPOINT_M = 1.0  # m of travel between the base run's saved states (a column starts at one)
 SUB_BEAM_M = 6.0  # m of rail kept beyond the wheels for a column's run (END_M of issue 25)
 
@@ -122,7 +120,8 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
              handover_m: float | None = None) -> tuple:
     """The acceleration (T,) of profile k from state st0 over positions x[0..T] on ``level``
     (points, heights; None: smooth, and no "r" parameters), and its derivatives (T, len(params))
-    in each parameter, by finite differences of ``steps[kind]``; and the simulations run.
+    in each parameter, by finite differences of ``steps[kind]``, as a sparse matrix (CSC: a column
+    is non-zero only from where its parameter is first felt); and the simulations run.
 
     ``start(K, Y)`` is the state a column's candidate starts from when it starts at the run's first
     sample (a static start depends on the parameter); None: st0 for every one (a carried state).
@@ -132,7 +131,10 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
     ``handover_m``: each column's tail runs only to the next of the points every ``handover_m``
     of travel, where its vehicle state is handed over to a chain (``Chain``, returned fourth): the
     tails of every column continue from there as one state carried along the run. The normal
-    equations then stay banded along the track (the map's sparse solve, trackmap/joint.py)."""
+    equations then stay banded along the track (the map's sparse solve, trackmap/joint.py).
+    Without it, each tail runs to the end of the run."""
+    from scipy import sparse
+
     T = x.size - 1
     sims = 0
     Ls = cfg.track.sleeper_spacing
@@ -142,9 +144,8 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
         sims += len(base[1])
     acc0, states, n_ck = base
     cks = sorted(a for a in states if a < T)
-    J = np.zeros((T, len(params)))
-    if not params:
-        return acc0, J, sims
+    first_row = np.zeros(len(params), dtype=np.int64)  # column c is vals[c] over rows first_row[c]..
+    vals: list[np.ndarray] = [np.zeros(0)] * len(params)
 
     def start_index(pos: float) -> int:
         j = int(np.searchsorted(x, pos, side="right")) - 1
@@ -153,9 +154,16 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
     def end_index(pos: float) -> int:
         return min(int(np.searchsorted(x, pos + behind + DECAY_M)) + 1, T)
 
+    # the columns in batches that fill the kernel's wide groups (one lane is the reference run),
+    # each from the checkpoint before its first column is felt: a column started up to a metre or
+    # two early costs less than a group's lanes left empty (19 columns a metre in 32 lanes)
+    starts = [start_index(p.first) for p in params]
+    by_start = sorted(range(len(params)), key=lambda c: (starts[c], params[c].first))
     groups: dict[int, list[int]] = {}
-    for c, p in enumerate(params):
-        groups.setdefault(start_index(p.first), []).append(c)
+    fill = kernel.WIDE - 1
+    for i in range(0, len(by_start), fill):
+        cs = by_start[i : i + fill]
+        groups.setdefault(starts[cs[0]], []).extend(cs)
     free = rows_t = dofs_t = None
     chain = None
     if handover_m is not None:
@@ -207,18 +215,23 @@ def jacobian(k: np.ndarray, x: np.ndarray, cfg: Config, st0: np.ndarray,
             sims += free.shape[0] + 1
         for j, c in enumerate(cs):
             step = steps[params[c].kind]
-            J[a:b, c] = (acc[j] - ref) / step
-            if tail:
-                du = (fin[j, rows_t, dofs_t] - ref_state[rows_t, dofs_t]) / step
-                if chain is None:
-                    J[b:, c] = du @ free[:, : T - b]
-                    continue
-                h = -(-b // chain.spacing) * chain.spacing  # the next handover point
-                if h >= T:
-                    J[b:, c] = du @ free[:, : T - b]
-                    continue
-                J[b:h, c] = du @ free[:, : h - b]
-                chain.handovers.append((c, h // chain.spacing, chain.power((h - b) // n_ck) @ du))
+            first_row[c] = a
+            head = (acc[j] - ref) / step
+            if not tail:
+                vals[c] = head
+                continue
+            du = (fin[j, rows_t, dofs_t] - ref_state[rows_t, dofs_t]) / step
+            h = T if chain is None else -(-b // chain.spacing) * chain.spacing  # the next handover point
+            if h >= T:
+                vals[c] = np.concatenate([head, du @ free[:, : T - b]])
+                continue
+            vals[c] = np.concatenate([head, du @ free[:, : h - b]])
+            chain.handovers.append((c, h // chain.spacing, chain.power((h - b) // n_ck) @ du))
+    lengths = np.array([v.size for v in vals], dtype=np.int64)
+    indptr = np.concatenate([[0], np.cumsum(lengths)])
+    rows = (np.concatenate([f + np.arange(n) for f, n in zip(first_row, lengths, strict=True)])
+            if params else np.zeros(0, dtype=np.int64))
+    J = sparse.csc_matrix((np.concatenate(vals) if params else np.zeros(0), rows, indptr), shape=(T, len(params)))
     if chain is not None:
         chain.T = T
         return acc0, J, sims, chain
@@ -257,7 +270,7 @@ class Chain:
     def expand(self, J: np.ndarray, weight: np.ndarray | float = 1.0) -> np.ndarray:
         """The columns with their tails carried along the chain: the dense Jacobian it stands for
         (J's rows weighted by ``weight``)."""
-        out = J.copy()
+        out = J.toarray() if hasattr(J, "toarray") else np.array(J, dtype=float, copy=True)
         wt = np.broadcast_to(np.asarray(weight, dtype=float), (self.T,))
         sp, T = self.spacing, self.T
         for c, i, du in self.handovers:

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import numba
 import numpy as np
 
 from ..config import Config, Track, Vehicle
@@ -249,5 +250,6 @@ def simulate_batch(
         raise ValueError(f"{iy.shape[0]} rail levels for {P} candidates (give one, or one per candidate)")
     WORK.steps += P * (x.size - 1) * cfg.integrator.substeps
     kernel.run_batch(Kb_sub, c_sup, Kb, Mb, *_veh_args(cfg.vehicle), vm.wheel_loads, vm.sensor, vm.kH, x,
-                     *_mesh(cfg.track), ix, iy, *_layers(cfg.track), *_scheme(cfg), st, static, acc)
+                     *_mesh(cfg.track), ix, iy, *_layers(cfg.track), *_scheme(cfg), st, static, acc,
+                     numba.get_num_threads())
     return acc, st

@@ -42,6 +42,52 @@ def bandwidth(rows: np.ndarray, cols: np.ndarray) -> int:
     return int(np.max(np.abs(rows - cols))) if rows.size else 0
 
 
+def row_bandwidth(Dm, n_band: int) -> int:
+    """The bandwidth of Dm^T Dm over Dm's first n_band columns (Dm CSR): the widest span of
+    those columns within one row."""
+    D = Dm[:, :n_band].tocsr()
+    D.sort_indices()
+    nnz = np.diff(D.indptr)
+    rows = np.flatnonzero(nnz)
+    if rows.size == 0:
+        return 0
+    first = D.indices[D.indptr[rows]]
+    last = D.indices[D.indptr[rows + 1] - 1]
+    return int(np.max(last - first))
+
+
+GRAM_ROWS = 256  # rows of the design per dense block of the Gram product
+
+
+def gram_add(ab: np.ndarray, Bu: np.ndarray, Dbb: np.ndarray, Dm, n_band: int) -> None:
+    """Add Dm^T Dm to the system: its band over the first n_band columns to ab (lower band storage,
+    ab.shape[0] - 1 at least Dm's row_bandwidth), the band's rows against the border (the columns
+    after) to Bu (n_band, nb) and the border's own block to Dbb. In dense blocks of GRAM_ROWS rows:
+    a block's columns are a short run of the band (its rows are a few metres of track), so each
+    block is one BLAS product, where a sparse product went entry by entry."""
+    w = ab.shape[0] - 1
+    Dm = Dm.tocsr()
+    n_rows = Dm.shape[0]
+    for r0 in range(0, n_rows, GRAM_ROWS):
+        blk = Dm[r0 : r0 + GRAM_ROWS]
+        if blk.nnz == 0:
+            continue
+        band_cols = blk.indices[blk.indices < n_band]
+        Bb = blk[:, n_band:].toarray()
+        Dbb += Bb.T @ Bb
+        if band_cols.size == 0:
+            continue
+        lo, hi = int(band_cols.min()), int(band_cols.max()) + 1
+        Db = blk[:, lo:hi].toarray()
+        M = Db.T @ Db
+        Bu[lo:hi] += Db.T @ Bb
+        m = hi - lo
+        d = np.arange(min(w, m - 1) + 1)[:, None]
+        j = np.arange(m)[None, :]
+        inside = j + d < m
+        ab[: d.size, lo:hi] += np.where(inside, M[np.minimum(j + d, m - 1), j], 0.0)
+
+
 @numba.njit(cache=True)
 def _takahashi_t(lt: np.ndarray) -> np.ndarray:
     """A^-1 within the band of A = L L^T, from L stored by columns (lt[j, d] = L[j + d, j]): S L =

@@ -275,6 +275,7 @@ class PassResult:
     idx: np.ndarray | None = None  # (F,) global shared indices of the footprint
     local_cost: float = 0.0  # the locals' prior term
     simulations: int = 0
+    reused: int = 0  # segments whose Jacobian was kept from an earlier iterate (REUSE_*)
     keys: np.ndarray | None = None  # (n_u,) chainage key of each local unknown, in band order
     ranks: np.ndarray | None = None
     uidx: np.ndarray | None = None  # shared: global shared index; chain state: its index in the pass
@@ -340,10 +341,60 @@ def shared_keys(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
             np.concatenate([np.full(frame.n_s, RANK_SLEEPER), np.full(frame.n_m, RANK_NODE)]))
 
 
+# Relinearised only where the estimate moved (as iSAM2 does): a segment's Jacobian is kept from an
+# earlier iterate while nothing it depends on has moved by more than changes its columns by about
+# their own accuracy (0.5 %): its sleepers' ln k, its level (the response is linear in the level,
+# but the support's columns ride on the wheel force it makes), the pass's load, offset and scale,
+# and the segment's start-state modes. The residuals are always the iterate's own.
+REUSE_LNK = 5e-3  # ln k
+REUSE_LEVEL = 2e-5  # m
+REUSE_LOAD = 5e-3  # ln
+REUSE_OFFSET = 5e-4  # m (a column's window is a few decimetres of track: 0.5 mm moves it 0.2-0.5 %)
+REUSE_SCALE = 5e-6  # over a segment's 120 m, 0.6 mm
+REUSE_MODES = 0.05  # of each start-state mode's prior scale
+
+
+class _Linearisations:
+    """The segments' Jacobians as last taken, in the process that evaluates the pass (a worker
+    holds the passes it is given, so it sees the same ones iterate after iterate): keyed by the
+    pass object, dropped with it."""
+
+    def __init__(self) -> None:
+        self._by_pass: dict[int, tuple] = {}
+
+    def get(self, pd: PassData, frame: Frame) -> dict:
+        import weakref
+
+        for key in [k for k, (ref, _, _) in self._by_pass.items() if ref() is None]:
+            del self._by_pass[key]
+        hit = self._by_pass.get(id(pd))
+        if hit is None or hit[0]() is not pd or hit[1] != frame:
+            self._by_pass[id(pd)] = (weakref.ref(pd), frame, {})
+        return self._by_pass[id(pd)][2]
+
+
+_LINEARISATIONS = _Linearisations()
+
+
+def _moved(old: tuple, sm: _Seg, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance, si: int) -> bool:
+    """Has anything a segment's Jacobian depends on moved since it was taken (``old``)?"""
+    at = old[0]
+    if (sm.s_b0, sm.n_b, sm.m0, sm.n_pts) != at["beam"]:
+        return True
+    k_now = np.log(_beam_k(sm, frame, lnk))
+    r_now = _beam_level(sm, frame, r)[1]
+    d_modes = np.abs(nu.modes[si] - at["modes"]) / at["mode_scale"]
+    return bool(np.max(np.abs(k_now - at["lnk"])) > REUSE_LNK or np.max(np.abs(r_now - at["r"]), initial=0.0)
+                > REUSE_LEVEL or abs(nu.load - at["load"]) > REUSE_LOAD or abs(nu.offset - at["offset"])
+                > REUSE_OFFSET or abs(nu.scale - at["scale"]) > REUSE_SCALE
+                or np.max(d_modes, initial=0.0) > REUSE_MODES)
+
+
 def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance, sigma: float,
-             jacobian: bool = False) -> PassResult:
+             jacobian: bool = False, reuse: bool = False) -> PassResult:
     """The pass's weighted misfit on the inference model at (lnk, r, nu); with ``jacobian`` its
-    normal equations (PassResult), banded along the track with its border."""
+    normal equations (PassResult), banded along the track with its border; with ``reuse`` a
+    segment's Jacobian is the one taken last where nothing it depends on has moved (REUSE_*)."""
     cfg0 = pass_config(pd)
     cfg = _loaded(cfg0, nu.load)
     segs = segments(pd)
@@ -353,6 +404,9 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
         nu.modes = [np.zeros(nm) for _ in segs]
     cost, n, sims = 0.0, 0, 0
     blocks = []  # (si, global shared indices, J_g (T, f), J_l (T, 3 + modes), e (T,), mode key)
+    cache = _LINEARISATIONS.get(pd, frame) if jacobian else {}
+    out_reused = 0
+    initial_state_scale = modes_prior(cfg)
     for si, seg in enumerate(segs):
         if seg.jb - seg.j0 < 2:
             continue
@@ -367,12 +421,24 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
         n += int(np.count_nonzero(sm.w))
         if not jacobian:
             continue
+        kept = cache.get(si) if reuse else None
+        if kept is not None and not _moved(kept, sm, frame, lnk, r, nu, si):
+            _, gidx, Jg, Jl_seg, chain, sigma_then = kept
+            f = sigma_then / sigma  # the rows' weights, 1 / sigma, as this iterate has them
+            blocks.append((si, gidx, Jg * f, Jl_seg * f, e, chain, sm))
+            out_reused += 1
+            continue
         Jg, gidx, Jl_seg, s_sims, chain = _segment_jacobian(pd, seg, si, frame, lnk, r, nu, cfg0, sm, k, level,
                                                              sigma)
         sims += s_sims
-        blocks.append((si, np.asarray(gidx, dtype=int), Jg, Jl_seg, e, chain, sm))
+        gidx = np.asarray(gidx, dtype=int)
+        blocks.append((si, gidx, Jg, Jl_seg, e, chain, sm))
+        at = {"beam": (sm.s_b0, sm.n_b, sm.m0, sm.n_pts), "lnk": np.log(k), "r": level[1].copy(), "load": nu.load,
+              "offset": nu.offset, "scale": nu.scale, "modes": nu.modes[si].copy(),
+              "mode_scale": initial_state_scale}
+        cache[si] = (at, gidx, Jg, Jl_seg, chain, sigma)
     rss_units = cost * sigma**2 / max(float(pd.noise_sd) ** 2, 1e-30)
-    out = PassResult(cost, n, rss_units, simulations=sims)
+    out = PassResult(cost, n, rss_units, simulations=sims, reused=out_reused)
     prec_l, mean_l = _local_prior(nu, cfg)
     dl = nu.vector() - mean_l
     out.local_cost = float(np.sum(prec_l * dl**2))
@@ -411,7 +477,11 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
     ranks = np.concatenate([sr[foot], np.full(nz, RANK_CHAIN), np.full(n_segs * nm, RANK_MODE)])
     uidx = np.concatenate([foot, np.arange(nz), np.arange(n_segs * nm)])
     col_of = {g: i for i, g in enumerate(foot.tolist())}
-    H = sparse.csr_matrix((n_u + nbp, n_u + nbp))
+    order = band_order(keys, ranks, uidx)
+    pos = np.empty(n_u, dtype=int)
+    pos[order] = np.arange(n_u)
+    to_band = np.concatenate([pos, n_u + np.arange(nbp)])  # a design column's place: band order, then the border
+    designs = []
     g = np.zeros(n_u + nbp)
     damp = np.zeros(n_u)  # the data's own diagonal, for Levenberg's scaling (the chain rows left out)
     for (si, gidx, Jg, Jl, e, ch, sm), (z0, nd) in zip(blocks, z_first, strict=True):
@@ -419,11 +489,11 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
         # each column's unknown: a shared one, or (gidx -1 - m) this segment's mode m
         ucol = np.array([col_of[i] if i >= 0 else n_sh + nz + si * nm + (-1 - i) for i in gidx.tolist()], dtype=int)
         rows, cols, vals = [], [], []
-        r_, c_ = np.nonzero(Jg)
-        rows.append(r_)
-        cols.append(ucol[c_])
-        vals.append(Jg[r_, c_])
-        np.add.at(damp, cols[-1], vals[-1] ** 2)
+        Jc = Jg.tocoo()
+        rows.append(Jc.row)
+        cols.append(ucol[Jc.col])
+        vals.append(Jc.data)
+        damp += np.bincount(cols[-1], weights=vals[-1] ** 2, minlength=n_u)
         # the border: load, offset, scale
         rows.append(np.repeat(np.arange(T), N_GLOBAL))
         cols.append(n_u + np.tile(np.arange(N_GLOBAL), T))
@@ -457,30 +527,28 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
                 rows.append(T + (i - 1) * nd + np.arange(nd))
                 cols.append(np.full(nd, ucol[c]))
                 vals.append(-scale * du)
-        Dm = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        Dm = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), to_band[np.concatenate(cols)])),
                                shape=(n_rows, n_u + nbp))
-        H = H + (Dm.T @ Dm).tocsr()
+        designs.append(Dm)
         g += Dm.T @ np.concatenate([e, np.zeros(n_rows - T)])
-    # the pass's own unknowns' prior: load, offset, scale on the border, the modes in the band
-    prior = np.zeros(n_u + nbp)
-    prior[n_u:] = prec_l[:N_GLOBAL]
-    prior[n_sh + nz :n_u] = prec_l[N_GLOBAL:]
-    H = H + sparse.diags(prior)
-    gp = np.zeros(n_u + nbp)
-    gp[n_u:] = prec_l[:N_GLOBAL] * dl[:N_GLOBAL]
-    gp[n_sh + nz : n_u] = prec_l[N_GLOBAL:] * dl[N_GLOBAL:]
-    g += gp
+    # H = sum of the segments' D^T D, in band order (g too), then the pass's own unknowns' prior:
+    # load, offset, scale on the border, the modes in the band
+    ab = np.zeros((max((banded.row_bandwidth(Dm, n_u) for Dm in designs), default=0) + 1, n_u))
+    Bu, Dbb = np.zeros((n_u, nbp)), np.zeros((nbp, nbp))
+    for Dm in designs:
+        banded.gram_add(ab, Bu, Dbb, Dm, n_u)
+    prior_u = np.zeros(n_u)
+    prior_u[n_sh + nz :] = prec_l[N_GLOBAL:]
+    ab[0] += prior_u[order]
+    Dbb += np.diag(prec_l[:N_GLOBAL])
+    gp = np.zeros(n_u)
+    gp[n_sh + nz :] = prec_l[N_GLOBAL:] * dl[N_GLOBAL:]
+    g[:n_u] += gp[order]
+    g[n_u:] += prec_l[:N_GLOBAL] * dl[:N_GLOBAL]
     damp[n_sh + nz :] += prec_l[N_GLOBAL:]
-    order = band_order(keys, ranks, uidx)
-    pos = np.empty(n_u, dtype=int)
-    pos[order] = np.arange(n_u)
-    A = H[:n_u, :n_u].tocoo()
-    pi, pj = pos[A.row], pos[A.col]
-    ab = np.zeros((banded.bandwidth(pi, pj) + 1, n_u))
-    banded.band_add(ab, pi, pj, A.data)
-    B = H[:n_u, n_u:].tocsr()[order].tocsc()  # rows in band order
+    B = sparse.csc_matrix(Bu)
     out.idx, out.keys, out.ranks, out.uidx = foot, keys[order], ranks[order], uidx[order]
-    out.band, out.border = ab, (B, H[n_u:, n_u:].toarray(), g[:n_u][order], g[n_u:])
+    out.band, out.border = ab, (B, Dbb, g[:n_u], g[n_u:])
     out.damp = damp[order]
     return out
 
@@ -489,7 +557,10 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
                       nu: Nuisance, cfg0: Config, sm: _Seg, k: np.ndarray, level: tuple, sigma: float
                       ) -> tuple[np.ndarray, list[int], np.ndarray, int]:
     """The segment's weighted Jacobian on the linearisation model: (T, f) in its global unknowns
-    (their indices), and (T, 3 + modes) in the load, offset, scale and start-state modes."""
+    (their indices) and its start-state modes, sparse (CSC), and (T, 3), dense, in the load,
+    offset and scale."""
+    from scipy import sparse
+
     cfg = _loaded(cfg0, nu.load)
     lin = _lin(cfg)
     T = sm.target.size
@@ -549,8 +620,8 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
         starts = [st0] + [initial_state.perturbed(st0, steps_m[i] * np.eye(nm)[i], modes) for i in range(nm)]
         acc_h, fin_h = simulation.simulate_batch(np.repeat(k[None, :], nm + 1, axis=0), sm.x[: h + 1], lin,
                                                  np.stack(starts), level)
-        G = np.zeros((T, nm))
-        G[:h] = ((acc_h[1:] - acc_h[:1]) / steps_m[:, None]).T
+        G = sparse.vstack([sparse.csc_matrix(((acc_h[1:] - acc_h[:1]) / steps_m[:, None]).T),
+                           sparse.csc_matrix((T - h, nm))])
         du = (fin_h[1:][:, chain.rows, chain.dofs] - fin_h[:1][:, chain.rows, chain.dofs]) / steps_m[:, None]
         f0 = J.shape[1]
         chain.handovers += [(f0 + m, hp, du[m]) for m in range(nm)]
@@ -558,10 +629,11 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
         def sim_states(S: np.ndarray) -> np.ndarray:
             return simulation.simulate_batch(np.repeat(k[None, :], S.shape[0], axis=0), sm.x, lin, S, level)[0]
 
-        _, G = initial_state.response(sim_states, st0, np.ones(T), modes)
+        G = sparse.csc_matrix(initial_state.response(sim_states, st0, np.ones(T), modes)[1])
     sims += nm + 1
-    w = sm.w[:, None]
-    return np.hstack([J, G]) * w, list(gidx) + [-1 - m for m in range(nm)], Jl[:, :N_GLOBAL] * w, sims, chain
+    Jw = sparse.hstack([J, G], format="csc")
+    Jw.data *= sm.w[Jw.indices]  # the rows weighted
+    return Jw, list(gidx) + [-1 - m for m in range(nm)], Jl[:, :N_GLOBAL] * sm.w[:, None], sims, chain
 
 
 # -- the client's side: sum, solve, iterate ---------------------------------------------------
