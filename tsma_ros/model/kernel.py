@@ -672,7 +672,8 @@ def run_batch(K: np.ndarray, c_sup: np.ndarray, Kb: np.ndarray, Mb: np.ndarray, 
               iy: np.ndarray, kp: float, cp: float, ms: float, dt: float, sub: int, scheme: int, theta: float,
               states: np.ndarray, static_start: bool, acc: np.ndarray, threads: int) -> None:
     """Run every candidate profile K[p] from states[p] (or from static equilibrium), in groups of
-    lanes_for(P, threads) (threads: numba's, for the groups' rounds); the last group is padded with copies of the last candidate. iy (R, points) is the
+    lanes_for(P, threads) (numba's threads: the groups' rounds); the last group is padded with
+    copies of the last candidate. iy (R, points) is the
     rail level: one row for every candidate (R = 1), or candidate p's own in row p (R = P: the
     response to each of many levels on one profile is one batch)."""
     P = K.shape[0]

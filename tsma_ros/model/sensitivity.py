@@ -25,7 +25,9 @@ from ..config import Config
 from . import kernel, simulation
 
 FELT_SLEEPERS = 5  # the rail spreads a wheel load over +-3 sleepers: a sleeper is felt from 5 before
-DECAY_M = 2.0  # m after the wheels leave a parameter: the track has settled (4 m gave the same columns to 0.02 %); the vehicle goes on as its free response
+# m after the wheels leave a parameter: the track has settled, and the vehicle goes on as its free
+# response (4 m gave the same columns to 0.02 %, at 110 and 130 km/h)
+DECAY_M = 2.0
 CHECKPOINT_M = 1.0  # m of travel between the base run's saved states (a column starts at one)
 SUB_BEAM_M = 6.0  # m of rail kept beyond the wheels for a column's run (END_M of issue 25)
 

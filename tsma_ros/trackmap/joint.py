@@ -275,7 +275,6 @@ class PassResult:
     idx: np.ndarray | None = None  # (F,) global shared indices of the footprint
     local_cost: float = 0.0  # the locals' prior term
     simulations: int = 0
-    reused: int = 0  # segments whose Jacobian was kept from an earlier iterate (REUSE_*)
     keys: np.ndarray | None = None  # (n_u,) chainage key of each local unknown, in band order
     ranks: np.ndarray | None = None
     uidx: np.ndarray | None = None  # shared: global shared index; chain state: its index in the pass
@@ -341,60 +340,10 @@ def shared_keys(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
             np.concatenate([np.full(frame.n_s, RANK_SLEEPER), np.full(frame.n_m, RANK_NODE)]))
 
 
-# Relinearised only where the estimate moved (as iSAM2 does): a segment's Jacobian is kept from an
-# earlier iterate while nothing it depends on has moved by more than changes its columns by about
-# their own accuracy (0.5 %): its sleepers' ln k, its level (the response is linear in the level,
-# but the support's columns ride on the wheel force it makes), the pass's load, offset and scale,
-# and the segment's start-state modes. The residuals are always the iterate's own.
-REUSE_LNK = 5e-3  # ln k
-REUSE_LEVEL = 2e-5  # m
-REUSE_LOAD = 5e-3  # ln
-REUSE_OFFSET = 5e-4  # m (a column's window is a few decimetres of track: 0.5 mm moves it 0.2-0.5 %)
-REUSE_SCALE = 5e-6  # over a segment's 120 m, 0.6 mm
-REUSE_MODES = 0.05  # of each start-state mode's prior scale
-
-
-class _Linearisations:
-    """The segments' Jacobians as last taken, in the process that evaluates the pass (a worker
-    holds the passes it is given, so it sees the same ones iterate after iterate): keyed by the
-    pass object, dropped with it."""
-
-    def __init__(self) -> None:
-        self._by_pass: dict[int, tuple] = {}
-
-    def get(self, pd: PassData, frame: Frame) -> dict:
-        import weakref
-
-        for key in [k for k, (ref, _, _) in self._by_pass.items() if ref() is None]:
-            del self._by_pass[key]
-        hit = self._by_pass.get(id(pd))
-        if hit is None or hit[0]() is not pd or hit[1] != frame:
-            self._by_pass[id(pd)] = (weakref.ref(pd), frame, {})
-        return self._by_pass[id(pd)][2]
-
-
-_LINEARISATIONS = _Linearisations()
-
-
-def _moved(old: tuple, sm: _Seg, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance, si: int) -> bool:
-    """Has anything a segment's Jacobian depends on moved since it was taken (``old``)?"""
-    at = old[0]
-    if (sm.s_b0, sm.n_b, sm.m0, sm.n_pts) != at["beam"]:
-        return True
-    k_now = np.log(_beam_k(sm, frame, lnk))
-    r_now = _beam_level(sm, frame, r)[1]
-    d_modes = np.abs(nu.modes[si] - at["modes"]) / at["mode_scale"]
-    return bool(np.max(np.abs(k_now - at["lnk"])) > REUSE_LNK or np.max(np.abs(r_now - at["r"]), initial=0.0)
-                > REUSE_LEVEL or abs(nu.load - at["load"]) > REUSE_LOAD or abs(nu.offset - at["offset"])
-                > REUSE_OFFSET or abs(nu.scale - at["scale"]) > REUSE_SCALE
-                or np.max(d_modes, initial=0.0) > REUSE_MODES)
-
-
 def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance, sigma: float,
-             jacobian: bool = False, reuse: bool = False) -> PassResult:
+             jacobian: bool = False) -> PassResult:
     """The pass's weighted misfit on the inference model at (lnk, r, nu); with ``jacobian`` its
-    normal equations (PassResult), banded along the track with its border; with ``reuse`` a
-    segment's Jacobian is the one taken last where nothing it depends on has moved (REUSE_*)."""
+    normal equations (PassResult), banded along the track with its border."""
     cfg0 = pass_config(pd)
     cfg = _loaded(cfg0, nu.load)
     segs = segments(pd)
@@ -404,9 +353,6 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
         nu.modes = [np.zeros(nm) for _ in segs]
     cost, n, sims = 0.0, 0, 0
     blocks = []  # (si, global shared indices, J_g (T, f), J_l (T, 3 + modes), e (T,), mode key)
-    cache = _LINEARISATIONS.get(pd, frame) if jacobian else {}
-    out_reused = 0
-    initial_state_scale = modes_prior(cfg)
     for si, seg in enumerate(segs):
         if seg.jb - seg.j0 < 2:
             continue
@@ -421,24 +367,12 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
         n += int(np.count_nonzero(sm.w))
         if not jacobian:
             continue
-        kept = cache.get(si) if reuse else None
-        if kept is not None and not _moved(kept, sm, frame, lnk, r, nu, si):
-            _, gidx, Jg, Jl_seg, chain, sigma_then = kept
-            f = sigma_then / sigma  # the rows' weights, 1 / sigma, as this iterate has them
-            blocks.append((si, gidx, Jg * f, Jl_seg * f, e, chain, sm))
-            out_reused += 1
-            continue
         Jg, gidx, Jl_seg, s_sims, chain = _segment_jacobian(pd, seg, si, frame, lnk, r, nu, cfg0, sm, k, level,
                                                              sigma)
         sims += s_sims
-        gidx = np.asarray(gidx, dtype=int)
-        blocks.append((si, gidx, Jg, Jl_seg, e, chain, sm))
-        at = {"beam": (sm.s_b0, sm.n_b, sm.m0, sm.n_pts), "lnk": np.log(k), "r": level[1].copy(), "load": nu.load,
-              "offset": nu.offset, "scale": nu.scale, "modes": nu.modes[si].copy(),
-              "mode_scale": initial_state_scale}
-        cache[si] = (at, gidx, Jg, Jl_seg, chain, sigma)
+        blocks.append((si, np.asarray(gidx, dtype=int), Jg, Jl_seg, e, chain, sm))
     rss_units = cost * sigma**2 / max(float(pd.noise_sd) ** 2, 1e-30)
-    out = PassResult(cost, n, rss_units, simulations=sims, reused=out_reused)
+    out = PassResult(cost, n, rss_units, simulations=sims)
     prec_l, mean_l = _local_prior(nu, cfg)
     dl = nu.vector() - mean_l
     out.local_cost = float(np.sum(prec_l * dl**2))

@@ -193,10 +193,9 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
         sims_ = 0
         for it in range(first, last + 1):
             st["it"] = it
-            lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True, True)
+            lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
                                           for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
             sims_ += sum(x.simulations for x in lin)
-            st["reused"] = st.get("reused", 0) + sum(x.reused for x in lin)
             asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean)
             obj = sum(x.cost + x.local_cost for x in lin) + asm.prior_cost
             accepted, trial, obj_t, nus_t = False, [], obj, nus
@@ -226,8 +225,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
                 nus_now = [round(x.rss_units / max(x.n, 1), 2) for x in trial]
                 loads_now = [round(100 * (math.exp(n.load) - 1), 1) for n in nus_t]
                 progress(f"iteration {it}: objective {obj:.6g} -> {obj_t:.6g}, damping {lm:.2g}, q {q:.3g}, "
-                         f"misfit/noise {nus_now}, loads {loads_now} %, Jacobians kept for "
-                         f"{sum(x.reused for x in lin)} segments")
+                         f"misfit/noise {nus_now}, loads {loads_now} %")
             if not accepted:
                 st["notes"].append(f"iteration {it}: no step lowered the objective (converged, or the model is off)")
                 st["done"] = True
@@ -360,12 +358,12 @@ def _onto_track_frame(store, track_id: str, sol: Solution) -> str:
     return f"onto solution {sols[-1]['id']}'s frame: {n:+d} sleepers (correlation {al.correlation:.2f})"
 
 
-def _task(pd, frame, lnk, r, nu, sigma, jacobian, reuse=False):
+def _task(pd, frame, lnk, r, nu, sigma, jacobian):
     """One pass's evaluation in a worker: one numba thread (one worker per core)."""
     import numba
 
     numba.set_num_threads(1)
-    return joint.evaluate(pd, frame, lnk, r, nu, sigma, jacobian, reuse)
+    return joint.evaluate(pd, frame, lnk, r, nu, sigma, jacobian)
 
 
 def _initial(pass_recs, pds) -> list[joint.Nuisance]:
