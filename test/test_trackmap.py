@@ -159,6 +159,26 @@ def test_replay_ingests_into_the_map_and_the_commands_read_it(tmp_path, capsys):
     assert main(["map", "export", str(tmp_path / "none.sqlite"), "--track-id", "T1", "--out", "x.csv"]) == 2
 
 
+def test_each_map_verb_has_its_own_options_and_help(capsys):
+    """`tsma map` has real subcommands (issue 33): each verb's --help lists its own options only, and
+    another verb's option is a usage error of one line, status 2."""
+    own = {"passes": ["--out"], "export": ["--out", "--prior", "--start-m", "--end-m", "--since", "--until"],
+           "alerts": ["--out"], "report": ["--html"],
+           "solve": ["--since", "--until", "--out", "--workers", "--scheduler", "--quiet"],
+           "ingest": ["--map", "--vehicle-id"]}
+    for verb, options in own.items():
+        assert main(["map", verb, "--help"]) == 0
+        text = capsys.readouterr().out
+        assert all(o in text for o in options), verb
+        others = {o for v, opts in own.items() if v != verb for o in opts} - set(options)
+        assert not [o for o in others if o in text], verb
+    assert main(["map", "passes", "m.sqlite", "--track-id", "T", "--out", "p.csv", "--workers", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unrecognized arguments: --workers 2" in err
+    assert main(["map", "report", "m.sqlite", "--track-id", "T"]) == 2  # no --html
+    assert "--html" in capsys.readouterr().err
+
+
 @pytest.fixture(scope="module")
 def three_bags(tmp_path_factory):
     d = tmp_path_factory.mktemp("fleet")

@@ -117,8 +117,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_map_ingest(args: argparse.Namespace) -> int:
     from .trackmap import spool
 
-    if not args.map:
-        raise UsageError("tsma map ingest needs --map DB (the track map the spooled passes go into)")
     try:
         res, total = spool.ingest(args.paths, args.map, args.track_id, args.vehicle_id)
     except FileNotFoundError as exc:
@@ -131,88 +129,121 @@ def cmd_map_ingest(args: argparse.Namespace) -> int:
     return EXIT_USAGE if res.failed else EXIT_OK
 
 
-def cmd_map(args: argparse.Namespace) -> int:
-    from .config import Track
-    from .trackmap import service
-    from .trackmap.store import PASS_COLUMNS, MapStore
+def _check_times(args: argparse.Namespace) -> None:
+    import datetime as dt
 
-    if args.what == "ingest":
-        return cmd_map_ingest(args)
-    if len(args.paths) != 1:
-        raise UsageError(f"tsma map {args.what} takes one track map (DB), got {len(args.paths)} paths")
-    args.db = args.paths[0]
-    if args.what not in ("report", "solve") and not args.out:
-        raise UsageError(f"tsma map {args.what} needs --out CSV")
-    if args.what == "solve" and args.workers < 1:
-        raise UsageError("--workers must be >= 1")
     for name in ("since", "until"):
-        value = getattr(args, name)
+        value = getattr(args, name, None)
         if value is not None:
-            import datetime as dt
-
             try:
                 dt.datetime.fromisoformat(value)
             except ValueError:
                 raise UsageError(f"--{name} must be a UTC time in ISO 8601 (2026-12-18T10:00:00+00:00), "
                                  f"got '{value}'") from None
-    store = MapStore(args.db, create=False)
-    try:
-        store.require_track(args.track_id)
-        spacing = Track().sleeper_spacing
-        if args.what == "solve":
-            from .trackmap import solve
 
-            res = solve.solve_map(store, args.track_id, args.since, args.until, args.out, args.workers,
-                                  args.scheduler, progress=None if args.quiet else
-                                  (lambda m: print(f"tsma map solve: {m}", file=sys.stderr)))
-            print(res.line())
-            for pid, why in res.left_out:
-                print(f"tsma map solve: warning: pass {pid} left out: {why}", file=sys.stderr)
-            print(f"tsma map solve: solution {res.solution_id} stored in {args.db}"
-                  + (f", written to {args.out}" if args.out else ""))
-            return EXIT_OK
-        if args.what == "passes":
-            rows = [[getattr(p, c) for c in PASS_COLUMNS] for p in store.passes(args.track_id)]
-            service.write_csv(args.out, PASS_COLUMNS, rows)
-        elif args.what == "export" and args.prior:
-            from .trackmap import prior
 
-            try:
-                mp = prior.export(store, args.track_id, spacing, args.start_m, args.end_m)
-            except prior.PriorError as exc:
-                raise UsageError(str(exc)) from None
-            mp.save(args.out)
-            print(f"tsma map export: the prior of {args.track_id} (solution {mp.solution_id}, {mp.passes} passes to "
-                  f"{mp.solution_utc}): {mp.ln_k.size} sleepers {mp.span[0]:.1f}..{mp.span[1]:.1f} m, "
-                  f"{mp.level_m.size} level nodes")
-        elif args.what == "export":
-            if args.start_m is not None or args.end_m is not None:
-                raise UsageError("--start-m/--end-m window a prior: give them with --prior")
-            sol = service.latest_solution(store, args.track_id, args.until)
-            if sol is not None:  # the joint solution of the latest window (tsma map solve)
-                f = service.solution_profile(store, sol)
-            else:
-                f = service.fused(store, args.track_id, spacing, since=args.since, until=args.until)
-            ok = f.passes > 0
-            service.write_csv(args.out, ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m", "passes"],
-                              [[f"{c:.3f}", f"{k:.9g}", f"{s:.6g}", int(n)] for c, k, s, n in
-                               zip(f.chainage[ok], f.stiffness[ok], f.stddev[ok], f.passes[ok], strict=True)])
-        elif args.what == "report":
-            from .trackmap import report
+def _on_map(action):
+    """A `tsma map` verb on one track map: its times checked, the map opened (it must exist and
+    hold the track), closed after."""
 
-            if not args.html:
-                raise UsageError("tsma map report needs --html FILE")
-            report.write(store, args.track_id, spacing, args.html)
-            args.out = args.html
-        else:
-            alerts = service.refresh_alerts(store, args.track_id, spacing)
-            cols = ["chainage_m", "start_m", "end_m", "kind", "change_fraction", "z", "first_seen_utc",
-                    "last_seen_utc"]
-            mm = ("chainage_m", "start_m", "end_m")  # to the millimetre (CONVENTIONS.md)
-            service.write_csv(args.out, cols, [[f"{a[c]:.3f}" if c in mm else a[c] for c in cols] for a in alerts])
-        print(f"tsma map {args.what}: {args.track_id} -> {args.out}")
-    finally:
-        store.close()
+    def run(args: argparse.Namespace) -> int:
+        from .trackmap.store import MapStore
+
+        _check_times(args)
+        store = MapStore(args.db, create=False)
+        try:
+            store.require_track(args.track_id)
+            return action(args, store)
+        finally:
+            store.close()
+
+    return run
+
+
+def _spacing() -> float:
+    from .config import Track
+
+    return Track().sleeper_spacing
+
+
+@_on_map
+def cmd_map_solve(args: argparse.Namespace, store) -> int:
+    from .trackmap import solve
+
+    if args.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    res = solve.solve_map(store, args.track_id, args.since, args.until, args.out, args.workers, args.scheduler,
+                          progress=None if args.quiet else (lambda m: print(f"tsma map solve: {m}", file=sys.stderr)))
+    print(res.line())
+    for pid, why in res.left_out:
+        print(f"tsma map solve: warning: pass {pid} left out: {why}", file=sys.stderr)
+    print(f"tsma map solve: solution {res.solution_id} stored in {args.db}"
+          + (f", written to {args.out}" if args.out else ""))
+    return EXIT_OK
+
+
+@_on_map
+def cmd_map_passes(args: argparse.Namespace, store) -> int:
+    from .trackmap import service
+    from .trackmap.store import PASS_COLUMNS
+
+    rows = [[getattr(p, c) for c in PASS_COLUMNS] for p in store.passes(args.track_id)]
+    service.write_csv(args.out, PASS_COLUMNS, rows)
+    print(f"tsma map passes: {args.track_id} -> {args.out}")
+    return EXIT_OK
+
+
+@_on_map
+def cmd_map_export(args: argparse.Namespace, store) -> int:
+    from .trackmap import service
+
+    if args.prior:
+        from .trackmap import prior
+
+        if args.since is not None:
+            raise UsageError("--since windows the passes of a profile; a prior is the latest solution (--until)")
+        try:
+            mp = prior.export(store, args.track_id, _spacing(), args.start_m, args.end_m)
+        except prior.PriorError as exc:
+            raise UsageError(str(exc)) from None
+        mp.save(args.out)
+        print(f"tsma map export: the prior of {args.track_id} (solution {mp.solution_id}, {mp.passes} passes to "
+              f"{mp.solution_utc}): {mp.ln_k.size} sleepers {mp.span[0]:.1f}..{mp.span[1]:.1f} m, "
+              f"{mp.level_m.size} level nodes")
+        return EXIT_OK
+    if args.start_m is not None or args.end_m is not None:
+        raise UsageError("--start-m/--end-m window a prior: give them with --prior")
+    sol = service.latest_solution(store, args.track_id, args.until)
+    if sol is not None:  # the joint solution of the latest window (tsma map solve)
+        f = service.solution_profile(store, sol)
+    else:
+        f = service.fused(store, args.track_id, _spacing(), since=args.since, until=args.until)
+    ok = f.passes > 0
+    service.write_csv(args.out, ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m", "passes"],
+                      [[f"{c:.3f}", f"{k:.9g}", f"{s:.6g}", int(n)] for c, k, s, n in
+                       zip(f.chainage[ok], f.stiffness[ok], f.stddev[ok], f.passes[ok], strict=True)])
+    print(f"tsma map export: {args.track_id} -> {args.out}")
+    return EXIT_OK
+
+
+@_on_map
+def cmd_map_alerts(args: argparse.Namespace, store) -> int:
+    from .trackmap import service
+
+    alerts = service.refresh_alerts(store, args.track_id, _spacing())
+    cols = ["chainage_m", "start_m", "end_m", "kind", "change_fraction", "z", "first_seen_utc", "last_seen_utc"]
+    mm = ("chainage_m", "start_m", "end_m")  # to the millimetre (CONVENTIONS.md)
+    service.write_csv(args.out, cols, [[f"{a[c]:.3f}" if c in mm else a[c] for c in cols] for a in alerts])
+    print(f"tsma map alerts: {args.track_id} -> {args.out}")
+    return EXIT_OK
+
+
+@_on_map
+def cmd_map_report(args: argparse.Namespace, store) -> int:
+    from .trackmap import report
+
+    report.write(store, args.track_id, _spacing(), args.html)
+    print(f"tsma map report: {args.track_id} -> {args.html}")
     return EXIT_OK
 
 
@@ -371,26 +402,45 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_calibrate)
 
-    mp = sub.add_parser("map", help="the track map: passes, the fused profile, alerts, the joint solve; the node's "
-                        "spooled passes in")
-    mp.add_argument("what", choices=["passes", "export", "alerts", "report", "solve", "ingest"])
-    mp.add_argument("paths", nargs="+", metavar="DB | SPOOL",
-                    help="the track map (SQLite); ingest: the node's pass_spool folders or segment files")
-    mp.add_argument("--track-id", required=True)
-    mp.add_argument("--map", default=None, help="ingest: the track map (SQLite) the spooled passes go into")
-    mp.add_argument("--vehicle-id", default=None, help="ingest: the vehicle (default: the one the node recorded)")
-    mp.add_argument("--out", default=None, help="the CSV (passes, export, alerts)")
-    mp.add_argument("--html", default=None, help="report: the page to write")
-    mp.add_argument("--prior", action="store_true",
-                    help="export: the latest solution as a train's map prior (.npz) for the node and replay")
-    mp.add_argument("--start-m", type=float, default=None, help="export --prior: from this chainage")
-    mp.add_argument("--end-m", type=float, default=None, help="export --prior: up to this chainage")
-    mp.add_argument("--since", default=None, help="export: passes from this UTC time (ISO 8601)")
-    mp.add_argument("--until", default=None, help="export: passes up to this UTC time (ISO 8601)")
-    mp.add_argument("--workers", type=int, default=2, help="solve: local worker processes (a LocalCluster)")
-    mp.add_argument("--scheduler", default=None, help="solve: an existing dask scheduler (tcp://HOST:PORT)")
-    mp.add_argument("--quiet", action="store_true", help="solve: no progress lines")
-    mp.set_defaults(func=cmd_map)
+    mp = sub.add_parser("map", help="the track map: its passes, profile, alerts and report, the joint solve; the "
+                        "node's spooled passes in")
+    verbs = mp.add_subparsers(dest="verb", required=True, parser_class=_Parser, metavar="VERB")
+
+    def verb(name: str, help_: str, func, db: bool = True) -> argparse.ArgumentParser:
+        v = verbs.add_parser(name, help=help_, description=help_)
+        if db:
+            v.add_argument("db", metavar="DB", help="the track map (SQLite)")
+        v.add_argument("--track-id", required=True)
+        v.set_defaults(func=func)
+        return v
+
+    v = verb("passes", "the map's passes of a track, as CSV", cmd_map_passes)
+    v.add_argument("--out", required=True, help="the CSV to write")
+    v = verb("export", "the track's stiffness profile (its latest joint solution, else the passes fused) as CSV, "
+             "or with --prior the train's map prior", cmd_map_export)
+    v.add_argument("--out", required=True, help="the CSV (with --prior: the .npz) to write")
+    v.add_argument("--prior", action="store_true",
+                   help="the latest solution as a train's map prior (.npz) for the node and replay")
+    v.add_argument("--start-m", type=float, default=None, help="--prior: from this chainage")
+    v.add_argument("--end-m", type=float, default=None, help="--prior: up to this chainage")
+    v.add_argument("--since", default=None, help="the passes fused from this UTC time (ISO 8601)")
+    v.add_argument("--until", default=None, help="the solution, or the passes fused, up to this UTC time (ISO 8601)")
+    v = verb("alerts", "the track's alerts (soft spots, changes), refreshed, as CSV", cmd_map_alerts)
+    v.add_argument("--out", required=True, help="the CSV to write")
+    v = verb("report", "the track's report page (HTML)", cmd_map_report)
+    v.add_argument("--html", required=True, help="the page to write")
+    v = verb("solve", "stiffness and the rail's level jointly over the track's passes, stored in the map",
+             cmd_map_solve)
+    v.add_argument("--since", default=None, help="the passes from this UTC time (ISO 8601)")
+    v.add_argument("--until", default=None, help="the passes up to this UTC time (ISO 8601)")
+    v.add_argument("--out", default=None, help="also write DIR/profile.csv and DIR/geometry.csv")
+    v.add_argument("--workers", type=int, default=2, help="local worker processes (a LocalCluster)")
+    v.add_argument("--scheduler", default=None, help="an existing dask scheduler (tcp://HOST:PORT) instead")
+    v.add_argument("--quiet", action="store_true", help="no progress lines")
+    v = verb("ingest", "the node's spooled passes into a track map (idempotent)", cmd_map_ingest, db=False)
+    v.add_argument("paths", nargs="+", metavar="SPOOL", help="the node's pass_spool folders or segment files")
+    v.add_argument("--map", required=True, help="the track map (SQLite) the spooled passes go into")
+    v.add_argument("--vehicle-id", default=None, help="the vehicle (default: the one the node recorded)")
 
     e = sub.add_parser("evaluate", help="the paper's Section 4 studies -> docs/evaluation.md")
     e.add_argument("--quick", action="store_true", help="shorter tracks and fewer repeats")
@@ -407,22 +457,30 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _name(args: argparse.Namespace) -> str:
+    verb = getattr(args, "verb", None)
+    return f"{args.command} {verb}" if verb else args.command
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # a usage error (one line said) or --help: its status, returned
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     try:
         return args.func(args)
     except USER_ERRORS as exc:
-        print(f"tsma {args.command}: error: {exc}", file=sys.stderr)
+        print(f"tsma {_name(args)}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"tsma {args.command}: interrupted; finished results are kept", file=sys.stderr)
+        print(f"tsma {_name(args)}: interrupted; finished results are kept", file=sys.stderr)
         return 130
     except RuntimeError as exc:
         from .trackmap.solve import SolveError
 
         if not isinstance(exc, SolveError):
             raise
-        print(f"tsma {args.command}: error: {exc}", file=sys.stderr)
+        print(f"tsma {_name(args)}: error: {exc}", file=sys.stderr)
         return EXIT_INTERNAL
 
 

@@ -1,0 +1,141 @@
+"""Issue 33's line-scale case: about 600 m (1,000 sleepers) and eight passes, from scratch, as a user
+runs it: `tsma batch` of the bags into a map, then `tsma map solve`, on 2 workers.
+
+The passes: field-like (seed 7) over LENGTH m, converged two-layer truth on uneven rail (the low
+spectrum at half its amplitude), an accelerometer floor of 2e-3 m/s^2, 100-140 km/h, carriage loads
+-8 to +30 % (not given), odometry offsets up to 2 m and scale errors up to 0.2 %. Prints the time of
+each step, the peak memory of the machine's processes, and the scores against the truth, in the
+truth's frame: per sleeper and as 3-sleeper means, the +-1 sigma coverage, each soft spot and hanging
+sleeper against the nearest alert, the level's D1 correlation.
+
+Run: .venv/bin/python benchmarks/bench_line.py [--length 600] [--passes 8] [--work DIR]
+(the bags are kept in DIR and reused).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+from tsma_ros import evaluation, profiles, synthetic
+from tsma_ros.config import make_config
+from tsma_ros.model import irregularity as irr
+
+SPEEDS = (100.0, 140.0, 116.0, 124.0, 108.0, 132.0, 104.0, 136.0, 120.0, 112.0, 128.0, 120.0, 100.0, 140.0, 110.0, 130.0)
+LOADS = (-0.08, 0.30, 0.05, 0.20, -0.02, 0.12, 0.25, -0.05, 0.10, 0.0, 0.15, -0.08, 0.28, 0.03, 0.18, -0.04)
+
+
+def make_bags(work: Path, length: float, n: int, only: int | None = None) -> tuple:
+    cfg = make_config()
+    truth = work / "truth.pkl"
+    if truth.exists():
+        prof, level, offs, scales = pickle.loads(truth.read_bytes())
+    else:
+        prof = profiles.field_like(cfg.track, length_m=length, seed=7)
+        level = irr.generate("low", float(prof.chainage[0]) - 4.0, float(prof.chainage[-1]) + 4.0, seed=1, scale=0.5)
+        rng = np.random.default_rng(33)
+        offs, scales = rng.uniform(-2.0, 2.0, 16), 1.0 + rng.uniform(-0.002, 0.002, 16)
+        truth.write_bytes(pickle.dumps((prof, level, offs, scales)))
+    bags = []
+    for i in range(n):
+        out = work / f"pass-{i}"
+        if not out.exists() and only in (None, i):
+            t = time.perf_counter()
+            c = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1.0 + LOADS[i])})
+            d = synthetic.simulate_drive(prof, c, SPEEDS[i], 0.0, 100 + i, irregularity=level, noise_abs=2e-3)
+            synthetic.write_bag(d, prof, out, cfg.integrator.dt, t0_ns=synthetic.T0_NS + i * 86_400 * 10**9,
+                                odometry=(float(offs[i]), float(scales[i])))
+            print(f"pass {i}: {SPEEDS[i]:.0f} km/h, load {100 * LOADS[i]:+.0f} %, odometry {offs[i]:+.2f} m "
+                  f"and {1e2 * (scales[i] - 1):+.3f} %: simulated in {time.perf_counter() - t:.0f} s", flush=True)
+        bags.append(out)
+    return prof, level, offs[:n], scales[:n], bags
+
+
+class PeakMemory:
+    """The peak of the summed RSS of this process and its children (the cluster's workers)."""
+
+    def __init__(self) -> None:
+        self.peak = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        me = psutil.Process()
+        while not self._stop.wait(0.5):
+            try:
+                rss = me.memory_info().rss + sum(c.memory_info().rss for c in me.children(recursive=True))
+            except psutil.Error:
+                continue
+            self.peak = max(self.peak, rss)
+
+    def __enter__(self) -> PeakMemory:
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._t.join()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--length", type=float, default=600.0)
+    ap.add_argument("--passes", type=int, default=8)
+    ap.add_argument("--work", default="/tmp/tsma-bench-line")
+    ap.add_argument("--bag", type=int, default=None, help="simulate this pass's bag alone, then stop (in parallel)")
+    args = ap.parse_args()
+    work = Path(args.work) / f"{args.length:g}m"
+    work.mkdir(parents=True, exist_ok=True)
+    prof, level, offs, scales, bags = make_bags(work, args.length, args.passes, args.bag)
+    if args.bag is not None:
+        return
+    from tsma_ros.trackmap import batch, service
+    from tsma_ros.trackmap import solve as jsolve
+    from tsma_ros.trackmap.store import MapStore
+
+    db = work / f"map-{args.passes}.sqlite"
+    db.unlink(missing_ok=True)
+    with PeakMemory() as mem_b:
+        t = time.perf_counter()
+        batch.run([str(b) for b in bags], str(db), "T", workers=2, progress=False)
+        t_batch = time.perf_counter() - t
+    store = MapStore(db)
+    with PeakMemory() as mem_s:
+        t = time.perf_counter()
+        ms = jsolve.solve_map(store, "T", workers=2, progress=lambda s: print("  " + s, flush=True))
+        t_solve = time.perf_counter() - t
+    rows = store.solution_rows(ms.solution_id)
+    geo = store.solution_geometry(ms.solution_id)
+    alerts = service.refresh_alerts(store, "T", prof.sleeper_spacing)
+    store.close()
+    print(ms.line())
+    sc = evaluation._profile_scores(rows[:, 0], rows[:, 1], rows[:, 2], prof.chainage, prof.stiffness)
+    tl = np.interp(geo[:, 0], level.chainage, level.level)
+    inner = np.zeros(geo.shape[0], bool)
+    inner[12:-12] = True
+    lv = evaluation._level_scores(geo[:, 0], geo[:, 1], tl, inner)
+    print(f"{args.length:g} m, {args.passes} passes ({sc['sleepers']} sleepers); odometry offsets mean "
+          f"{np.mean(offs):+.2f} m (the frame's own error), scales mean {1e2 * (np.mean(scales) - 1):+.3f} %")
+    print(f"tsma batch {t_batch:.0f} s (peak {mem_b.peak / 2**30:.1f} GB), tsma map solve {t_solve:.0f} s "
+          f"(peak {mem_s.peak / 2**30:.1f} GB): {(t_batch + t_solve) / 60:.1f} min (target 15)")
+    print(f"per sleeper {100 * sc['rel']:.2f} %, 3-sleeper means {100 * sc['rel3']:.2f} % (target 2), "
+          f"+-1 sigma {100 * sc['cov1']:.0f} % (target 50-90), +-2 sigma {100 * sc['cov2']:.0f} %; "
+          f"level D1 correlation {lv['corr']:.3f} (target 0.95), error {lv['err']:.2f} of the truth's")
+    Ls = prof.sleeper_spacing
+    lows = [a for a in alerts if a["kind"] in ("soft_spot", "stiffness_loss")] or alerts
+    for f in prof.features:
+        if f.size >= 0:
+            continue
+        near = min((abs(a["chainage_m"] - f.chainage_m) for a in lows), default=float("inf"))
+        print(f"  {f.kind} at {f.chainage_m:.2f} m: nearest alert {near:.2f} m off "
+              f"({'within' if near <= Ls else 'NOT within'} one sleeper)")
+
+
+if __name__ == "__main__":
+    main()
