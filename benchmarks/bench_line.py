@@ -27,7 +27,8 @@ from tsma_ros import evaluation, profiles, synthetic
 from tsma_ros.config import make_config
 from tsma_ros.model import irregularity as irr
 
-SPEEDS = (100.0, 140.0, 116.0, 124.0, 108.0, 132.0, 104.0, 136.0, 120.0, 112.0, 128.0, 120.0, 100.0, 140.0, 110.0, 130.0)
+SPEEDS = (100.0, 140.0, 116.0, 124.0, 108.0, 132.0, 104.0, 136.0,
+          120.0, 112.0, 128.0, 120.0, 100.0, 140.0, 110.0, 130.0)
 LOADS = (-0.08, 0.30, 0.05, 0.20, -0.02, 0.12, 0.25, -0.05, 0.10, 0.0, 0.15, -0.08, 0.28, 0.03, 0.18, -0.04)
 
 
