@@ -129,14 +129,30 @@ def main() -> None:
           f"+-1 sigma {100 * sc['cov1']:.0f} % (target 50-90), +-2 sigma {100 * sc['cov2']:.0f} %; "
           f"level D1 correlation {lv['corr']:.3f} (target 0.95), error {lv['err']:.2f} of the truth's")
     Ls = prof.sleeper_spacing
-    lows = [a for a in alerts if a["kind"] in ("soft_spot", "stiffness_loss")] or alerts
-    for f in prof.features:
-        if f.size >= 0:
-            continue
-        near = min((abs(a["chainage_m"] - f.chainage_m) for a in lows), default=float("inf"))
-        print(f"  {f.kind} at {f.chainage_m:.2f} m: nearest alert {near:.2f} m off "
-              f"({'within' if near <= Ls else 'NOT within'} one sleeper)")
+    # each soft spot and hanging sleeper: the solution's weakest sleeper (against the median of the
+    # 31 around it) within 3 sleepers of it, against the truth's; and whether an alert names it
+    # (the map's soft_spot alert is for a sleeper below 0.7 of its neighbours: a product rule)
+    rel_t, rel_e = _relative(prof.stiffness), _relative(rows[:, 1])
+    found = 0
+    lows = [a for a in alerts if a["kind"] in ("soft_spot", "stiffness_loss")]
+    feats = [f for f in prof.features if f.size < 0]
+    for f in feats:
+        nt = np.abs(prof.chainage - f.chainage_m) <= 3 * Ls
+        ne = np.abs(rows[:, 0] - f.chainage_m) <= 3 * Ls
+        xt = prof.chainage[nt][np.argmin(rel_t[nt])]
+        xe = rows[ne, 0][np.argmin(rel_e[ne])]
+        off = abs(xe - xt) / Ls
+        found += off <= 1.01
+        alert = min((abs(a["chainage_m"] - xt) for a in lows), default=float("inf")) <= Ls
+        print(f"  {f.kind} at {f.chainage_m:.2f} m ({100 * f.size:+.0f} %): its weakest sleeper {xt:.2f} m "
+              f"({rel_t[nt].min():.2f} of its neighbours), the solution's {xe:.2f} m ({rel_e[ne].min():.2f}): "
+              f"{off:.0f} sleepers off; {'an alert' if alert else 'no alert'} there")
+    print(f"soft spots and hanging sleepers found within one sleeper: {found} of {len(feats)} (target all)")
 
+
+def _relative(k: np.ndarray, half: int = 15) -> np.ndarray:
+    """Each sleeper's stiffness over the median of the 2 half + 1 around it."""
+    return np.array([k[i] / np.median(k[max(0, i - half) : i + half + 1]) for i in range(k.size)])
 
 if __name__ == "__main__":
     main()
