@@ -68,6 +68,15 @@ H_LEVEL = 1e-4  # m of level (the response is linear: any step is exact but for 
 H_LOAD = 1e-2  # ln of the load,
 H_OFFSET = 2e-3  # m of offset,
 H_SCALE = 2e-4  # of scale
+H_PAD = 1e-2  # ln of the railpad's stiffness
+# The railpad's stiffness (two-layer track) is one more unknown shared by every pass: the ln of a
+# factor on each pass's configured pad, its prior N(0, PAD_PRIOR_SD^2) (studded rubber pads vary
+# by a quarter with temperature, ageing and clip load). Held at the config's, a pad 20 % softer
+# took six passes to 2.1 % as 3-sleeper means with the truth inside +-1 sigma at 21 % of the
+# sleepers; the same passes tell the pad to 0.5 % (their information on its ln: 47,000).
+# Carrying its prior in the sigma instead (Sherman-Morrison) added 0.4 % to the variances and
+# changed nothing: the data know the pad, so it is solved for.
+PAD_PRIOR_SD = 0.25
 HANDOVER_M = 4.0  # m between the points where the columns' tails are handed to one chain (sensitivity.Chain)
 # how hard the chain holds: its rows weigh a state's disagreement CHAIN_WEIGHT times what that state
 # does to the data over one handover interval (the tails to 1e-4 of their cost). Harder is not
@@ -281,6 +290,7 @@ class PassResult:
     band: np.ndarray | None = None  # (w + 1, n_u) lower band of A
     border: tuple | None = None  # (B (n_u, nb), D (nb, nb), g_u (n_u,), g_b (nb,))
     damp: np.ndarray | None = None  # (n_u,) the data's diagonal in the unknowns (0 for the chains' states)
+    pad: tuple | None = None  # the railpad's column against u (band order), the border, itself, and e
 
     @property
     def n_shared(self) -> int:
@@ -341,10 +351,13 @@ def shared_keys(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
 
 
 def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nuisance, sigma: float,
-             jacobian: bool = False) -> PassResult:
-    """The pass's weighted misfit on the inference model at (lnk, r, nu); with ``jacobian`` its
-    normal equations (PassResult), banded along the track with its border."""
+             jacobian: bool = False, pad_ln: float = 0.0) -> PassResult:
+    """The pass's weighted misfit on the inference model at (lnk, r, nu) and the railpad at
+    exp(pad_ln) times its config's; with ``jacobian`` its normal equations (PassResult), banded
+    along the track with its border, and on a two-layer track its share of the pad's (PassResult.pad)."""
     cfg0 = pass_config(pd)
+    if pad_ln and cfg0.track.model == "two_layer":
+        cfg0 = cfg0.replace(track={"pad_stiffness": cfg0.track.pad_stiffness * math.exp(pad_ln)})
     cfg = _loaded(cfg0, nu.load)
     segs = segments(pd)
     modes = modes_of(cfg)
@@ -370,7 +383,14 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
         Jg, gidx, Jl_seg, s_sims, chain = _segment_jacobian(pd, seg, si, frame, lnk, r, nu, cfg0, sm, k, level,
                                                              sigma)
         sims += s_sims
-        blocks.append((si, np.asarray(gidx, dtype=int), Jg, Jl_seg, e, chain, sm))
+        jp = None
+        if cfg.track.model == "two_layer":
+            cfg_p = cfg.replace(track={"pad_stiffness": cfg.track.pad_stiffness * math.exp(H_PAD)})
+            acc_p, _ = simulation.simulate_batch(k[None, :], sm.x, cfg_p, _start(k, sm, cfg_p, level, nu.modes[si]),
+                                                 level)
+            jp = sm.w * (acc_p[0] - acc[0]) / H_PAD
+            sims += 1
+        blocks.append((si, np.asarray(gidx, dtype=int), Jg, Jl_seg, e, chain, sm, jp))
     rss_units = cost * sigma**2 / max(float(pd.noise_sd) ** 2, 1e-30)
     out = PassResult(cost, n, rss_units, simulations=sims)
     prec_l, mean_l = _local_prior(nu, cfg)
@@ -390,13 +410,14 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
     from scipy import sparse
 
     foot = np.unique(np.concatenate([b[1][b[1] >= 0] for b in blocks])) if blocks else np.zeros(0, dtype=int)
+    pad_h, pad_hh, pad_g = None, 0.0, 0.0  # the railpad column's D^T j_p, j_p^T j_p and j_p^T e
     sk, sr = shared_keys(frame)
     # the chains' states: every segment's handover points 1.., nd each, at their chainage; the
     # modes at their segment's start
     z_keys, z_first = [], []
     nz = 0
     mode_keys = np.zeros(n_segs * nm)
-    for si, _, _, _, _, ch, sm in blocks:
+    for si, _, _, _, _, ch, sm, _ in blocks:
         nd = ch.f.shape[0] if ch is not None and ch.f is not None else 0
         pts = np.arange(1, ch.points) if nd else np.zeros(0, dtype=int)
         z_first.append((nz, nd))
@@ -418,7 +439,7 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
     designs = []
     g = np.zeros(n_u + nbp)
     damp = np.zeros(n_u)  # the data's own diagonal, for Levenberg's scaling (the chain rows left out)
-    for (si, gidx, Jg, Jl, e, ch, sm), (z0, nd) in zip(blocks, z_first, strict=True):
+    for (si, gidx, Jg, Jl, e, ch, sm, jp), (z0, nd) in zip(blocks, z_first, strict=True):
         T = e.size
         # each column's unknown: a shared one, or (gidx -1 - m) this segment's mode m
         ucol = np.array([col_of[i] if i >= 0 else n_sh + nz + si * nm + (-1 - i) for i in gidx.tolist()], dtype=int)
@@ -465,6 +486,10 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
                                shape=(n_rows, n_u + nbp))
         designs.append(Dm)
         g += Dm.T @ np.concatenate([e, np.zeros(n_rows - T)])
+        if jp is not None:
+            pad_h = (0.0 if pad_h is None else pad_h) + Dm.T @ np.concatenate([jp, np.zeros(n_rows - T)])
+            pad_hh += float(jp @ jp)
+            pad_g += float(jp @ e)
     # H = sum of the segments' D^T D, in band order (g too), then the pass's own unknowns' prior:
     # load, offset, scale on the border, the modes in the band
     ab = np.zeros((max((banded.row_bandwidth(Dm, n_u) for Dm in designs), default=0) + 1, n_u))
@@ -484,6 +509,8 @@ def _normal_equations(out: PassResult, blocks: list, frame: Frame, prec_l: np.nd
     out.idx, out.keys, out.ranks, out.uidx = foot, keys[order], ranks[order], uidx[order]
     out.band, out.border = ab, (B, Dbb, g[:n_u], g[n_u:])
     out.damp = damp[order]
+    if pad_h is not None:
+        out.pad = (pad_h[:n_u], pad_h[n_u:], pad_hh, pad_g)
     return out
 
 
@@ -573,6 +600,10 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
 # -- the client's side: sum, solve, iterate ---------------------------------------------------
 
 
+def pad_prior_cost(pad_ln: float) -> float:
+    return (pad_ln / PAD_PRIOR_SD) ** 2
+
+
 def level_precision(frame: Frame, spectrum: str = "low") -> np.ndarray:
     """The level's prior precision at unit amplitude, banded (inference/level_prior.py)."""
     from ..inference.level_prior import precision_band
@@ -600,7 +631,7 @@ class Assembly:
     border: each pass's load, offset and scale."""
 
     def __init__(self, frame: Frame, lin: list[PassResult], lnk: np.ndarray, r: np.ndarray, q: float,
-                 Q0: np.ndarray, k_mean: float) -> None:
+                 Q0: np.ndarray, k_mean: float, pad_ln: float = 0.0) -> None:
         self.frame = frame
         n_sh = frame.size
         sk, sr = shared_keys(frame)
@@ -660,6 +691,24 @@ class Assembly:
             np.add.at(ga, G, gu)
             gb[sl] += gbp
             np.add.at(dd, G, x.damp)
+        # the railpad (two-layer track): the border's last column, shared by every pass
+        self.pad = any(x.pad is not None for x in lin)
+        if self.pad:
+            ha, hb, hpp, gpad = np.zeros(self.n), np.zeros(self.nb), 1.0 / PAD_PRIOR_SD**2, pad_ln / PAD_PRIOR_SD**2
+            for p, (x, G) in enumerate(zip(lin, self.local, strict=True)):
+                if x.pad is not None:
+                    np.add.at(ha, G, x.pad[0])
+                    hb[self.b_off[p] : self.b_off[p + 1]] += x.pad[1]
+                    hpp += x.pad[2]
+                    gpad += x.pad[3]
+            nz = np.flatnonzero(ha)
+            b_rows.append(nz)
+            b_cols.append(np.full(nz.size, self.nb))
+            b_vals.append(ha[nz])
+            D = np.block([[D, hb[:, None]], [hb[None, :], np.array([[hpp]])]])
+            gb = np.concatenate([gb, [gpad]])
+            self.nb += 1
+        self.pad_ln = pad_ln
         B = sparse.csc_matrix((np.concatenate(b_vals) if b_vals else np.zeros(0),
                                (np.concatenate(b_rows) if b_rows else np.zeros(0, int),
                                 np.concatenate(b_cols) if b_cols else np.zeros(0, int))), shape=(self.n, self.nb))
@@ -672,6 +721,7 @@ class Assembly:
             a_, b_ = nodes[k:], nodes[: nodes.size - k]
             np.add.at(ab, (a_ - b_, b_), Q0[k, : nodes.size - k] / q)
         gp, self.prior_cost = prior_terms(frame, lnk, r, q, Q0, k_mean)
+        self.prior_cost += pad_prior_cost(pad_ln) if self.pad else 0.0
         ga[self.pos[:n_sh]] += gp
         self.ab, self.B, self.D, self.ga, self.gb = ab, B, D, ga, gb
         self.Q0, self.nodes, self.dd = Q0, nodes, dd
@@ -693,11 +743,17 @@ class Assembly:
 
     def step(self, fac) -> tuple[np.ndarray, list[np.ndarray]]:
         """The Gauss-Newton step: the shared unknowns' (frame.size,), and each pass's own
-        (load, offset, scale, then its modes: Nuisance.vector's order)."""
+        (load, offset, scale, then its modes: Nuisance.vector's order); the railpad's ln in
+        ``pad_step``."""
         xa, xb = fac.solve(-self.ga, -self.gb)
         shared = xa[self.pos[: self.frame.size]]
+        self.pad_step = float(xb[-1]) if self.pad else 0.0
         return shared, [np.concatenate([xb[self.b_off[p] : self.b_off[p + 1]], xa[self.pos[o : o + n]]])
                         for p, (o, n) in enumerate(self.m_off)]
+
+    def pad_sd(self, fac) -> float:
+        """The posterior sd of the railpad's ln (0 where the track has no pad)."""
+        return float(np.sqrt(max(np.diag(fac.border_inverse())[-1], 0.0))) if self.pad else 0.0
 
     def variances(self, fac) -> tuple[np.ndarray, list[np.ndarray]]:
         """The posterior variance of every shared unknown, and of each pass's border unknowns."""

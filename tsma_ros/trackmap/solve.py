@@ -49,6 +49,7 @@ class Solution:
     wall_s: float
     simulations: int
     notes: list[str] = field(default_factory=list)
+    pad: tuple[float, float] = (1.0, 0.0)  # the railpad over the config's, and its ln's sd (two-layer track)
 
     @property
     def stiffness(self) -> np.ndarray:
@@ -190,13 +191,14 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     def iterate(st: dict, first: int, last: int) -> dict:
         """Gauss-Newton iterations first..last on the state st (lnk, r, nus, q, lm, nu_ratio, ...)."""
         lnk, r, nus, q, lm, nu_ratio = st["lnk"], st["r"], st["nus"], st["q"], st["lm"], st["nu_ratio"]
+        pad_ln = st["pad_ln"]
         sims_ = 0
         for it in range(first, last + 1):
             st["it"] = it
-            lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
+            lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True, pad_ln)
                                           for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
             sims_ += sum(x.simulations for x in lin)
-            asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean)
+            asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln)
             obj = sum(x.cost + x.local_cost for x in lin) + asm.prior_cost
             accepted, trial, obj_t, nus_t = False, [], obj, nus
             # the first step is the level's alone (and the passes' own): from a flat support and a
@@ -210,12 +212,12 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
                     lm *= 10.0
                     continue
                 step, own = asm.step(fac)
-                lnk_t, r_t = lnk + step[: frame.n_s], r + step[frame.n_s :]
+                lnk_t, r_t, pad_t = lnk + step[: frame.n_s], r + step[frame.n_s :], pad_ln + asm.pad_step
                 nus_t = [nu.updated(o) for nu, o in zip(nus, own, strict=True)]
-                trial = mapper(joint.evaluate, [(ref, frame, lnk_t, r_t, nu, s * math.sqrt(v), False)
+                trial = mapper(joint.evaluate, [(ref, frame, lnk_t, r_t, nu, s * math.sqrt(v), False, pad_t)
                                                 for ref, nu, s, v in zip(refs, nus_t, sig, nu_ratio, strict=True)])
                 sims_ += sum(x.simulations for x in trial)
-                obj_t = objective(trial, lnk_t, r_t, q)
+                obj_t = objective(trial, lnk_t, r_t, q) + (joint.pad_prior_cost(pad_t) if asm.pad else 0.0)
                 if obj_t < obj:
                     accepted = True
                     lm = max(lm / 3.0, 1e-6)
@@ -231,7 +233,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
                 st["done"] = True
                 break
             rel = (obj - obj_t) / max(abs(obj), 1e-30)
-            lnk, r, nus = lnk_t, r_t, nus_t
+            lnk, r, nus, pad_ln = lnk_t, r_t, nus_t, pad_t
             st["last_trial"] = trial
             # the passes' weight: their noise floors, inflated by their common misfit (annealing:
             # while the model is far off, the priors keep the level from taking up the support's
@@ -247,11 +249,12 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             if rel < TOL:
                 st["done"] = True
                 break
-        st.update(lnk=lnk, r=r, nus=nus, q=q, lm=lm, nu_ratio=nu_ratio)
+        st.update(lnk=lnk, r=r, nus=nus, q=q, lm=lm, nu_ratio=nu_ratio, pad_ln=pad_ln)
         st["sims"] += sims_
         return st
 
     start = {"lnk": lnk, "r": r, "nus": nus, "q": q, "lm": 1e-3, "nu_ratio": nu_ratio, "it": 0, "sims": 0,
+             "pad_ln": 0.0,
              "notes": notes, "last_trial": [], "obj": float("nan"), "misfit": float("inf"), "done": False}
     st = iterate(start, 1, max_iterations)
     if GRID_SCAN > 1:
@@ -281,21 +284,26 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
                 st = iterate(st, st["it"] + 1, st["it"] + max_iterations // 2)
     sims += st["sims"]
     lnk, r, nus, q, nu_ratio, notes = st["lnk"], st["r"], st["nus"], st["q"], st["nu_ratio"], st["notes"]
+    pad_ln = st["pad_ln"]
     last_trial, obj, it = st["last_trial"], st["obj"], st["it"]
     # the posterior at the solution: one more linearisation, each pass weighted by its noise floor
     # inflated by its own misfit there (the model's error; while iterating, a pass not yet fitted
     # so weighted was left out of the fit and stayed unfitted)
     nu_ratio = ([max(x.rss_units / max(x.n, 1), 1.0) for x in last_trial] if last_trial
                 else [1.0] * len(passes))
-    lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True)
+    lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True, pad_ln)
                                   for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
     sims += sum(x.simulations for x in lin)
-    asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean)
-    var, border_var = asm.variances(asm.factor(0.0))
+    asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln)
+    fac = asm.factor(0.0)
+    var, border_var = asm.variances(fac)
+    pad = (math.exp(pad_ln), asm.pad_sd(fac))
+    if asm.pad:
+        notes.append(f"the railpad: {pad[0]:.3f} x the config's (+-{100 * pad[1]:.1f} %)")
     nus_sd = [np.sqrt(np.maximum(v, 0.0)) for v in border_var]
     return Solution(frame, lnk, r, var, q, nus, nus_sd,
                     [x.rss_units / max(x.n, 1) for x in lin], it, float(obj), time.perf_counter() - t_start, sims,
-                    notes)
+                    notes, pad)
 
 
 # -- over the track map ----------------------------------------------------------------------
@@ -358,12 +366,12 @@ def _onto_track_frame(store, track_id: str, sol: Solution) -> str:
     return f"onto solution {sols[-1]['id']}'s frame: {n:+d} sleepers (correlation {al.correlation:.2f})"
 
 
-def _task(pd, frame, lnk, r, nu, sigma, jacobian):
+def _task(pd, frame, lnk, r, nu, sigma, jacobian, pad_ln=0.0):
     """One pass's evaluation in a worker: one numba thread (one worker per core)."""
     import numba
 
     numba.set_num_threads(1)
-    return joint.evaluate(pd, frame, lnk, r, nu, sigma, jacobian)
+    return joint.evaluate(pd, frame, lnk, r, nu, sigma, jacobian, pad_ln)
 
 
 def _initial(pass_recs, pds) -> list[joint.Nuisance]:
