@@ -60,6 +60,19 @@ def _store_with_solution(path, prior: MapPrior, with_level: bool = True) -> None
     store.close()
 
 
+def test_a_prior_export_refuses_a_window_it_would_not_use(track, tmp_path, capsys):
+    """A map prior is the track's latest solution: --since/--until are refused, not ignored."""
+    _, _, prior = track
+    db = tmp_path / "map.sqlite"
+    _store_with_solution(db, prior)
+    for opt in ("--since", "--until"):
+        code = main(["map", "export", str(db), "--track-id", "T", "--prior", "--out", str(tmp_path / "p.npz"),
+                     opt, "2026-12-01T00:00:00+00:00"])
+        err = capsys.readouterr().err
+        assert code == 2 and "window the passes" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "p.npz").exists()
+
+
 def test_the_export_is_the_solution_and_bad_files_are_one_line(track, tmp_path, capsys):
     _, _, prior = track
     db = tmp_path / "map.sqlite"

@@ -179,6 +179,7 @@ def test_each_map_verb_has_its_own_options_and_help(capsys):
     assert "--html" in capsys.readouterr().err
 
 
+
 @pytest.fixture(scope="module")
 def three_bags(tmp_path_factory):
     d = tmp_path_factory.mktemp("fleet")

@@ -200,8 +200,8 @@ def cmd_map_export(args: argparse.Namespace, store) -> int:
     if args.prior:
         from .trackmap import prior
 
-        if args.since is not None:
-            raise UsageError("--since windows the passes of a profile; a prior is the latest solution (--until)")
+        if args.since is not None or args.until is not None:
+            raise UsageError("--since/--until window the passes of a profile; a prior is the track's latest solution")
         try:
             mp = prior.export(store, args.track_id, _spacing(), args.start_m, args.end_m)
         except prior.PriorError as exc:
