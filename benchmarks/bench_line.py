@@ -32,7 +32,22 @@ SPEEDS = (100.0, 140.0, 116.0, 124.0, 108.0, 132.0, 104.0, 136.0,
 LOADS = (-0.08, 0.30, 0.05, 0.20, -0.02, 0.12, 0.25, -0.05, 0.10, 0.0, 0.15, -0.08, 0.28, 0.03, 0.18, -0.04)
 
 
-def make_bags(work: Path, length: float, n: int, only: int | None = None) -> tuple:
+LOSS_AT = 0.55  # the new loss (issue 33: 35 % over 3 sleepers) after the first passes, at this share of the track
+LOSS_DAY = 30
+
+
+def lost(prof):
+    """The profile after a new 35 % loss over 3 sleepers at LOSS_AT of its length."""
+    import dataclasses
+
+    c = float(prof.chainage[int(LOSS_AT * prof.n_sleepers)])
+    k = prof.stiffness.copy()
+    k[np.abs(prof.chainage - c) <= 1.01 * prof.sleeper_spacing] *= 0.65
+    return dataclasses.replace(prof, stiffness=k), c
+
+
+def make_bags(work: Path, length: float, n: int, only: int | None = None, first_lost: int | None = None) -> tuple:
+    """The passes' bags (kept in work); from pass ``first_lost`` on, over the track after the loss."""
     cfg = make_config()
     truth = work / "truth.pkl"
     if truth.exists():
@@ -45,12 +60,15 @@ def make_bags(work: Path, length: float, n: int, only: int | None = None) -> tup
         truth.write_bytes(pickle.dumps((prof, level, offs, scales)))
     bags = []
     for i in range(n):
-        out = work / f"pass-{i}"
+        after = first_lost is not None and i >= first_lost
+        out = work / (f"pass-{i}" + ("-lost" if after else ""))
         if not out.exists() and only in (None, i):
             t = time.perf_counter()
             c = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1.0 + LOADS[i])})
-            d = synthetic.simulate_drive(prof, c, SPEEDS[i], 0.0, 100 + i, irregularity=level, noise_abs=2e-3)
-            synthetic.write_bag(d, prof, out, cfg.integrator.dt, t0_ns=synthetic.T0_NS + i * 86_400 * 10**9,
+            p = lost(prof)[0] if after else prof
+            d = synthetic.simulate_drive(p, c, SPEEDS[i], 0.0, 100 + i, irregularity=level, noise_abs=2e-3)
+            day = i + (LOSS_DAY if after else 0)
+            synthetic.write_bag(d, p, out, cfg.integrator.dt, t0_ns=synthetic.T0_NS + day * 86_400 * 10**9,
                                 odometry=(float(offs[i]), float(scales[i])))
             print(f"pass {i}: {SPEEDS[i]:.0f} km/h, load {100 * LOADS[i]:+.0f} %, odometry {offs[i]:+.2f} m "
                   f"and {1e2 * (scales[i] - 1):+.3f} %: simulated in {time.perf_counter() - t:.0f} s", flush=True)
@@ -90,7 +108,15 @@ def main() -> None:
     ap.add_argument("--passes", type=int, default=8)
     ap.add_argument("--work", default="/tmp/tsma-bench-line")
     ap.add_argument("--bag", type=int, default=None, help="simulate this pass's bag alone, then stop (in parallel)")
+    ap.add_argument("--lost-bag", type=int, default=None, help="simulate this pass's bag after the loss, then stop")
+    ap.add_argument("--then", type=int, default=0, help="then add this many passes one by one (`tsma batch`, "
+                    "`tsma map solve`: the belief's update), the first over the same track, the rest after a new "
+                    "35 %% loss over 3 sleepers")
     args = ap.parse_args()
+    if args.lost_bag is not None:
+        make_bags(Path(args.work) / f"{args.length:g}m", args.length, args.lost_bag + 1, args.lost_bag,
+                  first_lost=args.lost_bag)
+        return
     work = Path(args.work) / f"{args.length:g}m"
     work.mkdir(parents=True, exist_ok=True)
     prof, level, offs, scales, bags = make_bags(work, args.length, args.passes, args.bag)
@@ -148,6 +174,44 @@ def main() -> None:
               f"({rel_t[nt].min():.2f} of its neighbours), the solution's {xe:.2f} m ({rel_e[ne].min():.2f}): "
               f"{off:.0f} sleepers off; {'an alert' if alert else 'no alert'} there")
     print(f"soft spots and hanging sleepers found within one sleeper: {found} of {len(feats)} (target all)")
+    if args.then:
+        _then(args, work, db, prof, level)
+
+
+def _then(args, work: Path, db: Path, prof, level) -> None:
+    """Passes added one at a time to the belief, each timed and scored; their change alerts."""
+    from tsma_ros.trackmap import batch, service
+    from tsma_ros.trackmap import solve as jsolve
+    from tsma_ros.trackmap.store import MapStore
+
+    p2, c_loss = lost(prof)
+    for j in range(args.then):
+        i = args.passes + j
+        after = j > 0
+        _, _, _, _, bags = make_bags(work, args.length, i + 1, i, first_lost=args.passes + 1)
+        t = time.perf_counter()
+        batch.run([str(bags[i])], str(db), "T", workers=1, progress=False)
+        t_b = time.perf_counter() - t
+        store = MapStore(db)
+        t = time.perf_counter()
+        ms = jsolve.solve_map(store, "T", workers=2, progress=lambda s: print("  " + s, flush=True))
+        t_s = time.perf_counter() - t
+        print(ms.line())
+        if ms.solution_id is None:
+            store.close()
+            continue
+        rows = store.solution_rows(ms.solution_id)
+        alerts = service.refresh_alerts(store, "T", prof.sleeper_spacing)
+        store.close()
+        truth = p2.stiffness if after else prof.stiffness
+        sc = evaluation._profile_scores(rows[:, 0], rows[:, 1], rows[:, 2], prof.chainage, truth)
+        changes = [(round(a["chainage_m"], 2), a["kind"], round(a["change_fraction"], 3), round(a["z"], 1))
+                   for a in alerts if a["kind"] != "soft_spot"]
+        where = f"after the loss at {c_loss:.2f} m" if after else "the same track"
+        print(f"pass {i + 1} ({where}): tsma batch "
+              f"{t_b:.0f} s + tsma map solve {t_s:.0f} s = {t_b + t_s:.0f} s (target 90); per sleeper "
+              f"{100 * sc['rel']:.2f} %, 3-sleeper means {100 * sc['rel3']:.2f} %, +-1 sigma {100 * sc['cov1']:.0f} %;"
+              f" change alerts {changes}", flush=True)
 
 
 def _relative(k: np.ndarray, half: int = 15) -> np.ndarray:

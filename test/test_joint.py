@@ -20,7 +20,7 @@ from tsma_ros.config import make_config
 from tsma_ros.model import irregularity as irr
 from tsma_ros.model import simulation
 from tsma_ros.trackmap import joint, passdata
-from tsma_ros.trackmap.store import MIGRATIONS, MapStore
+from tsma_ros.trackmap.store import MIGRATIONS, SCHEMA_VERSION, MapStore
 
 LOADS = (-0.08, 0.30)
 SPEEDS = (110.0, 130.0)
@@ -291,7 +291,7 @@ def test_an_older_map_is_migrated_and_its_passes_are_left_out_with_the_reason(tm
     conn.commit()
     conn.close()
     store = MapStore(db)
-    assert store._version() == 4 and store.has_data([1]) == set()
+    assert store._version() == SCHEMA_VERSION and store.has_data([1]) == set()
     store.close()
     assert main(["map", "solve", str(db), "--track-id", "old", "--quiet"]) == 2
     err = capsys.readouterr().err

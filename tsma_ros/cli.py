@@ -172,13 +172,17 @@ def cmd_map_solve(args: argparse.Namespace, store) -> int:
 
     if args.workers < 1:
         raise UsageError("--workers must be >= 1")
+    if args.rebuild and (args.since or args.until):
+        raise UsageError("--rebuild solves every pass from scratch: it takes no --since or --until")
     res = solve.solve_map(store, args.track_id, args.since, args.until, args.out, args.workers, args.scheduler,
-                          progress=None if args.quiet else (lambda m: print(f"tsma map solve: {m}", file=sys.stderr)))
+                          progress=None if args.quiet else (lambda m: print(f"tsma map solve: {m}", file=sys.stderr)),
+                          rebuild=args.rebuild)
     print(res.line())
     for pid, why in res.left_out:
         print(f"tsma map solve: warning: pass {pid} left out: {why}", file=sys.stderr)
-    print(f"tsma map solve: solution {res.solution_id} stored in {args.db}"
-          + (f", written to {args.out}" if args.out else ""))
+    if res.solution_id is not None:
+        print(f"tsma map solve: solution {res.solution_id} stored in {args.db}"
+              + (f", written to {args.out}" if args.out else ""))
     return EXIT_OK
 
 
@@ -431,8 +435,11 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--html", required=True, help="the page to write")
     v = verb("solve", "stiffness and the rail's level jointly over the track's passes, stored in the map",
              cmd_map_solve)
-    v.add_argument("--since", default=None, help="the passes from this UTC time (ISO 8601)")
-    v.add_argument("--until", default=None, help="the passes up to this UTC time (ISO 8601)")
+    v.add_argument("--since", default=None, help="from scratch over the passes from this UTC time (ISO 8601); "
+                   "without --since and --until the track's belief is updated with its new passes")
+    v.add_argument("--until", default=None, help="from scratch over the passes up to this UTC time (ISO 8601)")
+    v.add_argument("--rebuild", action="store_true", help="solve every pass from scratch, and make that the "
+                   "track's belief")
     v.add_argument("--out", default=None, help="also write DIR/profile.csv and DIR/geometry.csv")
     v.add_argument("--workers", type=int, default=2, help="local worker processes (a LocalCluster)")
     v.add_argument("--scheduler", default=None, help="an existing dask scheduler (tcp://HOST:PORT) instead")

@@ -622,6 +622,42 @@ def prior_terms(frame: Frame, lnk: np.ndarray, r: np.ndarray, q: float, Q0: np.n
     return np.concatenate([dk / LNK_PRIOR**2, Qr]), float(dk @ dk) / LNK_PRIOR**2 + float(r @ Qr)
 
 
+class SpectrumPrior:
+    """The shared unknowns' prior of a solve from nothing: ln k per sleeper around the config's
+    mean, the level's spectrum at amplitude^2 q, the railpad's factor around 1.
+
+    A prior is what Assembly adds to the passes' normal equations: its band (``add``), its
+    railpad terms (``pad_prec``, ``pad_col``) and its gradient and cost at a point (``terms``).
+    The map's belief (trackmap/belief.py) is the other: the posterior of the passes before."""
+
+    pad_col = None
+
+    def __init__(self, frame: Frame, q: float, Q0: np.ndarray, k_mean: float) -> None:
+        self.frame, self.q, self.Q0, self.k_mean = frame, q, Q0, k_mean
+        self.pad_prec = 1.0 / PAD_PRIOR_SD**2
+
+    def width(self, pos: np.ndarray) -> int:
+        nodes = pos[self.frame.n_s :]
+        return max([int(np.max(nodes[k:] - nodes[: nodes.size - k])) for k in range(1, self.Q0.shape[0])] + [0])
+
+    def add(self, ab: np.ndarray, dd: np.ndarray, pos: np.ndarray) -> None:
+        """Its precision into the band ab (positions ``pos`` of the shared unknowns), its diagonal
+        into Levenberg's scale dd."""
+        ns, Q0 = self.frame.n_s, self.Q0
+        nodes = pos[ns:]
+        ab[0, pos[:ns]] += 1.0 / LNK_PRIOR**2
+        dd[pos[:ns]] += 1.0 / LNK_PRIOR**2
+        dd[nodes] += Q0[0] / self.q
+        for k in range(Q0.shape[0]):
+            a_, b_ = nodes[k:], nodes[: nodes.size - k]
+            np.add.at(ab, (a_ - b_, b_), Q0[k, : nodes.size - k] / self.q)
+
+    def terms(self, lnk: np.ndarray, r: np.ndarray, pad_ln: float) -> tuple[np.ndarray, float, float]:
+        """Its gradient in the shared unknowns and in the railpad's ln, and its cost, at a point."""
+        g, cost = prior_terms(self.frame, lnk, r, self.q, self.Q0, self.k_mean)
+        return g, pad_ln * self.pad_prec, cost + pad_prior_cost(pad_ln)
+
+
 class Assembly:
     """The passes' normal equations and the shared prior summed on the client, banded along the
     track with each pass's own unknowns as the border (trackmap/banded.py).
@@ -631,8 +667,11 @@ class Assembly:
     border: each pass's load, offset and scale."""
 
     def __init__(self, frame: Frame, lin: list[PassResult], lnk: np.ndarray, r: np.ndarray, q: float,
-                 Q0: np.ndarray, k_mean: float, pad_ln: float = 0.0) -> None:
+                 Q0: np.ndarray, k_mean: float, pad_ln: float = 0.0, prior=None) -> None:
         self.frame = frame
+        # the shared unknowns' prior: the spectrum's, or the map's belief (``prior``)
+        prior = SpectrumPrior(frame, q, Q0, k_mean) if prior is None else prior
+        self.prior = prior
         n_sh = frame.size
         sk, sr = shared_keys(frame)
         # every pass's own band unknowns after the shared ones: its chains' states, then its modes
@@ -665,7 +704,7 @@ class Assembly:
                          np.where(x.ranks == RANK_MODE, self.m_off[p][0] + x.uidx, x.uidx))
             self.local.append(self.pos[g])
         nodes = self.pos[frame.n_s + np.arange(frame.n_m)]
-        w = max([int(np.max(nodes[k:] - nodes[: nodes.size - k])) for k in range(1, Q0.shape[0])] + [0])
+        w = prior.width(self.pos[:n_sh])
         for x, G in zip(lin, self.local, strict=True):
             for k in range(1, x.band.shape[0]):
                 if G.size > k:
@@ -693,8 +732,11 @@ class Assembly:
             np.add.at(dd, G, x.damp)
         # the railpad (two-layer track): the border's last column, shared by every pass
         self.pad = any(x.pad is not None for x in lin)
+        gp, g_pad, self.prior_cost = prior.terms(lnk, r, pad_ln)
         if self.pad:
-            ha, hb, hpp, gpad = np.zeros(self.n), np.zeros(self.nb), 1.0 / PAD_PRIOR_SD**2, pad_ln / PAD_PRIOR_SD**2
+            ha, hb, hpp, gpad = np.zeros(self.n), np.zeros(self.nb), prior.pad_prec, g_pad
+            if prior.pad_col is not None:  # the belief's: the pad as the passes before left it with the rest
+                ha[self.pos[:n_sh]] += prior.pad_col
             for p, (x, G) in enumerate(zip(lin, self.local, strict=True)):
                 if x.pad is not None:
                     np.add.at(ha, G, x.pad[0])
@@ -712,16 +754,7 @@ class Assembly:
         B = sparse.csc_matrix((np.concatenate(b_vals) if b_vals else np.zeros(0),
                                (np.concatenate(b_rows) if b_rows else np.zeros(0, int),
                                 np.concatenate(b_cols) if b_cols else np.zeros(0, int))), shape=(self.n, self.nb))
-        # the shared prior
-        ns = frame.n_s
-        ab[0, self.pos[:ns]] += 1.0 / LNK_PRIOR**2
-        dd[self.pos[:ns]] += 1.0 / LNK_PRIOR**2
-        dd[nodes] += Q0[0] / q
-        for k in range(Q0.shape[0]):
-            a_, b_ = nodes[k:], nodes[: nodes.size - k]
-            np.add.at(ab, (a_ - b_, b_), Q0[k, : nodes.size - k] / q)
-        gp, self.prior_cost = prior_terms(frame, lnk, r, q, Q0, k_mean)
-        self.prior_cost += pad_prior_cost(pad_ln) if self.pad else 0.0
+        prior.add(ab, dd, self.pos[:n_sh])
         ga[self.pos[:n_sh]] += gp
         self.ab, self.B, self.D, self.ga, self.gb = ab, B, D, ga, gb
         self.Q0, self.nodes, self.dd = Q0, nodes, dd

@@ -127,8 +127,24 @@ def _solution_alerts(store: MapStore, track_id: str, sols: list[dict]) -> list[d
     after_sol = sols[-1]
     after = solution_profile(store, after_sol)
     alerts: list[dict] = []
+    summary = json.loads(after_sol["summary"])
     earlier = [s for s in sols[:-1] if s["last_pass_utc"] < after_sol["first_pass_utc"]]
-    if earlier:
+    if summary.get("update"):
+        # the belief updated: each new pass's innovation against it (trackmap/belief.py), over the
+        # updates of the last WINDOW_DAYS; a change stays an alert after the pass that found it,
+        # seen last by the latest pass over it (the next passes agree with the belief that took it in)
+        last = dt.datetime.fromisoformat(after_sol["last_pass_utc"])
+        cut = (last - dt.timedelta(days=WINDOW_DAYS)).isoformat(timespec="seconds")
+        keys = ("chainage_m", "start_m", "end_m", "kind", "change_fraction", "z", "first_seen_utc", "last_seen_utc")
+        for sol in sols:
+            sm = json.loads(sol["summary"])
+            if not sm.get("update") or sol["last_pass_utc"] < cut:
+                continue
+            for a in sm.get("innovation", []):
+                a = {k: a[k] for k in keys}
+                a["last_seen_utc"] = after_sol["last_pass_utc"]
+                alerts.append(a)
+    elif earlier:
         b = solution_profile(store, earlier[-1])
         # each window's frame is its own passes' mean odometry: the earlier solution is put onto the
         # latest's (unaligned, a hanging sleeper one sleeper off read as a loss and a gain)

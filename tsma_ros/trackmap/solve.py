@@ -9,6 +9,7 @@ the solve and leaves the map as it was.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import belief as belief_mod
 from . import joint
 from .banded import NotPositiveDefinite
 from .passdata import PassData
@@ -50,6 +52,9 @@ class Solution:
     simulations: int
     notes: list[str] = field(default_factory=list)
     pad: tuple[float, float] = (1.0, 0.0)  # the railpad over the config's, and its ln's sd (two-layer track)
+    cov_k: np.ndarray | None = None  # (n_s, belief.COV_REACH) each sleeper's ln k covariance with its next
+    belief: object | None = None  # the posterior as the next solve's prior (keep_belief)
+    belief_s: float = 0.0  # s spent marginalising it
 
     @property
     def stiffness(self) -> np.ndarray:
@@ -82,6 +87,27 @@ def _highpass(c: np.ndarray, y: np.ndarray, width: float) -> np.ndarray:
     return y - mean
 
 
+def _best_match(c: np.ndarray, y: np.ndarray, ref: tuple[np.ndarray, np.ndarray], pivot: float
+                ) -> tuple[float, float, float]:
+    """The shift and scale (about ``pivot``) that best match a high-passed level (c, y) to the
+    reference's: (correlation, shift, scale)."""
+    rc, ry = ref
+    best = (-np.inf, 0.0, 1.0)
+    for sc in 1.0 + np.arange(-ALIGN_SCALE, ALIGN_SCALE + 1e-12, 5e-4):
+        for sh in np.arange(-ALIGN_SHIFT_M, ALIGN_SHIFT_M + 1e-9, 0.02):
+            cm = c + sh + (sc - 1.0) * (c - pivot)
+            inside = (cm > rc[0] + 1.0) & (cm < rc[-1] - 1.0)
+            if inside.sum() < 40:
+                continue
+            a = y[inside]
+            b = np.interp(cm[inside], rc, ry)
+            den = math.sqrt(float(a @ a) * float(b @ b))
+            rr = float(a @ b) / den if den > 0 else -np.inf
+            if rr > best[0]:
+                best = (rr, float(sh), float(sc))
+    return best
+
+
 def align(passes: list[PassData]) -> list[tuple[float, float, str]]:
     """Each pass's (offset, scale) against the first pass's odometry, from its loaded level
     (geometry.csv): the level's short waves are the same under every pass, the support's
@@ -100,21 +126,8 @@ def align(passes: list[PassData]) -> list[tuple[float, float, str]]:
             ref = (c, y)
             out.append((0.0, 1.0, ""))
             continue
-        rc, ry = ref
-        pivot = pd.runs[0].chainage[0]
-        best = (-np.inf, 0.0, 1.0)
-        for sc in 1.0 + np.arange(-ALIGN_SCALE, ALIGN_SCALE + 1e-12, 5e-4):
-            for sh in np.arange(-ALIGN_SHIFT_M, ALIGN_SHIFT_M + 1e-9, 0.02):
-                cm = c + sh + (sc - 1.0) * (c - pivot)
-                inside = (cm > rc[0] + 1.0) & (cm < rc[-1] - 1.0)
-                if inside.sum() < 40:
-                    continue
-                a = y[inside]
-                b = np.interp(cm[inside], rc, ry)
-                den = math.sqrt(float(a @ a) * float(b @ b))
-                rr = float(a @ b) / den if den > 0 else -np.inf
-                if rr > best[0]:
-                    best = (rr, float(sh), float(sc))
+        rr, sh, sc = _best_match(c, y, ref, pd.runs[0].chainage[0])
+        best = (rr, sh, sc)
         note = "" if best[0] >= 0.5 else f"loaded level correlates only {best[0]:.2f} with the first pass's"
         out.append((best[1], best[2], note))
     offs = np.array([o for o, _, n in out if not n.startswith("no")])
@@ -164,9 +177,15 @@ def serial_map(fn: Callable, args: list) -> list:
 
 def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = serial_map, data_refs: list | None = None,
           k_mean: float = 60e6, q0: float = 1.0, spectrum: str = "low", max_iterations: int = MAX_ITERATIONS,
-          progress: Callable[[str], None] | None = None) -> Solution:
+          progress: Callable[[str], None] | None = None, belief=None, keep_belief: bool = False,
+          start: tuple | None = None) -> Solution:
     """Gauss-Newton with Levenberg damping over every pass; ``mapper(fn, [args...])`` runs one call
-    per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them)."""
+    per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them).
+
+    From nothing (the spectrum's prior, a flat support, the grid's phase scanned), or with
+    ``belief`` (trackmap/belief.py: the map's posterior of the passes before, predicted to these
+    passes' time) as the prior: started at its mean (or ``start``: ln k, level, railpad factor), in
+    its frame. ``keep_belief``: the posterior as the next solve's belief, in ``Solution.belief``."""
     t_start = time.perf_counter()
     refs = data_refs if data_refs is not None else passes
     for pd, nu in zip(passes, nus, strict=True):  # the start-state modes live here, not in a worker
@@ -174,19 +193,28 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             n_modes = len(joint.modes_of(joint.pass_config(pd)))
             nu.modes = [np.zeros(n_modes) for _ in joint.segments(pd)]
     cfg0 = joint.pass_config(passes[0])
-    frame = frame_for(passes, nus, cfg0.track.sleeper_offset, cfg0.track.sleeper_spacing)
-    lnk = np.full(frame.n_s, math.log(k_mean))
-    r = np.zeros(frame.n_m)
-    q = q0
+    if belief is None:
+        frame = frame_for(passes, nus, cfg0.track.sleeper_offset, cfg0.track.sleeper_spacing)
+        lnk = np.full(frame.n_s, math.log(k_mean))
+        r = np.zeros(frame.n_m)
+        q = q0
+    else:
+        frame, lnk, r, q = belief.frame, belief.lnk.copy(), belief.r.copy(), belief.q
+        if start is not None:
+            lnk, r = start[0].copy(), start[1].copy()
+    pad0 = 0.0 if belief is None else (belief.pad_ln if start is None else math.log(start[2]))
     Q0 = joint.level_precision(frame, spectrum)
+
+    def shared_prior(q_: float):
+        return belief if belief is not None else joint.SpectrumPrior(frame, q_, Q0, k_mean)
+
     sig = [float(pd.noise_sd) for pd in passes]
     nu_ratio = [1.0] * len(passes)
     sims = 0
     notes: list[str] = []
 
-    def objective(results, lnk_, r_, q_) -> float:
-        _, pc = joint.prior_terms(frame, lnk_, r_, q_, Q0, k_mean)
-        return sum(x.cost + x.local_cost for x in results) + pc
+    def objective(results, lnk_, r_, q_, pad_) -> float:
+        return sum(x.cost + x.local_cost for x in results) + shared_prior(q_).terms(lnk_, r_, pad_)[2]
 
     def iterate(st: dict, first: int, last: int) -> dict:
         """Gauss-Newton iterations first..last on the state st (lnk, r, nus, q, lm, nu_ratio, ...)."""
@@ -198,16 +226,18 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True, pad_ln)
                                           for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
             sims_ += sum(x.simulations for x in lin)
-            asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln)
+            asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln, shared_prior(q))
             obj = sum(x.cost + x.local_cost for x in lin) + asm.prior_cost
             accepted, trial, obj_t, nus_t = False, [], obj, nus
             # the first step is the level's alone (and the passes' own): from a flat support and a
             # smooth rail, the support's columns are taken where the wheel force has none of the
             # level's dynamic part, and a joint first step sent the support 60 % off (a first step
-            # that also moved the loads took all three of epoch 2 to -95 %: they are held too)
+            # that also moved the loads took all three of epoch 2 to -95 %: they are held too).
+            # From a belief the support is not flat: nothing is held.
+            hold = it == 1 and belief is None
             for _ in range(8):
                 try:
-                    fac = asm.factor(lm, hold_sleepers=it == 1, hold_border=it == 1)
+                    fac = asm.factor(lm, hold_sleepers=hold, hold_border=hold)
                 except NotPositiveDefinite:
                     lm *= 10.0
                     continue
@@ -217,7 +247,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
                 trial = mapper(joint.evaluate, [(ref, frame, lnk_t, r_t, nu, s * math.sqrt(v), False, pad_t)
                                                 for ref, nu, s, v in zip(refs, nus_t, sig, nu_ratio, strict=True)])
                 sims_ += sum(x.simulations for x in trial)
-                obj_t = objective(trial, lnk_t, r_t, q) + (joint.pad_prior_cost(pad_t) if asm.pad else 0.0)
+                obj_t = objective(trial, lnk_t, r_t, q, pad_t)
                 if obj_t < obj:
                     accepted = True
                     lm = max(lm / 3.0, 1e-6)
@@ -243,7 +273,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             st["misfit"] = common
             if ANNEAL:
                 nu_ratio = [max(common, 1.0)] * len(passes)
-            if common < EM_MISFIT:  # the level's amplitude (EM), once the fit is near the noise
+            if common < EM_MISFIT and belief is None:  # the level's amplitude (EM), once the fit is near the noise
                 q = asm.em_amplitude(fac, r)
             st["obj"] = obj_t
             if rel < TOL:
@@ -254,10 +284,10 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
         return st
 
     start = {"lnk": lnk, "r": r, "nus": nus, "q": q, "lm": 1e-3, "nu_ratio": nu_ratio, "it": 0, "sims": 0,
-             "pad_ln": 0.0,
+             "pad_ln": pad0,
              "notes": notes, "last_trial": [], "obj": float("nan"), "misfit": float("inf"), "done": False}
     st = iterate(start, 1, max_iterations)
-    if GRID_SCAN > 1:
+    if GRID_SCAN > 1 and belief is None:  # a belief's frame is the track's: its grid is known
         # the sleeper grid's phase (see GRID_SCAN): the converged solution moved by a fraction of a
         # sleeper each way (the passes, the support and the level with them) and iterated again;
         # the one whose data fit best is the solution
@@ -294,16 +324,24 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True, pad_ln)
                                   for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
     sims += sum(x.simulations for x in lin)
-    asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln)
+    prior = shared_prior(q)
+    asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln, prior)
     fac = asm.factor(0.0)
     var, border_var = asm.variances(fac)
     pad = (math.exp(pad_ln), asm.pad_sd(fac))
     if asm.pad:
         notes.append(f"the railpad: {pad[0]:.3f} x the config's (+-{100 * pad[1]:.1f} %)")
     nus_sd = [np.sqrt(np.maximum(v, 0.0)) for v in border_var]
-    return Solution(frame, lnk, r, var, q, nus, nus_sd,
-                    [x.rss_units / max(x.n, 1) for x in lin], it, float(obj), time.perf_counter() - t_start, sims,
-                    notes, pad)
+    out = Solution(frame, lnk, r, var, q, nus, nus_sd,
+                   [x.rss_units / max(x.n, 1) for x in lin], it, float(obj), time.perf_counter() - t_start, sims,
+                   notes, pad)
+    out.cov_k = belief_mod.sleeper_cov(asm, fac, frame)
+    if keep_belief:
+        t = time.perf_counter()
+        out.belief = belief_mod.from_posterior(frame, lnk, r, pad_ln, q, asm, fac, "", [], k_mean)
+        out.belief_s = time.perf_counter() - t
+        out.wall_s = time.perf_counter() - t_start
+    return out
 
 
 # -- over the track map ----------------------------------------------------------------------
@@ -324,6 +362,15 @@ class MapSolve:
 
     def line(self) -> str:
         s = self.summary
+        if self.solution is None:
+            return (f"map solve: the belief holds {s.get('belief_passes', 0)} passes and "
+                    + ("none is new: nothing to solve" if s.get("up_to_date") else "no new pass could be added"))
+        if s.get("update"):
+            al = s.get("innovation", [])
+            return (f"map solve: {len(self.used)} new passes added to the belief (now {s['belief_passes']} passes, "
+                    f"{len(self.left_out)} left out), {s['sleepers']} sleepers; loads {s['loads']}; misfit "
+                    f"{s['misfit']:.2f} noise variances; {len(al)} change alerts from the innovation; "
+                    f"{s['wall_s']:.1f} s")
         text = (f"map solve: {len(self.used)} passes ({len(self.left_out)} left out), {s.get('sleepers', 0)} sleepers, "
                 f"loads {s.get('loads', '')}; misfit {s.get('misfit', float('nan')):.2f} noise variances; "
                 f"{s.get('iterations', 0)} iterations, {s.get('wall_s', 0.0):.1f} s")
@@ -390,16 +437,9 @@ def _initial(pass_recs, pds) -> list[joint.Nuisance]:
     return nus
 
 
-def solve_map(store, track_id: str, since: str | None = None, until: str | None = None, out_dir=None,
-              workers: int = 2, scheduler: str | None = None, progress: Callable[[str], None] | None = None,
-              max_iterations: int = MAX_ITERATIONS) -> MapSolve:
-    """The joint solve of the track's passes in [since, until]; the solution stored with its window
-    in one transaction, and written to ``out_dir`` (profile.csv, geometry.csv, passes.csv)."""
-    import datetime as dt
-    import json
-
+def _load_passes(store, track_id: str, since: str | None, until: str | None):
+    """The track's passes in [since, until] that a solve can use, and those left out with why."""
     from .passdata import PassData
-    from .service import write_csv
 
     store.require_track(track_id)
     recs = [p for p in store.passes(track_id)
@@ -430,47 +470,46 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
             continue
         used.append(p)
         pds.append(pd)
-    window = f"{since or 'the first pass'} to {until or 'the last'}"
-    if not pds:
-        from .store import StoreError
+    return used, left, pds
 
-        raise StoreError(f"track '{track_id}' has no pass with measurements from {window}"
-                         + (f" ({len(left)} left out: {left[0][1]})" if left else ""))
-    nus = _initial(used, pds)
-    k_mean = joint.pass_config(pds[0]).ce.D_mean
-    client = cluster = None
-    try:
+
+class _Cluster:
+    """The solve's workers: a LocalCluster, or an existing scheduler; ``mapper`` runs one task per
+    pass where its data were scattered, and fails the solve if a worker is lost."""
+
+    def __init__(self, pds: list, workers: int, scheduler: str | None) -> None:
         from distributed import Client, LocalCluster
 
+        self.cluster = None
         if scheduler:
-            client = Client(scheduler, timeout="30s")
+            self.client = Client(scheduler, timeout="30s")
         else:
-            cluster = LocalCluster(n_workers=max(1, min(workers, len(pds))), threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
-            client = Client(cluster)
-        refs = client.scatter(pds, broadcast=False)
-        n_workers = len(client.scheduler_info()["workers"])
+            self.cluster = LocalCluster(n_workers=max(1, min(workers, len(pds))), threads_per_worker=1,
+                                        processes=True, dashboard_address=None)
+            self.client = Client(self.cluster)
+        self.refs = self.client.scatter(pds, broadcast=False)
+        self.n_workers = len(self.client.scheduler_info()["workers"])
 
-        def mapper(fn, args):
-            from distributed import wait
+    def mapper(self, fn, args):
+        from distributed import wait
 
-            futs = [client.submit(_task, *a, pure=False) for a in args]
-            while True:
-                try:
-                    wait(futs, timeout=WATCH_S)
-                    break
-                except TimeoutError:
-                    pass
-                # a worker gone takes its passes' data with it: the solve fails rather than wait or
-                # go on without them
-                have = len(client.scheduler_info()["workers"])
-                if have < n_workers:
-                    raise SolveError(f"a worker was lost mid-solve ({n_workers} -> {have}): nothing was stored")
-            return client.gather(futs)
+        futs = [self.client.submit(_task, *a, pure=False) for a in args]
+        while True:
+            try:
+                wait(futs, timeout=WATCH_S)
+                break
+            except TimeoutError:
+                pass
+            # a worker gone takes its passes' data with it: the solve fails rather than wait or
+            # go on without them
+            have = len(self.client.scheduler_info()["workers"])
+            if have < self.n_workers:
+                raise SolveError(f"a worker was lost mid-solve ({self.n_workers} -> {have}): nothing was stored")
+        return self.client.gather(futs)
 
+    def run(self, fn: Callable, *args, **kw):
         try:
-            sol = solve(pds, nus, mapper, data_refs=refs, k_mean=k_mean, max_iterations=max_iterations,
-                        progress=progress)
+            return fn(*args, **kw)
         except (OSError, TimeoutError) as exc:
             raise SolveError(f"the solve lost its cluster: {exc}") from None
         except Exception as exc:
@@ -479,15 +518,202 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
                     "CancelledError")):
                 raise SolveError(f"a worker was lost mid-solve ({type(exc).__name__}): nothing was stored") from None
             raise
-    finally:
-        if client is not None:
-            client.close()
-        if cluster is not None:
-            cluster.close()
-    had_frame = bool(store.solutions(track_id))
-    frame_note = _onto_track_frame(store, track_id, sol)
-    if frame_note:
-        sol.notes.append(frame_note)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+# a new pass whose misfit against the belief is beyond this (noise variances a sample) is not
+# added: a wrong vehicle config or a bag from another track (a pass that fits is at 1-1.5)
+UPDATE_MISFIT_LIMIT = 4.0
+
+
+def _align_to_belief(pd: PassData, bel) -> tuple[float, float, str]:
+    """A new pass's offset and scale in the belief's frame: its loaded level matched to the
+    belief's unloaded one (their short waves are the rail's)."""
+    g = pd.geometry
+    if g.shape[0] < 40:
+        return 0.0, 1.0, "no loaded level stored: aligned by its odometry"
+    c = bel.frame.node_chainage()
+    ref = (c, _highpass(c, bel.r, ALIGN_HIGHPASS_M))
+    rr, sh, sc = _best_match(g[:, 0], _highpass(g[:, 0], g[:, 1], ALIGN_HIGHPASS_M), ref, pd.runs[0].chainage[0])
+    return sh, sc, "" if rr >= 0.5 else f"loaded level correlates only {rr:.2f} with the belief's"
+
+
+def _inside(frame: joint.Frame, pds: list[PassData], nus: list[joint.Nuisance]) -> bool:
+    """Whether the passes' models lie within the frame (a belief's frame does not grow)."""
+    f = frame_for(pds, nus, frame.origin, frame.spacing)
+    return (f.s_lo >= frame.s_lo and f.s_lo + f.n_s <= frame.s_lo + frame.n_s and f.m_lo >= frame.m_lo
+            and f.m_lo + f.n_m <= frame.m_lo + frame.n_m)
+
+
+def _update(cl: _Cluster, bel, new: list, pds: list[PassData], k_mean: float, drift: tuple[float, float],
+            progress, max_iterations: int):
+    """The belief updated with each new pass in turn (predicted to its time, then solved against):
+    (the last update's Solution, the new belief, per-pass rows, alerts, passes left out)."""
+    rows, alerts, left = [], [], []
+    sol = None
+    for i, (p, pd) in enumerate(zip(new, pds, strict=True)):
+        o, sc, note = _align_to_belief(pd, bel)
+        prior = pd.load if pd.load is not None else (0.0, joint.LOAD_PRIOR_SD)
+        nu = joint.Nuisance(offset=o, scale=sc, load_prior=prior, load=prior[0])
+        if not _inside(bel.frame, [pd], [nu]):
+            left.append((p.id, "beyond the belief's frame (solve with --rebuild to take it in)"))
+            continue
+        days = belief_mod.days_between(bel.time_utc, p.start_utc) if bel.time_utc else 0.0
+        pred = bel.predicted(days, *drift)
+        ref = cl.refs[i]
+        s = cl.run(solve, [pd], [nu], cl.mapper, data_refs=[ref], k_mean=k_mean, max_iterations=max_iterations,
+                   progress=progress, belief=pred, keep_belief=True)
+        lo = float(pd.runs[0].chainage[0]) + s.nuisances[0].offset
+        hi = float(pd.runs[-1].chainage[-1]) + s.nuisances[0].offset
+        covered = belief_mod.covered_sleepers(bel.frame, lo, hi)
+        found, zmax = belief_mod.innovation(pred, s.lnk, s.cov_k, covered)
+        z_max = float(np.max(zmax)) if zmax.size else 0.0
+        if found:
+            # a change found: its zones' ln k released to the prior of a solve from nothing, and the
+            # pass solved again from where the first update left it, so that the belief takes the
+            # change in (held to the belief there, a 35 % loss came in a third of the way, and its
+            # misfit stayed)
+            rel = bel.predicted(days, *drift, extra=belief_mod.released(pred, found))
+            rel_start = s
+            s = cl.run(solve, [pd], [s.nuisances[0]], cl.mapper, data_refs=[ref], k_mean=k_mean,
+                       max_iterations=max_iterations, progress=progress, belief=rel, keep_belief=True,
+                       start=(rel_start.lnk, rel_start.r, rel_start.pad[0]))
+        if s.nu[0] > UPDATE_MISFIT_LIMIT:
+            left.append((p.id, f"its misfit against the belief is {s.nu[0]:.1f} noise variances (a wrong vehicle "
+                               "config, or another track's bag?): the belief stays as it was"))
+            bel.rejected = sorted(set(bel.rejected) | {p.id})
+            continue
+        changes = belief_mod.change_alerts(pred, s.lnk, found, p.start_utc, p.start_utc)
+        for a in changes:
+            a["pass_id"] = p.id
+        alerts += changes
+        nb = s.belief
+        nb.time_utc, nb.pass_ids, nb.rejected = p.start_utc, bel.pass_ids + [p.id], list(bel.rejected)
+        nb.cover = (min(bel.cover[0], lo), max(bel.cover[1], hi))
+        bel, sol = nb, s
+        rows.append((p, s.nuisances[0], s.nuisance_sd[0], s.nu[0], note, days, z_max, len(found)))
+        if progress is not None:
+            progress(f"pass {p.id} added to the belief ({days:.1f} days on): misfit {s.nu[0]:.2f}, load "
+                     f"{100 * math.expm1(s.nuisances[0].load):+.1f} %, innovation |z| up to {z_max:.1f} "
+                     f"({len(found)} zones beyond {belief_mod.ALERT_Z:g}), {len(changes)} change alerts")
+    return sol, bel, rows, alerts, left
+
+
+def solve_map(store, track_id: str, since: str | None = None, until: str | None = None, out_dir=None,
+              workers: int = 2, scheduler: str | None = None, progress: Callable[[str], None] | None = None,
+              max_iterations: int = MAX_ITERATIONS, rebuild: bool = False,
+              drift: tuple[float, float] = (belief_mod.STIFFNESS_DRIFT, belief_mod.LEVEL_DRIFT)) -> MapSolve:
+    """The joint solve of the track's passes, stored with its window in one transaction, and written
+    to ``out_dir`` (profile.csv, geometry.csv, passes.csv).
+
+    With a window (``since``, ``until``), or ``rebuild``: from scratch over its passes. Without, the
+    track's belief is updated with the passes that are not yet in it, one at a time (each
+    predicted to the pass's time with ``drift``: ln k and the level per sqrt(day)), and the
+    changes are each pass's innovation against it; a track without a belief (or one that cannot
+    be read) is solved from scratch over every pass, and that becomes its belief."""
+    import datetime as dt
+
+    t_start = time.perf_counter()
+    windowed = since is not None or until is not None
+    used, left, pds = _load_passes(store, track_id, since, until)
+    window = f"{since or 'the first pass'} to {until or 'the last'}"
+    if not pds:
+        from .store import StoreError
+
+        raise StoreError(f"track '{track_id}' has no pass with measurements from {window}"
+                         + (f" ({len(left)} left out: {left[0][1]})" if left else ""))
+    bel, notes = None, []
+    if not windowed and not rebuild:
+        stored = store.belief(track_id)
+        if stored is not None:
+            try:
+                bel = belief_mod.Belief.from_bytes(stored["data"])
+            except belief_mod.BeliefError as exc:
+                notes.append(f"{exc}: solved from scratch")
+                if progress is not None:
+                    progress(notes[-1])
+    k_mean = joint.pass_config(pds[0]).ce.D_mean
+    if bel is not None:
+        fresh = [(p, pd) for p, pd in zip(used, pds, strict=True) if p.id not in bel.pass_ids and p.id not in
+                 bel.rejected]
+        if not fresh:
+            return MapSolve(None, None, [], left, {"up_to_date": True, "belief_passes": len(bel.pass_ids)})
+        new, new_pds = [p for p, _ in fresh], [pd for _, pd in fresh]
+        cl = _Cluster(new_pds, workers, scheduler)
+        try:
+            sol, bel2, rows, alerts, left_new = _update(cl, bel, new, new_pds, k_mean, drift, progress, max_iterations)
+        finally:
+            cl.close()
+        left += left_new
+        per_pass = [{"pass_id": p.id, "start_utc": p.start_utc, "load": round(math.expm1(n.load), 4),
+                     "load_sd": round(float(sd[0]), 4), "offset_m": round(n.offset, 4),
+                     "offset_sd_m": round(float(sd[1]), 4), "scale": round(n.scale, 6), "misfit": round(float(m), 3),
+                     "days": round(days, 3), "note": note, "innovation_z_max": round(zm, 2), "zones_found": nf}
+                    for p, n, sd, m, note, days, zm, nf in rows]
+        if sol is None:  # every new pass left out: the belief as it was (with what it refused)
+            store.conn.execute("UPDATE beliefs SET data=? WHERE track_id=?", (bel.to_bytes(), track_id))
+            return MapSolve(None, None, [], left, {"up_to_date": False, "belief_passes": len(bel.pass_ids)})
+        summary = {"passes": per_pass, "left_out": [{"pass_id": i, "reason": why} for i, why in left],
+                   "q": bel2.q, "iterations": sol.iterations, "wall_s": round(time.perf_counter() - t_start, 2),
+                   "sleepers": 0, "notes": notes + sol.notes, "misfit": float(np.mean([r[3] for r in rows])),
+                   "loads": ", ".join(f"{100 * math.expm1(r[1].load):+.0f} %" for r in rows), "separation": "",
+                   "update": True, "innovation": alerts, "belief_passes": len(bel2.pass_ids),
+                   "drift": list(drift)}
+        first_utc, last_utc = rows[0][0].start_utc, rows[-1][0].start_utc
+        cover = bel2.cover
+        used_ids = [r[0].id for r in rows]
+        sol_frame_note = ""
+    else:
+        nus = _initial(used, pds)
+        cl = _Cluster(pds, workers, scheduler)
+        try:
+            sol = cl.run(solve, pds, nus, cl.mapper, data_refs=cl.refs, k_mean=k_mean, max_iterations=max_iterations,
+                         progress=progress, keep_belief=not windowed)
+        finally:
+            cl.close()
+        had_frame = bool(store.solutions(track_id))
+        sol_frame_note = _onto_track_frame(store, track_id, sol)
+        if sol_frame_note:
+            sol.notes.append(sol_frame_note)
+        sol.notes[:0] = notes
+        summary, cover = _scratch_summary(store, track_id, sol, used, left, pds, had_frame, sol_frame_note)
+        first_utc, last_utc = used[0].start_utc, used[-1].start_utc
+        used_ids = [p.id for p in used]
+        bel2 = sol.belief
+        if bel2 is not None:
+            bel2.frame = sol.frame  # onto the track's frame with the solution
+            bel2.time_utc, bel2.pass_ids, bel2.cover = last_utc, used_ids, cover
+    lo, hi = cover
+    c = sol.frame.sleeper_chainage()
+    inside = (c >= lo) & (c <= hi)
+    prof_rows = [(float(a), float(b), float(e)) for a, b, e in
+                 zip(c[inside], sol.stiffness[inside], sol.stddev[inside], strict=True)]
+    summary["sleepers"] = len(prof_rows)
+    geo = sol.geometry()
+    gin = (geo[:, 0] >= lo) & (geo[:, 0] <= hi)
+    geometry = [tuple(map(float, g)) for g in geo[gin]]
+    nodes = sol.frame.node_chainage()
+    nin = (nodes >= lo - LEVEL_MARGIN_M) & (nodes <= hi + LEVEL_MARGIN_M)
+    level_sd = sol.level_sd
+    level = [(float(a), float(b), float(e)) for a, b, e in zip(nodes[nin], sol.r[nin], level_sd[nin], strict=True)]
+    rec = {"track_id": track_id, "since_utc": since or "", "until_utc": until or "",
+           "first_pass_utc": first_utc, "last_pass_utc": last_utc,
+           "created_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "passes": len(used_ids),
+           "left_out": len(left), "summary": json.dumps(summary)}
+    if out_dir is not None:
+        _write_outputs(out_dir, prof_rows, geometry, summary["passes"], left)
+    stored_belief = None if bel2 is None else (bel2.time_utc, bel2.pass_ids, bel2.to_bytes())
+    sid = store.add_solution(rec, prof_rows, geometry, level, belief=stored_belief)
+    return MapSolve(sol, sid, used_ids, left, summary)
+
+
+def _scratch_summary(store, track_id: str, sol: Solution, used: list, left: list, pds: list, had_frame: bool,
+                     frame_note: str) -> tuple[dict, tuple[float, float]]:
+    """A from-scratch solution's record, and the chainage its passes' data cover."""
     # which sleeper is which: the frame is the first window's mean odometry, known to the spread of
     # its passes' offsets over the square root of their number (the sigmas above are given it)
     offs = np.array([n.offset for n in sol.nuisances])
@@ -498,17 +724,6 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
     # what the passes' data cover (the margins hold only the priors)
     lo = min(float(np.min(pd.runs[0].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
     hi = max(float(np.max(pd.runs[-1].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
-    c = sol.frame.sleeper_chainage()
-    inside = (c >= lo) & (c <= hi)
-    rows = [(float(a), float(b), float(e)) for a, b, e in
-            zip(c[inside], sol.stiffness[inside], sol.stddev[inside], strict=True)]
-    geo = sol.geometry()
-    gin = (geo[:, 0] >= lo) & (geo[:, 0] <= hi)
-    geometry = [tuple(map(float, g)) for g in geo[gin]]
-    nodes = sol.frame.node_chainage()
-    nin = (nodes >= lo - LEVEL_MARGIN_M) & (nodes <= hi + LEVEL_MARGIN_M)
-    level_sd = sol.level_sd
-    level = [(float(a), float(b), float(e)) for a, b, e in zip(nodes[nin], sol.r[nin], level_sd[nin], strict=True)]
     loads = [math.exp(n.load) - 1.0 for n in sol.nuisances]
     spread = max(loads) - min(loads)
     sep = ""
@@ -522,25 +737,24 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
                 for p, n, s, ld, m in zip(used, sol.nuisances, sol.nuisance_sd, loads, sol.nu, strict=True)]
     summary = {"passes": per_pass, "left_out": [{"pass_id": i, "reason": why} for i, why in left],
                "q": sol.q, "iterations": sol.iterations, "wall_s": round(sol.wall_s, 2),
-               "simulations": sol.simulations, "sleepers": len(rows), "notes": sol.notes,
+               "simulations": sol.simulations, "sleepers": 0, "notes": sol.notes,
                "misfit": float(np.average(sol.nu, weights=[pd.samples for pd in pds])),
                "loads": ", ".join(f"{100 * v:+.0f} %" for v in loads), "separation": sep,
                "frame_sd_m": round(frame_sd, 3)}
-    rec = {"track_id": track_id, "since_utc": since or "", "until_utc": until or "",
-           "first_pass_utc": used[0].start_utc, "last_pass_utc": used[-1].start_utc,
-           "created_utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "passes": len(used),
-           "left_out": len(left), "summary": json.dumps(summary)}
-    if out_dir is not None:
-        from pathlib import Path
+    return summary, (lo, hi)
 
-        out = Path(out_dir)
-        write_csv(out / "profile.csv", ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m"],
-                  [[f"{a:.3f}", f"{b:.9g}", f"{e:.6g}"] for a, b, e in rows])
-        write_csv(out / "geometry.csv", ["chainage_m", "level_m", "stddev_m"],
-                  [[f"{a:.3f}", f"{b:.6e}", f"{e:.3e}"] for a, b, e in geometry])
-        cols = ["pass_id", "start_utc", "load", "load_sd", "offset_m", "offset_sd_m", "scale", "misfit"]
-        write_csv(out / "passes.csv", cols + ["note"],
-                  [[p[c] for c in cols] + [""] for p in per_pass]
-                  + [[i] + [""] * (len(cols) - 1) + [f"left out: {why}"] for i, why in left])
-    sid = store.add_solution(rec, rows, geometry, level)
-    return MapSolve(sol, sid, [p.id for p in used], left, summary)
+
+def _write_outputs(out_dir, rows: list, geometry: list, per_pass: list[dict], left: list) -> None:
+    from pathlib import Path
+
+    from .service import write_csv
+
+    out = Path(out_dir)
+    write_csv(out / "profile.csv", ["chainage_m", "stiffness_n_per_m", "stddev_n_per_m"],
+              [[f"{a:.3f}", f"{b:.9g}", f"{e:.6g}"] for a, b, e in rows])
+    write_csv(out / "geometry.csv", ["chainage_m", "level_m", "stddev_m"],
+              [[f"{a:.3f}", f"{b:.6e}", f"{e:.3e}"] for a, b, e in geometry])
+    cols = ["pass_id", "start_utc", "load", "load_sd", "offset_m", "offset_sd_m", "scale", "misfit"]
+    write_csv(out / "passes.csv", cols + ["note"],
+              [[p[c] for c in cols] + [p.get("note", "")] for p in per_pass]
+              + [[i] + [""] * (len(cols) - 1) + [f"left out: {why}"] for i, why in left])

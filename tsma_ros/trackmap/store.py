@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 DEFAULT_DB = "tsma_map.sqlite"
 
 
@@ -124,8 +124,21 @@ CREATE TABLE solution_level (
 CREATE INDEX solution_level_solution ON solution_level(solution_id)
 """
 
+# Version 5 (issue 33): each track's belief (trackmap/belief.py): the posterior of its latest
+# solution, the prior of its next update, with the passes in it. Stored with its solution, in one
+# transaction. A store of version 4 has none: its next solve is from scratch.
+_V4_TO_V5 = """
+CREATE TABLE beliefs (
+    track_id TEXT PRIMARY KEY,
+    solution_id INTEGER NOT NULL REFERENCES solutions(id) ON DELETE CASCADE,
+    time_utc TEXT NOT NULL,
+    pass_ids TEXT NOT NULL,
+    data BLOB NOT NULL
+)
+"""
+
 # version -> the SQL that takes a store from the version before to it
-MIGRATIONS = {1: _SCHEMA_V1, 2: _V1_TO_V2, 3: _V2_TO_V3, 4: _V3_TO_V4}
+MIGRATIONS = {1: _SCHEMA_V1, 2: _V1_TO_V2, 3: _V2_TO_V3, 4: _V3_TO_V4, 5: _V4_TO_V5}
 
 
 @dataclass
@@ -324,9 +337,11 @@ class MapStore:
 
     def add_solution(self, rec: dict, rows: list[tuple[float, float, float]],
                      geometry: list[tuple[float, float, float]],
-                     level: list[tuple[float, float, float]] | None = None) -> int:
+                     level: list[tuple[float, float, float]] | None = None,
+                     belief: tuple[str, list[int], bytes] | None = None) -> int:
         """A joint solution, its sleepers and its level (every 0.25 m, and at the solve's nodes),
-        in one transaction (all or nothing)."""
+        and the track's belief with it ((time, pass ids, data): it replaces the track's), in one
+        transaction (all or nothing)."""
         cols = ["track_id", "since_utc", "until_utc", "first_pass_utc", "last_pass_utc", "created_utc", "passes",
                 "left_out", "summary"]
         self.conn.execute("BEGIN IMMEDIATE")
@@ -337,6 +352,11 @@ class MapStore:
             self.conn.executemany("INSERT INTO solution_rows VALUES (?, ?, ?, ?)", [(sid, *r) for r in rows])
             self.conn.executemany("INSERT INTO solution_geometry VALUES (?, ?, ?, ?)", [(sid, *g) for g in geometry])
             self.conn.executemany("INSERT INTO solution_level VALUES (?, ?, ?, ?)", [(sid, *g) for g in level or []])
+            if belief is not None:
+                import json
+
+                self.conn.execute("INSERT OR REPLACE INTO beliefs VALUES (?, ?, ?, ?, ?)",
+                                  (rec["track_id"], sid, belief[0], json.dumps(belief[1]), belief[2]))
             self.conn.execute("COMMIT")
             return sid
         except BaseException:
@@ -350,6 +370,17 @@ class MapStore:
                                 (track_id,))
         names = [d[0] for d in cur.description]
         return [dict(zip(names, r, strict=True)) for r in cur.fetchall()]
+
+    def belief(self, track_id: str) -> dict | None:
+        """The track's belief: solution_id, time_utc, pass_ids, data (trackmap/belief.py), or None."""
+        import json
+
+        row = self.conn.execute("SELECT solution_id, time_utc, pass_ids, data FROM beliefs WHERE track_id=?",
+                                (track_id,)).fetchone()
+        if row is None:
+            return None
+        return {"solution_id": int(row[0]), "time_utc": row[1], "pass_ids": [int(i) for i in json.loads(row[2])],
+                "data": bytes(row[3])}
 
     def solution_rows(self, solution_id: int) -> np.ndarray:
         rows = self.conn.execute("SELECT chainage_m, stiffness_n_per_m, stddev_n_per_m FROM solution_rows WHERE "
