@@ -347,3 +347,89 @@ def test_a_worker_lost_mid_solve_fails_it_and_leaves_the_map_as_it_was(two_passe
     after = MapStore(db)
     assert len(after.solutions("line-9")) == n_solutions
     after.close()
+
+
+def _solved_copy(two_passes, tmp_path):
+    """The two passes' map, solved from scratch (its belief stored), copied for a test to add to."""
+    work, db = two_passes
+    store = MapStore(db)
+    solved = store.belief("line-9") is not None
+    store.close()
+    if not solved:
+        assert main(["map", "solve", str(db), "--track-id", "line-9", "--workers", "1", "--quiet"]) == 0
+    copy = tmp_path / "map.sqlite"
+    src, dst = sqlite3.connect(db), sqlite3.connect(copy)
+    src.backup(dst)
+    src.close()
+    dst.close()
+    return copy
+
+
+def test_the_belief_takes_each_new_pass_and_finds_a_new_loss(two_passes, track, tmp_path, capsys):
+    """Issue 33 item 2: `tsma map solve` without a window updates the track's belief with the passes
+    not yet in it. A third pass over the same track makes the map better than the two did and
+    raises no change; a fourth after a new 35 % loss over three sleepers raises a stiffness_loss
+    alert there, from its innovation, and none elsewhere."""
+    from tsma_ros.trackmap import belief
+
+    cfg, prof, level = track
+    db = _solved_copy(two_passes, tmp_path)
+    store = MapStore(db)
+    first = store.solutions("line-9")[-1]
+    rows0 = store.solution_rows(int(first["id"]))
+    b = belief.Belief.from_bytes(store.belief("line-9")["data"])
+    store.close()
+    assert b.pass_ids == [1, 2]
+    # the belief is the posterior: its sigmas are the solution's
+    sd = np.exp(b.lnk) * np.sqrt(b.var[: b.frame.n_s])
+    np.testing.assert_allclose(np.interp(rows0[:, 0], b.frame.sleeper_chainage(), sd), rows0[:, 2], rtol=1e-4)
+
+    def rel(rows, truth):
+        kt = np.interp(rows[:, 0], prof.chainage, truth)
+        return float(np.sqrt(np.mean((rows[:, 1] / kt - 1) ** 2)))
+
+    def add(name: str, p, load: float, speed: float, seed: int, day: int):
+        c = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1 + load)})
+        d = synthetic.simulate_drive(p, c, speed, 0.0, seed, irregularity=level, noise_abs=2e-3)
+        bag = tmp_path / name
+        synthetic.write_bag(d, p, bag, cfg.integrator.dt, t0_ns=T0 + day * 86_400 * 10**9, odometry=(0.2, 1.0))
+        assert main(["replay", str(bag), "--out", str(tmp_path / f"out-{name}"), "--solver", "sleepers", "--quiet",
+                     "--map", str(db), "--track-id", "line-9"]) == 0
+        capsys.readouterr()
+        assert main(["map", "solve", str(db), "--track-id", "line-9", "--workers", "1", "--quiet"]) == 0
+        text = capsys.readouterr().out
+        assert "1 new passes added to the belief" in text, text
+        s = MapStore(db)
+        sol = s.solutions("line-9")[-1]
+        from tsma_ros.trackmap import service
+
+        alerts = [a for a in service.refresh_alerts(s, "line-9", prof.sleeper_spacing) if a["kind"] != "soft_spot"]
+        out = s.solution_rows(int(sol["id"])), alerts
+        s.close()
+        return out
+
+    rows, alerts = add("third", prof, 0.12, 120.0, 12, 3)
+    assert alerts == []
+    assert rel(rows, prof.stiffness) < rel(rows0, prof.stiffness), (rel(rows, prof.stiffness),
+                                                                    rel(rows0, prof.stiffness))
+    i = int(0.6 * prof.n_sleepers)
+    k2 = prof.stiffness.copy()
+    k2[i - 1 : i + 2] *= 0.65
+    rows, alerts = add("lost", dataclasses.replace(prof, stiffness=k2), -0.02, 115.0, 13, 20)
+    assert len(alerts) == 1 and alerts[0]["kind"] == "stiffness_loss", alerts
+    assert abs(alerts[0]["chainage_m"] - prof.chainage[i]) <= 2 * prof.sleeper_spacing
+    assert -0.5 < alerts[0]["change_fraction"] < -0.2
+    # nothing new: nothing solved, nothing stored
+    assert main(["map", "solve", str(db), "--track-id", "line-9", "--workers", "1"]) == 0
+    assert "none is new" in capsys.readouterr().out
+    # the report follows the belief: its change panel is each added pass's innovation
+    page = tmp_path / "report.html"
+    assert main(["map", "report", str(db), "--track-id", "line-9", "--html", str(page)]) == 0
+    text = page.read_text()
+    assert "innovation: the belief&#x27;s update by it" in text and "the belief of 4 passes" in text
+    import json
+
+    data = json.loads(text.split('<script id="data" type="application/json">')[1].split("</script>")[0])
+    assert len(data["changes"]) == 2 and data["passes"] == []
+    lost_row = np.array(data["changes"][1]["rel"])
+    assert lost_row.min() < -0.2 and np.sum(lost_row < -0.2) <= 5

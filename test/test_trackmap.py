@@ -164,7 +164,7 @@ def test_each_map_verb_has_its_own_options_and_help(capsys):
     another verb's option is a usage error of one line, status 2."""
     own = {"passes": ["--out"], "export": ["--out", "--prior", "--start-m", "--end-m", "--since", "--until"],
            "alerts": ["--out"], "report": ["--html"],
-           "solve": ["--since", "--until", "--out", "--workers", "--scheduler", "--quiet"],
+           "solve": ["--since", "--until", "--rebuild", "--config", "--out", "--workers", "--scheduler", "--quiet"],
            "ingest": ["--map", "--vehicle-id"]}
     for verb, options in own.items():
         assert main(["map", verb, "--help"]) == 0

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import SOLVERS, ConfigError, load_config, validate
+from .config import SOLVERS, ConfigError, TrackMap, load_config, validate
 from .io.bag_reader import BagError
 from .model.irregularity import IrregularityError
 from .profiles import ProfileError
@@ -174,9 +174,12 @@ def cmd_map_solve(args: argparse.Namespace, store) -> int:
         raise UsageError("--workers must be >= 1")
     if args.rebuild and (args.since or args.until):
         raise UsageError("--rebuild solves every pass from scratch: it takes no --since or --until")
+    mp = load_config(args.config).map if args.config else TrackMap()
     res = solve.solve_map(store, args.track_id, args.since, args.until, args.out, args.workers, args.scheduler,
                           progress=None if args.quiet else (lambda m: print(f"tsma map solve: {m}", file=sys.stderr)),
-                          rebuild=args.rebuild)
+                          rebuild=args.rebuild, drift=(mp.stiffness_drift, mp.level_drift))
+    for w in res.warnings:
+        print(f"tsma map solve: warning: {w}", file=sys.stderr)
     print(res.line())
     for pid, why in res.left_out:
         print(f"tsma map solve: warning: pass {pid} left out: {why}", file=sys.stderr)
@@ -440,6 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--until", default=None, help="from scratch over the passes up to this UTC time (ISO 8601)")
     v.add_argument("--rebuild", action="store_true", help="solve every pass from scratch, and make that the "
                    "track's belief")
+    v.add_argument("--config", default=None, help="YAML whose map section sets the belief's drift between passes "
+                   "(map.stiffness_drift, map.level_drift)")
     v.add_argument("--out", default=None, help="also write DIR/profile.csv and DIR/geometry.csv")
     v.add_argument("--workers", type=int, default=2, help="local worker processes (a LocalCluster)")
     v.add_argument("--scheduler", default=None, help="an existing dask scheduler (tcp://HOST:PORT) instead")

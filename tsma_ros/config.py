@@ -354,6 +354,17 @@ class Phases:
 
 
 @dataclass(frozen=True)
+class TrackMap:
+    """The track map's belief between passes (trackmap/belief.py): `tsma map solve --config`."""
+
+    # Between passes each sleeper's ln k walks at random by this sd per square root of a day (our
+    # choice: 10 % over a year at 1 sigma, a ballast bed's slow settling), the rail's level by
+    # level_drift m (1 mm a year). A faster change (a void, tamping) is the innovation's to find.
+    stiffness_drift: float = 0.005
+    level_drift: float = 5e-5
+
+
+@dataclass(frozen=True)
 class Config:
     vehicle: Vehicle = field(default_factory=Vehicle)
     track: Track = field(default_factory=Track)
@@ -361,6 +372,7 @@ class Config:
     ce: CrossEntropy = field(default_factory=CrossEntropy)
     sleepers: Sleepers = field(default_factory=Sleepers)
     phases: Phases = field(default_factory=Phases)
+    map: TrackMap = field(default_factory=TrackMap)
 
     def replace(self, **sections: Any) -> Config:
         """Return a copy with some fields of some sections changed: replace(ce={'population': 50})."""
@@ -416,7 +428,8 @@ def validate(cfg: Config) -> None:
     for sec, name in [("vehicle", "cp"), ("vehicle", "cs"), ("track", "support_damping"),
                       ("ce", "D_std"), ("ce", "baseline_drift"), ("ce", "feature_significance"),
                       ("phases", "max_gap_samples"), ("phases", "min_speed"),
-                      ("phases", "window_extra"), ("phases", "lag")]:
+                      ("phases", "window_extra"), ("phases", "lag"), ("map", "stiffness_drift"),
+                      ("map", "level_drift")]:
         if getattr(getattr(cfg, sec), name) < 0:
             raise ConfigError(f"{sec}.{name} must be >= 0")
     if cfg.phases.grid_trial_m < 0 or cfg.phases.grid_trial_phases < 0:

@@ -38,13 +38,14 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
+from ..config import TrackMap
 from . import joint
 
 SCHEMA = 1
 KIND = "tsma_ros map belief"
 BAND_M = 6.0  # m of track over which the belief keeps the posterior's covariances (see the docstring)
-STIFFNESS_DRIFT = 0.005  # ln k per sqrt(day): 10 % over a year, 1 sigma (map.stiffness_drift)
-LEVEL_DRIFT = 5e-5  # m per sqrt(day): 1 mm over a year, 1 sigma (map.level_drift)
+STIFFNESS_DRIFT = TrackMap.stiffness_drift  # ln k per sqrt(day) (config.py: map.stiffness_drift)
+LEVEL_DRIFT = TrackMap.level_drift  # m per sqrt(day) (map.level_drift)
 ZONES = (1, 2, 3, 4, 5)  # sleepers in a change zone
 COV_REACH = max(ZONES)  # the sleepers' covariances kept: each with its next COV_REACH - 1
 ALERT_Z = 5.0  # |z| of a change alert

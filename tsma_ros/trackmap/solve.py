@@ -359,6 +359,7 @@ class MapSolve:
     used: list[int]
     left_out: list[tuple[int, str]]
     summary: dict
+    warnings: list[str] = field(default_factory=list)  # for the user, one line each (a belief rebuilt)
 
     def line(self) -> str:
         s = self.summary
@@ -553,7 +554,7 @@ def _update(cl: _Cluster, bel, new: list, pds: list[PassData], k_mean: float, dr
             progress, max_iterations: int):
     """The belief updated with each new pass in turn (predicted to its time, then solved against):
     (the last update's Solution, the new belief, per-pass rows, alerts, passes left out)."""
-    rows, alerts, left = [], [], []
+    rows, alerts, left, changes_row = [], [], [], []
     sol = None
     for i, (p, pd) in enumerate(zip(new, pds, strict=True)):
         o, sc, note = _align_to_belief(pd, bel)
@@ -596,11 +597,16 @@ def _update(cl: _Cluster, bel, new: list, pds: list[PassData], k_mean: float, dr
         nb.cover = (min(bel.cover[0], lo), max(bel.cover[1], hi))
         bel, sol = nb, s
         rows.append((p, s.nuisances[0], s.nuisance_sd[0], s.nu[0], note, days, z_max, len(found)))
+        # the pass's innovation sleeper by sleeper, for the report's change panel: the belief's
+        # update by it (as a relative change of the stiffness) over the sleepers it covers
+        cs = bel.frame.sleeper_chainage()
+        changes_row.append({"pass_id": p.id, "start_utc": p.start_utc, "c": [round(float(x), 3) for x in cs[covered]],
+                            "change": [round(float(x), 4) for x in np.expm1(s.lnk - pred.lnk)[covered]]})
         if progress is not None:
             progress(f"pass {p.id} added to the belief ({days:.1f} days on): misfit {s.nu[0]:.2f}, load "
                      f"{100 * math.expm1(s.nuisances[0].load):+.1f} %, innovation |z| up to {z_max:.1f} "
                      f"({len(found)} zones beyond {belief_mod.ALERT_Z:g}), {len(changes)} change alerts")
-    return sol, bel, rows, alerts, left
+    return sol, bel, rows, alerts, left, changes_row
 
 
 def solve_map(store, track_id: str, since: str | None = None, until: str | None = None, out_dir=None,
@@ -634,8 +640,6 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
                 bel = belief_mod.Belief.from_bytes(stored["data"])
             except belief_mod.BeliefError as exc:
                 notes.append(f"{exc}: solved from scratch")
-                if progress is not None:
-                    progress(notes[-1])
     k_mean = joint.pass_config(pds[0]).ce.D_mean
     if bel is not None:
         fresh = [(p, pd) for p, pd in zip(used, pds, strict=True) if p.id not in bel.pass_ids and p.id not in
@@ -645,7 +649,8 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
         new, new_pds = [p for p, _ in fresh], [pd for _, pd in fresh]
         cl = _Cluster(new_pds, workers, scheduler)
         try:
-            sol, bel2, rows, alerts, left_new = _update(cl, bel, new, new_pds, k_mean, drift, progress, max_iterations)
+            sol, bel2, rows, alerts, left_new, changes_row = _update(cl, bel, new, new_pds, k_mean, drift, progress,
+                                                                     max_iterations)
         finally:
             cl.close()
         left += left_new
@@ -661,7 +666,8 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
                    "q": bel2.q, "iterations": sol.iterations, "wall_s": round(time.perf_counter() - t_start, 2),
                    "sleepers": 0, "notes": notes + sol.notes, "misfit": float(np.mean([r[3] for r in rows])),
                    "loads": ", ".join(f"{100 * math.expm1(r[1].load):+.0f} %" for r in rows), "separation": "",
-                   "update": True, "innovation": alerts, "belief_passes": len(bel2.pass_ids),
+                   "update": True, "innovation": alerts, "innovation_rows": changes_row,
+                   "belief_passes": len(bel2.pass_ids),
                    "drift": list(drift)}
         first_utc, last_utc = rows[0][0].start_utc, rows[-1][0].start_utc
         cover = bel2.cover
@@ -708,7 +714,7 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
         _write_outputs(out_dir, prof_rows, geometry, summary["passes"], left)
     stored_belief = None if bel2 is None else (bel2.time_utc, bel2.pass_ids, bel2.to_bytes())
     sid = store.add_solution(rec, prof_rows, geometry, level, belief=stored_belief)
-    return MapSolve(sol, sid, used_ids, left, summary)
+    return MapSolve(sol, sid, used_ids, left, summary, notes)
 
 
 def _scratch_summary(store, track_id: str, sol: Solution, used: list, left: list, pds: list, had_frame: bool,
