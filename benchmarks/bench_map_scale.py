@@ -26,9 +26,10 @@ import time
 from dataclasses import asdict
 
 import numpy as np
+from scipy import sparse
 
 from tsma_ros.config import make_config
-from tsma_ros.trackmap import joint
+from tsma_ros.trackmap import belief, joint
 from tsma_ros.trackmap.passdata import PassData, Run
 from tsma_ros.trackmap.solve import frame_for
 
@@ -73,8 +74,9 @@ def main() -> None:
     print(f"one 120 m segment's normal equations: {t_lin:.1f} s on one core; band {res.band.shape[0] - 1}, "
           f"{res.ranks.size} band unknowns, border {res.border[1].shape[0]}")
     print("| km | passes | unknowns (band + border) | bandwidth | assembly s | factor + step s | variances s | "
-          "peak RSS MB | dense H would be |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "the belief s | a new pass: assembly, factor, step s | its variances and belief s | peak RSS MB | "
+          "dense H would be |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for km in (float(v) for v in a.lengths.split(",")):
         for P in (int(v) for v in a.passes.split(",")):
             tiles = max(int(round(km * 1000 / SEGMENT)), 1)
@@ -90,7 +92,6 @@ def main() -> None:
             t0 = time.perf_counter()
             asm = joint.Assembly(fr, lin, lnk, r, 0.25, Q0, 60e6)
             # each pass's segments share its load, offset and scale: their border columns summed
-            from scipy import sparse
 
             M = sparse.kron(sparse.kron(sparse.eye(P), np.ones((tiles, 1))), sparse.eye(joint.N_GLOBAL)).tocsc()
             asm.B, asm.D, asm.gb = (asm.B @ M).tocsc(), (M.T @ asm.D @ M), M.T @ asm.gb
@@ -104,10 +105,26 @@ def main() -> None:
             t2 = time.perf_counter()
             asm.variances(fac)
             t3 = time.perf_counter()
+            # the belief (trackmap/belief.py), then one new pass's iterate against it and its new belief
+            bel = belief.from_posterior(fr, lnk, r, 0.0, 0.25, asm, fac, "", [], 60e6)
+            t4 = time.perf_counter()
+            one = lin[:tiles]
+            asm1 = joint.Assembly(fr, one, lnk, r, 0.25, Q0, 60e6, 0.0, bel.predicted(1.0))
+            M1 = sparse.kron(np.ones((tiles, 1)), sparse.eye(joint.N_GLOBAL)).tocsc()
+            asm1.B, asm1.D, asm1.gb = (asm1.B @ M1).tocsc(), (M1.T @ asm1.D @ M1), M1.T @ asm1.gb
+            asm1.b_off, asm1.nb = joint.N_GLOBAL * np.arange(2), joint.N_GLOBAL
+            asm1.m_off = [(asm1.m_off[0][0], sum(n for _, n in asm1.m_off))]
+            fac1 = asm1.factor(1e-3)
+            asm1.step(fac1)
+            t5 = time.perf_counter()
+            asm1.variances(fac1)
+            belief.from_posterior(fr, lnk, r, 0.0, 0.25, asm1, fac1, "", [], 60e6)
+            t6 = time.perf_counter()
             peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
             n = asm.n + asm.nb
             print(f"| {km:g} | {P} | {asm.n:,} + {asm.nb:,} | {asm.ab.shape[0] - 1} | {t1 - t0:.1f} | {t2 - t1:.1f} | "
-                  f"{t3 - t2:.1f} | {peak:.0f} | {8 * (fr.size + asm.nb) ** 2 / 1e9:.1f} GB, n {n:,} |", flush=True)
+                  f"{t3 - t2:.1f} | {t4 - t3:.1f} | {t5 - t4:.1f} | {t6 - t5:.1f} | {peak:.0f} | "
+                  f"{8 * (fr.size + asm.nb) ** 2 / 1e9:.1f} GB, n {n:,} |", flush=True)
 
 
 if __name__ == "__main__":

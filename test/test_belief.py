@@ -140,3 +140,23 @@ def test_the_innovation_finds_a_change_beyond_its_own_sigma_and_nowhere_else():
     # where the pass did not reach, nothing is found
     found, _ = belief.innovation(b, lost, post_cov, np.zeros(b.frame.n_s, bool))
     assert not found
+
+
+def test_the_sigma_carries_the_frames_own_uncertainty():
+    """Issue 33 item 1: which sleeper is which is known to the frame's sd; where the stiffness
+    changes along the track, that is stiffness the sigma must carry (a hanging sleeper read 0.3 m
+    off is 40 % off at its neighbours); where it does not, nothing is added."""
+    from tsma_ros.trackmap.solve import frame_stddev
+
+    c = 0.6 * np.arange(40)
+    k = np.full(40, 60e6)
+    k[20] = 20e6  # a hanging sleeper
+    sd = np.full(40, 1e6)
+    out = frame_stddev(c, k, sd, 0.3, 0.0, 12.0)
+    np.testing.assert_allclose(out[:15], sd[:15])
+    slope = 40e6 / 1.2  # the central difference beside it, per metre
+    np.testing.assert_allclose(out[19], np.hypot(1e6, slope * 0.3))
+    # the scale's share grows with the distance from the frame's pivot
+    far = frame_stddev(c, k, sd, 0.0, 0.01, 0.0)
+    near = frame_stddev(c, k, sd, 0.0, 0.01, 12.0)
+    assert far[19] > near[19] > sd[19]

@@ -7,6 +7,7 @@ through `tsma replay --map` and `tsma map solve` as a user runs them.
 
 import csv
 import dataclasses
+import json
 import math
 import sqlite3
 
@@ -380,9 +381,15 @@ def test_the_belief_takes_each_new_pass_and_finds_a_new_loss(two_passes, track, 
     b = belief.Belief.from_bytes(store.belief("line-9")["data"])
     store.close()
     assert b.pass_ids == [1, 2]
-    # the belief is the posterior: its sigmas are the solution's
-    sd = np.exp(b.lnk) * np.sqrt(b.var[: b.frame.n_s])
-    np.testing.assert_allclose(np.interp(rows0[:, 0], b.frame.sleeper_chainage(), sd), rows0[:, 2], rtol=1e-4)
+    # the belief is the posterior: its sigmas are the solution's (which add the frame's own, issue 33)
+    from tsma_ros.trackmap import solve
+
+    sd = np.interp(rows0[:, 0], b.frame.sleeper_chainage(), np.exp(b.lnk) * np.sqrt(b.var[: b.frame.n_s]))
+    fr = json.loads(first["summary"])["frame"]
+    assert tuple(b.frame_sd) == (fr["sd_m"], fr["scale_sd"], fr["pivot_m"])
+    np.testing.assert_allclose(solve.frame_stddev(rows0[:, 0], rows0[:, 1], sd, fr["sd_m"], fr["scale_sd"],
+                                                  fr["pivot_m"]), rows0[:, 2], rtol=1e-4)
+    assert np.all(rows0[:, 2] >= sd * (1 - 1e-6))
 
     def rel(rows, truth):
         kt = np.interp(rows[:, 0], prof.chainage, truth)
@@ -427,8 +434,6 @@ def test_the_belief_takes_each_new_pass_and_finds_a_new_loss(two_passes, track, 
     assert main(["map", "report", str(db), "--track-id", "line-9", "--html", str(page)]) == 0
     text = page.read_text()
     assert "innovation: the belief&#x27;s update by it" in text and "the belief of 4 passes" in text
-    import json
-
     data = json.loads(text.split('<script id="data" type="application/json">')[1].split("</script>")[0])
     assert len(data["changes"]) == 2 and data["passes"] == []
     lost_row = np.array(data["changes"][1]["rel"])

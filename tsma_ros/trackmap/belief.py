@@ -79,6 +79,8 @@ class Belief:
     k_mean: float = 60e6
     rejected: list[int] = field(default_factory=list)  # passes an update refused (their misfit)
     cover: tuple[float, float] = (0.0, 0.0)  # the chainage its passes' data cover
+    # the track frame's own sd against the truth's: offset (m), scale, and the chainage they pivot on
+    frame_sd: tuple[float, float, float] = (joint.OFFSET_PRIOR_SD, joint.SCALE_PRIOR_SD, 0.0)
 
     # -- as Assembly's prior (joint.SpectrumPrior's interface) ------------------------------------
 
@@ -138,7 +140,7 @@ class Belief:
                                                      for d in range(self.cov_k.shape[1])], axis=1))
         return Belief(self.frame, self.lnk.copy(), self.r.copy(), self.pad_ln, self.q, band, self.pad_col * s,
                       self.pad_prec, self.var + add, cov_k, self.pad_var, self.time_utc, list(self.pass_ids),
-                      self.k_mean, list(self.rejected), self.cover)
+                      self.k_mean, list(self.rejected), self.cover, self.frame_sd)
 
     # -- stored ------------------------------------------------------------------------------
 
@@ -147,7 +149,7 @@ class Belief:
         meta = {"kind": KIND, "schema": SCHEMA, "frame": [f.origin, f.spacing, f.s_lo, f.n_s, f.m_lo, f.n_m],
                 "pad_ln": self.pad_ln, "q": self.q, "pad_prec": self.pad_prec, "pad_var": self.pad_var,
                 "time_utc": self.time_utc, "pass_ids": self.pass_ids, "k_mean": self.k_mean,
-                "rejected": self.rejected, "cover": list(self.cover)}
+                "rejected": self.rejected, "cover": list(self.cover), "frame_sd": list(self.frame_sd)}
         buf = io.BytesIO()
         np.savez_compressed(buf, meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), lnk=self.lnk,
                             r=self.r, band=self.band, pad_col=self.pad_col, var=self.var, cov_k=self.cov_k)
@@ -168,7 +170,7 @@ class Belief:
         b = cls(frame, z["lnk"], z["r"], float(meta["pad_ln"]), float(meta["q"]), z["band"], z["pad_col"],
                 float(meta["pad_prec"]), z["var"], z["cov_k"], float(meta["pad_var"]), meta["time_utc"],
                 [int(i) for i in meta["pass_ids"]], float(meta["k_mean"]), [int(i) for i in meta["rejected"]],
-                (float(meta["cover"][0]), float(meta["cover"][1])))
+                (float(meta["cover"][0]), float(meta["cover"][1])), tuple(float(v) for v in meta["frame_sd"]))
         if b.lnk.size != n_s or b.r.size != n_m or b.band.shape[1] != n_s + n_m:
             raise BeliefError("the stored belief's arrays do not fit its frame")
         return b

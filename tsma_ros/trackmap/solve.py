@@ -14,6 +14,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -379,7 +380,7 @@ class MapSolve:
             text += "; " + s["separation"]
         if "frame_sd_m" in s:
             text += (f"; the track's frame (which sleeper is which) is the passes' mean odometry, "
-                     f"+-{s['frame_sd_m']:.2f} m, not in the sigmas")
+                     f"+-{s['frame_sd_m']:.2f} m (in the sigmas)")
         return text
 
 
@@ -414,12 +415,56 @@ def _onto_track_frame(store, track_id: str, sol: Solution) -> str:
     return f"onto solution {sols[-1]['id']}'s frame: {n:+d} sleepers (correlation {al.correlation:.2f})"
 
 
+@dataclass(frozen=True)
+class PassRef:
+    """A pass as a worker reads it itself (issue 33 item 4): the map's SQLite file and the pass's
+    id. The client then sends a task its pass's name, not its samples, and never holds every
+    pass's data to scatter them; SQLite's WAL lets the workers read beside a writer. A worker of an
+    external cluster needs the map's path on a filesystem it shares."""
+
+    db: str
+    pass_id: int
+
+
+class DataUnreachable(SolveError):
+    """A worker could not read a pass from the map (exit status 1, the map left as it was)."""
+
+
+_READ: dict = {}  # a worker's passes read so far (the same passes come back every iterate)
+READ_KEEP = 64
+
+
+def _resolve(pd):
+    if not isinstance(pd, PassRef):
+        return pd
+    hit = _READ.get(pd)
+    if hit is None:
+        import sqlite3
+
+        try:
+            conn = sqlite3.connect(f"file:{pd.db}?mode=ro", uri=True, timeout=30.0)
+            try:
+                row = conn.execute("SELECT data FROM pass_data WHERE pass_id=?", (pd.pass_id,)).fetchone()
+            finally:
+                conn.close()
+        except sqlite3.Error as exc:
+            raise DataUnreachable(f"a worker cannot read the map '{pd.db}' ({exc}): its workers need the map's "
+                                  "path on a filesystem they share") from None
+        if row is None:
+            raise DataUnreachable(f"pass {pd.pass_id} has no measurements in '{pd.db}'")
+        hit = PassData.from_blob(bytes(row[0]))
+        if len(_READ) >= READ_KEEP:
+            _READ.pop(next(iter(_READ)))
+        _READ[pd] = hit
+    return hit
+
+
 def _task(pd, frame, lnk, r, nu, sigma, jacobian, pad_ln=0.0):
     """One pass's evaluation in a worker: one numba thread (one worker per core)."""
     import numba
 
     numba.set_num_threads(1)
-    return joint.evaluate(pd, frame, lnk, r, nu, sigma, jacobian, pad_ln)
+    return joint.evaluate(_resolve(pd), frame, lnk, r, nu, sigma, jacobian, pad_ln)
 
 
 def _initial(pass_recs, pds) -> list[joint.Nuisance]:
@@ -478,7 +523,7 @@ class _Cluster:
     """The solve's workers: a LocalCluster, or an existing scheduler; ``mapper`` runs one task per
     pass where its data were scattered, and fails the solve if a worker is lost."""
 
-    def __init__(self, pds: list, workers: int, scheduler: str | None) -> None:
+    def __init__(self, pds: list, workers: int, scheduler: str | None, refs: list | None = None) -> None:
         from distributed import Client, LocalCluster
 
         self.cluster = None
@@ -488,7 +533,8 @@ class _Cluster:
             self.cluster = LocalCluster(n_workers=max(1, min(workers, len(pds))), threads_per_worker=1,
                                         processes=True, dashboard_address=None)
             self.client = Client(self.cluster)
-        self.refs = self.client.scatter(pds, broadcast=False)
+        # the passes by name where the workers can read the map themselves; else scattered
+        self.refs = refs if refs is not None else self.client.scatter(pds, broadcast=False)
         self.n_workers = len(self.client.scheduler_info()["workers"])
 
     def mapper(self, fn, args):
@@ -647,7 +693,7 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
         if not fresh:
             return MapSolve(None, None, [], left, {"up_to_date": True, "belief_passes": len(bel.pass_ids)})
         new, new_pds = [p for p, _ in fresh], [pd for _, pd in fresh]
-        cl = _Cluster(new_pds, workers, scheduler)
+        cl = _Cluster(new_pds, workers, scheduler, _refs(store, new))
         try:
             sol, bel2, rows, alerts, left_new, changes_row = _update(cl, bel, new, new_pds, k_mean, drift, progress,
                                                                      max_iterations)
@@ -671,11 +717,13 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
                    "drift": list(drift)}
         first_utc, last_utc = rows[0][0].start_utc, rows[-1][0].start_utc
         cover = bel2.cover
+        frame_sd = bel.frame_sd
+        bel2.frame_sd = bel.frame_sd
         used_ids = [r[0].id for r in rows]
         sol_frame_note = ""
     else:
         nus = _initial(used, pds)
-        cl = _Cluster(pds, workers, scheduler)
+        cl = _Cluster(pds, workers, scheduler, _refs(store, used))
         try:
             sol = cl.run(solve, pds, nus, cl.mapper, data_refs=cl.refs, k_mean=k_mean, max_iterations=max_iterations,
                          progress=progress, keep_belief=not windowed)
@@ -693,11 +741,16 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
         if bel2 is not None:
             bel2.frame = sol.frame  # onto the track's frame with the solution
             bel2.time_utc, bel2.pass_ids, bel2.cover = last_utc, used_ids, cover
+            bel2.frame_sd = (summary["frame_sd_m"], summary["frame_scale_sd"], summary["frame_pivot_m"])
     lo, hi = cover
     c = sol.frame.sleeper_chainage()
     inside = (c >= lo) & (c <= hi)
+    fr = frame_sd if bel is not None else (summary["frame_sd_m"], summary["frame_scale_sd"],
+                                           summary["frame_pivot_m"])
+    sd = frame_stddev(c[inside], sol.stiffness[inside], sol.stddev[inside], *fr)
+    summary["frame"] = {"sd_m": fr[0], "scale_sd": fr[1], "pivot_m": fr[2]}
     prof_rows = [(float(a), float(b), float(e)) for a, b, e in
-                 zip(c[inside], sol.stiffness[inside], sol.stddev[inside], strict=True)]
+                 zip(c[inside], sol.stiffness[inside], sd, strict=True)]
     summary["sleepers"] = len(prof_rows)
     geo = sol.geometry()
     gin = (geo[:, 0] >= lo) & (geo[:, 0] <= hi)
@@ -717,16 +770,27 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
     return MapSolve(sol, sid, used_ids, left, summary, notes)
 
 
+def _refs(store, recs: list) -> list[PassRef] | None:
+    """The passes as the workers read them from the map's file (None: a map with no file)."""
+    path = getattr(store, "path", None)
+    if path is None or not Path(path).exists():
+        return None
+    return [PassRef(str(Path(path).resolve()), int(p.id)) for p in recs]
+
+
 def _scratch_summary(store, track_id: str, sol: Solution, used: list, left: list, pds: list, had_frame: bool,
                      frame_note: str) -> tuple[dict, tuple[float, float]]:
     """A from-scratch solution's record, and the chainage its passes' data cover."""
     # which sleeper is which: the frame is the first window's mean odometry, known to the spread of
     # its passes' offsets over the square root of their number (the sigmas above are given it)
     offs = np.array([n.offset for n in sol.nuisances])
+    scs = np.array([n.scale for n in sol.nuisances])
     frame_sd = float(np.std(offs, ddof=1) / math.sqrt(offs.size)) if offs.size > 1 else joint.OFFSET_PRIOR_SD
+    scale_sd = float(np.std(scs, ddof=1) / math.sqrt(scs.size)) if scs.size > 1 else joint.SCALE_PRIOR_SD
     if had_frame and frame_note.startswith("onto"):  # the track's frame: its first solution's
         first = json.loads(store.solutions(track_id)[0]["summary"])
         frame_sd = float(first.get("frame_sd_m", frame_sd))
+        scale_sd = float(first.get("frame_scale_sd", scale_sd))
     # what the passes' data cover (the margins hold only the priors)
     lo = min(float(np.min(pd.runs[0].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
     hi = max(float(np.max(pd.runs[-1].chainage)) + nu.offset for pd, nu in zip(pds, sol.nuisances, strict=True))
@@ -746,8 +810,22 @@ def _scratch_summary(store, track_id: str, sol: Solution, used: list, left: list
                "simulations": sol.simulations, "sleepers": 0, "notes": sol.notes,
                "misfit": float(np.average(sol.nu, weights=[pd.samples for pd in pds])),
                "loads": ", ".join(f"{100 * v:+.0f} %" for v in loads), "separation": sep,
-               "frame_sd_m": round(frame_sd, 3)}
+               "frame_sd_m": round(frame_sd, 3), "frame_scale_sd": round(scale_sd, 6),
+               "frame_pivot_m": round(0.5 * (lo + hi), 3)}
     return summary, (lo, hi)
+
+
+def frame_stddev(c: np.ndarray, k: np.ndarray, sd: np.ndarray, frame_sd: float, scale_sd: float,
+                 pivot: float) -> np.ndarray:
+    """The stiffness's sd at each sleeper in the truth's frame: the solution's, and the frame's own
+    uncertainty (issue 33 item 1). The frame is its first window's mean odometry, known to
+    ``frame_sd`` m at ``pivot`` and to ``scale_sd`` in scale; a frame off by d reads the stiffness
+    d along, so each sleeper gains the stiffness's slope there times the frame's sd."""
+    if c.size < 3:
+        return sd
+    slope = np.gradient(k, c)
+    d_sd = np.sqrt(frame_sd**2 + ((c - pivot) * scale_sd) ** 2)
+    return np.sqrt(sd**2 + (slope * d_sd) ** 2)
 
 
 def _write_outputs(out_dir, rows: list, geometry: list, per_pass: list[dict], left: list) -> None:
