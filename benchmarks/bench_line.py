@@ -112,6 +112,8 @@ def main() -> None:
     ap.add_argument("--then", type=int, default=0, help="then add this many passes one by one (`tsma batch`, "
                     "`tsma map solve`: the belief's update), the first over the same track, the rest after a new "
                     "35 %% loss over 3 sleepers")
+    ap.add_argument("--then-only", action="store_true", help="--then on the map a run before left (no solve "
+                    "from scratch)")
     args = ap.parse_args()
     if args.lost_bag is not None:
         make_bags(Path(args.work) / f"{args.length:g}m", args.length, args.lost_bag + 1, args.lost_bag,
@@ -121,6 +123,9 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     prof, level, offs, scales, bags = make_bags(work, args.length, args.passes, args.bag)
     if args.bag is not None:
+        return
+    if args.then_only:
+        _then(args, work, Path(work / f"map-{args.passes}.sqlite"), prof, level)
         return
     from tsma_ros.trackmap import batch, service
     from tsma_ros.trackmap import solve as jsolve

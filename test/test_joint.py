@@ -302,20 +302,19 @@ def test_an_older_map_is_migrated_and_its_passes_are_left_out_with_the_reason(tm
     assert "ISO 8601" in capsys.readouterr().err
 
 
-def test_a_worker_lost_mid_solve_fails_it_and_leaves_the_map_as_it_was(two_passes, tmp_path):
-    """`tsma map solve --scheduler` on an external cluster of two workers; one is killed while the
-    solve iterates: exit status 1, one line, and no solution in the map."""
+def test_a_worker_lost_mid_solve_is_survived_and_all_lost_leaves_the_map_as_it_was(two_passes, tmp_path):
+    """`tsma map solve --scheduler` on an external cluster of two workers. The workers read their
+    passes from the map themselves (issue 33 item 4), so one killed while the solve iterates costs
+    only its tasks, which dask runs again on the other: the solve ends, stored. With every worker
+    gone: exit status 1, one line, and no solution in the map."""
     import os
-    import shutil
     import socket
     import subprocess
     import sys
     import time
     from pathlib import Path
 
-    work, db0 = two_passes
-    db = tmp_path / "map.sqlite"
-    shutil.copy(db0, db)
+    db = _solved_copy(two_passes, tmp_path)
     before = MapStore(db)
     n_solutions = len(before.solutions("line-9"))
     before.close()
@@ -329,24 +328,31 @@ def test_a_worker_lost_mid_solve_fails_it_and_leaves_the_map_as_it_was(two_passe
     workers = [subprocess.Popen([dask, "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-nanny",
                                  "--dashboard-address", ":0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 env=env) for _ in range(2)]
+
+    def solve_killing(worker) -> subprocess.CompletedProcess:
+        p = subprocess.Popen([sys.executable, "-m", "tsma_ros.cli", "map", "solve", str(db), "--track-id", "line-9",
+                              "--rebuild", "--scheduler", f"tcp://127.0.0.1:{port}"], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, env=env)
+        # wait for the iterations to start (the first progress line), then kill the worker
+        first = p.stderr.readline()
+        assert "iteration" in first, first
+        worker.kill()
+        out, err = p.communicate(timeout=300)
+        return subprocess.CompletedProcess(p.args, p.returncode, out, first + err)
+
     try:
         time.sleep(4.0)
-        solve = subprocess.Popen([sys.executable, "-m", "tsma_ros.cli", "map", "solve", str(db), "--track-id", "line-9",
-                                  "--scheduler", f"tcp://127.0.0.1:{port}"], stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True, env=env)
-        # wait for the iterations to start (the first progress line), then kill a worker
-        first = solve.stderr.readline()
-        assert "iteration" in first or "scan" in first or first == "", first
-        workers[0].kill()
-        out, err = solve.communicate(timeout=300)
-        assert solve.returncode == 1, (out, err)
-        assert "lost" in err and "Traceback" not in err
+        done = solve_killing(workers[0])
+        assert done.returncode == 0 and "2 passes (0 left out)" in done.stdout, (done.stdout, done.stderr)
+        lost = solve_killing(workers[1])
+        assert lost.returncode == 1, (lost.stdout, lost.stderr)
+        assert "lost" in lost.stderr and "Traceback" not in lost.stderr
     finally:
         for p in workers + [sched]:
             p.kill()
             p.wait(30)
     after = MapStore(db)
-    assert len(after.solutions("line-9")) == n_solutions
+    assert len(after.solutions("line-9")) == n_solutions + 1
     after.close()
 
 
@@ -438,3 +444,21 @@ def test_the_belief_takes_each_new_pass_and_finds_a_new_loss(two_passes, track, 
     assert len(data["changes"]) == 2 and data["passes"] == []
     lost_row = np.array(data["changes"][1]["rel"])
     assert lost_row.min() < -0.2 and np.sum(lost_row < -0.2) <= 5
+
+
+def test_a_worker_reads_its_pass_from_the_map_itself(two_passes):
+    """Issue 33 item 4: a task names its pass (the map's file and the pass's id) and the worker
+    reads it; a map the worker cannot reach is one clear error, not a traceback from SQLite."""
+    from tsma_ros.trackmap import solve
+
+    _, db = two_passes
+    store = MapStore(db)
+    want = passdata.PassData.from_blob(store.pass_data(1))
+    store.close()
+    got = solve._resolve(solve.PassRef(str(db), 1))
+    np.testing.assert_array_equal(got.runs[0].acc, want.runs[0].acc)
+    assert solve._resolve(solve.PassRef(str(db), 1)) is got  # read once per worker
+    with pytest.raises(solve.DataUnreachable, match="cannot read the map"):
+        solve._resolve(solve.PassRef("/nonexistent/map.sqlite", 1))
+    with pytest.raises(solve.DataUnreachable, match="no measurements"):
+        solve._resolve(solve.PassRef(str(db), 999))

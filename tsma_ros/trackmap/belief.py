@@ -165,12 +165,20 @@ class Belief:
         if meta.get("kind") != KIND or meta.get("schema") != SCHEMA:
             raise BeliefError(f"the stored belief is {meta.get('kind')!r} schema {meta.get('schema')}, "
                               f"this map reads {KIND!r} schema {SCHEMA}")
+        try:
+            return cls._from_meta(meta, z)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise BeliefError(f"the stored belief is damaged ({type(exc).__name__}: {exc})") from None
+
+    @classmethod
+    def _from_meta(cls, meta: dict, z) -> Belief:
         o, sp, s_lo, n_s, m_lo, n_m = meta["frame"]
+        frame_sd = tuple(float(v) for v in meta.get("frame_sd", (joint.OFFSET_PRIOR_SD, joint.SCALE_PRIOR_SD, 0.0)))
         frame = joint.Frame(float(o), float(sp), int(s_lo), int(n_s), int(m_lo), int(n_m))
         b = cls(frame, z["lnk"], z["r"], float(meta["pad_ln"]), float(meta["q"]), z["band"], z["pad_col"],
                 float(meta["pad_prec"]), z["var"], z["cov_k"], float(meta["pad_var"]), meta["time_utc"],
                 [int(i) for i in meta["pass_ids"]], float(meta["k_mean"]), [int(i) for i in meta["rejected"]],
-                (float(meta["cover"][0]), float(meta["cover"][1])), tuple(float(v) for v in meta["frame_sd"]))
+                (float(meta["cover"][0]), float(meta["cover"][1])), frame_sd)
         if b.lnk.size != n_s or b.r.size != n_m or b.band.shape[1] != n_s + n_m:
             raise BeliefError("the stored belief's arrays do not fit its frame")
         return b

@@ -272,7 +272,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             # stayed unfitted)
             common = sum(x.rss_units for x in trial) / max(sum(x.n for x in trial), 1)
             st["misfit"] = common
-            if ANNEAL:
+            if ANNEAL and belief is None:  # from a belief the fit is near: the passes keep their weights
                 nu_ratio = [max(common, 1.0)] * len(passes)
             if common < EM_MISFIT and belief is None:  # the level's amplitude (EM), once the fit is near the noise
                 q = asm.em_amplitude(fac, r)
@@ -535,6 +535,7 @@ class _Cluster:
             self.client = Client(self.cluster)
         # the passes by name where the workers can read the map themselves; else scattered
         self.refs = refs if refs is not None else self.client.scatter(pds, broadcast=False)
+        self.scattered = refs is None
         self.n_workers = len(self.client.scheduler_info()["workers"])
 
     def mapper(self, fn, args):
@@ -547,10 +548,11 @@ class _Cluster:
                 break
             except TimeoutError:
                 pass
-            # a worker gone takes its passes' data with it: the solve fails rather than wait or
-            # go on without them
+            # a worker gone takes the passes' data scattered to it with it: the solve fails rather
+            # than wait or go on without them (where the workers read the map themselves, dask runs
+            # a lost worker's tasks again on the others, and the solve goes on)
             have = len(self.client.scheduler_info()["workers"])
-            if have < self.n_workers:
+            if have == 0 or (self.scattered and have < self.n_workers):
                 raise SolveError(f"a worker was lost mid-solve ({self.n_workers} -> {have}): nothing was stored")
         return self.client.gather(futs)
 
@@ -570,6 +572,31 @@ class _Cluster:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+class _InProcess:
+    """The belief's update, one pass at a time: in this process on ``threads`` numba threads (a
+    single pass's task on a cluster kept one worker busy and the others idle, and paid the
+    cluster's start)."""
+
+    def __init__(self, pds: list, threads: int) -> None:
+        self.refs, self.threads = pds, threads
+
+    def mapper(self, fn, args):
+        import numba
+
+        before = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(self.threads, numba.config.NUMBA_NUM_THREADS)))
+        try:
+            return [fn(*a) for a in args]
+        finally:
+            numba.set_num_threads(before)
+
+    def run(self, fn: Callable, *args, **kw):
+        return fn(*args, **kw)
+
+    def close(self) -> None:
+        pass
 
 
 # a new pass whose misfit against the belief is beyond this (noise variances a sample) is not
@@ -596,7 +623,7 @@ def _inside(frame: joint.Frame, pds: list[PassData], nus: list[joint.Nuisance]) 
             and f.m_lo + f.n_m <= frame.m_lo + frame.n_m)
 
 
-def _update(cl: _Cluster, bel, new: list, pds: list[PassData], k_mean: float, drift: tuple[float, float],
+def _update(cl: _Cluster | _InProcess, bel, new: list, pds: list[PassData], k_mean: float, drift: tuple[float, float],
             progress, max_iterations: int):
     """The belief updated with each new pass in turn (predicted to its time, then solved against):
     (the last update's Solution, the new belief, per-pass rows, alerts, passes left out)."""
@@ -693,7 +720,7 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
         if not fresh:
             return MapSolve(None, None, [], left, {"up_to_date": True, "belief_passes": len(bel.pass_ids)})
         new, new_pds = [p for p, _ in fresh], [pd for _, pd in fresh]
-        cl = _Cluster(new_pds, workers, scheduler, _refs(store, new))
+        cl = _Cluster(new_pds, workers, scheduler, _refs(store, new)) if scheduler else _InProcess(new_pds, workers)
         try:
             sol, bel2, rows, alerts, left_new, changes_row = _update(cl, bel, new, new_pds, k_mean, drift, progress,
                                                                      max_iterations)
