@@ -272,7 +272,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             # stayed unfitted)
             common = sum(x.rss_units for x in trial) / max(sum(x.n for x in trial), 1)
             st["misfit"] = common
-            if ANNEAL and belief is None:  # from a belief the fit is near: the passes keep their weights
+            if ANNEAL:
                 nu_ratio = [max(common, 1.0)] * len(passes)
             if common < EM_MISFIT and belief is None:  # the level's amplitude (EM), once the fit is near the noise
                 q = asm.em_amplitude(fac, r)
