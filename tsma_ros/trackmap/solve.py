@@ -747,7 +747,6 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
         frame_sd = bel.frame_sd
         bel2.frame_sd = bel.frame_sd
         used_ids = [r[0].id for r in rows]
-        sol_frame_note = ""
     else:
         nus = _initial(used, pds)
         cl = _Cluster(pds, workers, scheduler, _refs(store, used))
