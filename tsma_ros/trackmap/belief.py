@@ -277,14 +277,7 @@ def from_posterior(frame: joint.Frame, lnk: np.ndarray, r: np.ndarray, pad_ln: f
     pad_col[order] = lam_p
     var = np.empty(n)
     var[order] = cov[0]
-    cov_k = np.zeros((frame.n_s, COV_REACH))  # the sleepers' are a sleeper's and LEVEL_PER_BAY nodes apart
-    ps = np.empty(n, dtype=int)
-    ps[order] = np.arange(n)
-    sp = ps[: frame.n_s]
-    for d in range(COV_REACH):
-        off = sp[d:] - sp[: frame.n_s - d]
-        ok = off <= w
-        cov_k[: frame.n_s - d, d] = np.where(ok, cov[np.minimum(off, w), sp[: frame.n_s - d]], 0.0)
+    cov_k = sleeper_cov(asm, fac, frame)
     return Belief(frame, lnk.copy(), r.copy(), float(pad_ln), float(q), band, pad_col,
                   float(lam_pp) if has_pad else 1.0 / joint.PAD_PRIOR_SD**2, var, cov_k,
                   var_p if has_pad else 0.0, time_utc, list(pass_ids), k_mean)
