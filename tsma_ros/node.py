@@ -384,16 +384,25 @@ class TsmaNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
+    # the executor before the node: a SIGTERM while the node starts shuts the context down, and an
+    # executor made after that failed with a traceback and exit status 1 (5 of 12 stops under load)
+    executor = SingleThreadedExecutor()
     try:
         node = TsmaNode()
     except (StartupError, rclpy.exceptions.InvalidParameterValueException,
             rclpy.exceptions.ParameterException) as exc:
         print(f"tsma_node: error: {exc}", file=sys.stderr)
+        executor.shutdown()
         rclpy.try_shutdown()
         return 2
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
+    except (RCLError, ExternalShutdownException):
+        if rclpy.ok():
+            raise
+        executor.shutdown()  # stopped while starting: nothing ran, nothing to keep
+        rclpy.try_shutdown()
+        return 0
     try:
+        executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
