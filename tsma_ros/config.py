@@ -365,6 +365,17 @@ class TrackMap:
 
 
 @dataclass(frozen=True)
+class Geometry:
+    """The run's loaded level and its grading (trackmap/run_level.py, inference/quality.py)."""
+
+    # run: on rail a replay finds uneven, geometry.csv is the level solved along the whole run (the
+    # joint solve of the run alone: one pass of study 4.10, D1 correlation 0.51 -> 0.90; 20 s for
+    # 75 m, offline only); phase: the phases' levels stitched by height, as live
+    smoother: str = "run"
+    segment_m: float = 200.0  # quality.csv's segments (EN 13848-6 grades 200 m)
+
+
+@dataclass(frozen=True)
 class Config:
     vehicle: Vehicle = field(default_factory=Vehicle)
     track: Track = field(default_factory=Track)
@@ -373,6 +384,7 @@ class Config:
     sleepers: Sleepers = field(default_factory=Sleepers)
     phases: Phases = field(default_factory=Phases)
     map: TrackMap = field(default_factory=TrackMap)
+    geometry: Geometry = field(default_factory=Geometry)
 
     def replace(self, **sections: Any) -> Config:
         """Return a copy with some fields of some sections changed: replace(ce={'population': 50})."""
@@ -414,6 +426,10 @@ def validate(cfg: Config) -> None:
     if tr.irregularity not in IRREGULARITY_MODELS:
         raise ConfigError(f"track.irregularity must be one of {', '.join(IRREGULARITY_MODELS)}, "
                           f"got '{tr.irregularity}'")
+    if cfg.geometry.smoother not in ("run", "phase"):
+        raise ConfigError(f"geometry.smoother must be run or phase, got '{cfg.geometry.smoother}'")
+    if not cfg.geometry.segment_m > 0:
+        raise ConfigError(f"geometry.segment_m must be positive, got {cfg.geometry.segment_m}")
     if not (math.isfinite(tr.irregularity_scale) and tr.irregularity_scale > 0):
         raise ConfigError(f"track.irregularity_scale must be positive and finite, got {tr.irregularity_scale}")
     for name in ("pad_stiffness", "sleeper_mass"):
@@ -429,7 +445,7 @@ def validate(cfg: Config) -> None:
                       ("ce", "D_std"), ("ce", "baseline_drift"), ("ce", "feature_significance"),
                       ("phases", "max_gap_samples"), ("phases", "min_speed"),
                       ("phases", "window_extra"), ("phases", "lag"), ("map", "stiffness_drift"),
-                      ("map", "level_drift")]:
+                      ("map", "level_drift"), ("geometry", "segment_m")]:
         if getattr(getattr(cfg, sec), name) < 0:
             raise ConfigError(f"{sec}.{name} must be >= 0")
     if cfg.phases.grid_trial_m < 0 or cfg.phases.grid_trial_phases < 0:

@@ -43,6 +43,7 @@ class Summary:
     vehicle: str = ""  # the drift monitor's word when the vehicle no longer matches its parameters
     pass_data: object | None = None  # the replay's measurements for the track map (trackmap/passdata.py)
     alerts: int | None = None  # with a track map's prior: the zones found changed against it
+    geometry_notes: list[str] = field(default_factory=list)  # the run's level solved along the run (replay)
 
     @property
     def rtf(self) -> float:
@@ -64,6 +65,8 @@ class Summary:
             parts.append(f"resumed: {self.already_done} phases were already recorded")
         if self.vehicle:
             parts.append(self.vehicle)
+        if self.geometry_notes:
+            parts.append("geometry: " + "; ".join(self.geometry_notes))
         rej = sum(self.rejected.values())
         if rej:
             parts.append("rejected samples " + ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v))

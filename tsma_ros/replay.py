@@ -139,6 +139,21 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         geometry = g.reshape(-1, 3) if g.size else None
     pipe.summary.pass_data = passdata.from_measurements(runs, cfg, geometry,
                                                         measurements.load_from_bag(data, cfg.vehicle.mc))
+    if geometry is not None and cfg.geometry.smoother == "run" and pipe.stepper.level.uneven:
+        # on uneven rail the level is solved along the whole run, not stitched phase by phase
+        # (trackmap/run_level.py): geometry.csv, quality.csv, the pass's stored level, the plot
+        from .io.outputs import GeometryStore
+        from .trackmap import run_level
+
+        geo, notes = run_level.write(out, pipe.summary.pass_data, cfg)
+        pipe.summary.geometry_notes = notes
+        if geo is not None:
+            pipe.summary.pass_data.geometry = geo
+            gs = GeometryStore(None)
+            for c, z, sd in geo:
+                gs.add_row(float(c), float(z), float(sd))
+            plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
+                         f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}", gs)
     if store is not None:
         from .trackmap import service
         from .trackmap.store import content_hash

@@ -28,6 +28,8 @@ A_V = {"low": 4.032e-7, "high": 1.080e-6}  # m rad
 AMPLITUDE = {"good": ("low", 0.5), "low": ("low", 1.0), "high": ("high", 1.0)}
 BAND_M = (0.3, 70.0)  # wavelengths synthesised
 D1_M = (3.0, 25.0)  # EN 13848 longitudinal level, band D1
+D2_M = (25.0, 70.0)  # ... band D2
+FILTER_ORDER = 4  # the band-pass's Butterworth order (each way: band_passed)
 KINDS = ("none", "good", "low", "high")
 
 
@@ -86,16 +88,23 @@ def generate(kind: str, start_m: float, end_m: float, seed: int = 0, dx: float =
 
 
 def band_passed(irr: Irregularity, band_m: tuple[float, float] = D1_M) -> np.ndarray:
-    """The level filtered to a band of wavelengths (an ideal FFT filter on its uniform grid)."""
+    """The level filtered to a band of wavelengths, as a recording car's processing filters it: a
+    zero-phase Butterworth band-pass (order FILTER_ORDER run forward and backward), the record's
+    ends padded by odd reflection over the band's longest wavelength.
+
+    Not an FFT filter on the record: the FFT takes the record as periodic, and the jump between its
+    ends (the waves longer than the band, which a bogie hardly sees and a solve leaves to its prior)
+    leaks into every band. Scored so, the six-pass joint solve of study 4.11 was 0.37 of the truth
+    off in D1; filtered like this, 0.016 (its bound 0.009)."""
+    from scipy import signal
+
     x, y = irr.chainage, irr.level
     dx = float(np.median(np.diff(x)))
     grid = np.arange(x[0], x[-1] + dx / 2, dx)
     yy = np.interp(grid, x, y)
-    spec = np.fft.rfft(yy - yy.mean())
-    lam = np.divide(1.0, np.fft.rfftfreq(grid.size, dx), out=np.full(spec.size, np.inf),
-                    where=np.fft.rfftfreq(grid.size, dx) > 0)
-    spec[(lam < band_m[0]) | (lam > band_m[1])] = 0.0
-    return np.interp(x, grid, np.fft.irfft(spec, grid.size))
+    sos = signal.butter(FILTER_ORDER, [1.0 / band_m[1], 1.0 / band_m[0]], btype="band", fs=1.0 / dx, output="sos")
+    pad = min(grid.size - 1, int(round(band_m[1] / dx)))
+    return np.interp(x, grid, signal.sosfiltfilt(sos, yy - yy.mean(), padtype="odd", padlen=pad))
 
 
 def read_csv(path: str | Path) -> Irregularity:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import make_config
-from ..model.irregularity import D1_M
+from ..model.irregularity import D1_M, Irregularity, band_passed
 from ..trackmap import bound
 
 SPEEDS = (120.0, 100.0, 140.0, 116.0, 124.0, 108.0)
@@ -40,13 +40,11 @@ class Row:
 
 
 def band_operator(n: int, step: float, band_m: tuple[float, float] = D1_M) -> np.ndarray:
-    """(n, n) the ideal FFT band-pass of model/irregularity.band_passed, as a matrix."""
-    eye = np.eye(n) - 1.0 / n  # the mean taken out, as band_passed does
-    spec = np.fft.rfft(eye, axis=0)
-    f = np.fft.rfftfreq(n, step)
-    lam = np.divide(1.0, f, out=np.full(f.size, np.inf), where=f > 0)
-    spec[(lam < band_m[0]) | (lam > band_m[1])] = 0.0
-    return np.fft.irfft(spec, n, axis=0)
+    """(n, n) model/irregularity.band_passed (the scoring's filter) as a matrix: it is linear, so
+    its columns are the filtered unit vectors."""
+    x = np.arange(n) * step
+    return np.column_stack([band_passed(Irregularity(x, e)) if band_m == D1_M else
+                            band_passed(Irregularity(x, e), band_m) for e in np.eye(n)])
 
 
 def compute() -> list[Row]:

@@ -795,6 +795,26 @@ class Assembly:
         return da[self.pos[: self.frame.size]], [np.diag(Sb)[self.b_off[p] : self.b_off[p] + N_GLOBAL]
                                                  for p in range(self.b_off.size - 1)]
 
+    def covariance_of(self, fac, G: np.ndarray) -> np.ndarray:
+        """G^T C G: the posterior covariance of the linear functionals G (frame.size, m) of the
+        shared unknowns (ln k, then the level), every pass's own unknowns marginalised."""
+        G = np.asarray(G, float).reshape(self.frame.size, -1)
+        ga = np.zeros((self.n, G.shape[1]))
+        ga[self.pos[: self.frame.size]] = G
+        xa, _ = fac.solve(ga, np.zeros((self.nb, G.shape[1])))
+        return G.T @ xa[self.pos[: self.frame.size]]
+
+    def selected_entries(self, fac, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The posterior covariance of shared unknowns u[i] and v[i] from the selected inverse
+        (NaN where the pair lies outside the system's band)."""
+        sb = fac.selected()
+        a, b = self.pos[np.asarray(u, int)], self.pos[np.asarray(v, int)]
+        d, lo = np.abs(a - b), np.minimum(a, b)
+        out = np.full(d.size, np.nan)
+        ok = d < sb.shape[0]
+        out[ok] = sb[d[ok], lo[ok]]
+        return out
+
     def em_amplitude(self, fac, r: np.ndarray) -> float:
         """The level's amplitude^2 by one EM step: E[r^T Q0 r] / n over the posterior, from the
         selected inverse within Q0's band (its entries are all inside the system's band)."""

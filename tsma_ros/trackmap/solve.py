@@ -56,6 +56,7 @@ class Solution:
     cov_k: np.ndarray | None = None  # (n_s, belief.COV_REACH) each sleeper's ln k covariance with its next
     belief: object | None = None  # the posterior as the next solve's prior (keep_belief)
     belief_s: float = 0.0  # s spent marginalising it
+    posterior: tuple | None = None  # (Assembly, its factor) at the solution (keep_posterior): covariances
 
     @property
     def stiffness(self) -> np.ndarray:
@@ -179,14 +180,16 @@ def serial_map(fn: Callable, args: list) -> list:
 def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = serial_map, data_refs: list | None = None,
           k_mean: float = 60e6, q0: float = 1.0, spectrum: str = "low", max_iterations: int = MAX_ITERATIONS,
           progress: Callable[[str], None] | None = None, belief=None, keep_belief: bool = False,
-          start: tuple | None = None) -> Solution:
+          start: tuple | None = None, keep_posterior: bool = False) -> Solution:
     """Gauss-Newton with Levenberg damping over every pass; ``mapper(fn, [args...])`` runs one call
     per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them).
 
     From nothing (the spectrum's prior, a flat support, the grid's phase scanned), or with
     ``belief`` (trackmap/belief.py: the map's posterior of the passes before, predicted to these
     passes' time) as the prior: started at its mean (or ``start``: ln k, level, railpad factor), in
-    its frame. ``keep_belief``: the posterior as the next solve's belief, in ``Solution.belief``."""
+    its frame. ``keep_belief``: the posterior as the next solve's belief, in ``Solution.belief``;
+    ``keep_posterior``: the assembly and its factor, for the covariance of what is derived from the
+    solution (trackmap/run_level.py)."""
     t_start = time.perf_counter()
     refs = data_refs if data_refs is not None else passes
     for pd, nu in zip(passes, nus, strict=True):  # the start-state modes live here, not in a worker
@@ -337,6 +340,8 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
                    [x.rss_units / max(x.n, 1) for x in lin], it, float(obj), time.perf_counter() - t_start, sims,
                    notes, pad)
     out.cov_k = belief_mod.sleeper_cov(asm, fac, frame)
+    if keep_posterior:
+        out.posterior = (asm, fac)
     if keep_belief:
         t = time.perf_counter()
         out.belief = belief_mod.from_posterior(frame, lnk, r, pad_ln, q, asm, fac, "", [], k_mean)

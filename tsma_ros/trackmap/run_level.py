@@ -1,0 +1,199 @@
+"""One pass as one problem (issue 35): the run's loaded level along the whole run, with its sigma.
+
+The level a phase reads alone sees only the curvature of the waves its 20 m window holds; stitched
+from phase to phase by matching heights, it lost the D1 band's long waves (one pass of study 4.10:
+D1 correlation 0.51, error 0.91 of the truth's). Read along the whole run it is one linear-Gaussian
+problem in the level with the support beside it, which is the map's joint solve (trackmap/solve.py)
+with this run as its only pass: the level is the spectrum's banded prior at ten nodes a bay, the
+support one ln k per sleeper, the run's load, odometry offset and scale and start state its own,
+and the posterior is the banded factor's.
+
+One pass cannot split the rail's own level from the support's static deflection at the longer
+wavelengths: a soft stretch under one load reads as a dip (the unloaded level from one pass: D1
+error 0.72 of the truth's). What a pass tells is the level under its own wheel load, the loaded
+level that geometry.csv gives: the unloaded level plus the rail's static deflection on the fitted
+support under the run's fitted load. Its variance takes the level's and the support's posterior
+covariance together (they are anti-correlated: the data fix their sum), through the deflection's
+Jacobian in ln k.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from ..config import Config
+from ..model import simulation, vehicle
+from . import joint
+from .passdata import PassData
+
+GRID_M = 0.25  # geometry.csv's spacing (CONVENTIONS.md)
+# a sleeper's support moves the rail's static deflection this many sleepers either way (the beam's
+# 2.5 / beta on its softest support is 6 m): the Jacobian's reach, and half the colouring's period
+REACH = 12
+BEAM_HALF = 30  # sleepers either side of a point in the local beam its static deflection is solved on
+D_LNK = 1e-3  # the finite difference in ln k
+
+
+@dataclass
+class RunLevel:
+    """One run's loaded level every GRID_M m of the track's sleeper frame, and its posterior."""
+
+    chainage: np.ndarray
+    level: np.ndarray  # m, positive down
+    sd: np.ndarray  # m
+    load: float  # the run's carriage load the level is under, relative to the config's
+    notes: list[str]
+    _W: sparse.csr_matrix  # (n_grid, frame.size): the loaded level's linearisation in (ln k, level)
+    _asm: joint.Assembly
+    _fac: object
+
+    def covariance(self, G: np.ndarray) -> np.ndarray:
+        """(m, m) the posterior covariance of m linear functionals of the loaded level on the grid,
+        G (n_grid, m), the run's own unknowns marginalised."""
+        return self._asm.covariance_of(self._fac, np.asarray(self._W.T @ G))
+
+
+def _deflection(lnk: np.ndarray, first_sleeper_c: float, spacing: float, c: np.ndarray, cfg: Config) -> np.ndarray:
+    """The rail top's static deflection under the leading wheelset at chainages c (m, positive
+    down), each solved on the BEAM_HALF sleepers either side of it."""
+    vm = vehicle.model(cfg.vehicle)
+    lead = int(vm.wheels[0])
+    squash = float(vm.wheel_loads[0]) / cfg.vehicle.kH
+    k = np.exp(lnk)
+    out = np.empty(c.size)
+    for i, ci in enumerate(c):
+        j = int(round((ci - first_sleeper_c) / spacing))
+        j0, j1 = max(j - BEAM_HALF, 0), min(j + BEAM_HALF + 1, k.size)
+        out[i] = simulation.static_state(k[j0:j1], float(ci - first_sleeper_c - j0 * spacing), cfg)[0, lead] - squash
+    return out
+
+
+def _deflection_jacobian(lnk: np.ndarray, first_sleeper_c: float, spacing: float, c: np.ndarray,
+                         cfg: Config) -> tuple[np.ndarray, sparse.csr_matrix]:
+    """The deflection at c and its Jacobian in ln k (n_c, n_s), by finite differences with the
+    sleepers coloured 2 REACH apart: one perturbation moves every sleeper of a colour at once."""
+    base = _deflection(lnk, first_sleeper_c, spacing, c, cfg)
+    period = 2 * REACH
+    near = np.rint((c - first_sleeper_c) / spacing).astype(int)
+    rows, cols, vals = [], [], []
+    for colour in range(period):
+        lp = lnk.copy()
+        lp[colour::period] += D_LNK
+        d = (_deflection(lp, first_sleeper_c, spacing, c, cfg) - base) / D_LNK
+        # each point's perturbed sleeper of this colour: the one within REACH of it
+        s = near + ((colour - near) % period)
+        s = np.where(s - near > REACH, s - period, s)
+        ok = (s >= 0) & (s < lnk.size)
+        rows.append(np.flatnonzero(ok))
+        cols.append(s[ok])
+        vals.append(d[ok])
+    J = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(c.size, lnk.size))
+    return base, J
+
+
+def _interpolation(c: np.ndarray, nodes: np.ndarray) -> sparse.csr_matrix:
+    """(n_c, n_nodes) linear interpolation from the level's nodes to c."""
+    j = np.clip(np.searchsorted(nodes, c) - 1, 0, nodes.size - 2)
+    t = (c - nodes[j]) / (nodes[j + 1] - nodes[j])
+    i = np.arange(c.size)
+    return sparse.csr_matrix((np.r_[1.0 - t, t], (np.r_[i, i], np.r_[j, j + 1])), shape=(c.size, nodes.size))
+
+
+def _pointwise_variance(asm: joint.Assembly, fac, W: sparse.csr_matrix) -> np.ndarray:
+    """diag(W C W^T) from the posterior's selected inverse: each point's few unknowns lie within
+    the system's band (the deflection's reach and two level nodes, a few metres)."""
+    Wc = W.tocoo()
+    by_row: dict[int, tuple[list, list]] = {}
+    for i, j, v in zip(Wc.row, Wc.col, Wc.data, strict=True):
+        by_row.setdefault(int(i), ([], []))[0].append(int(j))
+        by_row[int(i)][1].append(float(v))
+    out = np.zeros(W.shape[0])
+    for i, (js, vs) in by_row.items():
+        u = np.asarray(js)
+        w = np.asarray(vs)
+        C = asm.selected_entries(fac, np.repeat(u, u.size), np.tile(u, u.size)).reshape(u.size, u.size)
+        out[i] = float(w @ C @ w)
+    return np.maximum(out, 0.0)
+
+
+def solve_run(pd: PassData, progress=None) -> RunLevel:
+    """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process."""
+    from . import solve as jsolve
+
+    cfg = joint.pass_config(pd)
+    prior = pd.load if pd.load is not None else (0.0, joint.LOAD_PRIOR_SD)
+    nus = [joint.Nuisance(offset=0.0, scale=1.0, load_prior=prior, load=prior[0])]
+    sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True)
+    frame, (asm, fac) = sol.frame, sol.posterior
+    cn = frame.node_chainage()
+    x = pd.runs[0].chainage
+    lo = max(float(np.min(x)) + sol.nuisances[0].offset, cn[0])
+    hi = min(float(np.max(x)) + sol.nuisances[0].offset, cn[-1])
+    c = np.arange(math.ceil(lo / GRID_M - 1e-9), math.floor(hi / GRID_M + 1e-9) + 1) * GRID_M
+    load = sol.nuisances[0].load
+    cl = joint._loaded(cfg, load)
+    if sol.pad[0] != 1.0 and cl.track.model == "two_layer":
+        cl = cl.replace(track={"pad_stiffness": cl.track.pad_stiffness * sol.pad[0]})
+    cs = frame.sleeper_chainage()
+    defl, Jd = _deflection_jacobian(sol.lnk, float(cs[0]), frame.spacing, c, cl)
+    Pr = _interpolation(c, cn)
+    W = sparse.hstack([Jd, Pr]).tocsr()
+    level = Pr @ sol.r + defl
+    var = _pointwise_variance(asm, fac, W)
+    notes = list(sol.notes) + [f"the run's level solved along the run (the joint solve of this run alone): "
+                               f"{sol.iterations} iterations, load {100 * (math.exp(load) - 1):+.1f} %, "
+                               f"misfit {sol.nu[0]:.2f} of the noise"]
+    return RunLevel(c, level, np.sqrt(var), math.exp(load) - 1.0, notes, W, asm, fac)
+
+
+def split_runs(pd: PassData) -> list[PassData]:
+    """A pass's runs as passes of their own: a gap in the IMU ends the level's run, and the level
+    before and after it are separate runs, each with its own datum (none is bridged)."""
+    return [PassData(pd.config, pd.noise_sd, [r], pd.geometry, pd.load) for r in pd.runs]
+
+
+def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list[str]]:
+    """geometry.csv from the run's level solved along each run, and quality.csv, into out_dir:
+    (the geometry rows, notes). Where a run's solve fails the phases' geometry.csv stays as it was
+    and the note says why (nothing already computed is lost)."""
+    import csv
+    import os
+    from pathlib import Path
+
+    from ..inference import quality
+    from ..trackmap.banded import NotPositiveDefinite
+
+    out_dir = Path(out_dir)
+    rows, grades, notes = [], [], []
+    for i, run in enumerate(split_runs(pd)):
+        if run.runs[0].acc.size < 200:
+            notes.append(f"run {i}: {run.runs[0].acc.size} samples, too few for the run's level")
+            continue
+        try:
+            rl = solve_run(run)
+        except (NotPositiveDefinite, np.linalg.LinAlgError, ValueError) as exc:
+            notes.append(f"run {i}: the run's level not solved ({exc}); geometry.csv is the phases'")
+            return None, notes
+        notes.append(f"run {i}: " + rl.notes[-1])
+        rows.append(np.column_stack([rl.chainage, rl.level, rl.sd]))
+        grades += quality.grade(rl.chainage, rl.level, rl.covariance, cfg.geometry.segment_m)
+    if not rows:
+        return None, notes
+    geo = np.concatenate(rows)
+    for name, header, body in (("geometry.csv", ("chainage_m", "level_m", "stddev_m"),
+                                [[f"{a:.3f}", f"{b:.6e}", f"{c:.3e}"] for a, b, c in geo]),
+                               ("quality.csv", quality.COLUMNS, [g.row() for g in grades])):
+        tmp = out_dir / f".{name}.tmp"
+        with tmp.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(header)
+            w.writerows(body)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, out_dir / name)
+    return geo, notes
