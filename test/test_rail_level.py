@@ -170,7 +170,8 @@ def test_replay_writes_the_loaded_level_every_quarter_metre_and_publishes_it(tmp
     bag = tmp_path / "bag"
     synthetic.write_bag(drive, prof, bag, cfg.integrator.dt)
     out = tmp_path / "out"
-    replay(bag, out, cfg, solver="sleepers", progress=False)
+    # the phases' level, the one /tsma/geometry carries live (the run's: test_run_level.py)
+    replay(bag, out, cfg.replace(geometry={"smoother": "phase"}), solver="sleepers", progress=False)
     with (out / "geometry.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert rows and list(rows[0]) == ["chainage_m", "level_m", "stddev_m"]

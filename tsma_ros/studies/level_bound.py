@@ -22,7 +22,7 @@ import numpy as np
 
 from ..config import make_config
 from ..model.irregularity import D1_M, Irregularity, band_passed
-from ..trackmap import bound
+from ..trackmap import bound, run_level
 
 SPEEDS = (120.0, 100.0, 140.0, 116.0, 124.0, 108.0)
 LOADS = (0.10, -0.08, 0.30, 0.05, 0.20, -0.02)
@@ -37,6 +37,7 @@ class Row:
     passes: int
     error_ratio: float  # D1 error std over the D1 level's std, at the bound
     correlation: float  # the D1 correlation an estimate at the bound reaches
+    loaded_ratio: float = float("nan")  # the same for the level under the pass's own load (one pass)
 
 
 def band_operator(n: int, step: float, band_m: tuple[float, float] = D1_M) -> np.ndarray:
@@ -56,11 +57,21 @@ def compute() -> list[Row]:
     Bi = B[inner]
     ns = frame.n_s
     truth_var = float(np.trace(Bi @ prior_rr @ Bi.T))
+    # the loaded level of the first pass, r + the static deflection on the support under its load:
+    # what one pass's geometry.csv gives (trackmap/run_level.py), its Jacobian in (ln k, r)
+    cfg = make_config()
+    cl = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1.0 + LOADS[0])})
+    cs = frame.sleeper_chainage()
+    _, Jd = run_level._deflection_jacobian(np.full(ns, math.log(cfg.ce.D_mean)), float(cs[0]), frame.spacing, c, cl)
+    J = np.hstack([Jd.toarray(), np.eye(frame.n_m)])
     rows = []
     for n in (1, 2, 4, 6):
-        post = np.linalg.inv(prior + sum(F[:n]))[ns:, ns:]
-        ratio = float(np.trace(Bi @ post @ Bi.T)) / truth_var
-        rows.append(Row(n, math.sqrt(ratio), math.sqrt(max(1.0 - ratio, 0.0))))
+        full = np.linalg.inv(prior + sum(F[:n]))
+        ratio = float(np.trace(Bi @ full[ns:, ns:] @ Bi.T)) / truth_var
+        row = Row(n, math.sqrt(ratio), math.sqrt(max(1.0 - ratio, 0.0)))
+        if n == 1:
+            row.loaded_ratio = math.sqrt(float(np.trace(Bi @ J @ full @ J.T @ Bi.T)) / truth_var)
+        rows.append(row)
     return rows
 
 
@@ -69,12 +80,17 @@ def markdown(rows: list[Row]) -> str:
              "The linearised bound (`tsma_ros/studies/level_bound.py`): a 60 m window of the two-layer track "
              "(60 MN/m), the low spectrum x0.5, 100-140 km/h, loads -8 to +30 % not given, a 2e-3 m/s^2 sensor "
              "floor; each pass's load, odometry and start state and the support marginalised. The D1 band "
-             f"({D1_M[0]:g}-{D1_M[1]:g} m) over the window's inner {X1 - X0 - 2 * INNER_M:g} m. The issue's targets "
+             f"({D1_M[0]:g}-{D1_M[1]:g} m, model/irregularity.band_passed: a zero-phase Butterworth, the "
+             f"scoring's own filter) over the window's inner {X1 - X0 - 2 * INNER_M:g} m. The unloaded level is "
+             "the rail's own; the loaded one, what one pass's geometry.csv gives, adds the static deflection on "
+             "the support under the pass's load (its Jacobian in ln k, trackmap/run_level.py). The issue's targets "
              "for one pass: correlation >= 0.9, error std <= 0.35 of the truth's.", "",
-             "| passes | D1 error std / truth's, at the bound | D1 correlation at the bound |", "|---|---|---|"]
+             "| passes | D1 error std / truth's, unloaded level, at the bound | D1 correlation at the bound | "
+             "loaded level, at the bound |", "|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r.passes} | {r.error_ratio:.3f} | {r.correlation:.3f} |")
-    lines += ["", "Measured beside it (issue 35's figures, one pass through `tsma replay`: the level stitched from "
-              "12 m windows): correlation 0.34, error std 0.99 of the truth's; the joint solve of six passes "
-              "(study 4.11): 0.97 and 0.38 as scored there.", ""]
+        loaded = "" if math.isnan(r.loaded_ratio) else f"{r.loaded_ratio:.3f}"
+        lines.append(f"| {r.passes} | {r.error_ratio:.3f} | {r.correlation:.3f} | {loaded} |")
+    lines += ["", "Measured beside it (docs/evaluation.md, \"The run's level\"): one pass's loaded level solved "
+              "along the run 0.44 of the truth off (correlation 0.90), stitched from the phases 0.87 (0.56); "
+              "the joint solve of six passes 0.016 (study 4.11's track).", ""]
     return "\n".join(lines)

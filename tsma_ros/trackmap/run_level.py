@@ -40,12 +40,13 @@ D_LNK = 1e-3  # the finite difference in ln k
 
 @dataclass
 class RunLevel:
-    """One run's loaded level every GRID_M m of the track's sleeper frame, and its posterior."""
+    """One run's loaded level every GRID_M m of the run's chainage (its odometry), and its posterior."""
 
     chainage: np.ndarray
     level: np.ndarray  # m, positive down
     sd: np.ndarray  # m
     load: float  # the run's carriage load the level is under, relative to the config's
+    deflection: np.ndarray  # m: the rail's static deflection on the solved support within ``level``
     notes: list[str]
     _W: sparse.csr_matrix  # (n_grid, frame.size): the loaded level's linearisation in (ln k, level)
     _asm: joint.Assembly
@@ -121,34 +122,46 @@ def _pointwise_variance(asm: joint.Assembly, fac, W: sparse.csr_matrix) -> np.nd
     return np.maximum(out, 0.0)
 
 
-def solve_run(pd: PassData, progress=None) -> RunLevel:
-    """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process."""
+def solve_run(pd: PassData, progress=None, support=None, max_iterations: int | None = None,
+              hold_support: bool = False) -> RunLevel:
+    """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process; started from
+    ``support`` (a function of the sleepers' chainage, N/m) where given."""
     from . import solve as jsolve
 
     cfg = joint.pass_config(pd)
     prior = pd.load if pd.load is not None else (0.0, joint.LOAD_PRIOR_SD)
     nus = [joint.Nuisance(offset=0.0, scale=1.0, load_prior=prior, load=prior[0])]
-    sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True)
+    sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True, start=support,
+                        max_iterations=max_iterations or jsolve.MAX_ITERATIONS, hold_support=hold_support)
     frame, (asm, fac) = sol.frame, sol.posterior
     cn = frame.node_chainage()
     x = pd.runs[0].chainage
-    lo = max(float(np.min(x)) + sol.nuisances[0].offset, cn[0])
-    hi = min(float(np.max(x)) + sol.nuisances[0].offset, cn[-1])
+    # the level at the run's own chainage (its odometry, as the phases give it): the solve's frame
+    # holds the run moved by its offset and scale (the sleeper grid's phase it found)
+    nu = sol.nuisances[0]
+    x_ref = float(x[0])
+
+    def frame_c(c_odo: np.ndarray) -> np.ndarray:
+        return c_odo + nu.offset + (nu.scale - 1.0) * (c_odo - x_ref)
+
+    lo, hi = float(np.min(x)), float(np.max(x))
     c = np.arange(math.ceil(lo / GRID_M - 1e-9), math.floor(hi / GRID_M + 1e-9) + 1) * GRID_M
+    c = c[(frame_c(c) >= cn[0]) & (frame_c(c) <= cn[-1])]
     load = sol.nuisances[0].load
     cl = joint._loaded(cfg, load)
     if sol.pad[0] != 1.0 and cl.track.model == "two_layer":
         cl = cl.replace(track={"pad_stiffness": cl.track.pad_stiffness * sol.pad[0]})
     cs = frame.sleeper_chainage()
-    defl, Jd = _deflection_jacobian(sol.lnk, float(cs[0]), frame.spacing, c, cl)
-    Pr = _interpolation(c, cn)
+    defl, Jd = _deflection_jacobian(sol.lnk, float(cs[0]), frame.spacing, frame_c(c), cl)
+    Pr = _interpolation(frame_c(c), cn)
     W = sparse.hstack([Jd, Pr]).tocsr()
     level = Pr @ sol.r + defl
     var = _pointwise_variance(asm, fac, W)
     notes = list(sol.notes) + [f"the run's level solved along the run (the joint solve of this run alone): "
                                f"{sol.iterations} iterations, load {100 * (math.exp(load) - 1):+.1f} %, "
+                               f"the sleeper grid {1e3 * nu.offset:+.0f} mm from the odometry's, "
                                f"misfit {sol.nu[0]:.2f} of the noise"]
-    return RunLevel(c, level, np.sqrt(var), math.exp(load) - 1.0, notes, W, asm, fac)
+    return RunLevel(c, level, np.sqrt(var), math.exp(load) - 1.0, defl, notes, W, asm, fac)
 
 
 def split_runs(pd: PassData) -> list[PassData]:
