@@ -272,6 +272,7 @@ def test_the_report_shows_the_solution_in_front_and_the_level_beside_it(two_pass
     assert "the joint solution of 2 passes" in text and '"level": {' in text
     dom = browser_dom(page, work / "profile")
     assert 'data-drawn="1"' in dom and dom.count('class="level"') == 1 and dom.count('class="tick"') > 10
+    assert "<td>D1</td>" in dom and "<td>D2</td>" in dom  # the map's level graded (issue 35)
 
 
 def test_an_older_map_is_migrated_and_its_passes_are_left_out_with_the_reason(tmp_path, two_passes, capsys):
@@ -410,8 +411,9 @@ def test_the_belief_takes_each_new_pass_and_finds_a_new_loss(two_passes, track, 
                      "--map", str(db), "--track-id", "line-9"]) == 0
         capsys.readouterr()
         assert main(["map", "solve", str(db), "--track-id", "line-9", "--workers", "1", "--quiet"]) == 0
-        text = capsys.readouterr().out
-        assert "1 new passes added to the belief" in text, text
+        said = capsys.readouterr()
+        text = said.out
+        assert "1 new passes added to the belief" in text, text + said.err
         s = MapStore(db)
         sol = s.solutions("line-9")[-1]
         from tsma_ros.trackmap import service

@@ -70,6 +70,21 @@ def test_the_deflection_jacobian_matches_the_full_beam() -> None:
         np.testing.assert_allclose(J[:, s], direct, rtol=0.02, atol=1e-3 * np.max(np.abs(direct)))
 
 
+def test_an_imu_gap_ends_the_levels_run() -> None:
+    from tsma_ros.trackmap import passdata
+
+    n = 3000
+    valid = np.ones(n, bool)
+    valid[1000:1003] = False  # a short dropout: bridged, as the phases bridge it
+    valid[2000:2100] = False  # a gap: two runs of the level
+    run = passdata.Run(0, 1e-3, np.linspace(0.0, 100.0, n), np.zeros(n), valid)
+    pd = passdata.PassData({}, 2e-3, [run])
+    runs, notes = run_level.split_runs(pd, max_gap_samples=5)
+    assert [r.runs[0].acc.size for r in runs] == [2000, 900]
+    assert runs[1].runs[0].t0_ns == int(round(2100 * 1e-3 * 1e9))
+    assert len(notes) == 1 and "100 samples at 66.7 m" in notes[0]
+
+
 @pytest.fixture(scope="module")
 def uneven_pass(tmp_path_factory):
     """One pass at 120 km/h over 60 m of uneven rail (the low spectrum x0.5), converged truth,
@@ -82,7 +97,8 @@ def uneven_pass(tmp_path_factory):
     d = synthetic.simulate_drive(prof, cfg, 120.0, 0.0, 1001, irregularity=level, noise_abs=2e-3)
     work = tmp_path_factory.mktemp("run_level")
     synthetic.write_bag(d, prof, work / "bag", cfg.integrator.dt)
-    summary = replay(work / "bag", work / "out", cfg, solver="sleepers", progress=False)
+    summary = replay(work / "bag", work / "out", cfg, solver="sleepers", progress=False, map_db=work / "map.sqlite",
+                     track_id="t")
     return cfg, prof, level, work / "out", summary
 
 
@@ -118,3 +134,24 @@ def test_the_posterior_gives_the_same_variance_by_either_route(uneven_pass) -> N
     G[pick, np.arange(pick.size)] = 1.0
     # the selected inverse's entries (rl.sd) against solves with the factor
     np.testing.assert_allclose(np.sqrt(np.diag(rl.covariance(G))), rl.sd[pick], rtol=1e-6)
+
+
+def test_the_pass_keeps_its_graded_level_in_the_map_and_the_report_lists_it(uneven_pass) -> None:
+    import json
+
+    from tsma_ros.trackmap import passdata, report
+    from tsma_ros.trackmap.store import MapStore
+
+    cfg, _, _, out, summary = uneven_pass
+    store = MapStore(out.parent / "map.sqlite")
+    (rec,) = store.passes("t")
+    pd = passdata.PassData.from_blob(store.pass_data(rec.id))
+    q = np.genfromtxt(out / "quality.csv", delimiter=",", names=True, dtype=None, encoding=None)
+    assert [r["band"] for r in pd.quality] == list(np.atleast_1d(q["band"]))
+    assert pd.geometry.shape[0] > 40  # the phases' level, which the map aligns passes by
+    page = report.write(store, "t", cfg.track.sleeper_spacing, out.parent / "report.html")
+    store.close()
+    text = page.read_text()
+    data = json.loads(text.split('<script id="data" type="application/json">')[1].split("</script>")[0])
+    assert [r["band"] for r in data["quality"]] == [r["band"] for r in pd.quality]
+    assert all(r["from"].startswith(f"pass {rec.id}") for r in data["quality"])

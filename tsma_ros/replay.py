@@ -141,19 +141,23 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
                                                         measurements.load_from_bag(data, cfg.vehicle.mc))
     if geometry is not None and cfg.geometry.smoother == "run" and pipe.stepper.level.uneven:
         # on uneven rail the level is solved along the whole run, not stitched phase by phase
-        # (trackmap/run_level.py): geometry.csv, quality.csv, the pass's stored level, the plot
+        # (trackmap/run_level.py): geometry.csv, quality.csv, the pass's stored grades, the plot
+        from .inference import quality
         from .io.outputs import GeometryStore
         from .trackmap import run_level
 
-        geo, notes = run_level.write(out, pipe.summary.pass_data, cfg)
+        geo, grades, notes = run_level.write(out, pipe.summary.pass_data, cfg)
         pipe.summary.geometry_notes = notes
         if geo is not None:
-            pipe.summary.pass_data.geometry = geo
+            # the pass keeps the phases' level to be aligned by: the map matches passes by their
+            # short waves (under 3 m), which the phases read from their exact responses and a solve
+            # of the run alone reads worse (a pass aligned by it fell outside the map's frame)
+            pipe.summary.pass_data.quality = [dict(zip(quality.COLUMNS, g.row(), strict=True)) for g in grades]
             gs = GeometryStore(None)
             for c, z, sd in geo:
                 gs.add_row(float(c), float(z), float(sd))
             plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
-                         f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}", gs)
+                         f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}", gs, grades)
     if store is not None:
         from .trackmap import service
         from .trackmap.store import content_hash

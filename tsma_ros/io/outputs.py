@@ -344,9 +344,10 @@ class OutputDir:
 
 def plot_profile(path: str | Path, profile: ProfileStore, truth: np.ndarray | None,
                  acc_chainage: np.ndarray, acc: np.ndarray, fits: list[tuple[np.ndarray, np.ndarray]],
-                 title: str, geometry: GeometryStore | None = None) -> None:
+                 title: str, geometry: GeometryStore | None = None, quality: list | None = None) -> None:
     """profile.png: the stiffness (with the truth when the bag has one), the loaded level when the
-    phases measured it, and the bogie acceleration with the fits."""
+    phases measured it (with ``quality``, inference/quality.Grade, its D1 band and each segment's
+    measures), and the bogie acceleration with the fits."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -371,6 +372,22 @@ def plot_profile(path: str | Path, profile: ProfileStore, truth: np.ndarray | No
         gc, gz, gs = geometry.arrays()
         ax[1].fill_between(gc, 1e3 * (gz - gs), 1e3 * (gz + gs), color="C0", alpha=0.3, label="±1σ")
         ax[1].plot(gc, 1e3 * gz, "C0-", lw=1.0, label="loaded level")
+        if quality:
+            from ..model.irregularity import Irregularity, band_passed
+
+            ax[1].plot(gc, 1e3 * (band_passed(Irregularity(gc, gz)) + np.mean(gz)), "C2-", lw=0.8,
+                       label="D1 (3-25 m), about the mean")
+            for g in quality:
+                if g.band != "D1":
+                    continue
+                if np.isfinite(g.std):
+                    ax[1].plot([g.peak_at_m], [1e3 * (g.peak + np.mean(gz))], "rv", ms=6)
+                    ax[1].annotate(f"D1 σ {1e3 * g.std:.2f}±{1e3 * g.std_sd:.2f} mm, largest "
+                                   f"{1e3 * g.peak:+.2f}±{1e3 * g.peak_sd:.2f} mm", (g.peak_at_m, 1e3 * np.mean(gz)),
+                                   fontsize=7, color="r", xytext=(5, 5), textcoords="offset points")
+                else:
+                    ax[1].annotate(f"{g.start_m:.0f}-{g.end_m:.0f} m: {g.note}",
+                                   (max(g.start_m, gc[0]), 1e3 * np.mean(gz)), fontsize=7, color="0.4")
         ax[1].invert_yaxis()  # positive down: a dip in the rail is drawn as one
         ax[1].set_ylabel("level (mm, down)")
         ax[1].legend(loc="upper right")

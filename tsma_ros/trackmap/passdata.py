@@ -43,6 +43,7 @@ class PassData:
     runs: list[Run]
     geometry: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # chainage, level, sd
     load: tuple[float, float] | None = None  # measured relative carriage load and its sd
+    quality: list[dict] = field(default_factory=list)  # its level graded (quality.csv's rows: replay)
 
     @property
     def samples(self) -> int:
@@ -61,6 +62,7 @@ class PassData:
             arrays[f"a{i}"] = np.asarray(r.acc, np.float32)
             arrays[f"v{i}"] = np.packbits(np.asarray(r.valid, bool))
         head = {"format": FORMAT, "noise_sd": self.noise_sd, "config": self.config, "load": self.load,
+                "quality": self.quality,
                 "runs": [{"t0_ns": int(r.t0_ns), "dt": float(r.dt), "n": int(r.acc.size)} for r in self.runs]}
         arrays["head"] = np.frombuffer(json.dumps(head, default=str).encode(), dtype=np.uint8)
         buf = io.BytesIO()
@@ -80,7 +82,8 @@ class PassData:
                 c = c0 + np.concatenate([[0.0], np.cumsum(z[f"d{i}"].astype(np.float64) + mean)])[: r["n"]]
                 runs.append(Run(int(r["t0_ns"]), float(r["dt"]), c, z[f"a{i}"].astype(float), valid))
             load = tuple(head["load"]) if head.get("load") else None
-            return cls(head["config"], float(head["noise_sd"]), runs, z["geometry"].astype(float), load)
+            return cls(head["config"], float(head["noise_sd"]), runs, z["geometry"].astype(float), load,
+                       list(head.get("quality") or []))
 
 
 def from_measurements(grids: list, cfg, geometry: np.ndarray | None = None,

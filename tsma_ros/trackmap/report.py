@@ -16,8 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import service
+from . import passdata, service
 from .store import MapStore
+
+QUALITY_PASSES = 10  # the latest passes whose graded level the page lists
 
 _PAGE = """<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>tsma_ros track map: __TITLE__</title>
@@ -38,6 +40,11 @@ svg { border: 1px solid #ddd; background: #fff; }
 <h2>__CHANGE_TITLE__ (chainage &times; time)</h2>
 <svg id="change" width="1000" height="__CH__"></svg>
 <p class="note">Blue: stiffer than the map, red: softer (&plusmn;30 % at full colour).</p>
+<h2>Track geometry: the longitudinal level graded per segment (EN 13848-5 and -6 measures)</h2>
+<table id="quality"><tr><th>from</th><th>segment (m)</th><th>band</th><th>covered (m)</th><th>std (mm)</th>
+<th>largest isolated defect (mm)</th><th>at (m)</th><th>note</th></tr></table>
+<p class="note">The map's row is its unloaded level, solved over every pass (its measures' &sigma; are not
+computed); each pass's is its loaded level, solved along its run, &plusmn;1&sigma;.</p>
 <h2>Alerts</h2>
 <table id="alerts"><tr><th>kind</th><th>worst at (m)</th><th>from (m)</th><th>to (m)</th><th>change</th><th>z</th>
 <th>first seen (UTC)</th><th>last seen (UTC)</th></tr></table>
@@ -124,6 +131,19 @@ D.changes.forEach((p, j) => {
                     height: rowH - 1, fill: col, class: "cell"});
   }
 });
+const qt = document.getElementById("quality");
+function mm(v, sd) {
+  return v === null ? "" : (1e3 * v).toFixed(2) + (sd === null ? "" : " \u00b1 " + (1e3 * sd).toFixed(2));
+}
+for (const q of D.quality) {
+  const tr = document.createElement("tr");
+  for (const v of [q.from, q.segment_start_m.toFixed(0) + "-" + q.segment_end_m.toFixed(0), q.band,
+                   q.covered_m.toFixed(0), mm(q.std_m, q.std_sd_m), mm(q.peak_m, q.peak_sd_m),
+                   q.peak_at_m === null ? "" : q.peak_at_m.toFixed(2), q.note]) {
+    const td = document.createElement("td"); td.textContent = v; tr.appendChild(td);
+  }
+  qt.appendChild(tr);
+}
 const tab = document.getElementById("alerts");
 for (const a of D.alerts) {
   const tr = document.createElement("tr");
@@ -198,9 +218,25 @@ def write(store: MapStore, track_id: str, spacing: float, path: str | Path) -> P
         passes.append({"start": p.start_utc, "c": _list(c), "k": _list(rows[:, 1], 1e-6),
                        "rel": _list(rows[:, 1] / ref - 1.0)})
     changes = changes if sols else passes
+    # the level graded: the map's (its latest solution), then each pass's own, the latest first
+    quality = []
+    if sols:
+        quality += [dict(q, **{"from": f"the map, {sols[-1]['last_pass_utc'][:10]}"})
+                    for q in json.loads(sols[-1]["summary"]).get("quality", [])]
+    for p in reversed(store.passes(track_id)[-QUALITY_PASSES:]):
+        blob = store.pass_data(p.id)
+        if blob is None:
+            continue
+        try:
+            pq = passdata.PassData.from_blob(blob).quality
+        except ValueError:  # another format: said in `map solve`, not here
+            continue
+        quality += [dict(q, **{"from": f"pass {p.id}, {p.start_utc[:10]}"}) for q in pq]
+    quality = [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in q.items()}
+               for q in quality]
     clean = [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in a.items()} for a in alerts]
     data = {"spacing": spacing, "passes": passes, "changes": changes, "history": history, "level": level,
-            "alerts": clean,
+            "alerts": clean, "quality": quality,
             "fused": {"chainage": _list(f.chainage), "k": _list(f.stiffness, 1e-6),
                       "lo": _list(f.stiffness - f.stddev, 1e-6), "hi": _list(f.stiffness + f.stddev, 1e-6)}}
     n_used = int(json.loads(sols[-1]["summary"]).get("belief_passes", sols[-1]["passes"])) if sols else len(passes)

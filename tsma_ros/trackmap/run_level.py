@@ -164,16 +164,35 @@ def solve_run(pd: PassData, progress=None, support=None, max_iterations: int | N
     return RunLevel(c, level, np.sqrt(var), math.exp(load) - 1.0, defl, notes, W, asm, fac)
 
 
-def split_runs(pd: PassData) -> list[PassData]:
-    """A pass's runs as passes of their own: a gap in the IMU ends the level's run, and the level
-    before and after it are separate runs, each with its own datum (none is bridged)."""
-    return [PassData(pd.config, pd.noise_sd, [r], pd.geometry, pd.load) for r in pd.runs]
+def split_runs(pd: PassData, max_gap_samples: int = 5) -> tuple[list[PassData], list[str]]:
+    """A pass's runs as passes of their own, each cut where the IMU is silent for more than
+    ``max_gap_samples`` (phases.max_gap_samples): a gap ends the level's run, and the level before
+    and after it are separate runs, each with its own datum (none is bridged). Also the notes that
+    say where it was cut."""
+    from .passdata import Run
+
+    out, notes = [], []
+    for i, r in enumerate(pd.runs):
+        bad = ~np.asarray(r.valid, bool)
+        edges = np.flatnonzero(np.diff(np.r_[0, bad.astype(int), 0]))
+        gaps = [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True) if b - a > max_gap_samples]
+        lo = 0
+        for a, b in gaps + [(r.acc.size, r.acc.size)]:
+            if a - lo >= 2:
+                out.append(PassData(pd.config, pd.noise_sd, [Run(r.t0_ns + int(round(lo * r.dt * 1e9)), r.dt,
+                                                                  r.chainage[lo:a], r.acc[lo:a], r.valid[lo:a])],
+                                    pd.geometry, pd.load))
+            lo = b
+        for a, b in gaps:
+            notes.append(f"run {i}: the IMU silent for {b - a} samples at {float(r.chainage[a]):.1f} m: the level's "
+                         "run ends there and a new one, with its own datum, starts after it")
+    return out, notes
 
 
-def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list[str]]:
+def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list, list[str]]:
     """geometry.csv from the run's level solved along each run, and quality.csv, into out_dir:
-    (the geometry rows, notes). Where a run's solve fails the phases' geometry.csv stays as it was
-    and the note says why (nothing already computed is lost)."""
+    (the geometry rows, the grades: inference/quality.Grade, notes). Where a run's solve fails the
+    phases' geometry.csv stays as it was and the note says why (nothing already computed is lost)."""
     import csv
     import os
     from pathlib import Path
@@ -182,8 +201,9 @@ def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list[s
     from ..trackmap.banded import NotPositiveDefinite
 
     out_dir = Path(out_dir)
-    rows, grades, notes = [], [], []
-    for i, run in enumerate(split_runs(pd)):
+    rows, grades = [], []
+    runs, notes = split_runs(pd, cfg.phases.max_gap_samples)
+    for i, run in enumerate(runs):
         if run.runs[0].acc.size < 200:
             notes.append(f"run {i}: {run.runs[0].acc.size} samples, too few for the run's level")
             continue
@@ -191,12 +211,12 @@ def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list[s
             rl = solve_run(run)
         except (NotPositiveDefinite, np.linalg.LinAlgError, ValueError) as exc:
             notes.append(f"run {i}: the run's level not solved ({exc}); geometry.csv is the phases'")
-            return None, notes
+            return None, [], notes
         notes.append(f"run {i}: " + rl.notes[-1])
         rows.append(np.column_stack([rl.chainage, rl.level, rl.sd]))
         grades += quality.grade(rl.chainage, rl.level, rl.covariance, cfg.geometry.segment_m)
     if not rows:
-        return None, notes
+        return None, [], notes
     geo = np.concatenate(rows)
     for name, header, body in (("geometry.csv", ("chainage_m", "level_m", "stddev_m"),
                                 [[f"{a:.3f}", f"{b:.6e}", f"{c:.3e}"] for a, b, c in geo]),
@@ -209,4 +229,4 @@ def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list[s
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, out_dir / name)
-    return geo, notes
+    return geo, grades, notes
