@@ -1097,18 +1097,32 @@ def evaluate_joint(out: Path = Path("docs"), quick: bool = False) -> Path:
     base = make_config()
     with tempfile.TemporaryDirectory(prefix="tsma-eval-joint-") as tmp:
         rows = joint_study(Path(tmp), base, quick)
-    md = _joint_markdown(rows)
-    path = out / "evaluation.md"
+    path = _replace_section(out / "evaluation.md", "## Study 4.11", _joint_markdown(rows), "\n## 4.12")
+    print(f"wrote study 4.11 into {path}")
+    return path
+
+
+def evaluate_level_passes(out: Path = Path("docs")) -> Path:
+    """Study 4.13 alone (studies/level_passes.py), its section of docs/evaluation.md replaced."""
+    from .studies import level_passes
+
+    with tempfile.TemporaryDirectory(prefix="tsma-eval-level-") as tmp:
+        rows = level_passes.run(Path(tmp))
+    path = _replace_section(out / "evaluation.md", "## Study 4.13", level_passes.markdown(rows), None)
+    print(f"wrote study 4.13 into {path}")
+    return path
+
+
+def _replace_section(path: Path, head: str, md: str, before: str | None) -> Path:
+    """docs/evaluation.md with the section that starts with ``head`` replaced by ``md`` (or put
+    before the section ``before``, or at the end)."""
     text = path.read_text() if path.exists() else ""
-    head = "## Study 4.11"
     if head in text:
         a = text.index(head)
         b = text.find("\n## ", a + len(head))
         text = text[:a].rstrip("\n") + "\n" + md + (text[b:] if b >= 0 else "")
     else:
-        marker = "\n## 4.12"
-        i = text.find(marker)
-        text = (text[:i] + "\n" + md + text[i:]) if i >= 0 else text + md
+        i = text.find(before) if before else -1
+        text = (text[:i] + "\n" + md + text[i:]) if i >= 0 else text.rstrip("\n") + "\n" + md
     path.write_text(text)
-    print(f"wrote study 4.11 into {path}")
     return path
