@@ -55,6 +55,13 @@ class Grade:
                 self.peak_sd, self.peak_at_m, self.note]
 
 
+def csv_row(g: Grade) -> list[str]:
+    """quality.csv's row: SI units, an empty field where the run cannot give a measure (as the
+    other CSVs leave a NaN)."""
+    return ["" if isinstance(v, float) and not math.isfinite(v) else (f"{v:.6g}" if isinstance(v, float) else str(v))
+            for v in g.row()]
+
+
 def grade(c: np.ndarray, level: np.ndarray, covariance: Callable[[np.ndarray], np.ndarray] | None,
           segment_m: float = 200.0, bands: tuple[str, ...] = ("D1", "D2")) -> list[Grade]:
     """The measures of a level (c uniform, m; level m positive down) per segment and band."""

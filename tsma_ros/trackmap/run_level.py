@@ -220,7 +220,7 @@ def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list, 
     geo = np.concatenate(rows)
     for name, header, body in (("geometry.csv", ("chainage_m", "level_m", "stddev_m"),
                                 [[f"{a:.3f}", f"{b:.6e}", f"{c:.3e}"] for a, b, c in geo]),
-                               ("quality.csv", quality.COLUMNS, [g.row() for g in grades])):
+                               ("quality.csv", quality.COLUMNS, [quality.csv_row(g) for g in grades])):
         tmp = out_dir / f".{name}.tmp"
         with tmp.open("w", newline="") as fh:
             w = csv.writer(fh)
