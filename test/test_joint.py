@@ -43,13 +43,16 @@ def two_passes(track, tmp_path_factory):
     cfg, prof, level = track
     work = tmp_path_factory.mktemp("joint")
     db = work / "map.sqlite"
+    # the map's tests need the passes' measurements, not each run's level solved alone (that is
+    # test_run_level's, and 10 s a pass)
+    (work / "phase-level.yaml").write_text("geometry:\n  smoother: phase\n")
     for i, (load, speed, off) in enumerate(zip(LOADS, SPEEDS, (0.4, -0.3), strict=True)):
         c = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1 + load)})
         d = synthetic.simulate_drive(prof, c, speed, 0.0, 10 + i, irregularity=level, noise_abs=2e-3)
         bag = work / f"pass{i}"
         synthetic.write_bag(d, prof, bag, cfg.integrator.dt, t0_ns=T0 + i * 86_400 * 10**9, odometry=(off, 1.0))
         assert main(["replay", str(bag), "--out", str(work / f"out{i}"), "--solver", "sleepers", "--quiet",
-                     "--map", str(db), "--track-id", "line-9"]) == 0
+                     "--map", str(db), "--track-id", "line-9", "--config", str(work / "phase-level.yaml")]) == 0
     return work, db
 
 
@@ -408,7 +411,8 @@ def test_the_belief_takes_each_new_pass_and_finds_a_new_loss(two_passes, track, 
         bag = tmp_path / name
         synthetic.write_bag(d, p, bag, cfg.integrator.dt, t0_ns=T0 + day * 86_400 * 10**9, odometry=(0.2, 1.0))
         assert main(["replay", str(bag), "--out", str(tmp_path / f"out-{name}"), "--solver", "sleepers", "--quiet",
-                     "--map", str(db), "--track-id", "line-9"]) == 0
+                     "--map", str(db), "--track-id", "line-9", "--config",
+                     str(two_passes[0] / "phase-level.yaml")]) == 0
         capsys.readouterr()
         assert main(["map", "solve", str(db), "--track-id", "line-9", "--workers", "1", "--quiet"]) == 0
         said = capsys.readouterr()

@@ -124,10 +124,10 @@ def test_the_posterior_gives_the_same_variance_by_either_route(uneven_pass) -> N
     cfg, _, _, out, summary = uneven_pass
     pd = summary.pass_data
     assert isinstance(pd, passdata.PassData)
-    # the run's first 900 samples (30 m) suffice, and cost a third
+    # the run's first 600 samples (20 m) suffice, and cost a fifth
     r0 = pd.runs[0]
-    short = passdata.PassData(pd.config, pd.noise_sd, [passdata.Run(r0.t0_ns, r0.dt, r0.chainage[:900], r0.acc[:900],
-                                                                     r0.valid[:900])], pd.geometry, pd.load)
+    short = passdata.PassData(pd.config, pd.noise_sd, [passdata.Run(r0.t0_ns, r0.dt, r0.chainage[:600], r0.acc[:600],
+                                                                     r0.valid[:600])], pd.geometry, pd.load)
     rl = run_level.solve_run(short)
     pick = np.linspace(0, rl.chainage.size - 1, 7).astype(int)
     G = np.zeros((rl.chainage.size, pick.size))

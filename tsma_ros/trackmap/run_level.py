@@ -131,8 +131,10 @@ def solve_run(pd: PassData, progress=None, support=None, max_iterations: int | N
     cfg = joint.pass_config(pd)
     prior = pd.load if pd.load is not None else (0.0, joint.LOAD_PRIOR_SD)
     nus = [joint.Nuisance(offset=0.0, scale=1.0, load_prior=prior, load=prior[0])]
+    # the sleeper grid where the odometry puts it, as the phases hold it on uneven rail: one pass's
+    # grid scan moved it 230 mm (the truth: 0) for the same level, at twice the cost
     sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True, start=support,
-                        max_iterations=max_iterations or jsolve.MAX_ITERATIONS, hold_support=hold_support)
+                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, hold_support=hold_support, grid_scan=1)
     frame, (asm, fac) = sol.frame, sol.posterior
     cn = frame.node_chainage()
     x = pd.runs[0].chainage

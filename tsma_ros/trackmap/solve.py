@@ -180,7 +180,8 @@ def serial_map(fn: Callable, args: list) -> list:
 def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = serial_map, data_refs: list | None = None,
           k_mean: float = 60e6, q0: float = 1.0, spectrum: str = "low", max_iterations: int = MAX_ITERATIONS,
           progress: Callable[[str], None] | None = None, belief=None, keep_belief: bool = False,
-          start: tuple | None = None, keep_posterior: bool = False, hold_support: bool = False) -> Solution:
+          start: tuple | None = None, keep_posterior: bool = False, hold_support: bool = False,
+          grid_scan: int = GRID_SCAN) -> Solution:
     """Gauss-Newton with Levenberg damping over every pass; ``mapper(fn, [args...])`` runs one call
     per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them).
 
@@ -293,13 +294,13 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
              "pad_ln": pad0,
              "notes": notes, "last_trial": [], "obj": float("nan"), "misfit": float("inf"), "done": False}
     st = iterate(start, 1, max_iterations)
-    if GRID_SCAN > 1 and belief is None:  # a belief's frame is the track's: its grid is known
+    if grid_scan > 1 and belief is None:  # a belief's frame is the track's: its grid is known
         # the sleeper grid's phase (see GRID_SCAN): the converged solution moved by a fraction of a
         # sleeper each way (the passes, the support and the level with them) and iterated again;
         # the one whose data fit best is the solution
         base = st
-        for j in range(1, GRID_SCAN):
-            shift = frame.spacing * ((j + GRID_SCAN // 2) % GRID_SCAN - GRID_SCAN // 2) / GRID_SCAN
+        for j in range(1, grid_scan):
+            shift = frame.spacing * ((j + grid_scan // 2) % grid_scan - grid_scan // 2) / grid_scan
             cs, cn = frame.sleeper_chainage(), frame.node_chainage()
             cand = dict(base, lnk=np.interp(cs - shift, cs, base["lnk"]), r=np.interp(cn - shift, cn, base["r"]),
                         nus=[joint.Nuisance(nu.offset + shift, nu.scale, nu.load, [m.copy() for m in nu.modes],
