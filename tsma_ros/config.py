@@ -369,7 +369,7 @@ class Geometry:
     """The run's loaded level and its grading (trackmap/run_level.py, inference/quality.py)."""
 
     # run: on rail a replay finds uneven, geometry.csv is the level solved along the whole run (the
-    # joint solve of the run alone: one pass of study 4.10, D1 correlation 0.51 -> 0.90; 20 s for
+    # joint solve of the run alone: one pass of study 4.10, D1 correlation 0.56 -> 0.89; 10 s for
     # 75 m, offline only); phase: the phases' levels stitched by height, as live
     smoother: str = "run"
     segment_m: float = 200.0  # quality.csv's segments (EN 13848-6 grades 200 m)

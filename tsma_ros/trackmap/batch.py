@@ -78,7 +78,7 @@ def _infer(bag: str, cfg: Config, solver: str, seed: int, out_dir: str | None) -
             shutil.rmtree(out)
         # the phases' level: the map solves the level jointly over every pass itself, and stores
         # each pass's only to align it (a solve of each pass alone, trackmap/run_level.py, would
-        # add 20 s per 75 m to every bag)
+        # add 10 s per 75 m to every bag)
         summary = replay(bag, out, cfg.replace(geometry={"smoother": "phase"}), seed=seed, solver=solver,
                          progress=False)
         data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
