@@ -122,10 +122,8 @@ def _pointwise_variance(asm: joint.Assembly, fac, W: sparse.csr_matrix) -> np.nd
     return np.maximum(out, 0.0)
 
 
-def solve_run(pd: PassData, progress=None, support=None, max_iterations: int | None = None,
-              hold_support: bool = False) -> RunLevel:
-    """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process; started from
-    ``support`` (a function of the sleepers' chainage, N/m) where given."""
+def solve_run(pd: PassData, progress=None, max_iterations: int | None = None) -> RunLevel:
+    """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process."""
     from . import solve as jsolve
 
     cfg = joint.pass_config(pd)
@@ -133,8 +131,8 @@ def solve_run(pd: PassData, progress=None, support=None, max_iterations: int | N
     nus = [joint.Nuisance(offset=0.0, scale=1.0, load_prior=prior, load=prior[0])]
     # the sleeper grid where the odometry puts it, as the phases hold it on uneven rail: one pass's
     # grid scan moved it 230 mm (the truth: 0) for the same level, at twice the cost
-    sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True, start=support,
-                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, hold_support=hold_support, grid_scan=1)
+    sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True,
+                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, grid_scan=1)
     frame, (asm, fac) = sol.frame, sol.posterior
     cn = frame.node_chainage()
     x = pd.runs[0].chainage

@@ -180,8 +180,7 @@ def serial_map(fn: Callable, args: list) -> list:
 def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = serial_map, data_refs: list | None = None,
           k_mean: float = 60e6, q0: float = 1.0, spectrum: str = "low", max_iterations: int = MAX_ITERATIONS,
           progress: Callable[[str], None] | None = None, belief=None, keep_belief: bool = False,
-          start: tuple | None = None, keep_posterior: bool = False, hold_support: bool = False,
-          grid_scan: int = GRID_SCAN) -> Solution:
+          start: tuple | None = None, keep_posterior: bool = False, grid_scan: int = GRID_SCAN) -> Solution:
     """Gauss-Newton with Levenberg damping over every pass; ``mapper(fn, [args...])`` runs one call
     per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them).
 
@@ -203,8 +202,6 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
         lnk = np.full(frame.n_s, math.log(k_mean))
         r = np.zeros(frame.n_m)
         q = q0
-        if start is not None:  # a support to start from (a function of the sleepers' chainage)
-            lnk = np.log(start(frame.sleeper_chainage()))
     else:
         frame, lnk, r, q = belief.frame, belief.lnk.copy(), belief.r.copy(), belief.q
         if start is not None:
@@ -244,7 +241,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             hold = it == 1 and belief is None
             for _ in range(8):
                 try:
-                    fac = asm.factor(lm, hold_sleepers=hold or hold_support, hold_border=hold)
+                    fac = asm.factor(lm, hold_sleepers=hold, hold_border=hold)
                 except NotPositiveDefinite:
                     lm *= 10.0
                     continue
