@@ -142,7 +142,6 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
     if geometry is not None and cfg.geometry.smoother == "run" and pipe.stepper.level.uneven:
         # on uneven rail the level is solved along the whole run, not stitched phase by phase
         # (trackmap/run_level.py): geometry.csv, quality.csv, the pass's stored grades, the plot
-        from .inference import quality
         from .io.outputs import GeometryStore
         from .trackmap import run_level
 
@@ -152,7 +151,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
             # the pass keeps the phases' level to be aligned by: the map matches passes by their
             # short waves (under 3 m), which the phases read from their exact responses and a solve
             # of the run alone reads worse (a pass aligned by it fell outside the map's frame)
-            pipe.summary.pass_data.quality = [dict(zip(quality.COLUMNS, g.row(), strict=True)) for g in grades]
+            pipe.summary.pass_data.quality = [g.as_dict() for g in grades]
             gs = GeometryStore(None)
             for c, z, sd in geo:
                 gs.add_row(float(c), float(z), float(sd))

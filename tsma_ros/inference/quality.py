@@ -54,6 +54,10 @@ class Grade:
         return [self.start_m, self.end_m, self.band, round(self.covered_m, 3), self.std, self.std_sd, self.peak,
                 self.peak_sd, self.peak_at_m, self.note]
 
+    def as_dict(self) -> dict:
+        """quality.csv's row by its column names (the map's pass data, the report)."""
+        return dict(zip(COLUMNS, self.row(), strict=True))
+
 
 def csv_row(g: Grade) -> list[str]:
     """quality.csv's row: SI units, an empty field where the run cannot give a measure (as the

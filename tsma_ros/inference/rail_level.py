@@ -198,9 +198,14 @@ class RailLevel:
 def static_deflection(k: np.ndarray, x: np.ndarray, cfg: Config) -> np.ndarray:
     """The rail top's static deflection under the leading wheelset at each model-frame position x
     (m, positive down): the wheelset's displacement less its contact's compression."""
+    lead, squash = wheel_at_rest(cfg)
+    return np.array([simulation.static_state(k, float(xi), cfg)[0, lead] for xi in x]) - squash
+
+
+def wheel_at_rest(cfg: Config) -> tuple[int, float]:
+    """The leading wheelset's degree of freedom and its contact's static compression (m): the rail
+    top under it is the wheelset's displacement less that."""
     from ..model import vehicle
 
     vm = vehicle.model(cfg.vehicle)
-    lead = int(vm.wheels[0])
-    squash = float(vm.wheel_loads[0]) / cfg.vehicle.kH
-    return np.array([simulation.static_state(k, float(xi), cfg)[0, lead] for xi in x]) - squash
+    return int(vm.wheels[0]), float(vm.wheel_loads[0]) / cfg.vehicle.kH

@@ -26,7 +26,8 @@ import numpy as np
 from scipy import sparse
 
 from ..config import Config
-from ..model import simulation, vehicle
+from ..inference.rail_level import wheel_at_rest
+from ..model import simulation
 from . import joint
 from .passdata import PassData
 
@@ -61,9 +62,7 @@ class RunLevel:
 def _deflection(lnk: np.ndarray, first_sleeper_c: float, spacing: float, c: np.ndarray, cfg: Config) -> np.ndarray:
     """The rail top's static deflection under the leading wheelset at chainages c (m, positive
     down), each solved on the BEAM_HALF sleepers either side of it."""
-    vm = vehicle.model(cfg.vehicle)
-    lead = int(vm.wheels[0])
-    squash = float(vm.wheel_loads[0]) / cfg.vehicle.kH
+    lead, squash = wheel_at_rest(cfg)
     k = np.exp(lnk)
     out = np.empty(c.size)
     for i, ci in enumerate(c):
@@ -108,15 +107,9 @@ def _interpolation(c: np.ndarray, nodes: np.ndarray) -> sparse.csr_matrix:
 def _pointwise_variance(asm: joint.Assembly, fac, W: sparse.csr_matrix) -> np.ndarray:
     """diag(W C W^T) from the posterior's selected inverse: each point's few unknowns lie within
     the system's band (the deflection's reach and two level nodes, a few metres)."""
-    Wc = W.tocoo()
-    by_row: dict[int, tuple[list, list]] = {}
-    for i, j, v in zip(Wc.row, Wc.col, Wc.data, strict=True):
-        by_row.setdefault(int(i), ([], []))[0].append(int(j))
-        by_row[int(i)][1].append(float(v))
     out = np.zeros(W.shape[0])
-    for i, (js, vs) in by_row.items():
-        u = np.asarray(js)
-        w = np.asarray(vs)
+    for i in range(W.shape[0]):
+        u, w = W.indices[W.indptr[i] : W.indptr[i + 1]], W.data[W.indptr[i] : W.indptr[i + 1]]
         C = asm.selected_entries(fac, np.repeat(u, u.size), np.tile(u, u.size)).reshape(u.size, u.size)
         out[i] = float(w @ C @ w)
     return np.maximum(out, 0.0)

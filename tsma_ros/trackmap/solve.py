@@ -789,9 +789,8 @@ def solve_map(store, track_id: str, since: str | None = None, until: str | None 
     if np.count_nonzero(gin) > 8:  # the track's unloaded level graded (the report's geometry table)
         from ..inference import quality
 
-        summary["quality"] = [dict(zip(quality.COLUMNS, g.row(), strict=True))
-                              for g in quality.grade(geo[gin, 0], geo[gin, 1], None,
-                                                     joint.pass_config(pds[0]).geometry.segment_m)]
+        summary["quality"] = [g.as_dict() for g in quality.grade(geo[gin, 0], geo[gin, 1], None,
+                                                                  joint.pass_config(pds[0]).geometry.segment_m)]
     nodes = sol.frame.node_chainage()
     nin = (nodes >= lo - LEVEL_MARGIN_M) & (nodes <= hi + LEVEL_MARGIN_M)
     level_sd = sol.level_sd
