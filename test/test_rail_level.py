@@ -81,9 +81,10 @@ def _random_input(seed=3):
     Gw = rng.standard_normal((T, n)) * 30.0
     C0 = ri.prior_covariance(n, 0.2, "low") / ri.prior_covariance(1, 0.2, "low")[0, 0]  # unit variance
     w, V = np.linalg.eigh(C0)
-    A = Gw @ (V * np.sqrt(np.maximum(w, 0))[None, :])
+    root = V * np.sqrt(np.maximum(w, 0))[None, :]
+    A = Gw @ root
     P, sv, _ = np.linalg.svd(A, full_matrices=False)
-    return ri.RandomInput(np.arange(n) * 0.2, Gw, C0, A, P, sv**2), rng
+    return ri.RandomInput(np.arange(n) * 0.2, Gw, C0, root, A, P, sv**2), rng
 
 
 def test_the_whitening_is_the_inverse_of_the_covariance_s_lower_factor():
@@ -109,7 +110,7 @@ def test_the_amplitude_is_read_from_a_residual_and_smooth_rail_is_smooth():
 
 def test_an_amplitude_the_data_cannot_tell_keeps_the_prior_with_a_reason():
     rough, rng = _random_input()
-    quiet = ri.RandomInput(rough.nodes, rough.Gw * 1e-9, rough.C0, rough.A * 1e-9, rough.P, rough.d * 1e-18)
+    quiet = ri.RandomInput(rough.nodes, rough.Gw * 1e-9, rough.C0, rough.root, rough.A * 1e-9, rough.P, rough.d * 1e-18)
     cfg = make_config({"track": {"irregularity_scale": 0.5}})
     level = RailLevel(cfg)
     sigma2 = 1.0

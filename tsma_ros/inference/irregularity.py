@@ -136,6 +136,7 @@ class RandomInput:
     nodes: np.ndarray  # (n,) the nodes' positions in the phase's model frame (x_local's), m
     Gw: np.ndarray  # (T, n) the weighted acceleration (sqrt(mask) / sigma) per metre at each node
     C0: np.ndarray  # (n, n) the prior's covariance at unit amplitude, m^2
+    root: np.ndarray  # (n, n) R with R R^T = C0
     A: np.ndarray  # (T, n) Gw C0^(1/2)
     P: np.ndarray  # (T, r) left singular vectors of A
     d: np.ndarray  # (r,) squared singular values
@@ -183,35 +184,21 @@ class RandomInput:
             return 0.0, 1.0, gain, ""
         return float(Q_GRID[i]), float(NU_GRID[j]), gain, ""
 
-    def posterior(self, ew: np.ndarray, q: float, nu: float = 1.0,
-                  known: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The level's posterior mean and covariance at the nodes given the weighted residual, and
-        ``known`` (node indices, mean, covariance): what an earlier phase's posterior says of some
-        of these nodes (the level behind the window, which the last phase's data saw)."""
-        C = q * self.C0
-        mean = np.zeros(C.shape[0])
-        if known is not None and known[0].size:
-            J, mJ, CJ = known
-            S = C[np.ix_(J, J)] + CJ
-            S[np.diag_indices_from(S)] += 1e-12 * float(np.trace(S)) / max(J.size, 1)
-            K = np.linalg.solve(S, C[J, :]).T  # C[:, J] S^-1
-            mean = K @ mJ
-            C = C - K @ C[J, :]
-        if known is None or not known[0].size:
-            # the data alone: in the thin SVD's diagonal, (nu I + q P d P^T)^-1
-            B = self.Gw @ self.C0
-            f = q * self.d / (nu + q * self.d)
+    def posterior(self, ew: np.ndarray, q: float, nu: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """The level's posterior mean and covariance at the nodes given the weighted residual.
 
-            def inv(X: np.ndarray) -> np.ndarray:
-                return (X - self.P @ (f[:, None] * (self.P.T @ X)) if X.ndim == 2
-                        else X - self.P @ (f * (self.P.T @ X))) / nu
-
-            return q * (B.T @ inv(ew)), q * self.C0 - q * q * (B.T @ inv(B))
-        GC = self.Gw @ C  # (T, n)
-        S = GC @ self.Gw.T
-        S[np.diag_indices_from(S)] += nu
-        K = np.linalg.solve(S, GC).T  # C Gw^T S^-1
-        return mean + K @ (ew - self.Gw @ mean), C - K @ GC
+        The covariance in the prior's square root, q R (I + (q / nu) A^T A)^-1 R^T with C0 = R R^T:
+        positive semi-definite by construction. The textbook q C0 - q^2 C0 Gw^T S^-1 Gw C0 subtracts
+        two nearly equal matrices where the data tell the level far better than the prior (every
+        phase at speed): on one machine's BLAS it gave negative variances (test_rail_level)."""
+        B = self.Gw @ self.C0
+        f = q * self.d / (nu + q * self.d)
+        # the mean: in the thin SVD's diagonal, (nu I + q P d P^T)^-1
+        mean = q * (B.T @ (ew - self.P @ (f * (self.P.T @ ew)))) / nu
+        M = (q / nu) * (self.A.T @ self.A)
+        M[np.diag_indices_from(M)] += 1.0
+        X = solve_triangular(cholesky(M, lower=True), self.root.T, lower=True)
+        return mean, q * (X.T @ X)
 
 
 # squared singular values below this fraction of the largest carry no level the data can see
@@ -274,7 +261,7 @@ def build(x_local: np.ndarray, mask: np.ndarray, sigma2: float, level: float, cf
     C0, root = _prior(nodes.size, step, spectrum)
     A = Gw @ root
     P, d = thin_svd(A)
-    return RandomInput(nodes, Gw, C0, A, P, d, spectrum)
+    return RandomInput(nodes, Gw, C0, root, A, P, d, spectrum)
 
 
 def refined(rough: RandomInput, k: np.ndarray, x_local: np.ndarray, state: np.ndarray | None,
@@ -304,7 +291,7 @@ def refined(rough: RandomInput, k: np.ndarray, x_local: np.ndarray, state: np.nd
     _, root = _prior(rough.nodes.size, float(rough.nodes[1] - rough.nodes[0]), rough.spectrum)
     A = Gw @ root
     P, d = thin_svd(A)
-    return RandomInput(rough.nodes, Gw, rough.C0, A, P, d, rough.spectrum, True)
+    return RandomInput(rough.nodes, Gw, rough.C0, root, A, P, d, rough.spectrum, True)
 
 
 class ResponseCache:
