@@ -35,6 +35,7 @@ import numpy as np
 from ..config import Config
 from ..io.measurements import Measurements
 from ..model import simulation
+from ..trackmap.belief import ALERT_CHANGE, zone_z
 from ..trackmap.bound import threshold
 from ..trackmap.prior import MapPrior
 from .irregularity import END_M
@@ -46,6 +47,7 @@ SEARCH_M = 3.0  # the run's first phase searches its frame this far each way (od
 SEARCH_STEP_M = 0.01
 FRAME_H = 1e-3  # m: the offset's derivative is taken over this
 SCALE_PRIOR = 3e-3  # the odometry's scale error, 1 sigma (the joint solve's ALIGN_SCALE)
+LOAD_PRIOR_SD = 0.15  # ln: a carriage's load not measured (trackmap/joint.py's)
 WIDTHS = (1, 2, 3, 4, 5)  # the zones tested, in sleepers
 SEPARATION = 3  # sleepers between two alerts of one phase
 FALSE_PER_100KM = 1.0
@@ -69,6 +71,21 @@ class FrameFit:
     note: str
 
 
+FRAME_DRIFT_M = 2e-3  # the frame's offset may wander this much a phase (odometry drift)
+LOAD_DRIFT = 2e-3  # ... and the load's ln (a train's load does not change between stations)
+
+
+@dataclass
+class RunState:
+    """The pass's own unknowns as the run's phases have told them (inference/map_check.py): the
+    load's ln (mean, sd), the frame's sd (its mean is RunPrior's offset and scale)."""
+
+    load: float = 0.0
+    load_sd: float = LOAD_PRIOR_SD
+    offset_sd: float = 0.05
+    scale_sd: float = SCALE_PRIOR
+
+
 @dataclass
 class RunPrior:
     """The map prior as one run uses it: its frame against the train's odometry, carried."""
@@ -80,7 +97,7 @@ class RunPrior:
     scale: float = 0.0
     c_ref: float = 0.0  # the train's chainage the scale is about: map = c + offset + scale (c - c_ref)
     alerts: list[Alert] = field(default_factory=list)
-    _tested: int = -(10**9)  # the last global sleeper a zone has started at
+    own: RunState = field(default_factory=RunState)
 
     def __post_init__(self) -> None:
         tr = self.cfg.track
@@ -88,7 +105,7 @@ class RunPrior:
 
     def new_run(self) -> None:
         """The run broke (a gap, a reset): the frame is searched again."""
-        self.offset, self.scale = None, 0.0
+        self.offset, self.scale, self.own = None, 0.0, RunState()
 
     def covers(self, c0: float, c1: float) -> bool:
         """Does the map hold the train's chainage c0..c1 (with the frame as last found)?"""
@@ -207,45 +224,38 @@ class RunPrior:
         return best_o
 
     # -- the test against the map ---------------------------------------------------------------
-    def test(self, sleepers: np.ndarray, mean: np.ndarray, cov: np.ndarray, final_upto: int,
-             shift: float = 0.0) -> list[Alert]:
-        """The zones that start at the sleepers newly final (below ``final_upto``, global) tested
-        against the map: (window sleepers, their posterior mean and covariance of ln k)."""
+    def test(self, cols: np.ndarray, mean: np.ndarray, cov: np.ndarray, final: np.ndarray) -> list[Alert]:
+        """The zones that start at the map sleepers ``final`` tested against the map, from this
+        pass's posterior (mean, covariance) of ln k at the map sleepers ``cols`` (consecutive), by
+        the map's own rule (trackmap/belief.zone_z): a zone's mean update over its sd when nothing
+        changed, the model's error in it included, beyond z* and by at least ALERT_CHANGE."""
         tr = self.cfg.track
-        mu, sd = self.stiffness(sleepers, shift)
-        # every zone starting in the sleepers newly final: its indicator a, the score a^T P^-1 (m - mu)
-        zones: list[tuple[int, int]] = []
-        for i, s in enumerate(sleepers):
-            if s <= self._tested or s >= final_upto:
+        d = mean - self.prior.ln_k[cols]
+        n = cols.size
+        width = max(WIDTHS)
+        band_post = np.zeros((n, width))
+        for j in range(width):
+            band_post[: n - j, j] = np.diagonal(cov, j)
+        band_pred = np.zeros((n, width))
+        band_pred[:, 0] = (self.inflation * self.prior.ln_k_std[cols]) ** 2  # the prior file's marginals
+        start = np.isin(cols, final)
+        cands = []
+        for wdt in WIDTHS:
+            if n < wdt:
                 continue
-            for wdt in WIDTHS:
-                if i + wdt <= sleepers.size and np.all(np.isfinite(mu[i : i + wdt])):
-                    zones.append((i, wdt))
-        self._tested = max(self._tested, final_upto - 1)
-        if not zones:
-            return []
-        ok = np.isfinite(mu)
-        lp = np.where(ok, 1.0 / np.where(ok, sd, 1.0) ** 2, 0.0)
-        A = np.zeros((sleepers.size, len(zones)))
-        for j, (i, wdt) in enumerate(zones):
-            A[i : i + wdt, j] = 1.0
-        LA = lp[:, None] * A
-        score = LA.T @ np.where(ok, mean - np.where(ok, mu, 0.0), 0.0)
-        info = A.T @ (lp[:, None] * A) - LA.T @ cov @ LA  # (zones, zones): a_i^T (P^-1 - P^-1 C P^-1) a_j
+            dm, z = zone_z(d, band_pred, band_post, np.ones(n, bool), wdt)
+            for i in np.flatnonzero(start[: z.size] & (np.abs(z) >= self.z_star)
+                                    & (np.abs(np.expm1(dm)) >= ALERT_CHANGE)):
+                cands.append((abs(float(z[i])), int(i), wdt, float(dm[i]), float(z[i])))
         # the zone of largest |z| first; none within SEPARATION sleepers of one taken: the rail
         # spreads a wheel's load over about +-3 sleepers, and a loss pulls its neighbours' estimates
-        # (tested alone, they alerted as gains; tested given the loss, as losses of their own)
-        z = np.where(np.diag(info) > 0, score / np.sqrt(np.maximum(np.diag(info), 1e-300)), 0.0)
         found: list[Alert] = []
-        taken = np.zeros(sleepers.size, bool)
-        for j in np.argsort(-np.abs(z)):
-            i, wdt = zones[int(j)]
-            if abs(z[j]) < self.z_star:
-                break
+        taken = np.zeros(n, bool)
+        for _, i, wdt, dm, z in sorted(cands, reverse=True):
             if taken[i : i + wdt].any():
                 continue
             taken[max(i - SEPARATION, 0) : i + wdt + SEPARATION] = True
-            centre = float(self.to_map(tr.chainage(sleepers[i] + 0.5 * (wdt - 1)) + shift))
-            found.append(Alert(centre, wdt * tr.sleeper_spacing, math.expm1(score[j] / info[j, j]), float(z[j])))
+            centre = float(np.mean(self.prior.sleeper_chainage_m[cols[i : i + wdt]]))
+            found.append(Alert(centre, wdt * tr.sleeper_spacing, math.expm1(dm), z))
         self.alerts.extend(found)
         return found

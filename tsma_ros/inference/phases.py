@@ -22,7 +22,7 @@ import numpy as np
 from ..config import SOLVERS, Config
 from ..io.measurements import Measurements
 from ..model import simulation
-from . import metrics
+from . import map_check, metrics
 from .budget import PhaseBudget
 from .grid import SleeperGrid
 from .grid_trials import GridTrials
@@ -144,10 +144,17 @@ class PhaseStepper:
             check(sp, meas, j_state, self.cfg)
             budget = self.budget if self.budget is not None else PhaseBudget.for_phase(
                 ph.work_budget, sp.j_obj1 - j_state - 1, self.cfg.integrator.substeps, deadline)
-            before = self.grid_trials.start(self)
-            self._fit(sp, meas, j_state, carried, res, budget)
-            res.status = "inferred"
-            res = self.grid_trials.run(self, before, sp, meas, res, budget)
+            if self._mapped(sp, meas, j_state):
+                # the track map knows this track: the phase is checked against it (its sleepers
+                # the map updated by this pass, its changes alerted), not fitted as a new track
+                flushed = flushed + self.flush()
+                self._map_phase(sp, meas, res)
+                res.status = "inferred"
+            else:
+                before = self.grid_trials.start(self)
+                self._fit(sp, meas, j_state, carried, res, budget)
+                res.status = "inferred"
+                res = self.grid_trials.run(self, before, sp, meas, res, budget)
             if budget.note() and self.budget is None:
                 res.reason = "; ".join(x for x in (res.reason, budget.note()) if x)
         except PhaseError as exc:
@@ -164,6 +171,30 @@ class PhaseStepper:
             res.stddev = np.concatenate([flushed.stddev, res.stddev])
         res.wall_s = time.perf_counter() - t_start
         return res
+
+    def _mapped(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> bool:
+        return (self.map is not None and self.solver == "sleepers" and self.forced_shift is None
+                and self.map.covers(float(meas.chainage[j_state - meas.j_base]),
+                                    float(meas.chainage[sp.j_obj1 - 1 - meas.j_base])))
+
+    def _map_phase(self, sp_global: PhaseSpec, meas: Measurements, res: PhaseResult) -> None:
+        """The phase checked against the track map (inference/map_check.py)."""
+        cfg, ph, tr = self.cfg, self.cfg.phases, self.cfg.track
+        sp = local(sp_global, meas)
+        kept0 = sp.s0 + ph.known
+        chk = map_check.check(self.map, meas, tr.chainage(kept0), tr.chainage(kept0 + ph.kept), sp.j_obj1, cfg)
+        self._state = None  # a phase after the map's track starts from rest
+        res.chainage = chk.chainage
+        res.stiffness = np.exp(chk.ln_k)
+        res.stddev = res.stiffness * chk.ln_k_sd
+        res.alerts = list(chk.alerts)
+        res.objective = res.score = chk.misfit
+        res.noise_floor = 1.0
+        res.simulations = chk.simulations
+        res.fit_t, res.fit_acc = chk.fit_j + meas.j_base, chk.fit_acc
+        res.speed = float(np.mean(meas.speed[sp.j_win0 : sp.j_obj1]))
+        res.length_m = ph.kept * tr.sleeper_spacing
+        res.reason = chk.note
 
     def flush(self) -> Final:
         """The sleepers the smoother still holds, final as they stand (the run breaks or ends)."""

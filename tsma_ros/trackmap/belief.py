@@ -299,23 +299,33 @@ def _zone_var(cov_k: np.ndarray, m: int) -> np.ndarray:
     return v / m**2
 
 
+def zone_z(d: np.ndarray, cov_pred: np.ndarray, cov_post: np.ndarray, covered: np.ndarray, m: int,
+           model_sd: float = MODEL_LNK_SD) -> tuple[np.ndarray, np.ndarray]:
+    """Every zone of m sleepers along d (the update of ln k, a pass's posterior less the prediction):
+    its mean update, and z, that mean over its own sd when nothing changed (the predicted less the
+    posterior variance, and the model's error); z is 0 where a zone is not all covered. The
+    covariances are banded (cov[i, j] = cov(i, i + j)). The map's belief update and a train's check
+    against the map (inference/map_check.py) test a pass by this one rule."""
+    mean = np.convolve(d, np.ones(m) / m, "valid")
+    var = np.maximum(_zone_var(cov_pred, m) - _zone_var(cov_post, m), 0.0) + model_sd**2
+    z = mean / np.sqrt(var)
+    return mean, np.where(np.convolve(covered.astype(float), np.ones(m), "valid") >= m, z, 0.0)
+
+
 def innovation(pred: Belief, lnk_post: np.ndarray, cov_post: np.ndarray, covered: np.ndarray,
                z_min: float = ALERT_Z, model_sd: float = MODEL_LNK_SD
                ) -> tuple[list[tuple[int, int, float]], np.ndarray]:
     """The zones of an update whose mean ln k moved from the predicted belief by more than z_min of
-    the update's own sd (predicted less posterior variance, and the model's error): every zone
-    of ZONES sleepers over sleepers the new pass covers, as (first sleeper, sleepers, z); and the
-    largest |z| at each sleeper (0 where not covered)."""
+    the update's own sd (``zone_z``): every zone of ZONES sleepers over sleepers the new pass
+    covers, as (first sleeper, sleepers, z); and the largest |z| at each sleeper (0 where not
+    covered)."""
     d = lnk_post - pred.lnk
     found = []
     zmax = np.zeros(pred.frame.n_s)
     for m in ZONES:
         if pred.frame.n_s < m:
             continue
-        mean = np.convolve(d, np.ones(m) / m, "valid")
-        var = np.maximum(_zone_var(pred.cov_k, m) - _zone_var(cov_post, m), 0.0) + model_sd**2
-        z = mean / np.sqrt(var)
-        z = np.where(np.convolve(covered.astype(float), np.ones(m), "valid") >= m, z, 0.0)
+        _, z = zone_z(d, pred.cov_k, cov_post, covered, m, model_sd)
         for i in range(m):
             zmax[i : i + z.size] = np.maximum(zmax[i : i + z.size], np.abs(z))
         found += [(int(i), m, float(z[i])) for i in np.flatnonzero(np.abs(z) >= z_min)]

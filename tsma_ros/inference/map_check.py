@@ -1,0 +1,207 @@
+"""One phase checked against the track map: the map's own problem, one pass's segment as a factor.
+
+Once the map knows the rail's unloaded level and the support, one more pass is not the one-pass
+problem. The phase is the joint solve's segment (trackmap/joint.py), linearised once at the map's
+solution: the same inference model, beam, level nodes and finite-difference Jacobian
+(model/sensitivity.py), with the map's level held (its error is far below what a pass tells,
+trackmap/bound.py) and the unknowns
+
+- ln k of every map sleeper the phase's data feel, with the map's ln k and sigma as the prior;
+- the pass's own: its carriage load (ln of the factor on ``vehicle.mc``), its frame against the
+  map (offset, scale) and the vehicle's start-state modes, each carried from phase to phase as
+  the run's posterior (the load and frame are one per run; a phase tells them well).
+
+One Gauss-Newton step from the map's solution gives this pass's posterior of ln k with its own
+unknowns marginalised (the map updated by one pass: what it publishes), and the innovation
+against the map, which inference/map_prior.py tests zone by zone for a change. The misfit left
+over the noise (the model's own error, the map's level error) widens the data's variance before
+the step is taken. Linearised at the map, the test is a score test: exact at "nothing changed",
+which is what an alert must reject.
+
+Cost: one base run, the sleepers' columns in one batch, four runs for load, frame and the modes: a
+few tens of milliseconds a phase, where the sleepers solver's fit takes hundreds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import Config
+from ..io.measurements import Measurements
+from ..model import sensitivity, simulation
+from ..trackmap import joint
+from ..trackmap.belief import MODEL_LNK_SD
+from . import initial_state, metrics
+from .map_prior import FRAME_DRIFT_M, LOAD_DRIFT, Alert, RunPrior
+
+LEAD_M = joint.LEAD_M  # simulated from rest this far before the phase's first datum
+LAG_M = 2.0  # a sleeper is checked once the wheels (the rearmost) are this far past it
+DATA_BEFORE_M = 3.0  # and its data run from this far before it
+
+
+@dataclass
+class MapCheck:
+    """A phase's check: the map sleepers it makes final (map indices, their posterior ln k and
+    sd, their train chainage), its alerts, and its fit."""
+
+    sleepers: np.ndarray
+    ln_k: np.ndarray
+    ln_k_sd: np.ndarray
+    chainage: np.ndarray  # in the train's odometry
+    alerts: list[Alert] = field(default_factory=list)
+    misfit: float = float("nan")  # the residual's mean square over the noise's, after the step
+    fit_j: np.ndarray | None = None  # buffer indices of the fitted samples
+    fit_acc: np.ndarray | None = None
+    note: str = ""
+    simulations: int = 0
+
+
+def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: int,
+          cfg: Config) -> MapCheck:
+    """The map sleepers whose train chainage is in [c_from - LAG_M, c_to - LAG_M) checked against
+    the map, from the buffer's samples up to ``j_end`` (exclusive, buffer indices)."""
+    run = rp.own
+    behind = sensitivity.behind_of(cfg)
+    lag = LAG_M + behind
+    c = meas.chainage
+    j_a = int(np.searchsorted(c, c_from - lag - DATA_BEFORE_M))
+    j0 = max(int(np.searchsorted(c, c[j_a] - LEAD_M)), 0)
+    j_a = max(j_a, j0 + 1)
+    note = ""
+    if rp.offset is None:  # the run's first phase: the frame found by search
+        rp.c_ref, rp.scale = float(c[j_a]), 0.0
+        rp.offset = rp._search(c[j0:j_end], meas.acc[j0 + 1 : j_end], meas.valid[j0 + 1 : j_end], j_a - j0, cfg)
+        note = f"frame searched: {rp.offset:+.3f} m; "
+    pr = rp.prior
+    sc, Ls = pr.sleeper_chainage_m, pr.sleeper_spacing_m
+    xo = c[j0:j_end]
+
+    def to_map(o: float, s: float) -> np.ndarray:
+        return xo + o + s * (xo - rp.c_ref)
+
+    xm = to_map(rp.offset, rp.scale)
+    # the beam: the map's sleepers (its edge value beyond it) from behind the rearmost wheelset to
+    # ahead of the leading one, as a joint solve's segment
+    i_b0 = int(math.floor((xm[0] - behind - sc[0]) / Ls)) - joint.BEHIND_SLEEPERS
+    i_b1 = int(math.ceil((xm[-1] - sc[0]) / Ls)) + joint.AHEAD_SLEEPERS
+    ib = np.arange(i_b0, i_b1 + 1)
+    inside = (ib >= 0) & (ib < sc.size)
+    lnk = pr.ln_k[np.clip(ib, 0, sc.size - 1)]
+    origin = sc[0] + i_b0 * Ls  # the beam's first sleeper: the model frame's zero
+    lc = pr.level_chainage_m
+    on = (lc >= origin - 1.0) & (lc <= origin + ib.size * Ls + 1.0)
+    level = (lc[on] - origin, pr.level_m[on])
+    x = xm - origin
+
+    load_cfg = joint._loaded(cfg, run.load)
+    lin_l = joint._lin(load_cfg)
+    modes = joint.modes_of(load_cfg)
+    target = meas.acc[j0 + 1 : j_end]
+    ok = meas.valid[j0 + 1 : j_end].astype(bool)
+    data = ok.copy()
+    data[: j_a - j0 - 1] = False  # the lead-in: simulated, not fitted
+    sigma2 = metrics.noise_variance(target[data], cfg.integrator.dt, taper=True)
+    sigma2 = max(sigma2, 1e-8 * float(np.mean(target[data] ** 2)))
+    w = data / math.sqrt(sigma2)
+
+    params, cols, beam_of = [], [], []
+    for i in np.flatnonzero(inside):
+        p = sensitivity.sleeper_local((int(i),), lin_l)
+        if p.first > x[-1] or p.last + behind < x[0]:
+            continue
+        params.append(p)
+        cols.append(int(ib[i]))
+        beam_of.append(int(i))
+    cols_a, n_k = np.array(cols), len(cols)
+    n = int(np.count_nonzero(data))
+    sims = 0
+
+    def linearise(lnk_beam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(acc, e, J): the residual on the inference model, the Jacobian on its linearisation
+        model, in the sleepers' ln k then the pass's own (load, offset, scale, start modes)."""
+        nonlocal sims
+        kb = np.exp(lnk_beam)
+        acc = simulation.simulate_batch(kb[None, :], x, load_cfg, None, level)[0][0]
+        st0 = simulation.static_state(kb, float(x[0]), lin_l, level)
+
+        def start(K: np.ndarray, Y: np.ndarray | None) -> np.ndarray:
+            return simulation.static_state(K, float(x[0]), lin_l, level if Y is None else (level[0], Y))
+
+        base, J, s_j = sensitivity.jacobian(kb, x, lin_l, st0, level, params, {"k": joint.H_LNK}, start)[:3]
+        # the pass's own: load, offset, scale (finite differences, static starts), the start modes
+        acc_l = simulation.simulate_batch(kb[None, :], x, joint._lin(joint._loaded(cfg, run.load + joint.H_LOAD)),
+                                          None, level)[0][0]
+        acc_f = [simulation.simulate_batch(kb[None, :], xx, lin_l, None, level)[0][0]
+                 for xx in (x + joint.H_OFFSET, x + joint.H_SCALE * (xo - rp.c_ref))]
+        _, G = initial_state.response(
+            lambda S: simulation.simulate_batch(np.repeat(kb[None, :], S.shape[0], axis=0), x, lin_l, S, level)[0],
+            st0, w, modes)
+        sims += s_j + 5
+        Jl = np.column_stack([w * (acc_l - base) / joint.H_LOAD, w * (acc_f[0] - base) / joint.H_OFFSET,
+                              w * (acc_f[1] - base) / joint.H_SCALE, G])
+        return acc, w * (target - acc), np.hstack([J.toarray() * w[:, None], Jl])
+
+    sd_k = rp.inflation * pr.ln_k_std[cols_a]
+    prec = np.concatenate([1.0 / sd_k**2,
+                           [1.0 / (run.load_sd**2 + LOAD_DRIFT**2), 1.0 / (run.offset_sd**2 + FRAME_DRIFT_M**2),
+                            1.0 / run.scale_sd**2], 1.0 / joint.modes_prior(load_cfg) ** 2])
+
+    def solve(e: np.ndarray, Jall: np.ndarray, prec: np.ndarray, dev: np.ndarray) -> tuple:
+        """The step from the linearisation point (``dev`` from the prior's mean) and its
+        covariance. The misfit the step leaves over the noise (the model's error, the map's level
+        error) widens the data's variance first."""
+        JtJ, Jte = Jall.T @ Jall, Jall.T @ e
+        f = 1.0
+        for _ in range(3):
+            step = np.linalg.solve(JtJ / f + np.diag(prec), Jte / f - prec * dev)
+            r1 = e - Jall @ step
+            f_new = max(float(r1 @ r1) / max(n, 1), 1.0)
+            if abs(f_new - f) < 0.05 * f:
+                break
+            f = f_new
+        H = JtJ / f + np.diag(prec)
+        return np.linalg.solve(H, Jte / f - prec * dev), np.linalg.inv(H), f
+
+    acc, e, Jall = linearise(lnk)
+    step, C, f = solve(e, Jall, prec, np.zeros(prec.size))
+    mean = pr.ln_k[cols_a] + step[:n_k]
+    # the sleepers this phase makes final, in the train's chainage, and the zones starting there
+    # tested against the map (at the map's solution: a score test at "nothing changed")
+    c_train = rp.from_map(sc[cols_a])
+    final = (c_train >= c_from - lag) & (c_train < c_to - lag)
+    alerts = rp.test(cols_a, mean, C[:n_k, :n_k], cols_a[final])
+    if alerts:
+        # a zone found changed is released to the prior of a track not yet seen (as the map's
+        # belief releases it) and the phase linearised again where it moved to: its change is the
+        # data's, not the map's pulled a little
+        rel = np.zeros(n_k, bool)
+        for a in alerts:
+            rel |= np.abs(sc[cols_a] - a.chainage_m) < 0.5 * a.length_m
+        lnk2 = lnk.copy()
+        lnk2[np.array(beam_of)[rel]] = mean[rel]
+        prec2 = prec.copy()
+        prec2[:n_k][rel] = 1.0 / joint.LNK_PRIOR**2
+        dev = np.zeros(prec.size)
+        dev[:n_k][rel] = mean[rel] - pr.ln_k[cols_a][rel]
+        acc, e, Jall = linearise(lnk2)
+        step, C, f = solve(e, Jall, prec2, dev)
+        mean = pr.ln_k[cols_a] + dev[:n_k] + step[:n_k]
+        for a in alerts:
+            z = np.abs(sc[cols_a] - a.chainage_m) < 0.5 * a.length_m
+            a.change = math.expm1(float(np.mean(mean[z] - pr.ln_k[cols_a][z])))
+    # the run's own unknowns carried to the next phase
+    run.load, run.load_sd = run.load + float(step[n_k]), math.sqrt(C[n_k, n_k])
+    rp.offset, run.offset_sd = rp.offset + float(step[n_k + 1]), math.sqrt(C[n_k + 1, n_k + 1])
+    rp.scale, run.scale_sd = rp.scale + float(step[n_k + 2]), math.sqrt(C[n_k + 2, n_k + 2])
+    # the published sigma: the posterior's and the model's own error, which one pass does not
+    # average away (it is the map's too: the data that agree with the map agree with its bias)
+    sd = np.sqrt(np.diag(C)[:n_k] + MODEL_LNK_SD**2)
+    fit = acc.copy()
+    fit[data] += (Jall @ step)[data] / w[data]
+    note += (f"map check: load {100 * math.expm1(run.load):+.1f} +- {100 * run.load_sd:.1f} %, frame "
+             f"{rp.offset:+.3f} m, scale {1e3 * rp.scale:+.2f} per mille, misfit {f:.2f} noise variances")
+    return MapCheck(cols_a[final], mean[final], sd[final], c_train[final], alerts, f,
+                    np.arange(j0 + 1, j_end), fit, note, sims)
