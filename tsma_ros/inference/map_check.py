@@ -73,7 +73,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     note = ""
     if rp.offset is None:  # the run's first phase: the frame found by search
         rp.c_ref, rp.scale = float(c[j_a]), 0.0
-        rp.offset = rp._search(c[j0:j_end], meas.acc[j0 + 1 : j_end], meas.valid[j0 + 1 : j_end], j_a - j0, cfg)
+        rp.offset = rp.search(c[j0:j_end], meas.acc[j0 + 1 : j_end], meas.valid[j0 + 1 : j_end], j_a - j0, cfg)
         note = f"frame searched: {rp.offset:+.3f} m; "
     pr = rp.prior
     sc, Ls = pr.sleeper_chainage_m, pr.sleeper_spacing_m

@@ -49,8 +49,6 @@ class PhaseData:
     sigma2: float  # the noise variance
     correct: bool  # the start state is corrected
     kept_samples: int  # the objective's samples over the kept sleepers (the state is carried from the last)
-    map_note: str = ""  # the track map's prior is on: its level's response is out of ``target``
-    level_response: np.ndarray | None = None  # ... that response (T,)
 
 
 @dataclass
@@ -210,15 +208,6 @@ class PhaseStepper:
         x_odo = meas.chainage[j_state : sp.j_obj1] - cfg.track.chainage(sp.s0)
         target = meas.acc[j_state + 1 : sp.j_obj1]
         mask = meas.valid[j_state + 1 : sp.j_obj1].astype(float)
-        map_note, g = "", None
-        if self.map is not None and self.solver == "sleepers" and self.forced_shift is None \
-                and self.map.covers(float(meas.chainage[j_state]), float(meas.chainage[sp.j_obj1 - 1])):
-            # the map's level, ridden on its support, explains the level's response: what is left is
-            # the support's (and the map's error, which the rail level's amplitude reads)
-            g, fr = self.map.response(meas, j_state, sp.j_obj1, cfg)
-            target = target - g
-            map_note = (f"map prior: frame {fr.offset:+.3f} m, scale {1e3 * fr.scale:+.2f} per mille"
-                        + (" (searched)" if fr.note else ""))
         known = np.array([self.known.get(int(s), np.nan) for s in s_model[: ph.known]])
         # On uneven rail a phase starts at rest on each candidate support, not from the state the
         # last fit carried: that state's rail sits on the last fit's sleepers, known there to tens of
@@ -237,8 +226,7 @@ class PhaseStepper:
         # corrected always: its rail sits on those sleepers, and a fit that trusts it reads them again
         # from the start transient (the next phase's first sleeper came out at 4 % sigma, 120 % off).
         correct = ph.state_correction and not (carried and self._fitted_to_noise and not self.level.uneven)
-        return PhaseData(s_model, x_odo, target, mask, known, state, sigma2, correct, sp.j_win1 - j_state - 1,
-                         map_note, g)
+        return PhaseData(s_model, x_odo, target, mask, known, state, sigma2, correct, sp.j_win1 - j_state - 1)
 
     def _fit(self, sp_global: PhaseSpec, meas: Measurements, j_state_global: int, carried: bool,
              res: PhaseResult, budget: PhaseBudget) -> None:
@@ -248,10 +236,7 @@ class PhaseStepper:
         held = self.grid.held(ph.grid_shift_m)
         # on rail the run has found uneven the grid stays where its estimates (or the odometry) put it
         estimate = ph.sleeper_phase and self.forced_shift is None and not self.level.uneven
-        if d.map_note:  # the map's sleepers are the track's
-            estimate = False
-            shift = self.map.grid_shift(cfg.track.chainage(sp.s0 + ph.known))
-        elif self.forced_shift is not None:  # a trial: its grid is given
+        if self.forced_shift is not None:  # a trial: its grid is given
             shift = self.grid.given(sp.s0, self.forced_shift)
         elif estimate:
             raw = self.grid.read(d.x_odo, d.target, d.mask, d.known, d.state, d.s_model, self._sleepers.posterior)
@@ -303,9 +288,7 @@ class PhaseStepper:
             Ls = cfg.track.sleeper_spacing
             res.geometry = self.level.geometry(rough, fit.level.residual, d.mask, d.sigma2, q, nu, fit.sol.k,
                                                ph.known * Ls, (ph.known + ph.kept) * Ls, cfg.track.chainage(sp.s0))
-        if d.map_note:
-            fit.sol.notes.append(f"{d.map_note}, sleepers {1e3 * shift:+.0f} mm from the odometry's grid")
-        elif note := self._grid_note(shift, estimate, raw if estimate else 0.0, refits):
+        if note := self._grid_note(shift, estimate, raw if estimate else 0.0, refits):
             fit.sol.notes.append(note)
         self._publish(sp_global, sp, j_state, meas, d, d.x_odo - shift, fit, res)
 
@@ -313,16 +296,10 @@ class PhaseStepper:
                  lin_k: np.ndarray | None, budget: PhaseBudget) -> Attempt:
         """The phase fitted once on the grid x_local and the rail level (rough, q, nu)."""
         cfg, ph = self.cfg, self.cfg.phases
-        mapped = bool(d.map_note)
-        shift = float(np.mean(d.x_odo - x_local))
         pb = PhaseProblem(cfg, self.lin_cfg, d.s_model, d.known, x_local, d.target, d.mask, d.state, d.sigma2,
                           d.correct, d.kept_samples, budget.deadline,
-                          self.grid.sd() if ph.sleeper_phase and not mapped else 0.0,
-                          white=None if rough is None else rough.whitening(q, nu),
-                          stiffness_prior=(lambda s: self.map.stiffness(s, shift)) if mapped else None,
-                          map_test=(lambda s, m, c, f: self.map.test(s, m, c, f, shift)) if mapped else None,
-                          nuisance=None if d.level_response is None else
-                          np.stack([d.level_response, np.gradient(d.level_response)]))
+                          self.grid.sd() if ph.sleeper_phase else 0.0,
+                          white=None if rough is None else rough.whitening(q, nu))
         sol, state, objective, sims = self._solve(sp, pb)
         level = None
         if rough is not None:  # the amplitude the fitted residual says, carried to the next phase
@@ -366,7 +343,6 @@ class PhaseStepper:
         res.length_m = ph.kept * cfg.track.sleeper_spacing
         res.reason = "; ".join(sol.notes)
         res.vehicle_evidence = sol.evidence
-        res.alerts = list(sol.alerts)
 
     def _solve(self, sp: PhaseSpec, pb: PhaseProblem) -> tuple:
         """The phase's solver on its problem, and the winner's own start-state correction: (the

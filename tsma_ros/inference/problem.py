@@ -8,7 +8,6 @@ can be run, and tested, on a phase problem alone.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,13 +47,6 @@ class PhaseProblem:
     deadline: float | None = None  # time.perf_counter() by which the solver must return
     grid_sd: float = 0.0  # how well the sleeper grid is known (m): its uncertainty enters the sigma
     white: np.ndarray | None = None  # the rail level's whitening (noise units), None on smooth rail
-    # the track map's prior (inference/map_prior.RunPrior on this phase's grid): ln k and sigma of
-    # global sleepers, and the test of the window's posterior against it; None without a map
-    stiffness_prior: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
-    map_test: Callable[[np.ndarray, np.ndarray, np.ndarray, int], list] | None = None
-    # (m, T) directions taken out of the data with the start state's (the map level's response's
-    # own error: its amplitude and its timing), unweighted
-    nuisance: np.ndarray | None = None
 
     def weight(self, scale: float) -> Weight:
         """sqrt(mask) / scale, whitened against the rail's level if it is uneven."""

@@ -43,8 +43,6 @@ LEVEL_PRIOR = 20.0 / 60.0
 # later phases' levels drifted through their slopes (223 % off, +-1 sigma 24 %); with these three,
 # 76 % and 53 % on field-like-7 (+-2 sigma 84 %)
 LEVEL_SHAPES = 3
-# the regulariser's weight with a track map's prior (relative to mean diag(J^T J)): none to speak of
-MAP_LAMBDA = 1e-8
 
 
 def _with_level(Q: np.ndarray | None, pb: PhaseProblem, k: np.ndarray, in_w: np.ndarray, w: Weight) -> np.ndarray:
@@ -94,7 +92,6 @@ class Solution:
     notes: list[str]
     params: np.ndarray
     final: Final | None = None  # the sleepers this phase made final (None: its kept sleepers)
-    alerts: list = field(default_factory=list)  # the map's test of the sleepers made final (map_prior.Alert)
     evidence: calibration.VehicleEvidence | None = None
     score: float = float("nan")  # misfit plus the regulariser, noise energies: comparable at one lam
     lam_relative: float = float("nan")  # the smoothing weight chosen, relative to mean diag(J^T J)
@@ -152,10 +149,6 @@ class SleepersSolver:
         k0 = np.full(pb.s_model.size, math.exp(start)) if fresh else profiles(b.mean[None])[0]
         if pb.correct:  # the start-state correction, one basis for every candidate, at the start level
             Q, sims = pb.start_basis(k0, w, 1.0)
-        if pb.nuisance is not None:
-            cols = w(pb.nuisance).T
-            q, _ = np.linalg.qr(cols if Q is None else np.concatenate([Q, cols], axis=1))
-            Q = q
         uneven = pb.white is not None
         if uneven:
             # On uneven rail one pass does not tell the support's level: what tells it is the level's
@@ -171,8 +164,7 @@ class SleepersSolver:
             R = w(pb.simulate(profiles(U), model) - pb.target[None, :])
             return R if Q is None else initial_state.project_out(R, Q)
 
-        mapped = pb.stiffness_prior is not None
-        if fresh and not uneven and not mapped:
+        if fresh and not uneven:
             sims += self._start_level(pb, b, residuals)
         elif fresh:
             b.mean = np.full(b.mean.size, start)
@@ -181,8 +173,6 @@ class SleepersSolver:
             anchor, anchor_var = math.log(cfg.ce.D_mean), LEVEL_PRIOR**2
         cols = b.index(pb.s_model[max(ph.known - self._behind(cfg), 0):])
         grid = np.logspace(math.log10(sl.lambda_min), math.log10(sl.lambda_max), sl.lambda_count)
-        if mapped:  # the map's sigma is the prior: the neighbours' regulariser would smooth a change away
-            grid = np.array([MAP_LAMBDA])
         out = sleepers.fit(residuals, b.mean.copy(), pb.n_obj, anchor, anchor_var, sl.penalty, sl.huber_delta,
                            sl.discrepancy, grid, sl.max_iterations, sl.step_tol, sl.fd_step,
                            exact=None if pb.lin is cfg else lambda U: residuals(U, cfg),
@@ -203,13 +193,13 @@ class SleepersSolver:
                                                   J_theta[:, GRID] if collect_vehicle else None)
         stddev = np.full(pb.s_model.size, np.nan)
         stddev[in_w] = np.exp(out.u[iw]) * np.sqrt(self.var[iw])
-        final, alerts = self._absorb(pb, out, J_theta, lag)
+        final = self._absorb(pb, out, J_theta, lag)
         notes = [f"lambda {out.lam:.3g}, misfit {out.misfit / pb.n_obj:.2f} noise energies "
                  f"(target {out.target / max(pb.n_obj, 1.0):.2f})"]
         if pb.time_left() < 0:  # the deadline cut the fit short
             notes.append(f"deadline: stopped after {out.iterations} of at most {sl.max_iterations} iterations")
         return Solution(best_k, stddev, out.misfit * pb.sigma2, out.iterations, sims, notes, out.u.copy(),
-                        final, alerts, evidence, out.misfit + out.penalty, out.lam_relative)
+                        final, evidence, out.misfit + out.penalty, out.lam_relative)
 
     @staticmethod
     def _grid_column(pb: PhaseProblem, k: np.ndarray, w: Weight, Q: np.ndarray | None, model) -> np.ndarray:
@@ -238,16 +228,7 @@ class SleepersSolver:
         self.belief.extend(s0 + ph.model_sleepers)
         b = self.belief
         new = np.arange(n_before, b.mean.size)
-        mu = sd = None
-        if pb.stiffness_prior is not None and new.size:
-            mu, sd = pb.stiffness_prior(b.lo + new)
-        if mu is not None and np.all(np.isfinite(mu)):
-            # the track map's support is the prior, sleeper by sleeper (inference/map_prior.py), and
-            # where the window starts its mean (the level the map knows)
-            b.Lam[new, new] += 1.0 / sd**2
-            b.eta[new] += mu / sd**2
-            b.mean[new] = mu
-        elif pb.white is not None:
+        if pb.white is not None:
             # uneven rail: each sleeper enters with the prior on its support (ce.D_mean +-
             # LEVEL_PRIOR in ln k), once. One pass cannot tell it (the linearised bound: 45 % per
             # sleeper at half the low spectrum), and without it the fit wandered to 3-400 MN/m
@@ -327,14 +308,11 @@ class SleepersSolver:
         self.posterior = ({int(s): int(i) for i, s in enumerate(pb.s_model[ph.known:])}, out.u[fitted].copy(),
                           out.cov[np.ix_(fitted, fitted)].copy())
         final_end = int(pb.s_model[ph.known]) + ph.kept - lag * ph.kept
-        alerts = []
-        if pb.map_test is not None:  # before the final sleepers leave: the zones that start in them
-            alerts = pb.map_test(b.lo + np.arange(out.u.size), out.u, out.cov, final_end)
         final = self._final(b.lo, max(final_end - b.lo, 0))
         b.marginalise(final_end)
         drop = len(final)
         self.var, self.sens, self.cov_diag = self.var[drop:], self.sens[drop:], self.cov_diag[drop:]
-        return final, alerts
+        return final
 
     @staticmethod
     def _behind(cfg) -> int:
