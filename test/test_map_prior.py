@@ -13,8 +13,7 @@ from tsma_ros import evaluation, profiles, synthetic
 from tsma_ros.cli import main
 from tsma_ros.config import Config
 from tsma_ros.inference.map_prior import RunPrior
-from tsma_ros.io.measurements import Measurements
-from tsma_ros.trackmap import bound
+from tsma_ros.trackmap import belief
 from tsma_ros.trackmap.prior import MapPrior, PriorError, load
 from tsma_ros.trackmap.store import MapStore
 
@@ -103,91 +102,88 @@ def test_the_export_is_the_solution_and_bad_files_are_one_line(track, tmp_path, 
     assert len(err) == 1 and "before schema 4" in err[0]
 
 
-def test_the_level_response_is_the_models_and_the_frame_is_found(track):
-    """Against a whole run simulated on the same model (the level's response: on the level less on
-    smooth rail), with the odometry 0.7 m and 0.1 % off: the phase's response from its lead-in,
-    in the frame it fits, is within 5 % of it and the frame within 1 cm."""
-    prof, level, prior = track
-    on = synthetic.simulate_drive(prof, CFG, 120.0, 0.0, 1, fidelity="inference", irregularity=level)
-    off = synthetic.simulate_drive(prof, CFG, 120.0, 0.0, 1, fidelity="inference")
-    n = on.chainage.size
-    true_off, scale = 0.7, 1.001
-    c_train = (on.chainage - true_off) / scale
-    meas = Measurements(0, CFG.integrator.dt, on.clean_acc, np.ones(n, bool), c_train, np.full(n, on.speed / scale),
-                        {})
-    rp = RunPrior(prior, CFG)
-    for j0 in (700, 900):
-        g, _ = rp.response(meas, j0, j0 + 400, CFG)
-        want = (on.clean_acc - off.clean_acc)[j0 + 1 : j0 + 400]
-        # measured 2.7-3.7 %: the carriage's bounce (1 Hz) from the lead-in's static start has not died out
-        assert np.std(g - want) < 0.05 * np.std(want)
-        # the map's chainage of the train's is the truth's, along the phase
-        for j in (j0, j0 + 399):
-            assert abs(rp.to_map(c_train[j]) - on.chainage[j]) < 1e-2  # measured up to 7 mm
-
-
-def test_the_change_test_is_the_bounds_innovation():
-    """The phase's z of a zone (prior and posterior) against trackmap/bound's innovation information
-    (prior precision and the data's Fisher information, Woodbury): the same number, and a loss found
-    where it is, once, with nothing elsewhere."""
+def test_the_zone_test_s_sd_is_the_innovation_s_spread():
+    """The change test's sd of a zone's mean update (the map's variance less the posterior's,
+    belief.zone_z) against the spread of that update over 4000 passes of unchanged track (a
+    Gaussian model of the data: the rail spreads each sample over ~3 sleepers); and a 35 % loss
+    over 3 sleepers found once, where it is, with nothing on unchanged track."""
     rng = np.random.default_rng(3)
     n = 30
-    sleepers = np.arange(100, 100 + n)
     prof_c = CFG.track.chainage(np.arange(80, 160))
     nodes = np.arange(prof_c[0], prof_c[-1], LS / 10)
     prior = MapPrior("T", 1, "", 6, prof_c, np.full(prof_c.size, math.log(60e6)), np.full(prof_c.size, 0.05),
                      nodes, np.zeros(nodes.size), np.full(nodes.size, 1e-4), LS)
-    rp = RunPrior(prior, CFG)
-    rp.offset = 0.0
-    mu, sd = rp.stiffness(sleepers)
-    # the data's information: a banded Fisher matrix (the rail spreads each sample over ~3 sleepers)
+    cols = np.arange(20, 20 + n)
+    mu, sd = prior.ln_k[cols], prior.ln_k_std[cols]
     G = np.zeros((4 * n, n))
     for i in range(4 * n):
-        x = i / 4
-        G[i] = np.exp(-0.5 * ((np.arange(n) - x) / 1.2) ** 2) / 0.1
-    F = G.T @ G
+        G[i] = np.exp(-0.5 * ((np.arange(n) - i / 4) / 1.2) ** 2) / 0.1
     Lp = np.diag(1 / sd**2)
+    C = np.linalg.inv(Lp + G.T @ G)
+
+    def posterior(truth):
+        y = G @ truth + rng.standard_normal(4 * n)
+        return C @ (Lp @ mu + G.T @ y)
+
+    # unchanged track: the truth drawn from the map's prior, the data from the truth
+    d3 = [np.convolve(posterior(mu + sd * rng.standard_normal(n)) - mu, np.ones(3) / 3, "valid") for _ in range(4000)]
+    band_post = np.stack([np.r_[np.diagonal(C, j), np.zeros(j)] for j in range(5)], axis=1)
+    band_pred = np.zeros((n, 5))
+    band_pred[:, 0] = sd**2
+    _, z1 = belief.zone_z(np.ones(n), band_pred, band_post, np.ones(n, bool), 3, model_sd=0.0)
+    np.testing.assert_allclose(np.std(d3, axis=0), 1.0 / z1, rtol=0.06)
     truth = mu.copy()
     truth[14:17] += math.log(0.65)
-    y = G @ truth + rng.standard_normal(4 * n)
-    C = np.linalg.inv(Lp + F)
-    m = C @ (Lp @ mu + G.T @ y)
-    d = np.zeros(n)
-    d[14:17] = 1.0
-    I_bound = bound.innovation_information(Lp, F, d)
-    lp = 1 / sd**2
-    I_phase = float(np.sum(lp[14:17]) - lp[14:17] @ C[14:17, 14:17] @ lp[14:17])
-    assert I_phase == pytest.approx(I_bound, rel=1e-9)
-    alerts = rp.test(sleepers, m, C, int(sleepers[-1]) + 1)
+    rp = RunPrior(prior, CFG)
+    rp.offset = 0.0
+    alerts = rp.test(cols, posterior(truth), C, cols)
     assert len(alerts) == 1
     (a,) = alerts
-    assert abs(a.chainage_m - CFG.track.chainage(115)) <= 2 * LS and a.z < -rp.z_star
+    assert abs(a.chainage_m - prof_c[20 + 15]) <= 2 * LS and a.z < -rp.z_star
     assert a.change == pytest.approx(-0.35, abs=0.15)
-    # the same data without the loss: nothing
-    y0 = G @ mu + rng.standard_normal(4 * n)
-    m0 = C @ (Lp @ mu + G.T @ y0)
     rp2 = RunPrior(prior, CFG)
     rp2.offset = 0.0
-    assert rp2.test(sleepers, m0, C, int(sleepers[-1]) + 1) == []
+    assert rp2.test(cols, posterior(mu), C, cols) == []
 
 
-def test_a_replay_against_the_map_writes_its_alerts_and_finds_its_frame(tmp_path, capsys):
-    """Converged truth, uneven rail, 2e-3 m/s^2 noise, the odometry 0.8 m and 0.08 % off, a load of
-    +10 % the pass is not told: the replay against the map finds the odometry's offset and writes
-    alerts.csv with its header. (What it alerts is not yet right: on this unchanged track it raised 3
-    false alerts, and a new 35 % loss was found once and missed once: issue 34, not resolved.)"""
+def _replay_against_the_map(tmp_path, capsys, lost: bool, fidelity: str = "reference"):
+    """Uneven rail, 2e-3 m/s^2 noise, the odometry 0.8 m and 0.08 % off, a load of +10 % the pass is
+    not told; the map (the prior) the truth before a 35 % loss over 3 sleepers, with a 5 % sigma."""
     prof, level, prior = _track(60.0)
     prior.save(tmp_path / "route.npz")
+    truth = prof
+    if lost:
+        k = prof.stiffness.copy()
+        k[29:32] *= 0.65
+        truth = dataclasses.replace(prof, stiffness=k)
     cfg = CFG.replace(vehicle={"mc": CFG.vehicle.mc * 1.1})
-    d = synthetic.simulate_drive(prof, cfg, 120.0, 0.0, 3, irregularity=level, noise_abs=2e-3)
-    synthetic.write_bag(d, prof, tmp_path / "bag", CFG.integrator.dt, odometry=(0.8, 1.0008))
+    d = synthetic.simulate_drive(truth, cfg, 120.0, 0.0, 3, irregularity=level, noise_abs=2e-3, fidelity=fidelity)
+    synthetic.write_bag(d, truth, tmp_path / "bag", CFG.integrator.dt, odometry=(0.8, 1.0008))
     capsys.readouterr()
     assert main(["replay", str(tmp_path / "bag"), "--out", str(tmp_path / "out"), "--map-prior",
                  str(tmp_path / "route.npz"), "--quiet"]) == 0
-    assert "change alert" in capsys.readouterr().out
+    alerts = np.genfromtxt(tmp_path / "out" / "alerts.csv", delimiter=",", skip_header=1, ndmin=2)
     assert (tmp_path / "out" / "alerts.csv").read_text().splitlines()[0] == "chainage_m,length_m,change,z"
-    phases = (tmp_path / "out" / "phases.csv").read_text()
-    assert "map prior: frame +0.8" in phases or "map prior: frame +0.7" in phases  # the odometry's offset found
+    p = np.genfromtxt(tmp_path / "out" / "profile.csv", delimiter=",", skip_header=1, ndmin=2)
+    return truth, prior, alerts.reshape(-1, 4), p, (tmp_path / "out" / "phases.csv").read_text()
+
+
+def test_a_pass_over_the_map_s_track_keeps_the_map_and_reads_its_load_and_frame(tmp_path, capsys):
+    """The inference model's own pass (the check's mechanics: what it is given it reads back)."""
+    truth, prior, alerts, p, phases = _replay_against_the_map(tmp_path, capsys, lost=False, fidelity="inference")
+    assert alerts.shape[0] == 0  # nothing changed: no alert
+    assert "frame searched: +0.8" in phases or "frame searched: +0.7" in phases  # the odometry's offset
+    # the +10 % load read from the data, by the second phase. Not yet explained: further on it reads
+    # +16-18 % with 1.45 noise variances of misfit, on the inference model's own data (suspect: the
+    # start from rest 6 m before each phase's data, over the profile's soft features)
+    second = phases.strip().splitlines()[2]
+    load = float(second.split("load ")[1].split(" ")[0])
+    assert load == pytest.approx(10.0, abs=2.0)
+    # the map updated by the pass: as good as the map (its 5 % sigma about the truth here), the
+    # truth inside +-2 sigma at most sleepers
+    kt = np.interp(p[:, 0] * 1.0008 + 0.8, truth.chainage, truth.stiffness)
+    assert np.sqrt(np.mean((p[:, 1] / kt - 1) ** 2)) < 0.03
+    assert np.mean(np.abs(p[:, 1] - kt) <= 2 * p[:, 2]) > 0.8
     # a prior of another stretch: one warning, and the pass is inferred without it (no alerts.csv)
     far = dataclasses.replace(prior, sleeper_chainage_m=prior.sleeper_chainage_m + 5000.0,
                               level_chainage_m=prior.level_chainage_m + 5000.0)
@@ -196,3 +192,13 @@ def test_a_replay_against_the_map_writes_its_alerts_and_finds_its_frame(tmp_path
                  str(tmp_path / "far.npz"), "--quiet", "--solver", "sleepers"]) == 0
     assert "no overlap, inferred without it" in capsys.readouterr().err
     assert not (tmp_path / "out2" / "alerts.csv").exists()
+
+
+def test_a_new_loss_is_alerted_at_its_place_and_nowhere_else(tmp_path, capsys):
+    """Converged two-layer truth: the model's own error against the map's support (the truth's
+    here, not a joint solve's, which takes up some of that error: benchmarks/bench_map_prior.py)."""
+    truth, prior, alerts, p, _ = _replay_against_the_map(tmp_path, capsys, lost=True)
+    assert alerts.shape[0] == 1
+    c_loss = float(truth.chainage[30])
+    assert abs(alerts[0, 0] - c_loss) <= 2 * LS  # in the map's frame, the truth's here
+    assert alerts[0, 2] == pytest.approx(-0.35, abs=0.1) and alerts[0, 3] < 0

@@ -40,6 +40,10 @@ from .map_prior import FRAME_DRIFT_M, LOAD_DRIFT, Alert, RunPrior
 LEAD_M = joint.LEAD_M  # simulated from rest this far before the phase's first datum
 LAG_M = 2.0  # a sleeper is checked once the wheels (the rearmost) are this far past it
 DATA_BEFORE_M = 3.0  # and its data run from this far before it
+# a phase the map leaves more misfit than this (noise variances) is not tested for change: the map's
+# updated belief does the same with a pass (trackmap/solve.py); a pass over the map's own track
+# leaves 1.0-1.8 (benchmarks/bench_map_prior.py)
+MISFIT_LIMIT = 4.0
 
 
 @dataclass
@@ -172,7 +176,11 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     # tested against the map (at the map's solution: a score test at "nothing changed")
     c_train = rp.from_map(sc[cols_a])
     final = (c_train >= c_from - lag) & (c_train < c_to - lag)
-    alerts = rp.test(cols_a, mean, C[:n_k, :n_k], cols_a[final])
+    trusted = f <= MISFIT_LIMIT
+    alerts = rp.test(cols_a, mean, C[:n_k, :n_k], cols_a[final]) if trusted else []
+    if not trusted:
+        note += (f"the map does not explain this phase ({f:.0f} noise variances of misfit: another track, "
+                 "or a frame not found): no change tested; ")
     if alerts:
         # a zone found changed is released to the prior of a track not yet seen (as the map's
         # belief releases it) and the phase linearised again where it moved to: its change is the

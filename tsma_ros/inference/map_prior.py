@@ -77,6 +77,7 @@ class RunPrior:
     c_ref: float = 0.0  # the train's chainage the scale is about: map = c + offset + scale (c - c_ref)
     alerts: list[Alert] = field(default_factory=list)
     own: RunState = field(default_factory=RunState)
+    _alerted: list[tuple[int, int]] = field(default_factory=list)  # map sleepers [lo, hi) alerted
 
     def __post_init__(self) -> None:
         tr = self.cfg.track
@@ -134,10 +135,12 @@ class RunPrior:
 
     # -- the test against the map ---------------------------------------------------------------
     def test(self, cols: np.ndarray, mean: np.ndarray, cov: np.ndarray, final: np.ndarray) -> list[Alert]:
-        """The zones that start at the map sleepers ``final`` tested against the map, from this
-        pass's posterior (mean, covariance) of ln k at the map sleepers ``cols`` (consecutive), by
-        the map's own rule (trackmap/belief.zone_z): a zone's mean update over its sd when nothing
-        changed, the model's error in it included, beyond z* and by at least ALERT_CHANGE."""
+        """The zones that end at the map sleepers ``final`` (a zone is tested once, when its data
+        are all in) tested against the map, from this pass's posterior (mean, covariance) of ln k
+        at the map sleepers ``cols`` (consecutive), by the map's own rule (trackmap/belief.zone_z):
+        a zone's mean update over its sd when nothing changed, the model's error in it included,
+        beyond z* and by at least ALERT_CHANGE. None within SEPARATION sleepers of an alert this
+        run has given (a change is alerted once)."""
         tr = self.cfg.track
         d = mean - self.prior.ln_k[cols]
         n = cols.size
@@ -147,23 +150,23 @@ class RunPrior:
             band_post[: n - j, j] = np.diagonal(cov, j)
         band_pred = np.zeros((n, width))
         band_pred[:, 0] = (self.inflation * self.prior.ln_k_std[cols]) ** 2  # the prior file's marginals
-        start = np.isin(cols, final)
+        ends = np.isin(cols, final)
         cands = []
         for wdt in WIDTHS:
             if n < wdt:
                 continue
             dm, z = zone_z(d, band_pred, band_post, np.ones(n, bool), wdt)
-            for i in np.flatnonzero(start[: z.size] & (np.abs(z) >= self.z_star)
+            for i in np.flatnonzero(ends[wdt - 1 :] & (np.abs(z) >= self.z_star)
                                     & (np.abs(np.expm1(dm)) >= ALERT_CHANGE)):
                 cands.append((abs(float(z[i])), int(i), wdt, float(dm[i]), float(z[i])))
         # the zone of largest |z| first; none within SEPARATION sleepers of one taken: the rail
         # spreads a wheel's load over about +-3 sleepers, and a loss pulls its neighbours' estimates
         found: list[Alert] = []
-        taken = np.zeros(n, bool)
         for _, i, wdt, dm, z in sorted(cands, reverse=True):
-            if taken[i : i + wdt].any():
+            lo, hi = int(cols[i]), int(cols[i]) + wdt
+            if any(lo < b + SEPARATION and hi > a - SEPARATION for a, b in self._alerted):
                 continue
-            taken[max(i - SEPARATION, 0) : i + wdt + SEPARATION] = True
+            self._alerted.append((lo, hi))
             centre = float(np.mean(self.prior.sleeper_chainage_m[cols[i : i + wdt]]))
             found.append(Alert(centre, wdt * tr.sleeper_spacing, math.expm1(dm), z))
         self.alerts.extend(found)
