@@ -44,6 +44,8 @@ DATA_BEFORE_M = 3.0  # and its data run from this far before it
 # updated belief does the same with a pass (trackmap/solve.py); a pass over the map's own track
 # leaves 1.0-1.8 (benchmarks/bench_map_prior.py)
 MISFIT_LIMIT = 4.0
+RELINEARISE = 2  # more linearisations of a phase, at most, while the map leaves over
+RELINEARISE_MISFIT = 2.0  # ... this misfit (noise variances)
 
 
 @dataclass
@@ -99,10 +101,8 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     on = (lc >= origin - 1.0) & (lc <= origin + ib.size * Ls + 1.0)
     level = (lc[on] - origin, pr.level_m[on])
     x = xm - origin
-
-    load_cfg = joint._loaded(cfg, run.load)
-    lin_l = joint._lin(load_cfg)
-    modes = joint.modes_of(load_cfg)
+    lin_l = joint._lin(joint._loaded(cfg, run.load))
+    modes = joint.modes_of(lin_l)
     target = meas.acc[j0 + 1 : j_end]
     ok = meas.valid[j0 + 1 : j_end].astype(bool)
     data = ok.copy()
@@ -123,11 +123,15 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     n = int(np.count_nonzero(data))
     sims = 0
 
-    def linearise(lnk_beam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(acc, e, J): the residual on the inference model, the Jacobian on its linearisation
-        model, in the sleepers' ln k then the pass's own (load, offset, scale, start modes)."""
+    def linearise(lnk_beam: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(acc, e, J) at the beam's ln k and the pass's own ``at`` (load, offset, scale): the
+        residual on the inference model, the Jacobian on its linearisation model, in the sleepers'
+        ln k then the pass's own (load, offset, scale, start modes)."""
         nonlocal sims
         kb = np.exp(lnk_beam)
+        load_cfg = joint._loaded(cfg, float(at[0]))
+        lin_l = joint._lin(load_cfg)
+        x = xo + float(at[1]) + float(at[2]) * (xo - rp.c_ref) - origin
         acc = simulation.simulate_batch(kb[None, :], x, load_cfg, None, level)[0][0]
         st0 = simulation.static_state(kb, float(x[0]), lin_l, level)
 
@@ -136,7 +140,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
 
         base, J, s_j = sensitivity.jacobian(kb, x, lin_l, st0, level, params, {"k": joint.H_LNK}, start)[:3]
         # the pass's own: load, offset, scale (finite differences, static starts), the start modes
-        acc_l = simulation.simulate_batch(kb[None, :], x, joint._lin(joint._loaded(cfg, run.load + joint.H_LOAD)),
+        acc_l = simulation.simulate_batch(kb[None, :], x, joint._lin(joint._loaded(cfg, float(at[0]) + joint.H_LOAD)),
                                           None, level)[0][0]
         acc_f = [simulation.simulate_batch(kb[None, :], xx, lin_l, None, level)[0][0]
                  for xx in (x + joint.H_OFFSET, x + joint.H_SCALE * (xo - rp.c_ref))]
@@ -151,7 +155,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     sd_k = rp.inflation * pr.ln_k_std[cols_a]
     prec = np.concatenate([1.0 / sd_k**2,
                            [1.0 / (run.load_sd**2 + LOAD_DRIFT**2), 1.0 / (run.offset_sd**2 + FRAME_DRIFT_M**2),
-                            1.0 / run.scale_sd**2], 1.0 / joint.modes_prior(load_cfg) ** 2])
+                            1.0 / run.scale_sd**2], 1.0 / joint.modes_prior(lin_l) ** 2])
 
     def solve(e: np.ndarray, Jall: np.ndarray, prec: np.ndarray, dev: np.ndarray) -> tuple:
         """The step from the linearisation point (``dev`` from the prior's mean) and its
@@ -169,18 +173,26 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         H = JtJ / f + np.diag(prec)
         return np.linalg.solve(H, Jte / f - prec * dev), np.linalg.inv(H), f
 
-    acc, e, Jall = linearise(lnk)
-    step, C, f = solve(e, Jall, prec, np.zeros(prec.size))
+    # the pass's own unknowns where the run left them (their prior), and where this phase is
+    # linearised: again at the step where the map leaves much misfit (a run's first phase, whose
+    # searched frame is a centimetre or more off: 594 noise variances at 12 cm)
+    own0 = np.array([run.load, rp.offset, rp.scale])
+    at, dev = own0.copy(), np.zeros(prec.size)
+    acc, e, Jall = linearise(lnk, at)
+    step, C, f = solve(e, Jall, prec, dev)
+    for _ in range(RELINEARISE):
+        if f <= RELINEARISE_MISFIT:
+            break
+        at = at + step[n_k : n_k + 3]
+        dev[n_k : n_k + 3] = at - own0
+        acc, e, Jall = linearise(lnk, at)
+        step, C, f = solve(e, Jall, prec, dev)
     mean = pr.ln_k[cols_a] + step[:n_k]
     # the sleepers this phase makes final, in the train's chainage, and the zones starting there
     # tested against the map (at the map's solution: a score test at "nothing changed")
     c_train = rp.from_map(sc[cols_a])
     final = (c_train >= c_from - lag) & (c_train < c_to - lag)
-    trusted = f <= MISFIT_LIMIT
-    alerts = rp.test(cols_a, mean, C[:n_k, :n_k], cols_a[final]) if trusted else []
-    if not trusted:
-        note += (f"the map does not explain this phase ({f:.0f} noise variances of misfit: another track, "
-                 "or a frame not found): no change tested; ")
+    alerts = rp.test(cols_a, mean, C[:n_k, :n_k], cols_a[final])
     if alerts:
         # a zone found changed is released to the prior of a track not yet seen (as the map's
         # belief releases it) and the phase linearised again where it moved to: its change is the
@@ -192,18 +204,23 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         lnk2[np.array(beam_of)[rel]] = mean[rel]
         prec2 = prec.copy()
         prec2[:n_k][rel] = 1.0 / joint.LNK_PRIOR**2
-        dev = np.zeros(prec.size)
         dev[:n_k][rel] = mean[rel] - pr.ln_k[cols_a][rel]
-        acc, e, Jall = linearise(lnk2)
+        acc, e, Jall = linearise(lnk2, at)
         step, C, f = solve(e, Jall, prec2, dev)
         mean = pr.ln_k[cols_a] + dev[:n_k] + step[:n_k]
         for a in alerts:
             z = np.abs(sc[cols_a] - a.chainage_m) < 0.5 * a.length_m
             a.change = math.expm1(float(np.mean(mean[z] - pr.ln_k[cols_a][z])))
+    if f > MISFIT_LIMIT:  # what the map cannot explain, even with the changes released, is not tested
+        rp.forget(alerts)
+        alerts = []
+        note += (f"the map does not explain this phase ({f:.0f} noise variances of misfit: another track, "
+                 "or a frame not found): no change tested; ")
     # the run's own unknowns carried to the next phase
-    run.load, run.load_sd = run.load + float(step[n_k]), math.sqrt(C[n_k, n_k])
-    rp.offset, run.offset_sd = rp.offset + float(step[n_k + 1]), math.sqrt(C[n_k + 1, n_k + 1])
-    rp.scale, run.scale_sd = rp.scale + float(step[n_k + 2]), math.sqrt(C[n_k + 2, n_k + 2])
+    own = at + step[n_k : n_k + 3]
+    run.load, run.load_sd = float(own[0]), math.sqrt(C[n_k, n_k])
+    rp.offset, run.offset_sd = float(own[1]), math.sqrt(C[n_k + 1, n_k + 1])
+    rp.scale, run.scale_sd = float(own[2]), math.sqrt(C[n_k + 2, n_k + 2])
     # the published sigma: the posterior's and the model's own error, which one pass does not
     # average away (it is the map's too: the data that agree with the map agree with its bias)
     sd = np.sqrt(np.diag(C)[:n_k] + MODEL_LNK_SD**2)

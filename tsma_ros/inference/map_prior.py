@@ -133,6 +133,12 @@ class RunPrior:
                 best, best_o = cost, float(o)
         return best_o
 
+    def forget(self, alerts: list[Alert]) -> None:
+        """Alerts the check took back (the map did not explain the phase): as if never given."""
+        for a in alerts:
+            i = self.alerts.index(a)
+            del self.alerts[i], self._alerted[i]
+
     # -- the test against the map ---------------------------------------------------------------
     def test(self, cols: np.ndarray, mean: np.ndarray, cov: np.ndarray, final: np.ndarray) -> list[Alert]:
         """The zones that end at the map sleepers ``final`` (a zone is tested once, when its data
