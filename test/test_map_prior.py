@@ -159,6 +159,7 @@ def _replay_against_the_map(tmp_path, capsys, lost: bool, fidelity: str = "refer
     cfg = CFG.replace(vehicle={"mc": CFG.vehicle.mc * 1.1})
     d = synthetic.simulate_drive(truth, cfg, 120.0, 0.0, 3, irregularity=level, noise_abs=2e-3, fidelity=fidelity)
     synthetic.write_bag(d, truth, tmp_path / "bag", CFG.integrator.dt, odometry=(0.8, 1.0008))
+    _replay_against_the_map.drive = d
     capsys.readouterr()
     assert main(["replay", str(tmp_path / "bag"), "--out", str(tmp_path / "out"), "--map-prior",
                  str(tmp_path / "route.npz"), "--quiet"]) == 0
@@ -202,3 +203,35 @@ def test_a_new_loss_is_alerted_at_its_place_and_nowhere_else(tmp_path, capsys):
     c_loss = float(truth.chainage[30])
     assert abs(alerts[0, 0] - c_loss) <= 2 * LS  # in the map's frame, the truth's here
     assert alerts[0, 2] == pytest.approx(-0.35, abs=0.1) and alerts[0, 3] < 0
+
+
+def test_live_with_the_map_prior_is_the_replay(tmp_path, capsys):
+    """The node's core fed as the node is, a few samples at a time (its buffer trimmed as phases are
+    taken), gives the replay's sleepers and alerts: the check reads the data behind its sleepers,
+    which a live buffer must keep (map_check.history_m)."""
+    from tsma_ros.config import GRAVITY
+    from tsma_ros.live import LiveInference, LiveInput
+    from tsma_ros.trackmap.prior import load
+
+    truth, prior, alerts, p, _ = _replay_against_the_map(tmp_path, capsys, lost=True)
+    d = _replay_against_the_map.drive
+    got = []
+    live = LiveInference(CFG, None, solver="sleepers", on_result=lambda r, m: got.append(r), degrade_at=0,
+                         backlog=100, map_prior=load(tmp_path / "route.npz"))
+    inp = LiveInput(new_run_after_s=CFG.phases.new_run_after_s)
+    reported = (d.chainage - 0.8) / 1.0008
+    speed = np.broadcast_to(np.asarray(d.speed, dtype=float), d.chainage.shape) / 1.0008
+    for i in range(d.chainage.size):
+        t = synthetic.T0_NS + i * 1_000_000
+        inp.add_imu(t, GRAVITY - float(d.measured_acc[i]))
+        if i % 20 == 0:
+            inp.add_odom(t, float(reported[i]), float(speed[i]))
+        if i % 100 == 99:
+            live.poll(inp)
+    live.poll(inp)
+    assert live.wait_idle(120)
+    live.stop()
+    rows = np.array([a.row() for r in got for a in r.alerts])
+    np.testing.assert_allclose(rows, alerts, atol=5e-3)  # alerts.csv keeps 2-4 decimals
+    k = np.concatenate([r.stiffness for r in got])
+    np.testing.assert_allclose(k, p[:, 1], rtol=1e-6)

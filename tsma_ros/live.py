@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import Config
+from .inference import map_check
 from .inference.phases import PhaseResult, PhaseSpec
 from .io import messages
 from .io.bag_reader import BagError
@@ -280,8 +281,13 @@ class LiveInference:
             self._enqueue(run, sp, meas)
             queued += 1
             self._next_end_m = self._end_of(sp)
-            # keep what the next phase needs: from its state sample on
+            # keep what the next phase needs: from its state sample on, and with a track map's
+            # prior the data its check reads behind its sleepers (inference/map_check.py)
             keep_j = sp.j_win1 - 2
+            if self.pipeline.map_prior is not None:
+                c = meas.chainage
+                back = float(c[sp.j_win1 - 1 - meas.j_base]) - map_check.history_m(self.cfg)
+                keep_j = min(keep_j, meas.j_base + int(np.searchsorted(c, back)))
             inp.trim_before(self._t0_ns + keep_j * int(round(self.cfg.integrator.dt * 1e9)), run)
         return queued
 

@@ -48,6 +48,11 @@ RELINEARISE = 2  # more linearisations of a phase, at most, while the map leaves
 RELINEARISE_MISFIT = 2.0  # ... this misfit (noise variances)
 
 
+def history_m(cfg: Config) -> float:
+    """How far behind a phase's kept sleepers its check reads the data (a live buffer keeps this)."""
+    return LAG_M + sensitivity.behind_of(cfg) + DATA_BEFORE_M + LEAD_M + 1.0
+
+
 @dataclass
 class MapCheck:
     """A phase's check: the map sleepers it makes final (map indices, their posterior ln k and
