@@ -183,21 +183,33 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     # searched frame is a centimetre or more off: 594 noise variances at 12 cm)
     own0 = np.array([run.load, rp.offset, rp.scale])
     at, dev = own0.copy(), np.zeros(prec.size)
+    # a zone this run found changed stays released where it was read (its later phases would
+    # otherwise see the change again as misfit the map's prior will not let go of)
+    held = np.array([rp.released.get(int(i), np.nan) for i in cols_a])
+    kept = np.isfinite(held)
+    if kept.any():
+        lnk = lnk.copy()
+        lnk[np.array(beam_of)[kept]] = held[kept]
+        prec[:n_k][kept] = 1.0 / joint.LNK_PRIOR**2
+        dev[:n_k][kept] = held[kept] - pr.ln_k[cols_a][kept]
     acc, e, Jall = linearise(lnk, at)
     step, C, f = solve(e, Jall, prec, dev)
-    for _ in range(RELINEARISE):
+    # the sleepers this phase makes final, in the train's chainage, and the zones ending there
+    # tested against the map (at the map's solution: a score test at "nothing changed")
+    c_train = rp.from_map(sc[cols_a])
+    final = (c_train >= c_from - lag) & (c_train < c_to - lag)
+    alerts = rp.test(cols_a, pr.ln_k[cols_a] + dev[:n_k] + step[:n_k], C[:n_k, :n_k], cols_a[final])
+    for _ in range(0 if alerts else RELINEARISE):
         if f <= RELINEARISE_MISFIT:
             break
         at = at + step[n_k : n_k + 3]
         dev[n_k : n_k + 3] = at - own0
         acc, e, Jall = linearise(lnk, at)
         step, C, f = solve(e, Jall, prec, dev)
-    mean = pr.ln_k[cols_a] + step[:n_k]
-    # the sleepers this phase makes final, in the train's chainage, and the zones starting there
-    # tested against the map (at the map's solution: a score test at "nothing changed")
-    c_train = rp.from_map(sc[cols_a])
-    final = (c_train >= c_from - lag) & (c_train < c_to - lag)
-    alerts = rp.test(cols_a, mean, C[:n_k, :n_k], cols_a[final])
+        alerts = rp.test(cols_a, pr.ln_k[cols_a] + dev[:n_k] + step[:n_k], C[:n_k, :n_k], cols_a[final])
+        if alerts:
+            break
+    mean = pr.ln_k[cols_a] + dev[:n_k] + step[:n_k]
     if alerts:
         # a zone found changed is released to the prior of a track not yet seen (as the map's
         # belief releases it) and the phase linearised again where it moved to: its change is the
@@ -216,6 +228,9 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         for a in alerts:
             z = np.abs(sc[cols_a] - a.chainage_m) < 0.5 * a.length_m
             a.change = math.expm1(float(np.mean(mean[z] - pr.ln_k[cols_a][z])))
+        kept |= rel
+    for i in np.flatnonzero(kept):
+        rp.released[int(cols_a[i])] = float(mean[i])
     if f > MISFIT_LIMIT:  # what the map cannot explain, even with the changes released, is not tested
         rp.forget(alerts)
         alerts = []

@@ -78,6 +78,7 @@ class RunPrior:
     alerts: list[Alert] = field(default_factory=list)
     own: RunState = field(default_factory=RunState)
     _alerted: list[tuple[int, int]] = field(default_factory=list)  # map sleepers [lo, hi) alerted
+    released: dict[int, float] = field(default_factory=dict)  # map sleeper -> ln k, of the zones found changed
 
     def __post_init__(self) -> None:
         tr = self.cfg.track
