@@ -19,6 +19,7 @@ Run: .venv/bin/python benchmarks/bench_map_prior.py [--work DIR] [--live]
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import shutil
 import signal
@@ -138,6 +139,8 @@ def live(case, route: Path, map_rel: float) -> None:
     from tsma_ros.trackmap.store import MapStore
 
     domain = 120 + os.getpid() % 60
+    cfg = make_config()
+    phase_m = cfg.phases.kept * cfg.track.sleeper_spacing
     spool = case.work / "spool"
     shutil.rmtree(spool, ignore_errors=True)
     for i, bag in enumerate(case.first):
@@ -158,11 +161,13 @@ def live(case, route: Path, map_rel: float) -> None:
           f"by {100 * float(np.max(d)):.4f} % at most, {100 * float(np.sqrt(np.mean(d**2))):.4f} % RMS", flush=True)
     for j, bag in enumerate(case.later):
         out = case.work / f"live-{j}"
-        wall = run_node(bag, out, {"map_prior": str(route)}, domain)
-        rows = (out / "phases.csv").read_text().splitlines()[1:]
-        late = [r for r in rows if ",inferred," not in r]
-        print(f"pass {j} live: {scored(out, case, j, map_rel)}; {len(rows)} phases, {len(late)} not inferred; "
-              f"{wall:.1f} s from the play's start", flush=True)
+        run_node(bag, out, {"map_prior": str(route)}, domain)
+        with open(out / "phases.csv") as f:
+            rows = list(csv.DictReader(f))
+        late = [r for r in rows if r["status"] != "inferred"]
+        slow = max(float(r["wall_s"]) for r in rows)
+        print(f"pass {j} live: {scored(out, case, j, map_rel)}; {len(rows)} phases, {len(late)} not inferred, "
+              f"the slowest {slow:.3f} s (a phase every {phase_m / (LATER[j][1] / 3.6):.3f} s)", flush=True)
 
 if __name__ == "__main__":
     main()
