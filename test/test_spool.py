@@ -96,25 +96,47 @@ def test_the_ingest_path_is_the_batch_path(passes, tmp_path):
     assert (res.ingested, res.already, total) == (0, 1, 1)
 
 
-def test_a_damaged_spool_is_said_and_the_rest_goes_in(passes, tmp_path, capsys):
+def _with_head(src, dst, **change) -> None:
+    """A copy of segment src at dst with its head's fields changed."""
+    import io
+    import json
+
+    with np.load(src) as z:
+        arrays = {k: z[k] for k in z.files}
+    head = json.loads(bytes(arrays["head"]).decode())
+    head.update(change)
+    arrays["head"] = np.frombuffer(json.dumps(head).encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    dst.write_bytes(buf.getvalue())
+
+
+def test_a_damaged_spool_is_skipped_with_its_reasons_and_the_rest_goes_in(passes, tmp_path, capsys):
+    """A segment cut short, a copy of one in a second folder, and one written under another
+    vehicle's config: each skipped with its reason and counted; the pass goes in without them,
+    its samples split where they were, and says so."""
     d, _, _ = passes
     files = sorted((d / "spool").glob("*.npz"))
     assert len(files) >= 3
-    bad = tmp_path / "bad"
+    bad, copy = tmp_path / "bad", tmp_path / "copy"
     bad.mkdir()
-    # a segment cut short (a disk that failed mid-write; a SIGKILL leaves only the temporary file)
+    copy.mkdir()
     for f in files:
         (bad / f.name).write_bytes(f.read_bytes())
+    # a segment cut short (a disk that failed mid-write; a SIGKILL leaves only the temporary file)
     (bad / files[1].name).write_bytes(files[1].read_bytes()[:100])
     (bad / ".x.00000.npz.tmp").write_bytes(b"half")  # a write the kill interrupted: not a segment
+    (copy / files[0].name).write_bytes(files[0].read_bytes())  # the same segment copied twice
+    head, _ = read_segment(files[2])
+    other = dict(head["config"], vehicle={**head["config"].get("vehicle", {}), "mc": 20000.0})
+    _with_head(files[2], copy / files[2].name, config=other)
     db = tmp_path / "map.sqlite"
-    code = main(["map", "ingest", str(bad), "--map", str(db), "--track-id", "T"])
-    err = capsys.readouterr().err
-    assert code == 2 and "not a pass spool segment" in err and "Traceback" not in err
-    # without it: the pass goes in with its samples split where the segment is missing, and says so
-    (bad / files[1].name).unlink()
-    assert main(["map", "ingest", str(bad), "--map", str(db), "--track-id", "T"]) == 0
-    assert "segment(s) 1 missing" in capsys.readouterr().err
+    code = main(["map", "ingest", str(bad), str(copy), "--map", str(db), "--track-id", "T"])
+    out, err = capsys.readouterr()
+    assert code == 0 and "Traceback" not in err
+    assert "1 ingested" in out and "3 segments skipped" in out
+    assert "not a pass spool segment" in err and "a copy of segment 0" in err
+    assert "written under another config" in err and "segment(s) 1 missing" in err
     got, _, _ = _stored(db)
     assert len(got.runs) == 2
     assert main(["map", "ingest", str(tmp_path / "nowhere"), "--map", str(db), "--track-id", "T"]) == 2

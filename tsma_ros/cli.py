@@ -123,6 +123,8 @@ def cmd_map_ingest(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     for note in res.notes:
         print(f"tsma map ingest: warning: {note}", file=sys.stderr)
+    for name, why in res.skipped:  # left out with its reason; the rest of its pass went in
+        print(f"tsma map ingest: {name}: skipped: {why}", file=sys.stderr)
     for name, why in res.failed:  # a pass that cannot be read is bad input; the others are in
         print(f"tsma map ingest: {name}: failed: {why}", file=sys.stderr)
     print(res.line(total, "map ingest", "spooled passes"))

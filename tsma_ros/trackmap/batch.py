@@ -30,10 +30,13 @@ class BatchResult:
     not_fused: int = 0
     failed: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)  # warnings about passes that went in
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, reason): a spool's segments left out
 
     def line(self, total: int, what: str = "batch", items: str = "bags") -> str:
         return (f"{what}: {total} {items}: {self.ingested} ingested ({self.not_fused} not fused), {self.already} "
-                f"already in the map, {len(self.failed)} failed")
+                f"already in the map, {len(self.failed)} failed"
+                + (f", {len(self.skipped)} segment{'s' if len(self.skipped) != 1 else ''} skipped"
+                   if self.skipped else ""))
 
 
 def bags_in(paths: list[str]) -> list[Path]:

@@ -58,9 +58,36 @@ class SpooledPass:
         return float(np.mean(v)) if v.size else float("nan")
 
 
-def assemble(name: str, files: list[Path]) -> SpooledPass:
-    """One pass's segments as the arrays a replay has."""
-    segs = sorted((read_segment(f) + (f,) for f in files), key=lambda s: s[0]["segment"])
+def assemble(name: str, files: list[Path], skipped: list[tuple[str, str]] | None = None) -> SpooledPass:
+    """One pass's segments as the arrays a replay has. A segment that cannot be read, a second copy
+    of one, or one written under another vehicle or config than the pass's first is left out, with
+    its reason in ``skipped`` (file, reason), and the pass is split where it was."""
+    skipped = [] if skipped is None else skipped
+    read = []
+    for f in files:
+        try:
+            read.append(read_segment(f) + (f,))
+        except ValueError as exc:
+            skipped.append((str(f), str(exc)))
+    if not read:
+        raise ValueError(f"pass {name}: none of its segments can be read")
+    read.sort(key=lambda s: (s[0]["segment"], s[2].name))
+    first = read[0][0]
+    segs, seen = [], {}
+    for head, arrays, f in read:
+        same = {k: head.get(k) for k in ("vehicle_id", "config", "dt", "t0_ns")}
+        if same != {k: first.get(k) for k in same}:
+            which = [k for k in same if head.get(k) != first.get(k)]
+            skipped.append((str(f), f"written under another {' and '.join(which)} than pass {name}'s first segment"))
+            continue
+        digest = hashlib.sha256(f.read_bytes()).hexdigest()
+        if head["segment"] in seen:
+            why = "a copy of" if seen[head["segment"]] == digest else "a second, different"
+            skipped.append((str(f), f"{why} segment {head['segment']} of pass {name}"))
+            continue
+        seen[head["segment"]] = digest
+        segs.append((head, arrays, f))
+    files = [s[2] for s in segs]
     head = segs[0][0]
     notes = []
     seqs = [s[0]["segment"] for s in segs]
@@ -113,7 +140,7 @@ def ingest(paths: list[str], map_db: str, track_id: str, vehicle_id: str | None 
     try:
         for name, files in sorted(by_pass.items()):
             try:
-                p = assemble(name, files)
+                p = assemble(name, files, res.skipped)
             except ValueError as exc:
                 res.failed.append((name, str(exc)))
                 continue
