@@ -10,8 +10,8 @@ coverage, and its real-time factor.
 With ``--live`` every pass also goes through the node itself: `tsma_node` in its own process (its
 own ROS_DOMAIN_ID), the bag played to it in real time by `tsma play`. Epoch 1's six passes are
 recorded by the node's ``pass_spool``, taken in by `tsma map ingest` into a second map and solved
-there, to compare with the batch path's solution; the later passes run with ``map_prior``, and
-their alerts.csv and profile.csv are scored as the replay's are.
+there, to compare with the batch path's solution; the later passes run with ``map_prior`` exported from that map,
+and their alerts.csv and profile.csv are scored as the replay's are.
 
 Run: .venv/bin/python benchmarks/bench_map_prior.py [--work DIR] [--live]
 """
@@ -131,10 +131,10 @@ def main() -> None:
         print(f"pass {j} ({'after the loss' if lost else 'unchanged'}, load {100 * load:+.0f} %, {speed:.0f} km/h), "
               f"replayed: {scored(out, case, j, own['rel'])}; RTF {s.rtf:.2f}", flush=True)
     if args.live:
-        live(case, route, own["rel"])
+        live(case, own["rel"])
 
 
-def live(case, route: Path, map_rel: float) -> None:
+def live(case, map_rel: float) -> None:
     from tsma_ros.cli import main as tsma
     from tsma_ros.trackmap.store import MapStore
 
@@ -159,9 +159,14 @@ def live(case, route: Path, map_rel: float) -> None:
     print(f"the node's spool + map ingest against tsma batch, the same six passes solved: {ra.shape[0]} and "
           f"{rb.shape[0]} sleepers, chainage equal: {bool(np.allclose(ra[:n, 0], rb[:n, 0]))}; stiffness differs "
           f"by {100 * float(np.max(d)):.4f} % at most, {100 * float(np.sqrt(np.mean(d**2))):.4f} % RMS", flush=True)
+    # the trains' map: the one their own spools made
+    route2 = case.work / "route-spool.npz"
+    assert tsma(["map", "export", str(db2), "--track-id", "T", "--prior", "--out", str(route2)]) == 0
+    a.close()
+    b.close()
     for j, bag in enumerate(case.later):
         out = case.work / f"live-{j}"
-        run_node(bag, out, {"map_prior": str(route)}, domain)
+        run_node(bag, out, {"map_prior": str(route2)}, domain)
         with open(out / "phases.csv") as f:
             rows = list(csv.DictReader(f))
         late = [r for r in rows if r["status"] != "inferred"]
