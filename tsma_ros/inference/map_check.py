@@ -70,6 +70,67 @@ class MapCheck:
     simulations: int = 0
 
 
+@dataclass
+class _Window:
+    """A phase's data on the map's beam (the joint solve's segment): what a linearisation needs."""
+
+    cfg: Config
+    xo: np.ndarray  # (T+1,) the train's chainage of the leading wheelset, from the static start
+    c_ref: float  # the chainage the frame's scale is about
+    origin: float  # the map chainage of the beam's first sleeper: the model frame's zero
+    level: tuple[np.ndarray, np.ndarray]  # the map's level on the beam (model frame)
+    params: list  # the sleepers' ln k columns (sensitivity.Local)
+    target: np.ndarray  # (T,)
+    w: np.ndarray  # (T,) valid / sigma over the data, 0 in the lead-in
+    modes: tuple
+
+    def linearise(self, lnk_beam: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """(acc, e, J, simulations) at the beam's ln k and the pass's own ``at`` (load, offset,
+        scale): the residual on the inference model, the Jacobian on its linearisation model, in
+        the sleepers' ln k then the pass's own (load, offset, scale, start modes)."""
+        cfg, level, w = self.cfg, self.level, self.w
+        kb = np.exp(lnk_beam)
+        load_cfg = joint._loaded(cfg, float(at[0]))
+        lin_l = joint._lin(load_cfg)
+        x = self.xo + float(at[1]) + float(at[2]) * (self.xo - self.c_ref) - self.origin
+        acc = simulation.simulate_batch(kb[None, :], x, load_cfg, None, level)[0][0]
+        st0 = simulation.static_state(kb, float(x[0]), lin_l, level)
+
+        def start(K: np.ndarray, Y: np.ndarray | None) -> np.ndarray:
+            return simulation.static_state(K, float(x[0]), lin_l, level if Y is None else (level[0], Y))
+
+        base, J, sims = sensitivity.jacobian(kb, x, lin_l, st0, level, self.params, {"k": joint.H_LNK}, start)[:3]
+        # the pass's own: load, offset, scale (finite differences, static starts), the start modes
+        acc_l = simulation.simulate_batch(kb[None, :], x, joint._lin(joint._loaded(cfg, float(at[0]) + joint.H_LOAD)),
+                                          None, level)[0][0]
+        acc_f = [simulation.simulate_batch(kb[None, :], xx, lin_l, None, level)[0][0]
+                 for xx in (x + joint.H_OFFSET, x + joint.H_SCALE * (self.xo - self.c_ref))]
+        _, G = initial_state.response(
+            lambda S: simulation.simulate_batch(np.repeat(kb[None, :], S.shape[0], axis=0), x, lin_l, S, level)[0],
+            st0, w, self.modes)
+        Jl = np.column_stack([w * (acc_l - base) / joint.H_LOAD, w * (acc_f[0] - base) / joint.H_OFFSET,
+                              w * (acc_f[1] - base) / joint.H_SCALE, G])
+        return acc, w * (self.target - acc), np.hstack([J.toarray() * w[:, None], Jl]), sims + 5
+
+
+def _step(e: np.ndarray, J: np.ndarray, prec: np.ndarray, dev: np.ndarray, n: int
+          ) -> tuple[np.ndarray, np.ndarray, float]:
+    """The Gauss-Newton step from the linearisation point (``dev`` from the prior's mean, ``prec``
+    the prior's precision), its covariance and the misfit factor f: the misfit the step leaves
+    over the noise (the model's error, the map's level error) widens the data's variance first."""
+    JtJ, Jte = J.T @ J, J.T @ e
+    f = 1.0
+    for _ in range(3):
+        step = np.linalg.solve(JtJ / f + np.diag(prec), Jte / f - prec * dev)
+        r1 = e - J @ step
+        f_new = max(float(r1 @ r1) / max(n, 1), 1.0)
+        if abs(f_new - f) < 0.05 * f:
+            break
+        f = f_new
+    H = JtJ / f + np.diag(prec)
+    return np.linalg.solve(H, Jte / f - prec * dev), np.linalg.inv(H), f
+
+
 def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: int,
           cfg: Config) -> MapCheck:
     """The map sleepers whose train chainage is in [c_from - LAG_M, c_to - LAG_M) checked against
@@ -89,11 +150,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     pr = rp.prior
     sc, Ls = pr.sleeper_chainage_m, pr.sleeper_spacing_m
     xo = c[j0:j_end]
-
-    def to_map(o: float, s: float) -> np.ndarray:
-        return xo + o + s * (xo - rp.c_ref)
-
-    xm = to_map(rp.offset, rp.scale)
+    xm = rp.to_map(xo)
     # the beam: the map's sleepers (its edge value beyond it) from behind the rearmost wheelset to
     # ahead of the leading one, as a joint solve's segment
     i_b0 = int(math.floor((xm[0] - behind - sc[0]) / Ls)) - joint.BEHIND_SLEEPERS
@@ -101,21 +158,16 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     ib = np.arange(i_b0, i_b1 + 1)
     inside = (ib >= 0) & (ib < sc.size)
     lnk = pr.ln_k[np.clip(ib, 0, sc.size - 1)]
-    origin = sc[0] + i_b0 * Ls  # the beam's first sleeper: the model frame's zero
+    origin = sc[0] + i_b0 * Ls
     lc = pr.level_chainage_m
     on = (lc >= origin - 1.0) & (lc <= origin + ib.size * Ls + 1.0)
-    level = (lc[on] - origin, pr.level_m[on])
     x = xm - origin
     lin_l = joint._lin(joint._loaded(cfg, run.load))
-    modes = joint.modes_of(lin_l)
     target = meas.acc[j0 + 1 : j_end]
-    ok = meas.valid[j0 + 1 : j_end].astype(bool)
-    data = ok.copy()
+    data = meas.valid[j0 + 1 : j_end].astype(bool)
     data[: j_a - j0 - 1] = False  # the lead-in: simulated, not fitted
     sigma2 = metrics.noise_variance(target[data], cfg.integrator.dt, taper=True)
     sigma2 = max(sigma2, 1e-8 * float(np.mean(target[data] ** 2)))
-    w = data / math.sqrt(sigma2)
-
     params, cols, beam_of = [], [], []
     for i in np.flatnonzero(inside):
         p = sensitivity.sleeper_local((int(i),), lin_l)
@@ -124,59 +176,16 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         params.append(p)
         cols.append(int(ib[i]))
         beam_of.append(int(i))
+    win = _Window(cfg, xo, rp.c_ref, origin, (lc[on] - origin, pr.level_m[on]), params, target,
+                  data / math.sqrt(sigma2), joint.modes_of(lin_l))
     cols_a, n_k = np.array(cols), len(cols)
     n = int(np.count_nonzero(data))
     sims = 0
-
-    def linearise(lnk_beam: np.ndarray, at: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(acc, e, J) at the beam's ln k and the pass's own ``at`` (load, offset, scale): the
-        residual on the inference model, the Jacobian on its linearisation model, in the sleepers'
-        ln k then the pass's own (load, offset, scale, start modes)."""
-        nonlocal sims
-        kb = np.exp(lnk_beam)
-        load_cfg = joint._loaded(cfg, float(at[0]))
-        lin_l = joint._lin(load_cfg)
-        x = xo + float(at[1]) + float(at[2]) * (xo - rp.c_ref) - origin
-        acc = simulation.simulate_batch(kb[None, :], x, load_cfg, None, level)[0][0]
-        st0 = simulation.static_state(kb, float(x[0]), lin_l, level)
-
-        def start(K: np.ndarray, Y: np.ndarray | None) -> np.ndarray:
-            return simulation.static_state(K, float(x[0]), lin_l, level if Y is None else (level[0], Y))
-
-        base, J, s_j = sensitivity.jacobian(kb, x, lin_l, st0, level, params, {"k": joint.H_LNK}, start)[:3]
-        # the pass's own: load, offset, scale (finite differences, static starts), the start modes
-        acc_l = simulation.simulate_batch(kb[None, :], x, joint._lin(joint._loaded(cfg, float(at[0]) + joint.H_LOAD)),
-                                          None, level)[0][0]
-        acc_f = [simulation.simulate_batch(kb[None, :], xx, lin_l, None, level)[0][0]
-                 for xx in (x + joint.H_OFFSET, x + joint.H_SCALE * (xo - rp.c_ref))]
-        _, G = initial_state.response(
-            lambda S: simulation.simulate_batch(np.repeat(kb[None, :], S.shape[0], axis=0), x, lin_l, S, level)[0],
-            st0, w, modes)
-        sims += s_j + 5
-        Jl = np.column_stack([w * (acc_l - base) / joint.H_LOAD, w * (acc_f[0] - base) / joint.H_OFFSET,
-                              w * (acc_f[1] - base) / joint.H_SCALE, G])
-        return acc, w * (target - acc), np.hstack([J.toarray() * w[:, None], Jl])
 
     sd_k = rp.inflation * pr.ln_k_std[cols_a]
     prec = np.concatenate([1.0 / sd_k**2,
                            [1.0 / (run.load_sd**2 + LOAD_DRIFT**2), 1.0 / (run.offset_sd**2 + FRAME_DRIFT_M**2),
                             1.0 / run.scale_sd**2], 1.0 / joint.modes_prior(lin_l) ** 2])
-
-    def solve(e: np.ndarray, Jall: np.ndarray, prec: np.ndarray, dev: np.ndarray) -> tuple:
-        """The step from the linearisation point (``dev`` from the prior's mean) and its
-        covariance. The misfit the step leaves over the noise (the model's error, the map's level
-        error) widens the data's variance first."""
-        JtJ, Jte = Jall.T @ Jall, Jall.T @ e
-        f = 1.0
-        for _ in range(3):
-            step = np.linalg.solve(JtJ / f + np.diag(prec), Jte / f - prec * dev)
-            r1 = e - Jall @ step
-            f_new = max(float(r1 @ r1) / max(n, 1), 1.0)
-            if abs(f_new - f) < 0.05 * f:
-                break
-            f = f_new
-        H = JtJ / f + np.diag(prec)
-        return np.linalg.solve(H, Jte / f - prec * dev), np.linalg.inv(H), f
 
     # the pass's own unknowns where the run left them (their prior), and where this phase is
     # linearised: again at the step where the map leaves much misfit (a run's first phase, whose
@@ -192,8 +201,9 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         lnk[np.array(beam_of)[kept]] = held[kept]
         prec[:n_k][kept] = 1.0 / joint.LNK_PRIOR**2
         dev[:n_k][kept] = held[kept] - pr.ln_k[cols_a][kept]
-    acc, e, Jall = linearise(lnk, at)
-    step, C, f = solve(e, Jall, prec, dev)
+    acc, e, Jall, s_l = win.linearise(lnk, at)
+    sims += s_l
+    step, C, f = _step(e, Jall, prec, dev, n)
     # the sleepers this phase makes final, in the train's chainage, and the zones ending there
     # tested against the map (at the map's solution: a score test at "nothing changed")
     c_train = rp.from_map(sc[cols_a])
@@ -204,8 +214,9 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
             break
         at = at + step[n_k : n_k + 3]
         dev[n_k : n_k + 3] = at - own0
-        acc, e, Jall = linearise(lnk, at)
-        step, C, f = solve(e, Jall, prec, dev)
+        acc, e, Jall, s_l = win.linearise(lnk, at)
+        sims += s_l
+        step, C, f = _step(e, Jall, prec, dev, n)
         alerts = rp.test(cols_a, pr.ln_k[cols_a] + dev[:n_k] + step[:n_k], C[:n_k, :n_k], cols_a[final])
         if alerts:
             break
@@ -222,8 +233,9 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         prec2 = prec.copy()
         prec2[:n_k][rel] = 1.0 / joint.LNK_PRIOR**2
         dev[:n_k][rel] = mean[rel] - pr.ln_k[cols_a][rel]
-        acc, e, Jall = linearise(lnk2, at)
-        step, C, f = solve(e, Jall, prec2, dev)
+        acc, e, Jall, s_l = win.linearise(lnk2, at)
+        sims += s_l
+        step, C, f = _step(e, Jall, prec2, dev, n)
         mean = pr.ln_k[cols_a] + dev[:n_k] + step[:n_k]
         for a in alerts:
             z = np.abs(sc[cols_a] - a.chainage_m) < 0.5 * a.length_m
@@ -245,7 +257,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     # average away (it is the map's too: the data that agree with the map agree with its bias)
     sd = np.sqrt(np.diag(C)[:n_k] + MODEL_LNK_SD**2)
     fit = acc.copy()
-    fit[data] += (Jall @ step)[data] / w[data]
+    fit[data] += (Jall @ step)[data] / win.w[data]
     note += (f"map check: load {100 * math.expm1(run.load):+.1f} +- {100 * run.load_sd:.1f} %, frame "
              f"{rp.offset:+.3f} m, scale {1e3 * rp.scale:+.2f} per mille, misfit {f:.2f} noise variances")
     return MapCheck(cols_a[final], mean[final], sd[final], c_train[final], alerts, f,
