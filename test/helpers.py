@@ -21,7 +21,8 @@ def fast_config(population=30, **sections):
     return make_config(over)
 
 
-def make_bag(path: Path, profile=None, noise=0.01, seed=0, corrupt=None, speed_kmh=120.0, fidelity="reference"):
+def make_bag(path: Path, profile=None, noise=0.01, seed=0, corrupt=None, speed_kmh=120.0, fidelity="reference",
+             measured_load=None):
     """Simulate a drive over the profile and write it; corrupt(drive) -> imu_recorded mask or None.
 
     The truth is the converged reference unless a test of a mechanism needs the inference model
@@ -30,7 +31,7 @@ def make_bag(path: Path, profile=None, noise=0.01, seed=0, corrupt=None, speed_k
     cfg = make_config()
     drive = synthetic.simulate_drive(prof, cfg, speed_kmh, noise, seed, fidelity=fidelity)
     mask = corrupt(drive) if corrupt else None
-    synthetic.write_bag(drive, prof, path, cfg.integrator.dt, mask)
+    synthetic.write_bag(drive, prof, path, cfg.integrator.dt, mask, measured_load=measured_load)
     return prof, drive
 
 

@@ -3,6 +3,7 @@ backlog, shutdown. Every test uses its own ROS_DOMAIN_ID."""
 
 import itertools
 import json
+import math
 import os
 import signal
 import subprocess
@@ -153,6 +154,14 @@ def test_in_process_round_trip(tmp_path, bag, solver):
         while time.monotonic() < end and pubs["/bogie/imu"][0].get_subscription_count() == 0:
             ex.spin_once(timeout_sec=0.05)
         data = read_bag(bag)
+        # the carriage's load weighing, published once before the pass (the map's solve takes it)
+        load_pub = feeder.create_publisher(Float64MultiArray, "/vehicle/load", 10)
+        end = time.monotonic() + 5
+        while time.monotonic() < end and load_pub.get_subscription_count() == 0:
+            ex.spin_once(timeout_sec=0.05)
+        load_pub.publish(Float64MultiArray(data=[14850.0, 297.0]))
+        for _ in range(10):
+            ex.spin_once(timeout_sec=0.02)
         events = sorted((t, topic, p) for topic in pubs for t, p in
                         zip(data.topics[topic].log_times, data.topics[topic].payloads, strict=True))
         for i, (_t, topic, payload) in enumerate(events):
@@ -212,6 +221,10 @@ def test_in_process_round_trip(tmp_path, bag, solver):
             store = MapStore(tmp_path / "m2.sqlite", create=False)
             (p2,) = store.passes("line-1")
             assert p2.vehicle_id == "unit-7" and store.has_data([p2.id]) == {p2.id}
+            from tsma_ros.trackmap.passdata import PassData
+
+            mc = node.cfg.vehicle.mc  # the measured load, as load_from_bag would give it from a bag
+            assert PassData.from_blob(store.pass_data(p2.id)).load == pytest.approx((math.log(14850.0 / mc), 0.02))
             got_rows = np.array([r[:3] for r in store.estimates(p2.id)], float)
             assert np.allclose(got_rows, np.array([r[:3] for r in est], float))
             store.close()

@@ -18,9 +18,9 @@ from tsma_ros.trackmap.store import MapStore
 @pytest.fixture(scope="module")
 def passes(tmp_path_factory):
     """One drive through the batch path and through the node's core with a spool (no deadline, so
-    that the live solve is the replay's)."""
+    that the live solve is the replay's), with the carriage's load measured (/vehicle/load)."""
     d = tmp_path_factory.mktemp("spool")
-    make_bag(d / "bag", dip_profile(n=90, centre=45.0), noise=0.02)  # 3 phases
+    make_bag(d / "bag", dip_profile(n=90, centre=45.0), noise=0.02, measured_load=(14800.0, 300.0))  # 3 phases
     cfg = make_config({"phases": {"deadline": False}})
     r = batch._infer(str(d / "bag"), cfg, "sleepers", 0, None)
     assert "error" not in r, r
@@ -36,6 +36,8 @@ def passes(tmp_path_factory):
                     + [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, 1, m) for m in
                        map(dec_o, data.topics["/odom"].payloads)], key=lambda e: (e[0], e[1]))
     writer = SpoolWriter(d / "spool", cfg, "unit-7", "sleepers", segment_phases=1)
+    load = bag_reader.decoder(data.topics["/vehicle/load"])(data.topics["/vehicle/load"].payloads[0])
+    writer.measured_load(*load.data)  # as the node's /vehicle/load subscription does
     live = LiveInference(cfg, None, solver="sleepers", backlog=100, degrade_at=0, spool=writer)
     inp = LiveInput()
     for i, (t, kind, m) in enumerate(events):  # fed as it comes, polled every 0.1 s of stamps
@@ -84,6 +86,7 @@ def test_the_ingest_path_is_the_batch_path(passes, tmp_path):
     np.testing.assert_allclose(a.acc, b.acc, rtol=0, atol=1e-6)
     np.testing.assert_allclose(a.chainage, b.chainage, rtol=0, atol=1e-6)
     assert got.noise_sd == pytest.approx(want.noise_sd, rel=1e-6)
+    assert want.load is not None and got.load == pytest.approx(want.load, rel=1e-9)  # the measured load
     # the profile: every sleeper the replay gave, to 0.1 % (the solve is the same; CSV rounding)
     assert rows.shape == rows_b.shape
     np.testing.assert_allclose(rows[:, 0], rows_b[:, 0], atol=1e-3)

@@ -26,6 +26,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from .config import ConfigError, calibration_sections, make_config
 from .inference.phases import PhaseResult
 from .io import messages
+from .io.measurements import LOAD_TOPIC
 from .io.outputs import OutputDir
 from .live import LiveInference, LiveInput
 from .params import NodeParam, node_params
@@ -125,6 +126,12 @@ class TsmaNode(Node):
                                 durability=DurabilityPolicy.VOLATILE)
         self.create_subscription(Imu, g("imu_topic").value, self._on_imu, sensor_qos)
         self.create_subscription(Odometry, g("odom_topic").value, self._on_odom, sensor_qos)
+        # the carriage's measured load (its load weighing), for the map's solve of the pass: a
+        # volatile reader takes both a latched and a volatile writer
+        self.create_subscription(Float64MultiArray, LOAD_TOPIC, self._on_load,
+                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.VOLATILE))
+        self._bad_load_said = False
         self.pub_stiffness = self.create_publisher(
             Float64MultiArray, "/tsma/stiffness",
             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
@@ -200,6 +207,16 @@ class TsmaNode(Node):
         st = msg.header.stamp
         self.input.add_odom(st.sec * 1_000_000_000 + st.nanosec, msg.pose.pose.position.x,
                             msg.twist.twist.linear.x)
+
+    def _on_load(self, msg: Float64MultiArray) -> None:
+        d = np.asarray(msg.data, dtype=float)
+        if d.size >= 2 and np.isfinite(d[:2]).all() and d[0] > 0 and d[1] > 0:
+            if self.live.spool is not None:
+                self.live.spool.measured_load(float(d[0]), float(d[1]))
+        elif not self._bad_load_said:  # one line, not one a message
+            self._bad_load_said = True
+            self.get_logger().warning(f"{LOAD_TOPIC}: a message not [mass_kg > 0, stddev_kg > 0]: the load is not "
+                                      "used (said once)")
 
     def _poll(self) -> None:
         self.live.poll(self.input)

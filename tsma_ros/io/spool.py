@@ -55,6 +55,7 @@ class _Pass:
         self.next_j = j0  # the next global grid index to record
         self.phases = 0  # phases whose samples are in the open segment
         self.open: dict[str, list] = _empty()
+        self.loads: list[tuple[float, float]] = []  # the carriage's measured load while it ran: (kg, sd kg)
 
 
 def _empty() -> dict[str, list]:
@@ -77,6 +78,15 @@ class SpoolWriter:
         self.segments = 0  # written by this writer
         self._lock = threading.Lock()
         self._runs: dict[int, _Pass] = {}
+        self._load: tuple[float, float] | None = None  # the latest measured load, for a pass not yet begun
+
+    def measured_load(self, mass_kg: float, sd_kg: float) -> None:
+        """The carriage's load as the train measured it (/vehicle/load): every open pass's, and the
+        next one's until another comes. The map's solve takes it as that pass's load prior."""
+        with self._lock:
+            self._load = (float(mass_kg), float(sd_kg))
+            for p in self._runs.values():
+                p.loads.append(self._load)
 
     def samples(self, run: int, meas: Measurements, upto_j: int) -> None:
         """The grid samples of input run ``run`` up to global index ``upto_j`` (exclusive) not yet
@@ -86,6 +96,8 @@ class SpoolWriter:
             if p is None:
                 name = f"{self.vehicle_id or 'tsma_node'}-{int(meas.t0_ns)}"
                 p = self._runs[run] = _Pass(name, int(meas.t0_ns), float(meas.dt), meas.j_base)
+                if self._load is not None:
+                    p.loads.append(self._load)
             lo, hi = max(p.next_j, meas.j_base) - meas.j_base, min(upto_j, meas.j_base + meas.n) - meas.j_base
             if hi > lo:
                 o = p.open
@@ -121,11 +133,20 @@ class SpoolWriter:
             if not self.error:
                 del self._runs[run]
 
+    def _relative_load(self, p: _Pass) -> list[float] | None:
+        """The pass's measured load as the map keeps it (passdata.load; measurements.load_from_bag):
+        ln of the median mass over vehicle.mc, and its sd in ln."""
+        if not p.loads:
+            return None
+        m, s = np.median(np.array(p.loads), axis=0)
+        return [float(np.log(m / self.cfg_dict["vehicle"]["mc"])), float(s / m)]
+
     def _write(self, p: _Pass, final: bool = False) -> None:
         arrays = {name: (np.concatenate(v) if v else np.zeros((0, 3) if name in ("sleepers", "geometry") else 0))
                   for name, v in p.open.items()}
         head = {"format": FORMAT, "pass": p.name, "segment": p.seq, "final": final, "t0_ns": p.t0_ns, "dt": p.dt,
-                "vehicle_id": self.vehicle_id, "solver": self.solver, "config": self.cfg_dict}
+                "vehicle_id": self.vehicle_id, "solver": self.solver, "config": self.cfg_dict,
+                "load": self._relative_load(p)}
         arrays["head"] = np.frombuffer(json.dumps(head, default=str).encode(), dtype=np.uint8)
         buf = io.BytesIO()
         np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})

@@ -51,6 +51,7 @@ class SpooledPass:
     geometry: np.ndarray
     digest: str
     notes: list[str]
+    load: tuple[float, float] | None = None  # the measured load (passdata.load), from its last segment
 
     @property
     def mean_speed(self) -> float:
@@ -126,7 +127,9 @@ def assemble(name: str, files: list[Path], skipped: list[tuple[str, str]] | None
     digest = hashlib.sha256()
     for f in sorted(files, key=lambda p: p.name):
         digest.update(f.read_bytes())
-    return SpooledPass(name, head, runs, c, k, sd, geo, "spool:" + digest.hexdigest(), notes)
+    load = segs[-1][0].get("load")
+    return SpooledPass(name, head, runs, c, k, sd, geo, "spool:" + digest.hexdigest(), notes,
+                       tuple(load) if load else None)
 
 
 def ingest(paths: list[str], map_db: str, track_id: str, vehicle_id: str | None = None) -> tuple[BatchResult, int]:
@@ -147,7 +150,7 @@ def ingest(paths: list[str], map_db: str, track_id: str, vehicle_id: str | None 
             res.notes += p.notes
             cfg = make_config(dict(p.head["config"]))
             geometry = p.geometry if p.geometry.size else None
-            data = passdata.from_measurements(p.measurements, cfg, geometry)
+            data = passdata.from_measurements(p.measurements, cfg, geometry, p.load)
             pid, al = service.ingest(store, track_id, p.digest, f"spool:{name}", vehicle_id or p.head["vehicle_id"],
                                      p.measurements[0].t0_ns, p.mean_speed, p.head["solver"], cfg, p.chainage, p.k,
                                      p.sd, refresh=False, data=data)
