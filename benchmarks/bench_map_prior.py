@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from map_case import LATER, build
 
-from tsma_ros import evaluation
+from tsma_ros import evaluation, synthetic
 from tsma_ros.config import make_config
 from tsma_ros.replay import replay
 
@@ -85,8 +85,17 @@ def scored(out: Path, case, j: int, map_rel: float) -> str:
     a = np.genfromtxt(out / "alerts.csv", delimiter=",", skip_header=1, ndmin=2) if (
         len((out / "alerts.csv").read_text().splitlines()) > 1) else np.zeros((0, 4))
     alerts = [f"{r[0]:.2f} m ({100 * r[2]:+.0f} %, z {r[3]:+.1f})" for r in a]
+    # the loaded level (geometry.csv) against the truth's under this pass's load, in D1
+    g = np.genfromtxt(out / "geometry.csv", delimiter=",", skip_header=1, ndmin=2)
+    gc = g[:, 0] * sc + off
+    cfg = make_config()
+    cfg = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1.0 + LATER[j][0])})
+    truth_level = synthetic.loaded_level(truth, cfg, evaluation.irr_generate(case.prof), gc)
+    inner = (gc > gc[0] + 3.0) & (gc < gc[-1] - 3.0)
+    lv = evaluation._level_scores(gc, g[:, 1], truth_level, inner)
     return (f"{100 * s['rel']:.2f} % per sleeper ({s['rel'] / map_rel:.2f}x the map's), +-1 sigma "
-            f"{100 * s['cov1']:.0f} %; alerts: {', '.join(alerts) or 'none'}")
+            f"{100 * s['cov1']:.0f} %; level D1 corr {lv['corr']:.3f}, error {lv['err']:.2f} of the truth's; "
+            f"alerts: {', '.join(alerts) or 'none'}")
 
 
 def main() -> None:

@@ -159,7 +159,7 @@ def _replay_against_the_map(tmp_path, capsys, lost: bool, fidelity: str = "refer
     cfg = CFG.replace(vehicle={"mc": CFG.vehicle.mc * 1.1})
     d = synthetic.simulate_drive(truth, cfg, 120.0, 0.0, 3, irregularity=level, noise_abs=2e-3, fidelity=fidelity)
     synthetic.write_bag(d, truth, tmp_path / "bag", CFG.integrator.dt, odometry=(0.8, 1.0008))
-    _replay_against_the_map.drive = d
+    _replay_against_the_map.drive, _replay_against_the_map.level = d, level
     capsys.readouterr()
     assert main(["replay", str(tmp_path / "bag"), "--out", str(tmp_path / "out"), "--map-prior",
                  str(tmp_path / "route.npz"), "--quiet"]) == 0
@@ -185,6 +185,15 @@ def test_a_pass_over_the_map_s_track_keeps_the_map_and_reads_its_load_and_frame(
     kt = np.interp(p[:, 0] * 1.0008 + 0.8, truth.chainage, truth.stiffness)
     assert np.sqrt(np.mean((p[:, 1] / kt - 1) ** 2)) < 0.03
     assert np.mean(np.abs(p[:, 1] - kt) <= 2 * p[:, 2]) > 0.8
+    # the loaded level: the map's level under this pass's wheel on its support, against the
+    # truth's loaded level (the D1 band, its edges left out)
+    g = np.genfromtxt(tmp_path / "out" / "geometry.csv", delimiter=",", skip_header=1, ndmin=2)
+    gc = g[:, 0] * 1.0008 + 0.8
+    want = synthetic.loaded_level(truth, CFG.replace(vehicle={"mc": CFG.vehicle.mc * 1.1}),
+                                  _replay_against_the_map.level, gc)
+    inner = (gc > gc[0] + 3.0) & (gc < gc[-1] - 3.0)
+    lv = evaluation._level_scores(gc, g[:, 1], want, inner)
+    assert lv["corr"] > 0.99 and lv["err"] < 0.1, lv  # measured 0.99992 and 0.013
     # a prior of another stretch: one warning, and the pass is inferred without it (no alerts.csv)
     far = dataclasses.replace(prior, sleeper_chainage_m=prior.sleeper_chainage_m + 5000.0,
                               level_chainage_m=prior.level_chainage_m + 5000.0)

@@ -34,7 +34,7 @@ from ..io.measurements import Measurements
 from ..model import sensitivity, simulation
 from ..trackmap import joint
 from ..trackmap.belief import MODEL_LNK_SD
-from . import initial_state, metrics
+from . import initial_state, metrics, rail_level
 from .map_prior import FRAME_DRIFT_M, LOAD_DRIFT, Alert, RunPrior
 
 LEAD_M = joint.LEAD_M  # simulated from rest this far before the phase's first datum
@@ -68,6 +68,7 @@ class MapCheck:
     fit_acc: np.ndarray | None = None
     note: str = ""
     simulations: int = 0
+    geometry: np.ndarray | None = None  # (rows, 3) the loaded level over its sleepers (rail_level.geometry's)
 
 
 @dataclass
@@ -258,7 +259,17 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     sd = np.sqrt(np.diag(C)[:n_k] + MODEL_LNK_SD**2)
     fit = acc.copy()
     fit[data] += (Jall @ step)[data] / win.w[data]
+    # the loaded level over the sleepers made final: the map's unloaded level where the frame puts
+    # the wheel, plus the static deflection on this pass's support under its load
+    k_post = lnk.copy()
+    k_post[np.array(beam_of)] = mean
+    step_m = rail_level.GEOMETRY_STEP_M
+    chain = np.arange(math.ceil((c_from - lag) / step_m - 1e-9), math.ceil((c_to - lag) / step_m - 1e-9)) * step_m
+    at_map = rp.to_map(chain)
+    level_u = np.interp(at_map, lc, pr.level_m)
+    defl = rail_level.static_deflection(np.exp(k_post), at_map - origin, joint._loaded(cfg, run.load))
+    geometry = np.column_stack([chain, level_u + defl, np.interp(at_map, lc, pr.level_std_m)])
     note += (f"map check: load {100 * math.expm1(run.load):+.1f} +- {100 * run.load_sd:.1f} %, frame "
              f"{rp.offset:+.3f} m, scale {1e3 * rp.scale:+.2f} per mille, misfit {f:.2f} noise variances")
     return MapCheck(cols_a[final], mean[final], sd[final], c_train[final], alerts, f,
-                    np.arange(j0 + 1, j_end), fit, note, sims)
+                    np.arange(j0 + 1, j_end), fit, note, sims, geometry)

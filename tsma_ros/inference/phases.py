@@ -193,6 +193,7 @@ class PhaseStepper:
         res.speed = float(np.mean(meas.speed[sp.j_win0 : sp.j_obj1]))
         res.length_m = ph.kept * tr.sleeper_spacing
         res.reason = chk.note
+        res.geometry = chk.geometry
 
     def flush(self) -> Final:
         """The sleepers the smoother still holds, final as they stand (the run breaks or ends)."""
