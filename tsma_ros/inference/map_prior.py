@@ -67,7 +67,9 @@ class RunState:
 
 @dataclass
 class RunPrior:
-    """The map prior as one run uses it: its frame against the train's odometry, carried."""
+    """The map prior as one run uses it: its frame against the train's odometry and the pass's own
+    unknowns, carried; the changes it found. A new run (a gap, a reset) gets a new one
+    (pipeline.py), whose first phase searches the frame again."""
 
     prior: MapPrior
     cfg: Config
@@ -83,10 +85,6 @@ class RunPrior:
     def __post_init__(self) -> None:
         tr = self.cfg.track
         self.z_star = threshold(len(WIDTHS) * 100_000.0 / tr.sleeper_spacing, FALSE_PER_100KM)
-
-    def new_run(self) -> None:
-        """The run broke (a gap, a reset): the frame is searched again."""
-        self.offset, self.scale, self.own = None, 0.0, RunState()
 
     def covers(self, c0: float, c1: float) -> bool:
         """Does the map hold the train's chainage c0..c1 (with the frame as last found)?"""
