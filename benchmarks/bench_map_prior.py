@@ -103,12 +103,13 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/tsma-bench-map-prior")
     ap.add_argument("--only", type=int, nargs="*", help="replay only these later passes (0-5)")
     ap.add_argument("--live", action="store_true", help="also through tsma_node, live (see above)")
+    ap.add_argument("--track-seed", type=int, default=7, help="the field-like profile (7: study 4.11's)")
     args = ap.parse_args()
     from tsma_ros.trackmap import batch, prior
     from tsma_ros.trackmap import solve as jsolve
     from tsma_ros.trackmap.store import MapStore
 
-    case = build(Path(args.work))
+    case = build(Path(args.work), args.track_seed)
     prof = case.prof
     db = case.work / "map.sqlite"
     route = case.work / "route.npz"

@@ -31,10 +31,11 @@ class Case:
     epoch1_offsets: np.ndarray
 
 
-def build(work: Path) -> Case:
+def build(work: Path, track_seed: int = 7) -> Case:
+    """Study 4.11's case (``track_seed`` 7), or the same on another field-like profile."""
     work.mkdir(parents=True, exist_ok=True)
     base = make_config()
-    prof = profiles.field_like(base.track, length_m=75.0, seed=7)
+    prof = profiles.field_like(base.track, length_m=75.0, seed=track_seed)
     level = evaluation.irr_generate(prof)
     rng = np.random.default_rng(5)  # study 4.11's odometry
     offs, scales = rng.uniform(-1.3, 1.3, 9), 1.0 + rng.uniform(-0.002, 0.002, 9)

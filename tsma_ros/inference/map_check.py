@@ -35,17 +35,22 @@ from ..model import sensitivity, simulation
 from ..trackmap import joint
 from ..trackmap.belief import MODEL_LNK_SD
 from . import initial_state, metrics, rail_level
-from .map_prior import FRAME_DRIFT_M, LOAD_DRIFT, Alert, RunPrior
+from .map_prior import FRAME_DRIFT_M, LOAD_DRIFT, SEPARATION, Alert, RunPrior
 
 LEAD_M = joint.LEAD_M  # simulated from rest this far before the phase's first datum
 LAG_M = 2.0  # a sleeper is checked once the wheels (the rearmost) are this far past it
 DATA_BEFORE_M = 3.0  # and its data run from this far before it
-# a phase the map leaves more misfit than this (noise variances) is not tested for change: the map's
-# updated belief does the same with a pass (trackmap/solve.py); a pass over the map's own track
-# leaves 1.0-1.8 (benchmarks/bench_map_prior.py)
-MISFIT_LIMIT = 4.0
+# until a run's frame is confirmed, a phase the map leaves more misfit than this (noise variances),
+# its changes released, is not tested for change: the map does not explain it (another track, a
+# frame not found: 300-10,000). A phase over the map's own track leaves 1.0-1.8, and one over a new
+# 35 % loss up to 23 before the release (benchmarks/bench_map_prior.py, three tracks). A phase
+# that leaves at most CONFIRM_MISFIT confirms the run's frame.
+MISFIT_LIMIT = 25.0
+CONFIRM_MISFIT = 4.0
+RELEASE_ROUNDS = 2  # the times an alert may widen over the rest of its change
 RELINEARISE = 2  # more linearisations of a phase, at most, while the map leaves over
 RELINEARISE_MISFIT = 2.0  # ... this misfit (noise variances)
+RELINEARISE_SEARCHED = 5  # ... and in a run's first phase, whose frame was searched
 
 
 def history_m(cfg: Config) -> float:
@@ -114,12 +119,16 @@ class _Window:
         return acc, w * (self.target - acc), np.hstack([J.toarray() * w[:, None], Jl]), sims + 5
 
 
-def _step(e: np.ndarray, J: np.ndarray, prec: np.ndarray, dev: np.ndarray, n: int
+def _step(e: np.ndarray, J: np.ndarray, prec: np.ndarray, dev: np.ndarray, n: int, f: float | None = None
           ) -> tuple[np.ndarray, np.ndarray, float]:
     """The Gauss-Newton step from the linearisation point (``dev`` from the prior's mean, ``prec``
     the prior's precision), its covariance and the misfit factor f: the misfit the step leaves
-    over the noise (the model's error, the map's level error) widens the data's variance first."""
+    over the noise (the model's error, the map's level error) widens the data's variance first.
+    With ``f`` given, the data's variance is the noise's times f."""
     JtJ, Jte = J.T @ J, J.T @ e
+    if f is not None:
+        H = JtJ / f + np.diag(prec)
+        return np.linalg.solve(H, Jte / f - prec * dev), np.linalg.inv(H), f
     f = 1.0
     for _ in range(3):
         step = np.linalg.solve(JtJ / f + np.diag(prec), Jte / f - prec * dev)
@@ -130,6 +139,37 @@ def _step(e: np.ndarray, J: np.ndarray, prec: np.ndarray, dev: np.ndarray, n: in
         f = f_new
     H = JtJ / f + np.diag(prec)
     return np.linalg.solve(H, Jte / f - prec * dev), np.linalg.inv(H), f
+
+
+def _test(rp: RunPrior, cols: np.ndarray, lnk_at: np.ndarray, e: np.ndarray, J: np.ndarray, prec: np.ndarray,
+          dev: np.ndarray, n: int, n_k: int, final: np.ndarray) -> list[Alert]:
+    """The zones ending at ``final`` tested against the map, from the step at the noise's own
+    variance: the misfit a change leaves would otherwise widen the data's variance and hide it (a
+    35 % loss left 15-23 noise variances in its phases and went untested). The model's error is
+    in the test's sd (belief.MODEL_LNK_SD), and a change must be ALERT_CHANGE at least."""
+    step, C, _ = _step(e, J, prec, dev, n, f=1.0)
+    return rp.test(cols, lnk_at + step[:n_k], C[:n_k, :n_k], final)
+
+
+def _widen(rp: RunPrior, alerts: list[Alert], cols: np.ndarray, lnk_at: np.ndarray, released: np.ndarray,
+           e: np.ndarray, J: np.ndarray, prec: np.ndarray, dev: np.ndarray, n: int, n_k: int) -> bool:
+    """The zones beside an alert, given its release (none holding a released sleeper), that the
+    map's rule finds changed the same way: each widens that alert. Whether any did."""
+    step, C, _ = _step(e, J, prec, dev, n, f=1.0)
+    grown = False
+    for _, i, wdt, dm, _ in sorted(rp.candidates(cols, lnk_at + step[:n_k], C[:n_k, :n_k], np.ones(cols.size, bool)),
+                                   reverse=True):
+        if released[i : i + wdt].any():
+            continue
+        lo, hi = int(cols[i]), int(cols[i]) + wdt
+        for a in alerts:
+            a_lo, a_hi = rp.zone_of(a)
+            if lo < a_hi + SEPARATION and hi > a_lo - SEPARATION and (dm < 0) == (a.change < 0):
+                rp.widen(a, lo, hi)
+                released[i : i + wdt] = True
+                grown = True
+                break
+    return grown
 
 
 def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: int,
@@ -209,47 +249,65 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     # tested against the map (at the map's solution: a score test at "nothing changed")
     c_train = rp.from_map(sc[cols_a])
     final = (c_train >= c_from - lag) & (c_train < c_to - lag)
-    alerts = rp.test(cols_a, pr.ln_k[cols_a] + dev[:n_k] + step[:n_k], C[:n_k, :n_k], cols_a[final])
-    for _ in range(0 if alerts else RELINEARISE):
-        if f <= RELINEARISE_MISFIT:
+    # tested where the map explains the phase well enough; linearised again for the pass's own
+    # (the frame, the load) while it leaves much misfit: the run's first phase, whose searched
+    # frame may be a decimetre off, gets more tries
+    alerts: list[Alert] = []
+    tries = RELINEARISE_SEARCHED if note.startswith("frame searched") else RELINEARISE
+    for it in range(tries + 1):
+        if run.confirmed or f <= MISFIT_LIMIT:
+            alerts = _test(rp, cols_a, pr.ln_k[cols_a] + dev[:n_k], e, Jall, prec, dev, n, n_k, cols_a[final])
+        if alerts or f <= RELINEARISE_MISFIT or it == tries:
             break
         at = at + step[n_k : n_k + 3]
         dev[n_k : n_k + 3] = at - own0
         acc, e, Jall, s_l = win.linearise(lnk, at)
         sims += s_l
         step, C, f = _step(e, Jall, prec, dev, n)
-        alerts = rp.test(cols_a, pr.ln_k[cols_a] + dev[:n_k] + step[:n_k], C[:n_k, :n_k], cols_a[final])
-        if alerts:
-            break
     mean = pr.ln_k[cols_a] + dev[:n_k] + step[:n_k]
     if alerts:
         # a zone found changed is released to the prior of a track not yet seen (as the map's
         # belief releases it) and the phase linearised again where it moved to: its change is the
-        # data's, not the map's pulled a little
-        rel = np.zeros(n_k, bool)
+        # data's, not the map's pulled a little. The zones beside it are then tested given it: the
+        # rest of the change (a loss over three sleepers was first alerted on one or two of them)
+        # widens its alert, and is released in turn
+        beam = np.array(beam_of)
+        map_k = pr.ln_k[cols_a]
+        for rnd in range(RELEASE_ROUNDS + 1):
+            rel = np.zeros(n_k, bool)
+            for a in alerts:
+                lo, hi = rp.zone_of(a)
+                rel |= (cols_a >= lo) & (cols_a < hi)
+            dev[:n_k][rel] = mean[rel] - map_k[rel]  # linearised where the released sleepers moved to
+            lnk2 = lnk.copy()
+            lnk2[beam[rel]] = map_k[rel] + dev[:n_k][rel]
+            prec2 = prec.copy()
+            prec2[:n_k][rel] = 1.0 / joint.LNK_PRIOR**2
+            acc, e, Jall, s_l = win.linearise(lnk2, at)
+            sims += s_l
+            step, C, f = _step(e, Jall, prec2, dev, n)
+            mean = map_k + dev[:n_k] + step[:n_k]
+            if rnd == RELEASE_ROUNDS or not _widen(rp, alerts, cols_a, map_k + dev[:n_k], rel, e, Jall, prec2, dev,
+                                                   n, n_k):
+                break
         for a in alerts:
-            rel |= np.abs(sc[cols_a] - a.chainage_m) < 0.5 * a.length_m
-        lnk2 = lnk.copy()
-        lnk2[np.array(beam_of)[rel]] = mean[rel]
-        prec2 = prec.copy()
-        prec2[:n_k][rel] = 1.0 / joint.LNK_PRIOR**2
-        dev[:n_k][rel] = mean[rel] - pr.ln_k[cols_a][rel]
-        acc, e, Jall, s_l = win.linearise(lnk2, at)
-        sims += s_l
-        step, C, f = _step(e, Jall, prec2, dev, n)
-        mean = pr.ln_k[cols_a] + dev[:n_k] + step[:n_k]
-        for a in alerts:
-            z = np.abs(sc[cols_a] - a.chainage_m) < 0.5 * a.length_m
-            a.change = math.expm1(float(np.mean(mean[z] - pr.ln_k[cols_a][z])))
+            lo, hi = rp.zone_of(a)
+            z = (cols_a >= lo) & (cols_a < hi)
+            a.change = math.expm1(float(np.mean(mean[z] - map_k[z])))
         kept |= rel
     for i in np.flatnonzero(kept):
         rp.released[int(cols_a[i])] = float(mean[i])
-    if f > MISFIT_LIMIT:  # what the map cannot explain, even with the changes released, is not tested
+    if f > MISFIT_LIMIT and not run.confirmed:
+        # before the run has shown its frame in the map, what the map cannot explain even with the
+        # changes released is not tested
         rp.forget(alerts)
-        alerts = []
+        alerts, kept = [], kept & np.isfinite(held)  # nor held as changed
         note += (f"the map does not explain this phase ({f:.0f} noise variances of misfit: another track, "
                  "or a frame not found): no change tested; ")
-    # the run's own unknowns carried to the next phase
+    # the run's own unknowns carried to the next phase; a phase the map explains confirms the
+    # run's frame, and from then on a misfit is the track's change or the model's error, not the
+    # map's failing (a new loss left up to 23 noise variances before its release)
+    run.confirmed = run.confirmed or f <= CONFIRM_MISFIT
     own = at + step[n_k : n_k + 3]
     run.load, run.load_sd = float(own[0]), math.sqrt(C[n_k, n_k])
     rp.offset, run.offset_sd = float(own[1]), math.sqrt(C[n_k + 1, n_k + 1])

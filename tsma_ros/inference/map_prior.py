@@ -63,6 +63,7 @@ class RunState:
     load_sd: float = LOAD_PRIOR_SD
     offset_sd: float = 0.05
     scale_sd: float = SCALE_PRIOR
+    confirmed: bool = False  # a phase of the run has fitted the map (its frame is found)
 
 
 @dataclass
@@ -139,14 +140,13 @@ class RunPrior:
             del self.alerts[i], self._alerted[i]
 
     # -- the test against the map ---------------------------------------------------------------
-    def test(self, cols: np.ndarray, mean: np.ndarray, cov: np.ndarray, final: np.ndarray) -> list[Alert]:
-        """The zones that end at the map sleepers ``final`` (a zone is tested once, when its data
-        are all in) tested against the map, from this pass's posterior (mean, covariance) of ln k
-        at the map sleepers ``cols`` (consecutive), by the map's own rule (trackmap/belief.zone_z):
-        a zone's mean update over its sd when nothing changed, the model's error in it included,
-        beyond z* and by at least ALERT_CHANGE. None within SEPARATION sleepers of an alert this
-        run has given (a change is alerted once)."""
-        tr = self.cfg.track
+    def candidates(self, cols: np.ndarray, mean: np.ndarray, cov: np.ndarray, ends: np.ndarray
+                   ) -> list[tuple[float, int, int, float, float]]:
+        """Every zone of WIDTHS sleepers whose last sleeper is flagged in ``ends`` (over ``cols``)
+        that the map's rule (trackmap/belief.zone_z) finds changed, from this pass's posterior
+        (mean, covariance) of ln k at the map sleepers ``cols`` (consecutive): a zone's mean update
+        over its sd when nothing changed, the model's error in it included, beyond z* and by at
+        least ALERT_CHANGE. As (|z|, first index in cols, sleepers, mean update of ln k, z)."""
         d = mean - self.prior.ln_k[cols]
         n = cols.size
         width = max(WIDTHS)
@@ -155,24 +155,46 @@ class RunPrior:
             band_post[: n - j, j] = np.diagonal(cov, j)
         band_pred = np.zeros((n, width))
         band_pred[:, 0] = (self.inflation * self.prior.ln_k_std[cols]) ** 2  # the prior file's marginals
-        ends = np.isin(cols, final)
-        cands = []
+        out = []
         for wdt in WIDTHS:
             if n < wdt:
                 continue
             dm, z = zone_z(d, band_pred, band_post, np.ones(n, bool), wdt)
             for i in np.flatnonzero(ends[wdt - 1 :] & (np.abs(z) >= self.z_star)
                                     & (np.abs(np.expm1(dm)) >= ALERT_CHANGE)):
-                cands.append((abs(float(z[i])), int(i), wdt, float(dm[i]), float(z[i])))
-        # the zone of largest |z| first; none within SEPARATION sleepers of one taken: the rail
-        # spreads a wheel's load over about +-3 sleepers, and a loss pulls its neighbours' estimates
+                out.append((abs(float(z[i])), int(i), wdt, float(dm[i]), float(z[i])))
+        return out
+
+    def test(self, cols: np.ndarray, mean: np.ndarray, cov: np.ndarray, final: np.ndarray) -> list[Alert]:
+        """The zones that end at the map sleepers ``final`` (a zone is tested once, when its data
+        are all in) that ``candidates`` finds changed, as alerts: the zone of largest |z| first, and
+        none within SEPARATION sleepers of one taken or of an alert this run has given (the rail
+        spreads a wheel's load over about +-3 sleepers, and a loss pulls its neighbours' estimates;
+        a change is alerted once). ``widen`` grows an alert over the rest of its change."""
         found: list[Alert] = []
-        for _, i, wdt, dm, z in sorted(cands, reverse=True):
+        for _, i, wdt, dm, z in sorted(self.candidates(cols, mean, cov, np.isin(cols, final)), reverse=True):
             lo, hi = int(cols[i]), int(cols[i]) + wdt
             if any(lo < b + SEPARATION and hi > a - SEPARATION for a, b in self._alerted):
                 continue
             self._alerted.append((lo, hi))
-            centre = float(np.mean(self.prior.sleeper_chainage_m[cols[i : i + wdt]]))
-            found.append(Alert(centre, wdt * tr.sleeper_spacing, math.expm1(dm), z))
+            found.append(self._alert(lo, hi, dm, z))
         self.alerts.extend(found)
         return found
+
+    def _alert(self, lo: int, hi: int, dm: float, z: float) -> Alert:
+        sc = self.prior.sleeper_chainage_m
+        return Alert(float(np.mean(sc[lo:hi])), (hi - lo) * self.cfg.track.sleeper_spacing, math.expm1(dm), z)
+
+    def widen(self, alert: Alert, lo: int, hi: int) -> None:
+        """``alert``'s zone grown to cover map sleepers [lo, hi) too (the rest of its change, found
+        once the alerted part was released)."""
+        i = self.alerts.index(alert)
+        a, b = self._alerted[i]
+        a, b = min(a, lo), max(b, hi)
+        self._alerted[i] = (a, b)
+        grown = self._alert(a, b, 0.0, 0.0)
+        alert.chainage_m, alert.length_m = grown.chainage_m, grown.length_m
+
+    def zone_of(self, alert: Alert) -> tuple[int, int]:
+        """The map sleepers [lo, hi) of an alert this run gave."""
+        return self._alerted[self.alerts.index(alert)]
