@@ -47,7 +47,7 @@ DATA_BEFORE_M = 3.0  # and its data run from this far before it
 # that leaves at most CONFIRM_MISFIT confirms the run's frame.
 MISFIT_LIMIT = 25.0
 CONFIRM_MISFIT = 4.0
-RELEASE_ROUNDS = 2  # the times an alert may widen over the rest of its change
+RELEASE_ROUNDS = 1  # the times an alert may widen over the rest of its change (2 changed nothing, cost 20 %)
 RELINEARISE = 2  # more linearisations of a phase, at most, while the map leaves over
 RELINEARISE_MISFIT = 2.0  # ... this misfit (noise variances)
 RELINEARISE_SEARCHED = 5  # ... and in a run's first phase, whose frame was searched
@@ -250,10 +250,11 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     c_train = rp.from_map(sc[cols_a])
     final = (c_train >= c_from - lag) & (c_train < c_to - lag)
     # tested where the map explains the phase well enough; linearised again for the pass's own
-    # (the frame, the load) while it leaves much misfit: the run's first phase, whose searched
-    # frame may be a decimetre off, gets more tries
+    # (the frame, the load) while it leaves much misfit, until a phase has confirmed the frame
+    # (then a misfit is a change's, which the release takes up): the run's first phase, whose
+    # searched frame may be a decimetre off, gets more tries
     alerts: list[Alert] = []
-    tries = RELINEARISE_SEARCHED if note.startswith("frame searched") else RELINEARISE
+    tries = RELINEARISE_SEARCHED if note.startswith("frame searched") else 0 if run.confirmed else RELINEARISE
     for it in range(tries + 1):
         if run.confirmed or f <= MISFIT_LIMIT:
             alerts = _test(rp, cols_a, pr.ln_k[cols_a] + dev[:n_k], e, Jall, prec, dev, n, n_k, cols_a[final])
