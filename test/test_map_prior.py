@@ -212,6 +212,10 @@ def test_a_new_loss_is_alerted_at_its_place_and_nowhere_else(tmp_path, capsys):
     c_loss = float(truth.chainage[30])
     assert abs(alerts[0, 0] - c_loss) <= 2 * LS  # in the map's frame, the truth's here
     assert alerts[0, 2] == pytest.approx(-0.35, abs=0.1) and alerts[0, 3] < 0
+    # the alert covers the whole loss (measured: at its middle sleeper, 3 sleepers, -37 %; on this
+    # track the first test finds all three, where on bench_map_prior's track 11 the alert had to
+    # widen over them)
+    assert abs(alerts[0, 0] - c_loss) <= 0.5 * LS and alerts[0, 1] == pytest.approx(3 * LS, abs=LS)
 
 
 def test_live_with_the_map_prior_is_the_replay(tmp_path, capsys):
