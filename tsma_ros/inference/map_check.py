@@ -47,7 +47,6 @@ DATA_BEFORE_M = 3.0  # and its data run from this far before it
 # that leaves at most CONFIRM_MISFIT confirms the run's frame.
 MISFIT_LIMIT = 25.0
 CONFIRM_MISFIT = 4.0
-RELEASE_ROUNDS = 1  # the times an alert may widen over the rest of its change (2 changed nothing, cost 20 %)
 RELINEARISE = 2  # more linearisations of a phase, at most, while the map leaves over
 RELINEARISE_MISFIT = 2.0  # ... this misfit (noise variances)
 RELINEARISE_SEARCHED = 5  # ... and in a run's first phase, whose frame was searched
@@ -274,23 +273,32 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         # widens its alert, and is released in turn
         beam = np.array(beam_of)
         map_k = pr.ln_k[cols_a]
-        for rnd in range(RELEASE_ROUNDS + 1):
-            rel = np.zeros(n_k, bool)
+
+        def released() -> np.ndarray:
+            out = np.zeros(n_k, bool)
             for a in alerts:
                 lo, hi = rp.zone_of(a)
-                rel |= (cols_a >= lo) & (cols_a < hi)
-            dev[:n_k][rel] = mean[rel] - map_k[rel]  # linearised where the released sleepers moved to
-            lnk2 = lnk.copy()
-            lnk2[beam[rel]] = map_k[rel] + dev[:n_k][rel]
-            prec2 = prec.copy()
+                out |= (cols_a >= lo) & (cols_a < hi)
+            return out
+
+        rel = released()
+        dev[:n_k][rel] = mean[rel] - map_k[rel]  # linearised where the released sleepers moved to
+        lnk2 = lnk.copy()
+        lnk2[beam[rel]] = map_k[rel] + dev[:n_k][rel]
+        prec2 = prec.copy()
+        prec2[:n_k][rel] = 1.0 / joint.LNK_PRIOR**2
+        acc, e, Jall, s_l = win.linearise(lnk2, at)
+        sims += s_l
+        step, C, f = _step(e, Jall, prec2, dev, n)
+        if _widen(rp, alerts, cols_a, map_k + dev[:n_k], rel.copy(), e, Jall, prec2, dev, n, n_k):
+            # the zones it grew over, released on the same linearisation (they were linearised at
+            # the map's values). Linearised again where they moved, the passes over study 4.11's
+            # loss read 0.84-0.92x the map's error instead of 0.89-1.37x, but the phase took three
+            # linearisations, 0.31 s live against its 0.245 s at 120 km/h: the train's time decides
+            rel = released()
             prec2[:n_k][rel] = 1.0 / joint.LNK_PRIOR**2
-            acc, e, Jall, s_l = win.linearise(lnk2, at)
-            sims += s_l
             step, C, f = _step(e, Jall, prec2, dev, n)
-            mean = map_k + dev[:n_k] + step[:n_k]
-            if rnd == RELEASE_ROUNDS or not _widen(rp, alerts, cols_a, map_k + dev[:n_k], rel, e, Jall, prec2, dev,
-                                                   n, n_k):
-                break
+        mean = map_k + dev[:n_k] + step[:n_k]
         for a in alerts:
             lo, hi = rp.zone_of(a)
             z = (cols_a >= lo) & (cols_a < hi)
