@@ -1,25 +1,29 @@
 """One phase checked against the track map: the map's own problem, one pass's segment as a factor.
 
 Once the map knows the rail's unloaded level and the support, one more pass is not the one-pass
-problem. The phase is the joint solve's segment (trackmap/joint.py), linearised once at the map's
-solution: the same inference model, beam, level nodes and finite-difference Jacobian
-(model/sensitivity.py), with the map's level held (its error is far below what a pass tells,
-trackmap/bound.py) and the unknowns
+problem. The phase is the joint solve's segment (trackmap/joint.py), linearised at the map's
+solution: the same inference model, beam and finite-difference Jacobian (model/sensitivity.py),
+with the map's level held (its error is far below what a pass tells, trackmap/bound.py), and the
+unknowns
 
 - ln k of every map sleeper the phase's data feel, with the map's ln k and sigma as the prior;
 - the pass's own: its carriage load (ln of the factor on ``vehicle.mc``), its frame against the
-  map (offset, scale) and the vehicle's start-state modes, each carried from phase to phase as
-  the run's posterior (the load and frame are one per run; a phase tells them well).
+  map (offset, scale) and the vehicle's start-state modes; the load and frame are carried from
+  phase to phase as the run's posterior (one per run; a phase tells them well).
 
-One Gauss-Newton step from the map's solution gives this pass's posterior of ln k with its own
-unknowns marginalised (the map updated by one pass: what it publishes), and the innovation
-against the map, which inference/map_prior.py tests zone by zone for a change. The misfit left
-over the noise (the model's own error, the map's level error) widens the data's variance before
-the step is taken. Linearised at the map, the test is a score test: exact at "nothing changed",
-which is what an alert must reject.
+A Gauss-Newton step from the map's solution gives this pass's posterior of ln k with its own
+unknowns marginalised: the map updated by one pass, which is what the node publishes, its sigma
+widened by the misfit left over the noise and by the model's own error. Zones of 1-5 sleepers are
+tested against the map by the map's own rule (inference/map_prior.py, trackmap/belief.zone_z), on
+the step at the noise's own variance: linearised at the map it is a score test, exact at "nothing
+changed", which is what an alert must reject. A zone found changed is released, the phase
+linearised again where it moved, and the alert widened over the zones beside it that changed the
+same way. Until a phase confirms the run's frame, a phase the map cannot explain is linearised
+again for its frame and not tested.
 
-Cost: one base run, the sleepers' columns in one batch, four runs for load, frame and the modes: a
-few tens of milliseconds a phase, where the sleepers solver's fit takes hundreds.
+Cost: one base run, the sleepers' columns in one batch, five runs for load, frame and the modes:
+tens of milliseconds a phase (twice that over a change), where the sleepers solver's fit takes
+hundreds.
 """
 
 from __future__ import annotations
