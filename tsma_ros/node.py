@@ -26,7 +26,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from .config import ConfigError, calibration_sections, make_config
 from .inference.phases import PhaseResult
 from .io import messages
-from .io.measurements import LOAD_TOPIC
+from .io.measurements import LOAD_TOPIC, load_value
 from .io.outputs import OutputDir
 from .live import LiveInference, LiveInput
 from .params import NodeParam, node_params
@@ -209,10 +209,10 @@ class TsmaNode(Node):
                             msg.twist.twist.linear.x)
 
     def _on_load(self, msg: Float64MultiArray) -> None:
-        d = np.asarray(msg.data, dtype=float)
-        if d.size >= 2 and np.isfinite(d[:2]).all() and d[0] > 0 and d[1] > 0:
+        load = load_value(msg.data)
+        if load is not None:
             if self.live.spool is not None:
-                self.live.spool.measured_load(float(d[0]), float(d[1]))
+                self.live.spool.measured_load(*load)
         elif not self._bad_load_said:  # one line, not one a message
             self._bad_load_said = True
             self.get_logger().warning(f"{LOAD_TOPIC}: a message not [mass_kg > 0, stddev_kg > 0]: the load is not "

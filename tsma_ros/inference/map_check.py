@@ -63,10 +63,9 @@ def history_m(cfg: Config) -> float:
 
 @dataclass
 class MapCheck:
-    """A phase's check: the map sleepers it makes final (map indices, their posterior ln k and
-    sd, their train chainage), its alerts, and its fit."""
+    """A phase's check: the map sleepers it makes final (their posterior ln k and sd, their train
+    chainage), its alerts, and its fit."""
 
-    sleepers: np.ndarray
     ln_k: np.ndarray
     ln_k_sd: np.ndarray
     chainage: np.ndarray  # in the train's odometry
@@ -166,7 +165,7 @@ def _widen(rp: RunPrior, alerts: list[Alert], cols: np.ndarray, lnk_at: np.ndarr
             continue
         lo, hi = int(cols[i]), int(cols[i]) + wdt
         for a in alerts:
-            a_lo, a_hi = rp.zone_of(a)
+            a_lo, a_hi = a.zone
             if lo < a_hi + SEPARATION and hi > a_lo - SEPARATION and (dm < 0) == (a.change < 0):
                 rp.widen(a, lo, hi)
                 released[i : i + wdt] = True
@@ -187,7 +186,8 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     j0 = max(int(np.searchsorted(c, c[j_a] - LEAD_M)), 0)
     j_a = max(j_a, j0 + 1)
     note = ""
-    if rp.offset is None:  # the run's first phase: the frame found by search
+    searched = rp.offset is None
+    if searched:  # the run's first phase: the frame found by search
         rp.c_ref, rp.scale = float(c[j_a]), 0.0
         rp.offset = rp.search(c[j0:j_end], meas.acc[j0 + 1 : j_end], meas.valid[j0 + 1 : j_end], j_a - j0, cfg)
         note = f"frame searched: {rp.offset:+.3f} m; "
@@ -222,7 +222,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         beam_of.append(int(i))
     win = _Window(cfg, xo, rp.c_ref, origin, (lc[on] - origin, pr.level_m[on]), params, target,
                   data / math.sqrt(sigma2), joint.modes_of(lin_l))
-    cols_a, n_k = np.array(cols), len(cols)
+    cols_a, beam, n_k = np.array(cols), np.array(beam_of), len(cols)
     n = int(np.count_nonzero(data))
     sims = 0
 
@@ -232,8 +232,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
                             1.0 / run.scale_sd**2], 1.0 / joint.modes_prior(lin_l) ** 2])
 
     # the pass's own unknowns where the run left them (their prior), and where this phase is
-    # linearised: again at the step where the map leaves much misfit (a run's first phase, whose
-    # searched frame is a centimetre or more off: 594 noise variances at 12 cm)
+    # linearised (``at``: moved below while the map leaves much misfit)
     own0 = np.array([run.load, rp.offset, rp.scale])
     at, dev = own0.copy(), np.zeros(prec.size)
     # a zone this run found changed stays released where it was read (its later phases would
@@ -242,7 +241,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     kept = np.isfinite(held)
     if kept.any():
         lnk = lnk.copy()
-        lnk[np.array(beam_of)[kept]] = held[kept]
+        lnk[beam[kept]] = held[kept]
         prec[:n_k][kept] = 1.0 / joint.LNK_PRIOR**2
         dev[:n_k][kept] = held[kept] - pr.ln_k[cols_a][kept]
     acc, e, Jall, s_l = win.linearise(lnk, at)
@@ -255,9 +254,9 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     # tested where the map explains the phase well enough; linearised again for the pass's own
     # (the frame, the load) while it leaves much misfit, until a phase has confirmed the frame
     # (then a misfit is a change's, which the release takes up): the run's first phase, whose
-    # searched frame may be a decimetre off, gets more tries
+    # searched frame may be a decimetre off (12 cm left 594 noise variances), gets more tries
     alerts: list[Alert] = []
-    tries = RELINEARISE_SEARCHED if note.startswith("frame searched") else 0 if run.confirmed else RELINEARISE
+    tries = RELINEARISE_SEARCHED if searched else 0 if run.confirmed else RELINEARISE
     for it in range(tries + 1):
         if run.confirmed or f <= MISFIT_LIMIT:
             alerts = _test(rp, cols_a, pr.ln_k[cols_a] + dev[:n_k], e, Jall, prec, dev, n, n_k, cols_a[final])
@@ -275,13 +274,12 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         # data's, not the map's pulled a little. The zones beside it are then tested given it: the
         # rest of the change (a loss over three sleepers was first alerted on one or two of them)
         # widens its alert, and is released in turn
-        beam = np.array(beam_of)
         map_k = pr.ln_k[cols_a]
 
         def released() -> np.ndarray:
             out = np.zeros(n_k, bool)
             for a in alerts:
-                lo, hi = rp.zone_of(a)
+                lo, hi = a.zone
                 out |= (cols_a >= lo) & (cols_a < hi)
             return out
 
@@ -304,12 +302,10 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
             step, C, f = _step(e, Jall, prec2, dev, n)
         mean = map_k + dev[:n_k] + step[:n_k]
         for a in alerts:
-            lo, hi = rp.zone_of(a)
+            lo, hi = a.zone
             z = (cols_a >= lo) & (cols_a < hi)
             a.change = math.expm1(float(np.mean(mean[z] - map_k[z])))
         kept |= rel
-    for i in np.flatnonzero(kept):
-        rp.released[int(cols_a[i])] = float(mean[i])
     if f > MISFIT_LIMIT and not run.confirmed:
         # before the run has shown its frame in the map, what the map cannot explain even with the
         # changes released is not tested
@@ -317,6 +313,8 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
         alerts, kept = [], kept & np.isfinite(held)  # nor held as changed
         note += (f"the map does not explain this phase ({f:.0f} noise variances of misfit: another track, "
                  "or a frame not found): no change tested; ")
+    for i in np.flatnonzero(kept):
+        rp.released[int(cols_a[i])] = float(mean[i])
     # the run's own unknowns carried to the next phase; a phase the map explains confirms the
     # run's frame, and from then on a misfit is the track's change or the model's error, not the
     # map's failing (a new loss left up to 23 noise variances before its release)
@@ -333,7 +331,7 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     # the loaded level over the sleepers made final: the map's unloaded level where the frame puts
     # the wheel, plus the static deflection on this pass's support under its load
     k_post = lnk.copy()
-    k_post[np.array(beam_of)] = mean
+    k_post[beam] = mean
     step_m = rail_level.GEOMETRY_STEP_M
     chain = np.arange(math.ceil((c_from - lag) / step_m - 1e-9), math.ceil((c_to - lag) / step_m - 1e-9)) * step_m
     at_map = rp.to_map(chain)
@@ -342,5 +340,5 @@ def check(rp: RunPrior, meas: Measurements, c_from: float, c_to: float, j_end: i
     geometry = np.column_stack([chain, level_u + defl, np.interp(at_map, lc, pr.level_std_m)])
     note += (f"map check: load {100 * math.expm1(run.load):+.1f} +- {100 * run.load_sd:.1f} %, frame "
              f"{rp.offset:+.3f} m, scale {1e3 * rp.scale:+.2f} per mille, misfit {f:.2f} noise variances")
-    return MapCheck(cols_a[final], mean[final], sd[final], c_train[final], alerts, f,
+    return MapCheck(mean[final], sd[final], c_train[final], alerts, f,
                     np.arange(j0 + 1, j_end), fit, note, sims, geometry)

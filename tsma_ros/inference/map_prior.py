@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import Config
-from ..model import simulation
+from ..model import sensitivity, simulation
 from ..trackmap.belief import ALERT_CHANGE, zone_z
 from ..trackmap.bound import threshold
 from ..trackmap.prior import MapPrior
@@ -45,6 +45,7 @@ class Alert:
     length_m: float
     change: float  # the relative stiffness change, exp(delta) - 1
     z: float
+    zone: tuple[int, int] = (0, 0)  # the map's sleepers [lo, hi) it covers
 
     def row(self) -> list[float]:
         return [self.chainage_m, self.length_m, self.change, self.z]
@@ -80,7 +81,6 @@ class RunPrior:
     c_ref: float = 0.0  # the train's chainage the scale is about: map = c + offset + scale (c - c_ref)
     alerts: list[Alert] = field(default_factory=list)
     own: RunState = field(default_factory=RunState)
-    _alerted: list[tuple[int, int]] = field(default_factory=list)  # map sleepers [lo, hi) alerted
     released: dict[int, float] = field(default_factory=dict)  # map sleeper -> ln k, of the zones found changed
 
     def __post_init__(self) -> None:
@@ -107,7 +107,7 @@ class RunPrior:
         map's support and level, with the map's chainage taken as the train's."""
         tr = cfg.track
         Ls = tr.sleeper_spacing
-        behind = cfg.vehicle.wheelbase if cfg.vehicle.model == "bogie" else 0.0
+        behind = sensitivity.behind_of(cfg)
         c_first = math.floor((float(c[0]) - behind - END_M - tr.sleeper_offset) / Ls) * Ls + tr.sleeper_offset
         n_sl = int(math.ceil((float(c[-1]) + END_M - c_first) / Ls)) + 1
         k = np.exp(np.interp(c_first + Ls * np.arange(n_sl), self.prior.sleeper_chainage_m, self.prior.ln_k))
@@ -135,9 +135,7 @@ class RunPrior:
 
     def forget(self, alerts: list[Alert]) -> None:
         """Alerts the check took back (the map did not explain the phase): as if never given."""
-        for a in alerts:
-            i = self.alerts.index(a)
-            del self.alerts[i], self._alerted[i]
+        self.alerts = [a for a in self.alerts if not any(a is b for b in alerts)]
 
     # -- the test against the map ---------------------------------------------------------------
     def candidates(self, cols: np.ndarray, mean: np.ndarray, cov: np.ndarray, ends: np.ndarray
@@ -174,27 +172,19 @@ class RunPrior:
         found: list[Alert] = []
         for _, i, wdt, dm, z in sorted(self.candidates(cols, mean, cov, np.isin(cols, final)), reverse=True):
             lo, hi = int(cols[i]), int(cols[i]) + wdt
-            if any(lo < b + SEPARATION and hi > a - SEPARATION for a, b in self._alerted):
+            if any(lo < a.zone[1] + SEPARATION and hi > a.zone[0] - SEPARATION for a in self.alerts + found):
                 continue
-            self._alerted.append((lo, hi))
             found.append(self._alert(lo, hi, dm, z))
         self.alerts.extend(found)
         return found
 
     def _alert(self, lo: int, hi: int, dm: float, z: float) -> Alert:
         sc = self.prior.sleeper_chainage_m
-        return Alert(float(np.mean(sc[lo:hi])), (hi - lo) * self.cfg.track.sleeper_spacing, math.expm1(dm), z)
+        return Alert(float(np.mean(sc[lo:hi])), (hi - lo) * self.cfg.track.sleeper_spacing, math.expm1(dm), z,
+                     (lo, hi))
 
     def widen(self, alert: Alert, lo: int, hi: int) -> None:
         """``alert``'s zone grown to cover map sleepers [lo, hi) too (the rest of its change, found
         once the alerted part was released)."""
-        i = self.alerts.index(alert)
-        a, b = self._alerted[i]
-        a, b = min(a, lo), max(b, hi)
-        self._alerted[i] = (a, b)
-        grown = self._alert(a, b, 0.0, 0.0)
-        alert.chainage_m, alert.length_m = grown.chainage_m, grown.length_m
-
-    def zone_of(self, alert: Alert) -> tuple[int, int]:
-        """The map sleepers [lo, hi) of an alert this run gave."""
-        return self._alerted[self.alerts.index(alert)]
+        grown = self._alert(min(alert.zone[0], lo), max(alert.zone[1], hi), 0.0, 0.0)
+        alert.chainage_m, alert.length_m, alert.zone = grown.chainage_m, grown.length_m, grown.zone

@@ -226,13 +226,23 @@ def load_from_bag(bag: BagData, mc: float, topic: str = LOAD_TOPIC) -> tuple[flo
     if td is None or not td.payloads:
         return None
     dec = decoder(td)
-    vals = []
-    for p in td.payloads:
-        d = np.asarray(dec(p).data, dtype=float)
-        if d.size >= 2 and np.isfinite(d[:2]).all() and d[0] > 0 and d[1] > 0:
-            vals.append(d[:2])
+    vals = [v for v in (load_value(dec(p).data) for p in td.payloads) if v is not None]
     if not vals:
         bag.warnings.append(f"{topic}: no message holds [mass_kg > 0, stddev_kg > 0]; the load is not used")
         return None
-    m, s = np.median(np.array(vals), axis=0)
+    return relative_load(vals, mc)
+
+
+def load_value(data) -> tuple[float, float] | None:
+    """A /vehicle/load message's [mass_kg, stddev_kg], or None if it is not a positive mass and sd."""
+    d = np.asarray(data, dtype=float)
+    if d.size >= 2 and np.isfinite(d[:2]).all() and d[0] > 0 and d[1] > 0:
+        return float(d[0]), float(d[1])
+    return None
+
+
+def relative_load(values: list[tuple[float, float]], mc: float) -> tuple[float, float]:
+    """Measured loads (kg, sd kg) as the joint solve's load prior: ln of the median mass over
+    ``mc``, and its sd in ln."""
+    m, s = np.median(np.array(values, dtype=float), axis=0)
     return float(np.log(m / mc)), float(s / m)

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Config
-from .measurements import Measurements
+from .measurements import Measurements, relative_load
 
 FORMAT = 1
 SEGMENT_PHASES = 10  # 82 m at 0.545 m sleepers: what a SIGKILL can cost
@@ -134,12 +134,8 @@ class SpoolWriter:
                 del self._runs[run]
 
     def _relative_load(self, p: _Pass) -> list[float] | None:
-        """The pass's measured load as the map keeps it (passdata.load; measurements.load_from_bag):
-        ln of the median mass over vehicle.mc, and its sd in ln."""
-        if not p.loads:
-            return None
-        m, s = np.median(np.array(p.loads), axis=0)
-        return [float(np.log(m / self.cfg_dict["vehicle"]["mc"])), float(s / m)]
+        """The pass's measured load as the map keeps it (passdata.load), as a bag's gives it."""
+        return list(relative_load(p.loads, self.cfg_dict["vehicle"]["mc"])) if p.loads else None
 
     def _write(self, p: _Pass, final: bool = False) -> None:
         arrays = {name: (np.concatenate(v) if v else np.zeros((0, 3) if name in ("sleepers", "geometry") else 0))
