@@ -155,3 +155,25 @@ def test_the_pass_keeps_its_graded_level_in_the_map_and_the_report_lists_it(unev
     data = json.loads(text.split('<script id="data" type="application/json">')[1].split("</script>")[0])
     assert [r["band"] for r in data["quality"]] == [r["band"] for r in pd.quality]
     assert all(r["from"].startswith(f"pass {rec.id}") for r in data["quality"])
+
+
+def test_the_runs_first_step_is_the_levels_own_least_squares(uneven_pass) -> None:
+    """The response is linear in the level, so the first step (the support and the run's load held)
+    is the level's least-squares solve, undamped: it leaves the data near the noise. Started with
+    the map's damping (a ridge of 1e-3 of the diagonal) it left tens of noise variances, and the
+    annealed weights that followed let the load take the level's signal (+18 % where the truth is 0)."""
+    from tsma_ros.trackmap import passdata
+    from tsma_ros.trackmap import solve as jsolve
+
+    _, _, _, _, summary = uneven_pass
+    pd = summary.pass_data
+    r0 = pd.runs[0]
+    short = passdata.PassData(pd.config, pd.noise_sd, [passdata.Run(r0.t0_ns, r0.dt, r0.chainage[:900], r0.acc[:900],
+                                                                     r0.valid[:900])], pd.geometry, pd.load)
+
+    def misfit(damping) -> float:
+        rl = run_level.solve_run(short, max_iterations=1, damping=damping)
+        return float(rl.notes[-1].split("misfit ")[1].split(" ")[0])
+
+    assert misfit(run_level.RUN_DAMPING) < 4.0
+    assert misfit((jsolve.LM_START, jsolve.LM_FLOOR)) > 10.0

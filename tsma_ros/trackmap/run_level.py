@@ -37,6 +37,12 @@ GRID_M = 0.25  # geometry.csv's spacing (CONVENTIONS.md)
 REACH = 12
 BEAM_HALF = 30  # sleepers either side of a point in the local beam its static deflection is solved on
 D_LNK = 1e-3  # the finite difference in ln k
+# Levenberg's damping for the run's solve, from its start: none to speak of. The map's start
+# (solve.LM_START, 1e-3 of the diagonal) is a ridge on the first step, the level's, which is
+# linear: it left 111 noise variances of misfit where the undamped step leaves 1.5, the annealed
+# weights that followed let the run's load take the level's signal, and the run read its load
+# +18 % to +113 % (the truth: 0) and its D1 level 0.45 of the truth off (benchmarks/bench_run_level.py)
+RUN_DAMPING = (1e-9, 1e-9)
 
 
 @dataclass
@@ -115,7 +121,8 @@ def _pointwise_variance(asm: joint.Assembly, fac, W: sparse.csr_matrix) -> np.nd
     return np.maximum(out, 0.0)
 
 
-def solve_run(pd: PassData, progress=None, max_iterations: int | None = None) -> RunLevel:
+def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
+              damping: tuple[float, float] = RUN_DAMPING) -> RunLevel:
     """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process."""
     from . import solve as jsolve
 
@@ -125,7 +132,7 @@ def solve_run(pd: PassData, progress=None, max_iterations: int | None = None) ->
     # the sleeper grid where the odometry puts it, as the phases hold it on uneven rail: one pass's
     # grid scan moved it 230 mm (the truth: 0) for the same level, at twice the cost
     sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True,
-                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, grid_scan=1)
+                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, grid_scan=1, damping=damping)
     frame, (asm, fac) = sol.frame, sol.posterior
     cn = frame.node_chainage()
     x = pd.runs[0].chainage

@@ -28,6 +28,10 @@ TOL = 5e-3  # relative change of the objective that ends the iterations
 ANNEAL = True  # weight the passes by their common misfit while far from the fit (see iterate)
 UNEVEN_Q = 0.1**2  # the level's amplitude^2 (of the spectrum's) above which the rail is uneven (issue 25's)
 WATCH_S = 2.0  # s between checks that every worker of the solve is still there
+# Levenberg's damping (relative to the data's and the prior's own diagonal): where the map's
+# solves start it, and the least it is taken down to
+LM_START = 1e-3
+LM_FLOOR = 1e-6
 EM_MISFIT = 50.0  # the level's amplitude is re-read (EM) once the misfit is below this (noise variances)
 ALIGN_HIGHPASS_M = 3.0  # the loaded levels are compared less their running mean over this
 ALIGN_SHIFT_M = 3.0
@@ -180,7 +184,8 @@ def serial_map(fn: Callable, args: list) -> list:
 def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = serial_map, data_refs: list | None = None,
           k_mean: float = 60e6, q0: float = 1.0, spectrum: str = "low", max_iterations: int = MAX_ITERATIONS,
           progress: Callable[[str], None] | None = None, belief=None, keep_belief: bool = False,
-          start: tuple | None = None, keep_posterior: bool = False, grid_scan: int = GRID_SCAN) -> Solution:
+          start: tuple | None = None, keep_posterior: bool = False, grid_scan: int = GRID_SCAN,
+          damping: tuple[float, float] = (LM_START, LM_FLOOR)) -> Solution:
     """Gauss-Newton with Levenberg damping over every pass; ``mapper(fn, [args...])`` runs one call
     per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them).
 
@@ -189,8 +194,9 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     passes' time) as the prior: started at its mean (or ``start``: ln k, level, railpad factor), in
     its frame. ``keep_belief``: the posterior as the next solve's belief, in ``Solution.belief``;
     ``keep_posterior``: the assembly and its factor, for the covariance of what is derived from the
-    solution (trackmap/run_level.py)."""
+    solution (trackmap/run_level.py). ``damping``: Levenberg's damping to start from, and its floor."""
     t_start = time.perf_counter()
+    lm_floor = damping[1]
     refs = data_refs if data_refs is not None else passes
     for pd, nu in zip(passes, nus, strict=True):  # the start-state modes live here, not in a worker
         if not nu.modes:
@@ -254,7 +260,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
                 obj_t = objective(trial, lnk_t, r_t, q, pad_t)
                 if obj_t < obj:
                     accepted = True
-                    lm = max(lm / 3.0, 1e-6)
+                    lm = max(lm / 3.0, lm_floor)
                     break
                 lm *= 10.0
             if progress is not None:
@@ -287,7 +293,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
         st["sims"] += sims_
         return st
 
-    start = {"lnk": lnk, "r": r, "nus": nus, "q": q, "lm": 1e-3, "nu_ratio": nu_ratio, "it": 0, "sims": 0,
+    start = {"lnk": lnk, "r": r, "nus": nus, "q": q, "lm": damping[0], "nu_ratio": nu_ratio, "it": 0, "sims": 0,
              "pad_ln": pad0,
              "notes": notes, "last_trial": [], "obj": float("nan"), "misfit": float("inf"), "done": False}
     st = iterate(start, 1, max_iterations)
@@ -302,7 +308,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             cand = dict(base, lnk=np.interp(cs - shift, cs, base["lnk"]), r=np.interp(cn - shift, cn, base["r"]),
                         nus=[joint.Nuisance(nu.offset + shift, nu.scale, nu.load, [m.copy() for m in nu.modes],
                                             nu.load_prior, nu.offset_prior, nu.scale_prior) for nu in base["nus"]],
-                        notes=list(base["notes"]), sims=0, lm=1e-3, done=False, shift=shift)
+                        notes=list(base["notes"]), sims=0, lm=damping[0], done=False, shift=shift)
             cand = iterate(cand, 2, 1 + SCAN_ITERATIONS)
             st["sims"] += cand["sims"]
             if progress is not None:

@@ -1,0 +1,99 @@
+"""Issue 35: one pass's loaded level solved along the run (trackmap/run_level.py), on several rails,
+loads and vehicles, with the joint solve's Levenberg damping started where the run's solve starts
+it (trackmap/run_level.RUN_DAMPING) and where the map's does (solve.LM_START, LM_FLOOR), in the
+same process.
+
+Each case: 75 m of field-like-7 at 120 km/h, the low spectrum (its amplitude and rail seed), the
+converged two-layer truth, a 2e-3 m/s^2 sensor floor, exact odometry, the carriage's load not
+given. The D1 band (3-25 m, model/irregularity.band_passed) over the record less 3 m at each end,
+against synthetic.loaded_level; the +-1 sigma and +-2 sigma coverage of the D1 level from the
+run's posterior (RunLevel.covariance of the band-passed level). The issue's targets: D1
+correlation >= 0.9, error <= 0.35 of the truth's (the bound: 0.159, studies/level_bound.py).
+
+Run: .venv/bin/python benchmarks/bench_run_level.py [--work DIR] [--only NAME ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tsma_ros import profiles, synthetic
+from tsma_ros.config import make_config
+from tsma_ros.model import irregularity as irr
+
+# name: rail seed, the spectrum's amplitude, the carriage's true load, vehicle model, sensor_x (m)
+CASES = {
+    "x0.5 rail 1": (1, 0.5, 0.0, "half_bogie", 0.0),
+    "x0.5 rail 2": (2, 0.5, 0.0, "half_bogie", 0.0),
+    "x0.5 rail 1, load +15 %": (1, 0.5, 0.15, "half_bogie", 0.0),
+    "x0.25 rail 1": (1, 0.25, 0.0, "half_bogie", 0.0),
+    "x0.5 rail 1, bogie, sensor over the leading wheelset": (1, 0.5, 0.0, "bogie", 1.5),
+}
+
+
+def _case(work: Path, name: str, seed: int, amp: float, load: float, model: str, sensor_x: float):
+    from tsma_ros.replay import replay
+
+    cfg = make_config()
+    if model == "bogie":
+        cfg = cfg.replace(vehicle={"model": "bogie", "sensor_x": sensor_x})
+    truth_cfg = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1.0 + load)})
+    prof = profiles.field_like(cfg.track, length_m=75.0, seed=7)
+    level = irr.generate("low", float(prof.chainage[0]) - 4.0, float(prof.chainage[-1]) + 4.0, seed=seed, scale=amp)
+    d = synthetic.simulate_drive(prof, truth_cfg, 120.0, 0.0, 1001, irregularity=level, noise_abs=2e-3)
+    bag = work / name.replace(" ", "_").replace(",", "").replace("%", "pc")
+    synthetic.write_bag(d, prof, bag, cfg.integrator.dt)
+    s = replay(bag, work / f"{bag.name}-out", cfg.replace(geometry={"smoother": "phase"}), solver="sleepers",
+               progress=False)
+    return s.pass_data, prof, level, truth_cfg
+
+
+def _score(rl, prof, level, truth_cfg) -> dict:
+    c, y = rl.chainage, rl.level
+    inner = (c > c[0] + 3.0) & (c < c[-1] - 3.0)
+
+    def band(v):
+        return irr.band_passed(irr.Irregularity(c, v))
+
+    e, t = band(y), band(synthetic.loaded_level(prof, truth_cfg, level, c))
+    B = np.column_stack([band(u) for u in np.eye(c.size)])  # the band-pass as a matrix: D1 = B @ level
+    sd = np.sqrt(np.maximum(np.diag(rl.covariance(B[inner].T)), 0.0))
+    err = (e - t)[inner]
+    return {"corr": float(np.corrcoef(e[inner], t[inner])[0, 1]), "err": float(np.std(err) / np.std(t[inner])),
+            "cover1": float(np.mean(np.abs(err) < sd)), "cover2": float(np.mean(np.abs(err) < 2 * sd)),
+            "sd_over_err": float(np.mean(sd) / np.sqrt(np.mean(err**2)))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", default="/tmp/tsma-bench-run-level")
+    ap.add_argument("--only", nargs="*", default=None, help="case names (default: all)")
+    args = ap.parse_args()
+    from tsma_ros.trackmap import run_level
+    from tsma_ros.trackmap import solve as jsolve
+
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    print("| case | damping from | D1 corr | D1 error / truth's | +-1 sigma | +-2 sigma | sigma / error | load read "
+          "(truth) | time |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, spec in CASES.items():
+        if args.only and name not in args.only:
+            continue
+        pd, prof, level, truth_cfg = _case(work, name, *spec)
+        for label, damping in (("the run's", run_level.RUN_DAMPING), ("the map's", (jsolve.LM_START, jsolve.LM_FLOOR))):
+            t = time.perf_counter()
+            rl = run_level.solve_run(pd, damping=damping)
+            wall = time.perf_counter() - t
+            s = _score(rl, prof, level, truth_cfg)
+            print(f"| {name} | {label} {damping[0]:g} | {s['corr']:.3f} | {s['err']:.3f} | {100 * s['cover1']:.0f} % | "
+                  f"{100 * s['cover2']:.0f} % | {s['sd_over_err']:.2f} | {100 * rl.load:+.1f} % "
+                  f"({100 * spec[2]:+.0f} %) | {wall:.1f} s |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
