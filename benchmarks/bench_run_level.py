@@ -1,9 +1,9 @@
 """Issue 35: one pass's loaded level solved along the run (trackmap/run_level.py), on several rails,
-loads and vehicles, with the joint solve's Levenberg damping started where the run's solve starts
-it (trackmap/run_level.RUN_DAMPING) and where the map's does (solve.LM_START, LM_FLOOR), in the
-same process.
+loads, speeds and vehicles: with the run's own settings (the first step undamped, RUN_DAMPING, and
+RUN_PER_BAY level nodes a sleeper bay), undamped with the map's ten nodes a bay, and with the map's
+settings (Levenberg's damping from solve.LM_START, ten nodes a bay), in the same process.
 
-Each case: 75 m of field-like-7 at 120 km/h, the low spectrum (its amplitude and rail seed), the
+Each case: 75 m of field-like-7 (120 km/h unless named), the low spectrum (its amplitude and rail seed), the
 converged two-layer truth, a 2e-3 m/s^2 sensor floor, exact odometry, the carriage's load not
 given. The D1 band (3-25 m, model/irregularity.band_passed) over the record less 3 m at each end,
 against synthetic.loaded_level; the +-1 sigma and +-2 sigma coverage of the D1 level from the
@@ -16,6 +16,7 @@ Run: .venv/bin/python benchmarks/bench_run_level.py [--work DIR] [--only NAME ..
 from __future__ import annotations
 
 import argparse
+import shutil
 import time
 from pathlib import Path
 
@@ -25,17 +26,20 @@ from tsma_ros import profiles, synthetic
 from tsma_ros.config import make_config
 from tsma_ros.model import irregularity as irr
 
-# name: rail seed, the spectrum's amplitude, the carriage's true load, vehicle model, sensor_x (m)
+# name: rail seed, the spectrum's amplitude, the carriage's true load, vehicle model, sensor_x (m), km/h
 CASES = {
-    "x0.5 rail 1": (1, 0.5, 0.0, "half_bogie", 0.0),
-    "x0.5 rail 2": (2, 0.5, 0.0, "half_bogie", 0.0),
-    "x0.5 rail 1, load +15 %": (1, 0.5, 0.15, "half_bogie", 0.0),
-    "x0.25 rail 1": (1, 0.25, 0.0, "half_bogie", 0.0),
-    "x0.5 rail 1, bogie, sensor over the leading wheelset": (1, 0.5, 0.0, "bogie", 1.5),
+    "x0.5 rail 1": (1, 0.5, 0.0, "half_bogie", 0.0, 120.0),
+    "x0.5 rail 2": (2, 0.5, 0.0, "half_bogie", 0.0, 120.0),
+    "x0.5 rail 1, load +15 %": (1, 0.5, 0.15, "half_bogie", 0.0, 120.0),
+    "x0.25 rail 1": (1, 0.25, 0.0, "half_bogie", 0.0, 120.0),
+    "x1 rail 2": (2, 1.0, 0.0, "half_bogie", 0.0, 120.0),
+    "x0.5 rail 1, 80 km/h": (1, 0.5, 0.0, "half_bogie", 0.0, 80.0),
+    "x0.5 rail 1, 160 km/h": (1, 0.5, 0.0, "half_bogie", 0.0, 160.0),
+    "x0.5 rail 1, bogie, sensor over the leading wheelset": (1, 0.5, 0.0, "bogie", 1.5, 120.0),
 }
 
 
-def _case(work: Path, name: str, seed: int, amp: float, load: float, model: str, sensor_x: float):
+def _case(work: Path, name: str, seed: int, amp: float, load: float, model: str, sensor_x: float, speed: float):
     from tsma_ros.replay import replay
 
     cfg = make_config()
@@ -44,10 +48,12 @@ def _case(work: Path, name: str, seed: int, amp: float, load: float, model: str,
     truth_cfg = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1.0 + load)})
     prof = profiles.field_like(cfg.track, length_m=75.0, seed=7)
     level = irr.generate("low", float(prof.chainage[0]) - 4.0, float(prof.chainage[-1]) + 4.0, seed=seed, scale=amp)
-    d = synthetic.simulate_drive(prof, truth_cfg, 120.0, 0.0, 1001, irregularity=level, noise_abs=2e-3)
+    d = synthetic.simulate_drive(prof, truth_cfg, speed, 0.0, 1001, irregularity=level, noise_abs=2e-3)
     bag = work / name.replace(" ", "_").replace(",", "").replace("%", "pc")
     synthetic.write_bag(d, prof, bag, cfg.integrator.dt)
-    s = replay(bag, work / f"{bag.name}-out", cfg.replace(geometry={"smoother": "phase"}), solver="sleepers",
+    out = work / f"{bag.name}-out"
+    shutil.rmtree(out, ignore_errors=True)  # a run before this one left its outputs
+    s = replay(bag, out, cfg.replace(geometry={"smoother": "phase"}), solver="sleepers",
                progress=False)
     return s.pass_data, prof, level, truth_cfg
 
@@ -65,7 +71,7 @@ def _score(rl, prof, level, truth_cfg) -> dict:
     err = (e - t)[inner]
     return {"corr": float(np.corrcoef(e[inner], t[inner])[0, 1]), "err": float(np.std(err) / np.std(t[inner])),
             "cover1": float(np.mean(np.abs(err) < sd)), "cover2": float(np.mean(np.abs(err) < 2 * sd)),
-            "sd_over_err": float(np.mean(sd) / np.sqrt(np.mean(err**2)))}
+            "sd_over_err": float(np.mean(sd) / np.sqrt(np.mean(err**2))), "z2": float(np.mean((err / sd) ** 2))}
 
 
 def main() -> None:
@@ -78,21 +84,35 @@ def main() -> None:
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    print("| case | damping from | D1 corr | D1 error / truth's | +-1 sigma | +-2 sigma | sigma / error | load read "
+    print("| case | solved with | D1 corr | D1 error / truth's | +-1 sigma | +-2 sigma | sigma / error | load read "
           "(truth) | time |")
     print("|---|---|---|---|---|---|---|---|---|")
+    pooled: dict[str, list[float]] = {}
     for name, spec in CASES.items():
         if args.only and name not in args.only:
             continue
         pd, prof, level, truth_cfg = _case(work, name, *spec)
-        for label, damping in (("the run's", run_level.RUN_DAMPING), ("the map's", (jsolve.LM_START, jsolve.LM_FLOOR))):
+        ten, mine, undamped = jsolve.joint.LEVEL_PER_BAY, run_level.RUN_PER_BAY, run_level.RUN_DAMPING
+        damped = (jsolve.LM_START, jsolve.LM_FLOOR)
+        for label, damping, per_bay in (
+                (f"the run's: undamped, {mine} nodes a bay", undamped, mine),
+                (f"undamped, {ten} nodes a bay", undamped, ten),
+                (f"the map's: damped from {damped[0]:g}, {ten} nodes a bay", damped, ten)):
             t = time.perf_counter()
-            rl = run_level.solve_run(pd, damping=damping)
+            rl = run_level.solve_run(pd, damping=damping, per_bay=per_bay)
             wall = time.perf_counter() - t
             s = _score(rl, prof, level, truth_cfg)
-            print(f"| {name} | {label} {damping[0]:g} | {s['corr']:.3f} | {s['err']:.3f} | {100 * s['cover1']:.0f} % | "
-                  f"{100 * s['cover2']:.0f} % | {s['sd_over_err']:.2f} | {100 * rl.load:+.1f} % "
+            pooled.setdefault(label, []).append(s["z2"])
+            print(f"| {name} | {label} | {s['corr']:.3f} | {s['err']:.3f} | {100 * s['cover1']:.0f} % | "
+                  f"{100 * s['cover2']:.0f} % | {s['sd_over_err']:.2f} | "
+                  f"{100 * rl.load:+.1f} +- {100 * rl.load_sd:.1f} % "
                   f"({100 * spec[2]:+.0f} %) | {wall:.1f} s |", flush=True)
+    # a record's D1 errors are correlated over tens of metres (a few independent values a case), so
+    # one case's coverage is all or little; pooled over the cases, the error's RMS over the sigma
+    # is 1 where the sigma says what the data tell
+    print()
+    for label, z2 in pooled.items():
+        print(f"{label}: D1 error / sigma, RMS over the {len(z2)} cases: {float(np.sqrt(np.mean(z2))):.2f}")
 
 
 if __name__ == "__main__":

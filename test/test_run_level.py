@@ -111,7 +111,10 @@ def test_one_pass_level_solved_along_the_run_follows_the_truth(uneven_pass) -> N
     truth = synthetic.loaded_level(prof, cfg, level, c)
     inner = (c > c[0] + 3.0) & (c < c[-1] - 3.0)
     e, t = (irr.band_passed(irr.Irregularity(c, v)) for v in (y, truth))
-    assert np.corrcoef(e[inner], t[inner])[0, 1] > 0.8
+    # the issue's targets for one pass (this pass: 0.99 and 0.17; with the map's ten level nodes a bay
+    # and its damping 0.88 and 0.48)
+    assert np.corrcoef(e[inner], t[inner])[0, 1] >= 0.9
+    assert np.std((e - t)[inner]) / np.std(t[inner]) <= 0.35
     q = np.genfromtxt(out / "quality.csv", delimiter=",", names=True, dtype=None, encoding=None)
     assert list(q.dtype.names) == list(quality.COLUMNS)
     assert set(np.atleast_1d(q["band"])) == {"D1", "D2"}
@@ -177,3 +180,19 @@ def test_the_runs_first_step_is_the_levels_own_least_squares(uneven_pass) -> Non
 
     assert misfit(run_level.RUN_DAMPING) < 4.0
     assert misfit((jsolve.LM_START, jsolve.LM_FLOOR)) > 10.0
+
+
+def test_two_defects_the_sigma_cannot_order_are_both_named() -> None:
+    """The largest isolated defect is given with the runner-up's place where their difference is
+    within 2 sigma of it: which is larger, the data do not tell."""
+    c = np.arange(0.0, 200.0, 0.25)
+
+    def bumps(a2: float) -> np.ndarray:
+        return 1e-3 * np.exp(-(((c - 60.0) / 2.0) ** 2)) - a2 * np.exp(-(((c - 130.0) / 2.0) ** 2))
+
+    s = 1e-4  # white noise on every point
+    cov = lambda G: s**2 * (G.T @ G)  # noqa: E731
+    tie = quality.grade(c, bumps(0.98e-3), cov, 200.0, ("D1",))[0]
+    assert "not told from the one at 130.00 m" in tie.note
+    clear = quality.grade(c, bumps(0.5e-3), cov, 200.0, ("D1",))[0]
+    assert "not told" not in clear.note and clear.peak_at_m == pytest.approx(60.0, abs=0.3)

@@ -105,8 +105,21 @@ def grade(c: np.ndarray, level: np.ndarray, covariance: Callable[[np.ndarray], n
                 w_peak = np.zeros(c.size)
                 w_peak[idx] = -1.0 / idx.size
                 w_peak[idx[j]] += 1.0
-                G = np.column_stack([band_passed(Irregularity(c, w), band) for w in (w_std, w_peak)])
+                # the runner-up: the largest deviation half the band's longest wavelength or more
+                # from the peak (another defect, not the peak's own flank)
+                far = np.abs(c[idx] - g.peak_at_m) >= band[1] / 2.0
+                k = int(np.flatnonzero(far)[np.argmax(np.abs(y[far]))]) if far.any() else -1
+                w_diff = np.zeros(c.size)
+                if k >= 0:  # d(|y_j| - |y_k|), the means' parts cancel
+                    w_diff[idx[j]] += math.copysign(1.0, y[j])
+                    w_diff[idx[k]] -= math.copysign(1.0, y[k])
+                G = np.column_stack([band_passed(Irregularity(c, w), band) for w in (w_std, w_peak, w_diff)])
                 C = covariance(G)
                 g.std_sd, g.peak_sd = (float(math.sqrt(max(C[i, i], 0.0))) for i in range(2))
+                if k >= 0 and abs(y[j]) - abs(y[k]) < 2.0 * math.sqrt(max(C[2, 2], 0.0)):
+                    # which of two is the largest the data do not tell: say so, and where the other is
+                    tie = (f"the largest isolated defect is not told from the one at {float(c[idx[k]]):.2f} m "
+                           f"({1e3 * y[j]:+.2f} mm against {1e3 * y[k]:+.2f} mm: within 2 sigma)")
+                    g.note = f"{g.note}; {tie}" if g.note else tie
             out.append(g)
     return out

@@ -11,6 +11,13 @@ band-passed error's variance over the band-passed level's, over the window's inn
 filter's edges and the data's ends out), and the correlation an estimate at the bound reaches,
 sqrt(1 - that). The unloaded level is bounded; the loaded one that geometry.csv gives adds the
 static deflection on the support, which varies along the track by far less than the level does.
+
+A vehicle is known to a few percent: ``one_pass_vehicle`` bounds one pass's loaded level again with
+the secondary suspension's stiffness and damping and the primary's stiffness unknown as well
+(VEHICLE_SD each, in ln), from the pass's dense Jacobian. At 120 km/h the carriage on its
+secondary is a vibration absorber for the bogie at sqrt(ks/mc) (1.41 Hz: 23.7 m of rail), where
+the bogie's response to the level is 4.7 times below a rigid follower's; what that band's reading
+depends on is these parameters and the load.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ SIGMA = 2e-3
 Q = 0.5**2
 X0, X1 = 10.0, 70.0
 INNER_M = 10.0  # m left out at each end of the window
+VEHICLE_SD = 0.03  # ln: the vehicle's suspension known to a few percent (the brief's)
 
 
 @dataclass
@@ -38,6 +46,9 @@ class Row:
     error_ratio: float  # D1 error std over the D1 level's std, at the bound
     correlation: float  # the D1 correlation an estimate at the bound reaches
     loaded_ratio: float = float("nan")  # the same for the level under the pass's own load (one pass)
+    # one pass's loaded level by the dense route (one_pass_vehicle): the vehicle exact, and its
+    # suspension known to VEHICLE_SD
+    loaded_dense: tuple[float, float] = (float("nan"), float("nan"))
 
 
 def band_operator(n: int, step: float, band_m: tuple[float, float] = D1_M) -> np.ndarray:
@@ -71,8 +82,67 @@ def compute() -> list[Row]:
         row = Row(n, math.sqrt(ratio), math.sqrt(max(1.0 - ratio, 0.0)))
         if n == 1:
             row.loaded_ratio = math.sqrt(float(np.trace(Bi @ J @ full @ J.T @ Bi.T)) / truth_var)
+            row.loaded_dense = (one_pass_vehicle(1e-6), one_pass_vehicle(VEHICLE_SD))
         rows.append(row)
     return rows
+
+
+def one_pass_vehicle(vehicle_sd: float, speed_kmh: float = SPEEDS[0], load: float = LOADS[0]) -> float:
+    """One pass's loaded-level bound (D1 error std over the truth's) with the secondary's ks and cs
+    and the primary's kp unknown to ``vehicle_sd`` in ln, beside its load, odometry and start state:
+    the pass's Jacobian dense (one segment, its columns' tails expanded from the chain), the
+    vehicle's columns by finite differences, every unknown but the track's eliminated."""
+    from dataclasses import asdict
+
+    from ..inference.level_prior import dense
+    from ..model import simulation
+    from ..trackmap import joint
+    from ..trackmap.passdata import PassData, Run
+    from ..trackmap.solve import frame_for
+
+    cfg = make_config()
+    dt, v = cfg.integrator.dt, speed_kmh / 3.6
+    x = X0 + v * dt * np.arange(int((X1 - X0) / (v * dt)))
+    pd = PassData(asdict(cfg), SIGMA, [Run(0, dt, x, np.zeros(x.size), np.ones(x.size, bool))])
+    nu = joint.Nuisance(load=math.log(1.0 + load))
+    frame = frame_for([pd], [nu], cfg.track.sleeper_offset, cfg.track.sleeper_spacing)
+    nu.modes = [np.zeros(len(joint.modes_of(cfg)))]
+    lnk = np.full(frame.n_s, math.log(cfg.ce.D_mean))
+    Qm = dense(joint.level_precision(frame)) / Q
+    cov = np.linalg.inv(Qm)
+    r = np.linalg.cholesky(cov) @ np.random.default_rng(3).standard_normal(frame.n_m)
+    (seg,) = joint.segments(pd)
+    cl = joint._loaded(cfg, nu.load)
+    sm = joint._segment_model(pd, seg, frame, nu, cl, SIGMA)
+    k, lv = joint._beam_k(sm, frame, lnk), joint._beam_level(sm, frame, r)
+    Jw, gidx, Jl, _, chain = joint._segment_jacobian(pd, seg, 0, frame, lnk, r, nu, cfg, sm, k, lv, SIGMA)
+    J = chain.expand(Jw, sm.w) if chain is not None else Jw.toarray()
+    gidx = np.asarray(gidx)
+
+    def acc(c) -> np.ndarray:
+        return simulation.simulate_batch(k[None, :], sm.x, c, joint._start(k, sm, c, lv, nu.modes[0]), lv)[0][0]
+
+    base = acc(cl)
+    Jv = np.column_stack([sm.w * (acc(cl.replace(vehicle={key: getattr(cl.vehicle, key) * math.exp(1e-3)})) - base)
+                          / 1e-3 for key in ("ks", "cs", "kp")])
+    shared = gidx >= 0
+    Jx = np.zeros((J.shape[0], frame.size))
+    Jx[:, gidx[shared]] = J[:, shared]
+    own = np.hstack([J[:, ~shared], Jl, Jv])
+    prec = np.concatenate([1.0 / joint.modes_prior(cl) ** 2,
+                           1.0 / np.array([joint.LOAD_PRIOR_SD, joint.OFFSET_PRIOR_SD, joint.SCALE_PRIOR_SD]) ** 2,
+                           np.full(3, 1.0 / vehicle_sd**2)])
+    Hxo = Jx.T @ own
+    F = Jx.T @ Jx - Hxo @ np.linalg.solve(own.T @ own + np.diag(prec), Hxo.T)
+    prior = np.zeros((frame.size, frame.size))
+    prior[np.arange(frame.n_s), np.arange(frame.n_s)] = 1.0 / joint.LNK_PRIOR**2
+    prior[frame.n_s :, frame.n_s :] = Qm
+    full = np.linalg.inv(prior + F)
+    c = frame.node_chainage()
+    Bi = band_operator(frame.n_m, frame.step)[(c >= X0 + INNER_M) & (c <= X1 - INNER_M)]
+    _, Jd = run_level._deflection_jacobian(lnk, float(frame.sleeper_chainage()[0]), frame.spacing, c, cl)
+    W = Bi @ np.hstack([Jd.toarray(), np.eye(frame.n_m)])
+    return math.sqrt(float(np.trace(W @ full @ W.T)) / float(np.trace(Bi @ cov @ Bi.T)))
 
 
 def markdown(rows: list[Row]) -> str:
@@ -90,7 +160,15 @@ def markdown(rows: list[Row]) -> str:
     for r in rows:
         loaded = "" if math.isnan(r.loaded_ratio) else f"{r.loaded_ratio:.3f}"
         lines.append(f"| {r.passes} | {r.error_ratio:.3f} | {r.correlation:.3f} | {loaded} |")
-    lines += ["", "Measured beside it (docs/evaluation.md, \"The run's level\"): one pass's loaded level solved "
-              "along the run 0.44 of the truth off (correlation 0.90), stitched from the phases 0.87 (0.56); "
-              "the joint solve of six passes 0.016 (study 4.11's track).", ""]
+    one = next((r for r in rows if r.passes == 1 and not math.isnan(r.loaded_dense[0])), None)
+    if one is not None:
+        lines += ["", f"One pass's loaded level again by the dense route (`one_pass_vehicle`: the pass's Jacobian "
+                  f"expanded, every unknown but the track's eliminated): **{one.loaded_dense[0]:.3f}** with the "
+                  f"vehicle exact, **{one.loaded_dense[1]:.3f}** with the secondary's stiffness and damping and the "
+                  f"primary's stiffness unknown to +-{100 * VEHICLE_SD:g} % each. Linearised, the vehicle's few "
+                  "percent cost one pass little; what they cost beyond the linearisation is measured beside it."]
+    lines += ["", "Measured beside it (docs/evaluation.md, \"The run's level\", benchmarks/bench_run_level.py): one "
+              "pass's loaded level solved along the run 0.10 and 0.31 of the truth off on two rails at x0.5 "
+              "(correlation 0.995, 0.953), stitched from the phases 0.87 (0.56); the joint solve of six passes "
+              "0.016 (study 4.11's track).", ""]
     return "\n".join(lines)

@@ -96,10 +96,11 @@ class Frame:
     n_s: int
     m_lo: int
     n_m: int
+    per_bay: int = LEVEL_PER_BAY  # level nodes a sleeper bay
 
     @property
     def step(self) -> float:
-        return self.spacing / LEVEL_PER_BAY
+        return self.spacing / self.per_bay
 
     @property
     def size(self) -> int:

@@ -40,9 +40,15 @@ D_LNK = 1e-3  # the finite difference in ln k
 # Levenberg's damping for the run's solve, from its start: none to speak of. The map's start
 # (solve.LM_START, 1e-3 of the diagonal) is a ridge on the first step, the level's, which is
 # linear: it left 111 noise variances of misfit where the undamped step leaves 1.5, the annealed
-# weights that followed let the run's load take the level's signal, and the run read its load
-# +18 % to +113 % (the truth: 0) and its D1 level 0.45 of the truth off (benchmarks/bench_run_level.py)
+# weights that followed let the run's load take the level's signal: it read +7 % to +148 % off the
+# truth on eight one-pass cases (benchmarks/bench_run_level.py)
 RUN_DAMPING = (1e-9, 1e-9)
+# The level's nodes a sleeper bay for one pass: the map's ten (5.5 cm) fit one pass's noise (misfit
+# 0.40-0.46 of its variance), read the level's amplitude at half the truth's and pulled the D1 waves
+# the bogie sees least (the carriage is a vibration absorber for it at sqrt(ks/mc): 23.7 m of rail at
+# 120 km/h) towards zero, 0.29-0.53 of the truth off; five leave the noise (0.95-1.02) and 0.06-0.32
+# at 80-160 km/h. Six passes are six times the data a node: the map keeps ten.
+RUN_PER_BAY = 5
 
 
 @dataclass
@@ -58,6 +64,7 @@ class RunLevel:
     _W: sparse.csr_matrix  # (n_grid, frame.size): the loaded level's linearisation in (ln k, level)
     _asm: joint.Assembly
     _fac: object
+    load_sd: float = float("nan")  # the posterior sd of the run's load (relative), linearised
 
     def covariance(self, G: np.ndarray) -> np.ndarray:
         """(m, m) the posterior covariance of m linear functionals of the loaded level on the grid,
@@ -122,7 +129,7 @@ def _pointwise_variance(asm: joint.Assembly, fac, W: sparse.csr_matrix) -> np.nd
 
 
 def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
-              damping: tuple[float, float] = RUN_DAMPING) -> RunLevel:
+              damping: tuple[float, float] = RUN_DAMPING, per_bay: int | None = None) -> RunLevel:
     """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process."""
     from . import solve as jsolve
 
@@ -132,7 +139,8 @@ def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
     # the sleeper grid where the odometry puts it, as the phases hold it on uneven rail: one pass's
     # grid scan moved it 230 mm (the truth: 0) for the same level, at twice the cost
     sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True,
-                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, grid_scan=1, damping=damping)
+                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, grid_scan=1, damping=damping,
+                       per_bay=per_bay or RUN_PER_BAY)
     frame, (asm, fac) = sol.frame, sol.posterior
     cn = frame.node_chainage()
     x = pd.runs[0].chainage
@@ -158,10 +166,12 @@ def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
     level = Pr @ sol.r + defl
     var = _pointwise_variance(asm, fac, W)
     notes = list(sol.notes) + [f"the run's level solved along the run (the joint solve of this run alone): "
-                               f"{sol.iterations} iterations, load {100 * (math.exp(load) - 1):+.1f} %, "
+                               f"{sol.iterations} iterations, load {100 * (math.exp(load) - 1):+.1f} % "
+                               f"(+-{100 * float(sol.nuisance_sd[0][0]):.1f} %), "
                                f"the sleeper grid {1e3 * nu.offset:+.0f} mm from the odometry's, "
                                f"misfit {sol.nu[0]:.2f} of the noise"]
-    return RunLevel(c, level, np.sqrt(var), math.exp(load) - 1.0, defl, notes, W, asm, fac)
+    return RunLevel(c, level, np.sqrt(var), math.exp(load) - 1.0, defl, notes, W, asm, fac,
+                    load_sd=math.exp(load) * float(sol.nuisance_sd[0][0]))
 
 
 def split_runs(pd: PassData, max_gap_samples: int = 5) -> tuple[list[PassData], list[str]]:
