@@ -26,9 +26,9 @@ from .. import profiles, synthetic
 from ..config import Config, make_config
 from ..model import irregularity as irr
 
-# the bound (studies/level_bound.py, recomputed with the same D1 filter): one pass's loaded level,
-# and the unloaded level of 2, 4, 6 passes
-BOUND = {1: 0.159, 2: 0.012, 4: 0.008, 6: 0.008}
+# the bound (studies/level_bound.py, recomputed 2026-12-24): one pass's loaded level (its reduced
+# normal equations' route; the dense route gives 0.170), and the unloaded level of 2, 4, 6 passes
+BOUND = {1: 0.107, 2: 0.012, 4: 0.008, 6: 0.008}
 ALIGN_M = 1.5  # m searched either way to put a level's frame onto the truth's
 SENSORS = (0.0, 1.5)  # m from the frame centre: its centre, over the leading wheelset (wheelbase 3 m)
 
