@@ -1,16 +1,19 @@
 """Issue 35: one pass's loaded level solved along the run (trackmap/run_level.py), on several rails,
-loads, speeds and vehicles: with the run's own settings (the first step undamped, RUN_DAMPING, and
-RUN_PER_BAY level nodes a sleeper bay), undamped with the map's ten nodes a bay, and with the map's
-settings (Levenberg's damping from solve.LM_START, ten nodes a bay), in the same process.
+loads, speeds, lengths and vehicles, with three settings of the solve in the same process: the
+map's (Levenberg's damping from solve.LM_START, ten level nodes a sleeper bay: the run's default),
+and undamped with five and with ten nodes a bay.
 
-Each case: 75 m of field-like-7 (120 km/h unless named), the low spectrum (its amplitude and rail seed), the
-converged two-layer truth, a 2e-3 m/s^2 sensor floor, exact odometry, the carriage's load not
-given. The D1 band (3-25 m, model/irregularity.band_passed) over the record less 3 m at each end,
-against synthetic.loaded_level; the +-1 sigma and +-2 sigma coverage of the D1 level from the
+Each case: field-like-7, 75 m unless named (``--long`` adds 260 m runs), 120 km/h unless named,
+the low spectrum (its amplitude and rail seed), the converged two-layer truth, a 2e-3 m/s^2
+sensor floor, exact odometry, the carriage's load not given. The D1 band (3-25 m,
+model/irregularity.band_passed) over the record less 3 m at each end, against
+synthetic.loaded_level; the +-1 sigma and +-2 sigma coverage of the D1 level from the
 run's posterior (RunLevel.covariance of the band-passed level). The issue's targets: D1
-correlation >= 0.9, error <= 0.35 of the truth's (the bound: 0.159, studies/level_bound.py).
+correlation >= 0.9, error <= 0.35 of the truth's (the bound: 0.107-0.170 by two routes,
+studies/level_bound.py).
 
-Run: .venv/bin/python benchmarks/bench_run_level.py [--work DIR] [--only NAME ...]
+Run: .venv/bin/python benchmarks/bench_run_level.py [--long] [--work DIR] [--only NAME ...]
+(about 5 minutes; --long about 15 more)
 """
 
 from __future__ import annotations
@@ -26,29 +29,39 @@ from tsma_ros import profiles, synthetic
 from tsma_ros.config import make_config
 from tsma_ros.model import irregularity as irr
 
-# name: rail seed, the spectrum's amplitude, the carriage's true load, vehicle model, sensor_x (m), km/h
+# name: rail seed, the spectrum's amplitude, the carriage's true load, vehicle model, sensor_x (m),
+# km/h, the track's length (m), metres the recording starts after the drive (the vehicle in motion)
 CASES = {
-    "x0.5 rail 1": (1, 0.5, 0.0, "half_bogie", 0.0, 120.0),
-    "x0.5 rail 2": (2, 0.5, 0.0, "half_bogie", 0.0, 120.0),
-    "x0.5 rail 1, load +15 %": (1, 0.5, 0.15, "half_bogie", 0.0, 120.0),
-    "x0.25 rail 1": (1, 0.25, 0.0, "half_bogie", 0.0, 120.0),
-    "x1 rail 2": (2, 1.0, 0.0, "half_bogie", 0.0, 120.0),
-    "x0.5 rail 1, 80 km/h": (1, 0.5, 0.0, "half_bogie", 0.0, 80.0),
-    "x0.5 rail 1, 160 km/h": (1, 0.5, 0.0, "half_bogie", 0.0, 160.0),
-    "x0.5 rail 1, bogie, sensor over the leading wheelset": (1, 0.5, 0.0, "bogie", 1.5, 120.0),
+    "x0.5 rail 1": (1, 0.5, 0.0, "half_bogie", 0.0, 120.0, 75.0, 0.0),
+    "x0.5 rail 2": (2, 0.5, 0.0, "half_bogie", 0.0, 120.0, 75.0, 0.0),
+    "x0.5 rail 1, load +15 %": (1, 0.5, 0.15, "half_bogie", 0.0, 120.0, 75.0, 0.0),
+    "x0.25 rail 1": (1, 0.25, 0.0, "half_bogie", 0.0, 120.0, 75.0, 0.0),
+    "x1 rail 2": (2, 1.0, 0.0, "half_bogie", 0.0, 120.0, 75.0, 0.0),
+    "x0.5 rail 1, 80 km/h": (1, 0.5, 0.0, "half_bogie", 0.0, 80.0, 75.0, 0.0),
+    "x0.5 rail 1, 160 km/h": (1, 0.5, 0.0, "half_bogie", 0.0, 160.0, 75.0, 0.0),
+    "x0.5 rail 1, bogie, sensor over the leading wheelset": (1, 0.5, 0.0, "bogie", 1.5, 120.0, 75.0, 0.0),
+}
+UNDAMPED = (1e-9, 1e-9)  # Levenberg's damping started (and floored) at nothing to speak of
+LONG = {
+    "x0.5 rail 1, 260 m": (1, 0.5, 0.0, "half_bogie", 0.0, 120.0, 260.0, 0.0),
+    "x0.5 rail 2, 260 m": (2, 0.5, 0.0, "half_bogie", 0.0, 120.0, 260.0, 0.0),
+    "x0.5 rail 1, 260 m, recorded from 20 m in": (1, 0.5, 0.0, "half_bogie", 0.0, 120.0, 260.0, 20.0),
 }
 
 
-def _case(work: Path, name: str, seed: int, amp: float, load: float, model: str, sensor_x: float, speed: float):
+def _case(work: Path, name: str, seed: int, amp: float, load: float, model: str, sensor_x: float, speed: float,
+          length: float, in_motion: float):
     from tsma_ros.replay import replay
 
     cfg = make_config()
     if model == "bogie":
         cfg = cfg.replace(vehicle={"model": "bogie", "sensor_x": sensor_x})
     truth_cfg = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1.0 + load)})
-    prof = profiles.field_like(cfg.track, length_m=75.0, seed=7)
+    prof = profiles.field_like(cfg.track, length_m=length, seed=7)
     level = irr.generate("low", float(prof.chainage[0]) - 4.0, float(prof.chainage[-1]) + 4.0, seed=seed, scale=amp)
     d = synthetic.simulate_drive(prof, truth_cfg, speed, 0.0, 1001, irregularity=level, noise_abs=2e-3)
+    if in_motion:
+        d = synthetic.recorded_from(d, in_motion)
     bag = work / name.replace(" ", "_").replace(",", "").replace("%", "pc")
     synthetic.write_bag(d, prof, bag, cfg.integrator.dt)
     out = work / f"{bag.name}-out"
@@ -78,6 +91,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="/tmp/tsma-bench-run-level")
     ap.add_argument("--only", nargs="*", default=None, help="case names (default: all)")
+    ap.add_argument("--long", action="store_true", help="also the 260 m runs")
     args = ap.parse_args()
     from tsma_ros.trackmap import run_level
     from tsma_ros.trackmap import solve as jsolve
@@ -88,16 +102,15 @@ def main() -> None:
           "(truth) | time |")
     print("|---|---|---|---|---|---|---|---|---|")
     pooled: dict[str, list[float]] = {}
-    for name, spec in CASES.items():
+    for name, spec in {**CASES, **(LONG if args.long or args.only else {})}.items():
         if args.only and name not in args.only:
             continue
         pd, prof, level, truth_cfg = _case(work, name, *spec)
-        ten, mine, undamped = jsolve.joint.LEVEL_PER_BAY, run_level.RUN_PER_BAY, run_level.RUN_DAMPING
-        damped = (jsolve.LM_START, jsolve.LM_FLOOR)
+        ten = jsolve.joint.LEVEL_PER_BAY
         for label, damping, per_bay in (
-                (f"the run's: undamped, {mine} nodes a bay", undamped, mine),
-                (f"undamped, {ten} nodes a bay", undamped, ten),
-                (f"the map's: damped from {damped[0]:g}, {ten} nodes a bay", damped, ten)):
+                (f"the map's (the default): damped from {jsolve.LM_START:g}, {ten} nodes a bay", None, None),
+                ("undamped, 5 nodes a bay", UNDAMPED, 5),
+                (f"undamped, {ten} nodes a bay", UNDAMPED, ten)):
             t = time.perf_counter()
             rl = run_level.solve_run(pd, damping=damping, per_bay=per_bay)
             wall = time.perf_counter() - t

@@ -37,18 +37,14 @@ GRID_M = 0.25  # geometry.csv's spacing (CONVENTIONS.md)
 REACH = 12
 BEAM_HALF = 30  # sleepers either side of a point in the local beam its static deflection is solved on
 D_LNK = 1e-3  # the finite difference in ln k
-# Levenberg's damping for the run's solve, from its start: none to speak of. The map's start
-# (solve.LM_START, 1e-3 of the diagonal) is a ridge on the first step, the level's, which is
-# linear: it left 111 noise variances of misfit where the undamped step leaves 1.5, the annealed
-# weights that followed let the run's load take the level's signal: it read +7 % to +148 % off the
-# truth on eight one-pass cases (benchmarks/bench_run_level.py)
-RUN_DAMPING = (1e-9, 1e-9)
-# The level's nodes a sleeper bay for one pass: the map's ten (5.5 cm) fit one pass's noise (misfit
-# 0.40-0.46 of its variance), read the level's amplitude at half the truth's and pulled the D1 waves
-# the bogie sees least (the carriage is a vibration absorber for it at sqrt(ks/mc): 23.7 m of rail at
-# 120 km/h) towards zero, 0.29-0.53 of the truth off; five leave the noise (0.95-1.02) and 0.06-0.32
-# at 80-160 km/h. Six passes are six times the data a node: the map keeps ten.
-RUN_PER_BAY = 5
+# The run's solve keeps the map's settings (Levenberg's damping from solve.LM_START, ten level
+# nodes a bay), measured against the others (benchmarks/bench_run_level.py). Undamped, with five
+# nodes a bay, one 75 m pass met the D1 targets on every case tried (0.95-1.00 / 0.06-0.32, where
+# these settings gave 0.88-0.99 / 0.15-0.53), but a 260 m pass failed on all three tried
+# (0.51-0.79 / 0.84-1.19, where these gave 0.79-0.96 / 0.29-0.62): run to its optimum, one pass's
+# level carries a spurious wave at the carriage's anti-resonance (sqrt(ks/mc), 23.7 m at 120
+# km/h, where the bogie sees the level 4.7 times less), with a sigma that does not show it. The
+# damped start stops short of it, which is no cure either.
 
 
 @dataclass
@@ -129,8 +125,9 @@ def _pointwise_variance(asm: joint.Assembly, fac, W: sparse.csr_matrix) -> np.nd
 
 
 def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
-              damping: tuple[float, float] = RUN_DAMPING, per_bay: int | None = None) -> RunLevel:
-    """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process."""
+              damping: tuple[float, float] | None = None, per_bay: int | None = None) -> RunLevel:
+    """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process; ``damping``
+    (start, floor) and ``per_bay`` (level nodes a sleeper bay) the map's unless given."""
     from . import solve as jsolve
 
     cfg = joint.pass_config(pd)
@@ -139,8 +136,8 @@ def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
     # the sleeper grid where the odometry puts it, as the phases hold it on uneven rail: one pass's
     # grid scan moved it 230 mm (the truth: 0) for the same level, at twice the cost
     sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True,
-                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, grid_scan=1, damping=damping,
-                       per_bay=per_bay or RUN_PER_BAY)
+                       max_iterations=max_iterations or jsolve.MAX_ITERATIONS, grid_scan=1,
+                       damping=damping or (jsolve.LM_START, jsolve.LM_FLOOR), per_bay=per_bay or joint.LEVEL_PER_BAY)
     frame, (asm, fac) = sol.frame, sol.posterior
     cn = frame.node_chainage()
     x = pd.runs[0].chainage
