@@ -1,7 +1,8 @@
 """Issue 35: one pass's loaded level solved along the run (trackmap/run_level.py), on several rails,
 loads, speeds, lengths and vehicles, with three settings of the solve in the same process: the
-map's (Levenberg's damping from solve.LM_START, ten level nodes a sleeper bay: the run's default),
-and undamped with five and with ten nodes a bay.
+run's own (the whole run one segment, undamped, five level nodes a sleeper bay: run_level.RUN_*),
+the same cut into the map's 120 m segments, and the map's (120 m segments, Levenberg's damping from
+solve.LM_START, ten nodes a bay).
 
 Each case: field-like-7, 75 m unless named (``--long`` adds 260 m runs), 120 km/h unless named,
 the low spectrum (its amplitude and rail seed), the converged two-layer truth, a 2e-3 m/s^2
@@ -41,7 +42,6 @@ CASES = {
     "x0.5 rail 1, 160 km/h": (1, 0.5, 0.0, "half_bogie", 0.0, 160.0, 75.0, 0.0),
     "x0.5 rail 1, bogie, sensor over the leading wheelset": (1, 0.5, 0.0, "bogie", 1.5, 120.0, 75.0, 0.0),
 }
-UNDAMPED = (1e-9, 1e-9)  # Levenberg's damping started (and floored) at nothing to speak of
 LONG = {
     "x0.5 rail 1, 260 m": (1, 0.5, 0.0, "half_bogie", 0.0, 120.0, 260.0, 0.0),
     "x0.5 rail 2, 260 m": (2, 0.5, 0.0, "half_bogie", 0.0, 120.0, 260.0, 0.0),
@@ -106,13 +106,15 @@ def main() -> None:
         if args.only and name not in args.only:
             continue
         pd, prof, level, truth_cfg = _case(work, name, *spec)
-        ten = jsolve.joint.LEVEL_PER_BAY
-        for label, damping, per_bay in (
-                (f"the map's (the default): damped from {jsolve.LM_START:g}, {ten} nodes a bay", None, None),
-                ("undamped, 5 nodes a bay", UNDAMPED, 5),
-                (f"undamped, {ten} nodes a bay", UNDAMPED, ten)):
+        ten, seg = jsolve.joint.LEVEL_PER_BAY, jsolve.joint.SEGMENT_M
+        for label, damping, per_bay, segment_m in (
+                ("the run's: one segment, undamped, 5 nodes a bay", run_level.RUN_DAMPING, run_level.RUN_PER_BAY,
+                 run_level.RUN_SEGMENT_M),
+                (f"{seg:g} m segments, undamped, 5 nodes a bay", run_level.RUN_DAMPING, run_level.RUN_PER_BAY, seg),
+                (f"the map's: {seg:g} m segments, damped from {jsolve.LM_START:g}, {ten} nodes a bay",
+                 (jsolve.LM_START, jsolve.LM_FLOOR), ten, seg)):
             t = time.perf_counter()
-            rl = run_level.solve_run(pd, damping=damping, per_bay=per_bay)
+            rl = run_level.solve_run(pd, damping=damping, per_bay=per_bay, segment_m=segment_m)
             wall = time.perf_counter() - t
             s = _score(rl, prof, level, truth_cfg)
             pooled.setdefault(label, []).append(s["z2"])

@@ -111,9 +111,10 @@ def test_one_pass_level_solved_along_the_run_follows_the_truth(uneven_pass) -> N
     truth = synthetic.loaded_level(prof, cfg, level, c)
     inner = (c > c[0] + 3.0) & (c < c[-1] - 3.0)
     e, t = (irr.band_passed(irr.Irregularity(c, v)) for v in (y, truth))
-    # this pass: 0.88 and 0.48 of the truth's error; undamped with five level nodes a bay 0.99 and 0.17,
-    # but those settings fail on longer runs (benchmarks/bench_run_level.py --long)
-    assert np.corrcoef(e[inner], t[inner])[0, 1] > 0.8
+    # the issue's targets for one pass (this pass: 0.99 and 0.17; with the map's solve settings 0.88
+    # and 0.48)
+    assert np.corrcoef(e[inner], t[inner])[0, 1] >= 0.9
+    assert np.std((e - t)[inner]) / np.std(t[inner]) <= 0.35
     q = np.genfromtxt(out / "quality.csv", delimiter=",", names=True, dtype=None, encoding=None)
     assert list(q.dtype.names) == list(quality.COLUMNS)
     assert set(np.atleast_1d(q["band"])) == {"D1", "D2"}
@@ -160,11 +161,12 @@ def test_the_pass_keeps_its_graded_level_in_the_map_and_the_report_lists_it(unev
 
 
 def test_the_runs_first_step_is_the_levels_own_least_squares(uneven_pass) -> None:
-    """The response is linear in the level, so an undamped first step (the support and the run's
-    load held) is the level's least-squares solve: it leaves the data near the noise. The map's
-    damping (a ridge of 1e-3 of the diagonal), which the run's solve keeps by default, leaves tens of
-    noise variances after it: a damped start that stops short (why it is kept: bench_run_level)."""
+    """The response is linear in the level, so the run's undamped first step (the support and the
+    run's load held) is the level's least-squares solve: it leaves the data near the noise. Started
+    with the map's damping (a ridge of 1e-3 of the diagonal) it left tens of noise variances, and
+    the annealed weights that followed let the load take the level's signal."""
     from tsma_ros.trackmap import passdata
+    from tsma_ros.trackmap import solve as jsolve
 
     _, _, _, _, summary = uneven_pass
     pd = summary.pass_data
@@ -176,8 +178,8 @@ def test_the_runs_first_step_is_the_levels_own_least_squares(uneven_pass) -> Non
         rl = run_level.solve_run(short, max_iterations=1, damping=damping)
         return float(rl.notes[-1].split("misfit ")[1].split(" ")[0])
 
-    assert misfit((1e-9, 1e-9)) < 4.0
-    assert misfit(None) > 10.0
+    assert misfit(run_level.RUN_DAMPING) < 4.0
+    assert misfit((jsolve.LM_START, jsolve.LM_FLOOR)) > 10.0
 
 
 def test_two_defects_the_sigma_cannot_order_are_both_named() -> None:

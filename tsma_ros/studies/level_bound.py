@@ -168,8 +168,7 @@ def markdown(rows: list[Row]) -> str:
                   f"primary's stiffness unknown to +-{100 * VEHICLE_SD:g} % each. Linearised, the vehicle's few "
                   "percent cost one pass little; what they cost beyond the linearisation is measured beside it."]
     lines += ["", "Measured beside it (docs/evaluation.md, \"The run's level\", benchmarks/bench_run_level.py): one "
-              "pass's loaded level solved along the run, the default settings, 0.45 and 0.49 of the truth off on "
-              "two 75 m rails at x0.5 and 0.32, 0.62, 0.29 on three 260 m runs; undamped with five level nodes a "
-              "bay 0.10 and 0.31 on the 75 m rails but 0.84-1.19 on the 260 m runs; stitched from the phases 0.87; "
-              "the joint solve of six passes 0.016 (study 4.11's track).", ""]
+              "pass's loaded level solved along the run 0.10 and 0.31 of the truth off on two 75 m rails at x0.5, "
+              "0.17, 0.31 and 0.39 on three 260 m runs (with the map's solve settings 0.45, 0.49 and 0.32, 0.62, "
+              "0.29); stitched from the phases 0.87; the joint solve of six passes 0.016 (study 4.11's track).", ""]
     return "\n".join(lines)

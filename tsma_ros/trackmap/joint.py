@@ -97,6 +97,7 @@ class Frame:
     m_lo: int
     n_m: int
     per_bay: int = LEVEL_PER_BAY  # level nodes a sleeper bay
+    segment_m: float = SEGMENT_M  # m of data per segment of a pass (segments)
 
     @property
     def step(self) -> float:
@@ -146,8 +147,8 @@ class Segment:
     run: int
 
 
-def segments(pd: PassData) -> list[Segment]:
-    """Each run cut into segments of at most SEGMENT_M of travel."""
+def segments(pd: PassData, segment_m: float = SEGMENT_M) -> list[Segment]:
+    """Each run cut into segments of at most ``segment_m`` of travel."""
     out = []
     for i, r in enumerate(pd.runs):
         x = r.chainage
@@ -156,9 +157,9 @@ def segments(pd: PassData) -> list[Segment]:
             continue
         cuts = [0]
         while cuts[-1] < n - 1:
-            nxt = int(np.searchsorted(x, x[cuts[-1]] + SEGMENT_M))
+            nxt = int(np.searchsorted(x, x[cuts[-1]] + segment_m))
             cuts.append(min(max(nxt, cuts[-1] + 2), n - 1))
-        if len(cuts) > 2 and x[cuts[-1]] - x[cuts[-2]] < 0.25 * SEGMENT_M:  # no short tail segment
+        if len(cuts) > 2 and x[cuts[-1]] - x[cuts[-2]] < 0.25 * segment_m:  # no short tail segment
             cuts.pop(-2)
         for a, b in zip(cuts[:-1], cuts[1:], strict=True):
             j0 = a if a == 0 else max(int(np.searchsorted(x, x[a] - LEAD_M)), 0)
@@ -360,7 +361,7 @@ def evaluate(pd: PassData, frame: Frame, lnk: np.ndarray, r: np.ndarray, nu: Nui
     if pad_ln and cfg0.track.model == "two_layer":
         cfg0 = cfg0.replace(track={"pad_stiffness": cfg0.track.pad_stiffness * math.exp(pad_ln)})
     cfg = _loaded(cfg0, nu.load)
-    segs = segments(pd)
+    segs = segments(pd, frame.segment_m)
     modes = modes_of(cfg)
     nm = len(modes)
     if len(nu.modes) != len(segs):

@@ -37,14 +37,22 @@ GRID_M = 0.25  # geometry.csv's spacing (CONVENTIONS.md)
 REACH = 12
 BEAM_HALF = 30  # sleepers either side of a point in the local beam its static deflection is solved on
 D_LNK = 1e-3  # the finite difference in ln k
-# The run's solve keeps the map's settings (Levenberg's damping from solve.LM_START, ten level
-# nodes a bay), measured against the others (benchmarks/bench_run_level.py). Undamped, with five
-# nodes a bay, one 75 m pass met the D1 targets on every case tried (0.95-1.00 / 0.06-0.32, where
-# these settings gave 0.88-0.99 / 0.15-0.53), but a 260 m pass failed on all three tried
-# (0.51-0.79 / 0.84-1.19, where these gave 0.79-0.96 / 0.29-0.62): run to its optimum, one pass's
-# level carries a spurious wave at the carriage's anti-resonance (sqrt(ks/mc), 23.7 m at 120
-# km/h, where the bogie sees the level 4.7 times less), with a sigma that does not show it. The
-# damped start stops short of it, which is no cure either.
+# The run's solve, set for one pass (benchmarks/bench_run_level.py --long, eleven one-pass cases):
+# - the whole run one segment, up to RUN_SEGMENT_M. Cut into the map's 120 m segments, each starting
+#   from its own start state, a 260 m run's level carried a spurious wave at the carriage's
+#   anti-resonance (sqrt(ks/mc), 23.7 m at 120 km/h, where the bogie sees the level 4.7 times
+#   less) along the whole run, with a sigma of 0.05 mm: D1 0.51-0.79 / 0.84-1.19 of the truth off;
+# - Gauss-Newton undamped from the start (RUN_DAMPING): the level's first step is linear, and the
+#   map's 1e-3 ridge left 31-111 noise variances after it, after which the run's load took the
+#   level's signal (+7 % to +148 % off the truth);
+# - five level nodes a bay (RUN_PER_BAY, 11 cm): ten fit one pass's noise (misfit 0.40-0.46 of its
+#   variance) and read the level's amplitude at half the truth's.
+# (one segment of 260 m took 34-74 s, three of 120 m 21-49 s; a run of kilometres as one beam of
+# thousands of sleepers is not measured, so a segment holds at most a kilometre, and where a run
+# is cut the start-state problem above returns)
+RUN_SEGMENT_M = 1000.0
+RUN_DAMPING = (1e-9, 1e-9)
+RUN_PER_BAY = 5
 
 
 @dataclass
@@ -125,9 +133,12 @@ def _pointwise_variance(asm: joint.Assembly, fac, W: sparse.csr_matrix) -> np.nd
 
 
 def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
-              damping: tuple[float, float] | None = None, per_bay: int | None = None) -> RunLevel:
+              damping: tuple[float, float] = RUN_DAMPING, per_bay: int = RUN_PER_BAY,
+              segment_m: float = RUN_SEGMENT_M) -> RunLevel:
     """The run's loaded level: the joint solve of ``pd`` (one run) alone, in-process; ``damping``
-    (start, floor) and ``per_bay`` (level nodes a sleeper bay) the map's unless given."""
+    (Levenberg's start and floor), ``per_bay`` (level nodes a sleeper bay) and ``segment_m`` (the
+    data a segment holds) the run's own unless given (the map's: solve.LM_START and LM_FLOOR,
+    joint.LEVEL_PER_BAY, joint.SEGMENT_M)."""
     from . import solve as jsolve
 
     cfg = joint.pass_config(pd)
@@ -137,7 +148,7 @@ def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
     # grid scan moved it 230 mm (the truth: 0) for the same level, at twice the cost
     sol = jsolve.solve([pd], nus, k_mean=cfg.ce.D_mean, progress=progress, keep_posterior=True,
                        max_iterations=max_iterations or jsolve.MAX_ITERATIONS, grid_scan=1,
-                       damping=damping or (jsolve.LM_START, jsolve.LM_FLOOR), per_bay=per_bay or joint.LEVEL_PER_BAY)
+                       damping=damping, per_bay=per_bay, segment_m=segment_m)
     frame, (asm, fac) = sol.frame, sol.posterior
     cn = frame.node_chainage()
     x = pd.runs[0].chainage

@@ -145,7 +145,7 @@ def align(passes: list[PassData]) -> list[tuple[float, float, str]]:
 
 
 def frame_for(passes: list[PassData], nus: list[joint.Nuisance], origin: float, spacing: float,
-              per_bay: int = joint.LEVEL_PER_BAY) -> joint.Frame:
+              per_bay: int = joint.LEVEL_PER_BAY, segment_m: float = joint.SEGMENT_M) -> joint.Frame:
     """The shared unknowns: every sleeper some pass's beam holds, every level node a wheel crosses
     (``per_bay`` nodes a sleeper bay)."""
     lo_s, hi_s, lo_m, hi_m = [], [], [], []
@@ -162,7 +162,7 @@ def frame_for(passes: list[PassData], nus: list[joint.Nuisance], origin: float, 
             lo_m.append(math.floor((float(xt.min()) - behind - origin) / h) - 4)
             hi_m.append(math.ceil((b - origin) / h) + 4)
     s_lo, m_lo = min(lo_s), min(lo_m)
-    return joint.Frame(origin, spacing, s_lo, max(hi_s) - s_lo + 1, m_lo, max(hi_m) - m_lo + 1, per_bay)
+    return joint.Frame(origin, spacing, s_lo, max(hi_s) - s_lo + 1, m_lo, max(hi_m) - m_lo + 1, per_bay, segment_m)
 
 
 Mapper = Callable[[Callable, list], list]
@@ -187,7 +187,8 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
           k_mean: float = 60e6, q0: float = 1.0, spectrum: str = "low", max_iterations: int = MAX_ITERATIONS,
           progress: Callable[[str], None] | None = None, belief=None, keep_belief: bool = False,
           start: tuple | None = None, keep_posterior: bool = False, grid_scan: int = GRID_SCAN,
-          damping: tuple[float, float] = (LM_START, LM_FLOOR), per_bay: int = joint.LEVEL_PER_BAY) -> Solution:
+          damping: tuple[float, float] = (LM_START, LM_FLOOR), per_bay: int = joint.LEVEL_PER_BAY,
+          segment_m: float = joint.SEGMENT_M) -> Solution:
     """Gauss-Newton with Levenberg damping over every pass; ``mapper(fn, [args...])`` runs one call
     per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them).
 
@@ -197,17 +198,19 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     its frame. ``keep_belief``: the posterior as the next solve's belief, in ``Solution.belief``;
     ``keep_posterior``: the assembly and its factor, for the covariance of what is derived from the
     solution (trackmap/run_level.py). ``damping``: Levenberg's damping to start from, and its floor;
-    ``per_bay``: the level's nodes a sleeper bay, from nothing (a belief's frame has its own)."""
+    ``per_bay``: the level's nodes a sleeper bay, and ``segment_m`` the data a pass's segment holds,
+    from nothing (a belief's frame has its own)."""
     t_start = time.perf_counter()
     lm_floor = damping[1]
     refs = data_refs if data_refs is not None else passes
     for pd, nu in zip(passes, nus, strict=True):  # the start-state modes live here, not in a worker
         if not nu.modes:
             n_modes = len(joint.modes_of(joint.pass_config(pd)))
-            nu.modes = [np.zeros(n_modes) for _ in joint.segments(pd)]
+            nu.modes = [np.zeros(n_modes) for _ in joint.segments(pd, segment_m if belief is None
+                                                                    else belief.frame.segment_m)]
     cfg0 = joint.pass_config(passes[0])
     if belief is None:
-        frame = frame_for(passes, nus, cfg0.track.sleeper_offset, cfg0.track.sleeper_spacing, per_bay)
+        frame = frame_for(passes, nus, cfg0.track.sleeper_offset, cfg0.track.sleeper_spacing, per_bay, segment_m)
         lnk = np.full(frame.n_s, math.log(k_mean))
         r = np.zeros(frame.n_m)
         q = q0
@@ -423,7 +426,8 @@ def _onto_track_frame(store, track_id: str, sol: Solution) -> str:
     n = int(round((al.scale * mid + al.shift_m - mid) / sol.frame.spacing))
     if n:
         sol.frame = joint.Frame(sol.frame.origin, sol.frame.spacing, sol.frame.s_lo + n, sol.frame.n_s,
-                                sol.frame.m_lo + n * sol.frame.per_bay, sol.frame.n_m, sol.frame.per_bay)
+                                sol.frame.m_lo + n * sol.frame.per_bay, sol.frame.n_m, sol.frame.per_bay,
+                                sol.frame.segment_m)
         for nu in sol.nuisances:
             nu.offset += n * sol.frame.spacing
     return f"onto solution {sols[-1]['id']}'s frame: {n:+d} sleepers (correlation {al.correlation:.2f})"
@@ -632,7 +636,7 @@ def _align_to_belief(pd: PassData, bel) -> tuple[float, float, str]:
 
 def _inside(frame: joint.Frame, pds: list[PassData], nus: list[joint.Nuisance]) -> bool:
     """Whether the passes' models lie within the frame (a belief's frame does not grow)."""
-    f = frame_for(pds, nus, frame.origin, frame.spacing, frame.per_bay)
+    f = frame_for(pds, nus, frame.origin, frame.spacing, frame.per_bay, frame.segment_m)
     return (f.s_lo >= frame.s_lo and f.s_lo + f.n_s <= frame.s_lo + frame.n_s and f.m_lo >= frame.m_lo
             and f.m_lo + f.n_m <= frame.m_lo + frame.n_m)
 
