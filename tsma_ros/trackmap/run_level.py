@@ -47,9 +47,9 @@ D_LNK = 1e-3  # the finite difference in ln k
 #   level's signal (+7 % to +148 % off the truth);
 # - five level nodes a bay (RUN_PER_BAY, 11 cm): ten fit one pass's noise (misfit 0.40-0.46 of its
 #   variance) and read the level's amplitude at half the truth's.
-# (one segment of 260 m took 34-74 s, three of 120 m 21-49 s; a run of kilometres as one beam of
-# thousands of sleepers is not measured, so a segment holds at most a kilometre, and where a run
-# is cut the start-state problem above returns)
+# (one segment of 260 m took 34-74 s, three of 120 m 21-49 s; one of 1 km 440 s and 2.8 GB, D1
+# 0.992 / 0.123: a segment holds at most a kilometre, and where a longer run is cut the
+# start-state problem above returns)
 RUN_SEGMENT_M = 1000.0
 RUN_DAMPING = (1e-9, 1e-9)
 RUN_PER_BAY = 5
