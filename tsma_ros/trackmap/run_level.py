@@ -173,13 +173,13 @@ def solve_run(pd: PassData, progress=None, max_iterations: int | None = None,
     W = sparse.hstack([Jd, Pr]).tocsr()
     level = Pr @ sol.r + defl
     var = _pointwise_variance(asm, fac, W)
+    load_sd = math.exp(load) * float(sol.nuisance_sd[0][0])  # the load's sd, relative, from its ln's
     notes = list(sol.notes) + [f"the run's level solved along the run (the joint solve of this run alone): "
                                f"{sol.iterations} iterations, load {100 * (math.exp(load) - 1):+.1f} % "
-                               f"(+-{100 * float(sol.nuisance_sd[0][0]):.1f} %), "
+                               f"(+-{100 * load_sd:.1f} %), "
                                f"the sleeper grid {1e3 * nu.offset:+.0f} mm from the odometry's, "
                                f"misfit {sol.nu[0]:.2f} of the noise"]
-    return RunLevel(c, level, np.sqrt(var), math.exp(load) - 1.0, defl, notes, W, asm, fac,
-                    load_sd=math.exp(load) * float(sol.nuisance_sd[0][0]))
+    return RunLevel(c, level, np.sqrt(var), math.exp(load) - 1.0, defl, notes, W, asm, fac, load_sd=load_sd)
 
 
 def split_runs(pd: PassData, max_gap_samples: int = 5) -> tuple[list[PassData], list[str]]:
