@@ -99,6 +99,7 @@ tsma_node:
       track_uncertainty: 0.0  # relative std of the pad stiffness and sleeper mass, propagated likewise (0 off)
       model_error: 0.0075  # relative error of the model's sleeper-passing ripple, propagated into the published std
       map_inflation: 1.0  # sleepers setting map_inflation (see docs/method.md)
+      smoother: "run"  # offline only (tsma replay): run solves the support along the whole run on smooth rail; phase keeps the phases' profile, as published live
     phases:
       known: 15  # sleepers behind the fitted section, from earlier phases
       kept: 15  # sleepers kept per phase (the step)

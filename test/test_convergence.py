@@ -157,7 +157,8 @@ def test_the_sleeper_grid_is_found_from_the_ripple_when_the_odometry_is_off(offs
     # smooth rail, known smooth: with track.irregularity auto a grid trusted 0.12 m off reads as an
     # uneven rail (its misfit is a level's), and the sleepers then fall back to their prior (7 %
     # off here instead of 75 %): the cost of trusting the odometry is the paper's model's
-    cfg = make_config({"track": {"model": track_model, "irregularity": "none"}})
+    # (the phases' profile: the run's solve reads the grid along the whole run, test_run_support.py)
+    cfg = make_config({"track": {"model": track_model, "irregularity": "none"}, "sleepers": {"smoother": "phase"}})
     prof = profiles.field_like(cfg.track, length_m=60.0, seed=7)
     drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.02, 11)
     bag = tmp_path / "bag"

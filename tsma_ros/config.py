@@ -279,6 +279,10 @@ class Sleepers:
     # taken this many times wider, for what a single pass's model and frame add to it (the change
     # test's z is against it: inference/map_prior.py, docs/evaluation.md).
     map_inflation: float = 1.0
+    # run: offline (tsma replay), on rail the phases find smooth, profile.csv is the support solved
+    # along the whole run (trackmap/run_support.py: study 4.2c's starts 3.1-9.4 % -> 1.4-2.4 %); phase:
+    # the phases' profile, as the train publishes it live
+    smoother: str = "run"
 
 
 @dataclass(frozen=True)
@@ -426,6 +430,8 @@ def validate(cfg: Config) -> None:
     if tr.irregularity not in IRREGULARITY_MODELS:
         raise ConfigError(f"track.irregularity must be one of {', '.join(IRREGULARITY_MODELS)}, "
                           f"got '{tr.irregularity}'")
+    if cfg.sleepers.smoother not in ("run", "phase"):
+        raise ConfigError(f"sleepers.smoother must be run or phase, got '{cfg.sleepers.smoother}'")
     if cfg.geometry.smoother not in ("run", "phase"):
         raise ConfigError(f"geometry.smoother must be run or phase, got '{cfg.geometry.smoother}'")
     if not cfg.geometry.segment_m > 0:

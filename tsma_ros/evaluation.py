@@ -1102,6 +1102,17 @@ def evaluate_joint(out: Path = Path("docs"), quick: bool = False) -> Path:
     return path
 
 
+def evaluate_run_support(out: Path = Path("docs")) -> Path:
+    """Study 4.14 alone (studies/run_support.py), its section of docs/evaluation.md replaced."""
+    from .studies import run_support
+
+    with tempfile.TemporaryDirectory(prefix="tsma-eval-support-") as tmp:
+        rows = run_support.run(Path(tmp))
+    path = _replace_section(out / "evaluation.md", "## Study 4.14", run_support.markdown(rows), None)
+    print(f"wrote study 4.14 into {path}")
+    return path
+
+
 def evaluate_level_passes(out: Path = Path("docs")) -> Path:
     """Study 4.13 alone (studies/level_passes.py), its section of docs/evaluation.md replaced."""
     from .studies import level_passes

@@ -83,6 +83,8 @@ DESCRIPTIONS = {
     "sleepers.track_uncertainty": "relative std of the pad stiffness and sleeper mass, propagated likewise (0 off)",
     "sleepers.model_error": "relative error of the model's sleeper-passing ripple, propagated into the published std",
     "sleepers.start_levels": "uniform start profiles tried in the first phase",
+    "sleepers.smoother": "offline only (tsma replay): run solves the support along the whole run on "
+                         "smooth rail; phase keeps the phases' profile, as published live",
     "phases.known": "sleepers behind the fitted section, from earlier phases",
     "phases.kept": "sleepers kept per phase (the step)",
     "phases.lookahead": "fitted sleepers beyond the kept ones",

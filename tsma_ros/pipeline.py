@@ -44,6 +44,8 @@ class Summary:
     pass_data: object | None = None  # the replay's measurements for the track map (trackmap/passdata.py)
     alerts: int | None = None  # with a track map's prior: the zones found changed against it
     geometry_notes: list[str] = field(default_factory=list)  # the run's level solved along the run (replay)
+    profile_notes: list[str] = field(default_factory=list)  # the run's support solved along the run (replay)
+    run_solve_s: float = 0.0  # s spent on it, offline: not in wall_s, the train's path
 
     @property
     def rtf(self) -> float:
@@ -65,6 +67,8 @@ class Summary:
             parts.append(f"resumed: {self.already_done} phases were already recorded")
         if self.vehicle:
             parts.append(self.vehicle)
+        if self.profile_notes:
+            parts.append("profile: " + "; ".join(self.profile_notes))
         if self.geometry_notes:
             parts.append("geometry: " + "; ".join(self.geometry_notes))
         rej = sum(self.rejected.values())

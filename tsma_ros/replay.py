@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
 from .config import Config
 from .io import bag_reader, measurements
-from .io.outputs import OutputDir, plot_profile
+from .io.outputs import OutputDir, plot_profile, write_profile
 from .pipeline import Pipeline, Summary
 
 
@@ -131,7 +132,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
                 if r.fit_t is not None]
         plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
                      f"{Path(bag).name}: TSMA ({solver}), population {cfg.ce.population}", od.geometry)
-    from .trackmap import passdata
+    from .trackmap import passdata, run_support
 
     geometry = None
     if (out / "geometry.csv").exists():
@@ -139,6 +140,17 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         geometry = g.reshape(-1, 3) if g.size else None
     pipe.summary.pass_data = passdata.from_measurements(runs, cfg, geometry,
                                                         measurements.load_from_bag(data, cfg.vehicle.mc))
+    # the phases' profile, as the train publishes it: what the map stores of the pass, as `tsma batch`
+    # and `map ingest` do (the map solves the support over all its passes itself)
+    phases_profile = od.profile.arrays()
+    if mp is None and len(od.profile) and run_support.wanted(cfg, solver, pipe.stepper.level.uneven):
+        # on smooth rail the support is solved along the whole run, not phase by phase
+        # (trackmap/run_support.py): profile.csv, the score, the map's record, the plot
+        if _run_support(out, pipe, od, cfg):
+            pipe.score(runs[0].truth)
+            plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
+                         f"{Path(bag).name}: TSMA ({solver}, the run's support), population {cfg.ce.population}",
+                         od.geometry)
     if geometry is not None and cfg.geometry.smoother == "run" and pipe.stepper.level.uneven:
         # on uneven rail the level is solved along the whole run, not stitched phase by phase
         # (trackmap/run_level.py): geometry.csv, quality.csv, the pass's stored grades, the plot
@@ -161,7 +173,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         from .trackmap import service
         from .trackmap.store import content_hash
 
-        c, k, sd = od.profile.arrays()
+        c, k, sd = phases_profile
         s = pipe.summary
         pid, al = service.ingest(store, track_id, content_hash(bag), str(bag), vehicle_id, s.start_ns, s.mean_speed,
                                  solver, cfg, c, k, sd, data=pipe.summary.pass_data)
@@ -171,6 +183,25 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
             print(f"tsma replay: warning: pass stored but not fused: {al.reason}", file=sys.stderr)
         store.close()
     return pipe.summary
+
+
+def _run_support(out: Path, pipe: Pipeline, od: OutputDir, cfg: Config) -> bool:
+    """profile.csv's sleepers from the support solved along the run (trackmap/run_support.py),
+    written whole; the phases' profile, as published live, stays in stiffness.mcap. True if
+    profile.csv changed."""
+    from .trackmap import run_support
+
+    c, k, sd = od.profile.arrays()
+    t0 = time.perf_counter()
+    k, sd, notes, replaced = run_support.refine(pipe.summary.pass_data, c, k, sd, cfg.phases.max_gap_samples)
+    pipe.summary.run_solve_s = time.perf_counter() - t0
+    pipe.summary.profile_notes += notes
+    if not replaced:
+        return False
+    for ci, ki, si in zip(c, k, sd, strict=True):
+        od.profile.add_row(float(ci), float(ki), float(si))
+    write_profile(out / "profile.csv", c, k, sd, od.track)
+    return True
 
 
 def _count_phases(pipe: Pipeline, meas) -> int:

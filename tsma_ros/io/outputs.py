@@ -151,6 +151,24 @@ def substructure(stiffness: np.ndarray, track: Track) -> np.ndarray:
     return k if track.model != "two_layer" else rail.substructure_of(k, track.pad_stiffness)
 
 
+def write_profile(path: str | Path, chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndarray,
+                  track: Track) -> None:
+    """profile.csv written whole, atomically (a temporary file, fsync, rename): a replay's profile
+    replaced by the run's solve (trackmap/run_support.py) is either the old one or the new one."""
+    path = Path(path)
+    two = track.model == "two_layer"
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(PROFILE_COLUMNS + ([SUBSTRUCTURE_COLUMN] if two else []))
+        sub = substructure(stiffness, track)
+        for c, k, s, b in zip(chainage, stiffness, stddev, sub, strict=True):
+            w.writerow([_fmt(float(c)), _fmt(float(k)), _fmt(float(s))] + ([_fmt(float(b))] if two else []))
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
 class OutputDir:
     """The output folder of a replay or of the node."""
 

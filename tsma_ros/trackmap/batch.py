@@ -79,11 +79,12 @@ def _infer(bag: str, cfg: Config, solver: str, seed: int, out_dir: str | None) -
             import shutil
 
             shutil.rmtree(out)
-        # the phases' level: the map solves the level jointly over every pass itself, and stores
-        # each pass's only to align it (a solve of each pass alone, trackmap/run_level.py, would
-        # add 10 s per 75 m to every bag)
-        summary = replay(bag, out, cfg.replace(geometry={"smoother": "phase"}), seed=seed, solver=solver,
-                         progress=False)
+        # the phases' level and support, as the train publishes them: the map solves both jointly
+        # over every pass itself (a solve of each pass alone, trackmap/run_level.py and
+        # run_support.py, would add 5-10 s per 75 m to every bag), and `map ingest` of the node's
+        # spool stores the same
+        summary = replay(bag, out, cfg.replace(geometry={"smoother": "phase"}, sleepers={"smoother": "phase"}),
+                         seed=seed, solver=solver, progress=False)
         data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
         return {"chainage": np.atleast_1d(data["chainage_m"]), "k": np.atleast_1d(data["stiffness_n_per_m"]),
                 "sd": np.atleast_1d(data["stddev_n_per_m"]), "start_ns": summary.start_ns,

@@ -602,10 +602,6 @@ def _segment_jacobian(pd: PassData, seg: Segment, si: int, frame: Frame, lnk: np
 # -- the client's side: sum, solve, iterate ---------------------------------------------------
 
 
-def pad_prior_cost(pad_ln: float) -> float:
-    return (pad_ln / PAD_PRIOR_SD) ** 2
-
-
 def level_precision(frame: Frame, spectrum: str = "low") -> np.ndarray:
     """The level's prior precision at unit amplitude, banded (inference/level_prior.py)."""
     from ..inference.level_prior import precision_band
@@ -634,9 +630,9 @@ class SpectrumPrior:
 
     pad_col = None
 
-    def __init__(self, frame: Frame, q: float, Q0: np.ndarray, k_mean: float) -> None:
+    def __init__(self, frame: Frame, q: float, Q0: np.ndarray, k_mean: float, pad_sd: float = PAD_PRIOR_SD) -> None:
         self.frame, self.q, self.Q0, self.k_mean = frame, q, Q0, k_mean
-        self.pad_prec = 1.0 / PAD_PRIOR_SD**2
+        self.pad_prec = 1.0 / pad_sd**2
 
     def width(self, pos: np.ndarray) -> int:
         nodes = pos[self.frame.n_s :]
@@ -657,7 +653,46 @@ class SpectrumPrior:
     def terms(self, lnk: np.ndarray, r: np.ndarray, pad_ln: float) -> tuple[np.ndarray, float, float]:
         """Its gradient in the shared unknowns and in the railpad's ln, and its cost, at a point."""
         g, cost = prior_terms(self.frame, lnk, r, self.q, self.Q0, self.k_mean)
-        return g, pad_ln * self.pad_prec, cost + pad_prior_cost(pad_ln)
+        return g, pad_ln * self.pad_prec, cost + self.pad_prec * pad_ln**2
+
+
+class SmoothSupportPrior(SpectrumPrior):
+    """The spectrum's prior and a Huber penalty on neighbouring sleepers' ln k differences (scale
+    ``tau``, linear beyond ``corner``), as iteratively reweighted least squares: its weights at
+    the linearisation ``at``, its cost and gradient exact at any point."""
+
+    def __init__(self, frame: Frame, q: float, Q0: np.ndarray, k_mean: float, pad_sd: float, tau: float,
+                 corner: float, at: np.ndarray) -> None:
+        super().__init__(frame, q, Q0, k_mean, pad_sd)
+        self.tau, self.corner = tau, corner
+        d = np.abs(np.diff(at))
+        self.w = np.minimum(1.0, corner / np.maximum(d, 1e-300)) / tau**2
+
+    def width(self, pos: np.ndarray) -> int:
+        s = pos[: self.frame.n_s]
+        return max(super().width(pos), int(np.max(np.abs(np.diff(s)))) if s.size > 1 else 0)
+
+    def add(self, ab: np.ndarray, dd: np.ndarray, pos: np.ndarray) -> None:
+        super().add(ab, dd, pos)
+        s = pos[: self.frame.n_s]
+        a, b = s[1:], s[:-1]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        np.add.at(ab[0], a, self.w)
+        np.add.at(ab[0], b, self.w)
+        np.add.at(ab, (hi - lo, lo), -self.w)
+        np.add.at(dd, a, self.w)
+        np.add.at(dd, b, self.w)
+
+    def terms(self, lnk: np.ndarray, r: np.ndarray, pad_ln: float) -> tuple[np.ndarray, float, float]:
+        g, gp, cost = super().terms(lnk, r, pad_ln)
+        d = np.diff(lnk)
+        a, c = np.abs(d), self.corner
+        rho = np.where(a <= c, d * d, 2.0 * c * a - c * c) / self.tau**2
+        psi = d * np.minimum(1.0, c / np.maximum(a, 1e-300)) / self.tau**2
+        g = g.copy()
+        g[: lnk.size - 1] -= psi
+        g[1 : lnk.size] += psi
+        return g, gp, cost + float(rho.sum())
 
 
 class Assembly:

@@ -188,7 +188,8 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
           progress: Callable[[str], None] | None = None, belief=None, keep_belief: bool = False,
           start: tuple | None = None, keep_posterior: bool = False, grid_scan: int = GRID_SCAN,
           damping: tuple[float, float] = (LM_START, LM_FLOOR), per_bay: int = joint.LEVEL_PER_BAY,
-          segment_m: float = joint.SEGMENT_M) -> Solution:
+          segment_m: float = joint.SEGMENT_M, pad_sd: float = joint.PAD_PRIOR_SD, fit_q: bool = True,
+          smooth: tuple[float, float] | None = None) -> Solution:
     """Gauss-Newton with Levenberg damping over every pass; ``mapper(fn, [args...])`` runs one call
     per pass where the pass lies (``data_refs``: the passes as the mapper's workers hold them).
 
@@ -199,7 +200,9 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     ``keep_posterior``: the assembly and its factor, for the covariance of what is derived from the
     solution (trackmap/run_level.py). ``damping``: Levenberg's damping to start from, and its floor;
     ``per_bay``: the level's nodes a sleeper bay, and ``segment_m`` the data a pass's segment holds,
-    from nothing (a belief's frame has its own)."""
+    from nothing (a belief's frame has its own); ``pad_sd``: the railpad factor's prior sd (ln) from
+    nothing; ``fit_q`` False holds the level's amplitude^2 at ``q0`` (no EM): with a tiny ``q0``,
+    the rail taken as smooth."""
     t_start = time.perf_counter()
     lm_floor = damping[1]
     refs = data_refs if data_refs is not None else passes
@@ -221,8 +224,13 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     pad0 = 0.0 if belief is None else (belief.pad_ln if start is None else math.log(start[2]))
     Q0 = joint.level_precision(frame, spectrum)
 
-    def shared_prior(q_: float):
-        return belief if belief is not None else joint.SpectrumPrior(frame, q_, Q0, k_mean)
+    def shared_prior(q_: float, at=None):
+        if belief is not None:
+            return belief
+        if smooth is not None:
+            return joint.SmoothSupportPrior(frame, q_, Q0, k_mean, pad_sd, smooth[0], smooth[1],
+                                            lnk if at is None else at)
+        return joint.SpectrumPrior(frame, q_, Q0, k_mean, pad_sd)
 
     sig = [float(pd.noise_sd) for pd in passes]
     nu_ratio = [1.0] * len(passes)
@@ -242,7 +250,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True, pad_ln)
                                           for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
             sims_ += sum(x.simulations for x in lin)
-            asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln, shared_prior(q))
+            asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln, shared_prior(q, lnk))
             obj = sum(x.cost + x.local_cost for x in lin) + asm.prior_cost
             accepted, trial, obj_t, nus_t = False, [], obj, nus
             # the first step is the level's alone (and the passes' own): from a flat support and a
@@ -289,7 +297,8 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
             st["misfit"] = common
             if ANNEAL:
                 nu_ratio = [max(common, 1.0)] * len(passes)
-            if common < EM_MISFIT and belief is None:  # the level's amplitude (EM), once the fit is near the noise
+            # the level's amplitude (EM), once the fit is near the noise
+            if fit_q and common < EM_MISFIT and belief is None:
                 q = asm.em_amplitude(fac, r)
             st["obj"] = obj_t
             if rel < TOL:
@@ -340,7 +349,7 @@ def solve(passes: list[PassData], nus: list[joint.Nuisance], mapper: Mapper = se
     lin = mapper(joint.evaluate, [(ref, frame, lnk, r, nu, s * math.sqrt(v), True, pad_ln)
                                   for ref, nu, s, v in zip(refs, nus, sig, nu_ratio, strict=True)])
     sims += sum(x.simulations for x in lin)
-    prior = shared_prior(q)
+    prior = shared_prior(q, lnk)
     asm = joint.Assembly(frame, lin, lnk, r, q, Q0, k_mean, pad_ln, prior)
     fac = asm.factor(0.0)
     var, border_var = asm.variances(fac)
