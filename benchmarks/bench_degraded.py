@@ -36,7 +36,8 @@ def main() -> None:
                 row = []
                 for c in (cfg, degraded_config(cfg, solver)):
                     out = Path(tmp) / f"{prof.name}-{solver}-{len(row)}"
-                    s = replay(bag, out, c, solver=solver, progress=False)
+                    # the train's path (the phases): the degraded modes are the node's
+                    s = replay(bag, out, c.replace(sleepers={"smoother": "phase"}), solver=solver, progress=False)
                     with open(out / "phases.csv") as fh:  # the solves' own time, as the worker spends it
                         walls = [float(r["wall_s"]) for r in csv.DictReader(fh)]
                     row.append((s.rel_rms, float(np.mean(walls))))

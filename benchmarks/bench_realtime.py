@@ -88,7 +88,8 @@ def main() -> None:
         bags = {}
         for label, v, field in runs:
                 solver = {"ce-direct": "ce", "map": "sleepers"}.get(label, label)
-                run_cfg = cfg.replace(ce={"surrogate": label != "ce-direct"})
+                # the train's path: the phases (the run's support, offline, is not the train's time)
+                run_cfg = cfg.replace(ce={"surrogate": label != "ce-direct"}, sleepers={"smoother": "phase"})
                 key = (v, field, label == "map")
                 if key not in bags:
                     bags[key] = drive(tmp, v, field, uneven=label == "map")

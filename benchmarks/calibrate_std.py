@@ -25,7 +25,8 @@ SEEDS = (11, 12)
 
 
 def _run(bag: Path, out: Path, cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    replay(bag, out, cfg, solver="sleepers", progress=False)
+    # the phases' sigma, which std_inflation scales (the run's support, offline, has its own posterior)
+    replay(bag, out, cfg.replace(sleepers={"smoother": "phase"}), solver="sleepers", progress=False)
     d = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
     return d["chainage_m"], d["stiffness_n_per_m"], d["stddev_n_per_m"]
 

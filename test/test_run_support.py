@@ -44,11 +44,11 @@ def test_the_runs_support_does_not_drift_as_the_phases_do(smooth_pass) -> None:
     assert np.array_equal(c, cp)  # the same sleepers, each solved again
     kt = np.interp(c, prof.chainage, prof.stiffness)
     err, err_phases = metrics.relative_rms(kt, k), metrics.relative_rms(kt, kp)
-    # measured: 2.18 % against the phases' 9.35 % (their level drifted +15 % by 45 m)
+    # study 4.14: 1.16 % against the phases' 9.35 % (their level drifted +15 % by 45 m)
     assert err <= 0.025 and err <= 0.4 * err_phases
     assert run.rel_rms == pytest.approx(err)  # the summary scores what profile.csv holds
     inside = np.mean(np.abs(k - kt) <= sd)
-    assert 0.4 <= inside <= 0.9  # measured 51 %
+    assert 0.4 <= inside <= 0.9  # study 4.14: 77 %
     assert any("solved along the run" in n for n in run.profile_notes) and not phases.profile_notes
     assert run.run_solve_s > 0 and run.wall_s < run.run_solve_s  # the run's solve is not the train's time
 
@@ -73,7 +73,7 @@ def test_the_odometrys_offset_and_scale_are_the_runs_own_unknowns(smooth_pass) -
     # the odometry reads (c - 0.2) / 1.002, under half a sleeper off at the start: the grid the
     # sleepers are named on is the truth's (as the phases name them)
     kt = np.interp(c, prof.chainage, prof.stiffness)
-    assert metrics.relative_rms(kt, k) <= 0.03  # measured 2.13 % (the phases 9.17 %)
+    assert metrics.relative_rms(kt, k) <= 0.03  # study 4.14: 2.18 % (the phases 9.17 %)
     note = [n for n in odo.profile_notes if "solved along the run" in n][0]
     got = re.search(r"the sleeper grid ([-+]\d+) mm and ([-+][\d.]+) per mille", note)
     x0 = (float(drive.chainage[0]) - 0.2) / 1.002  # the odometry's first reading

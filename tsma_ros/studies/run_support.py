@@ -120,5 +120,9 @@ def markdown(rows: list[dict]) -> str:
               f"{100 * inside / max(n, 1):.0f} % of {n} sleepers (the phases': {100 * p_in:.0f} %). "
               "Study 4.2c's starts: "
               + ", ".join(f"{100 * r['run']['rel']:.2f} %" for r in starts) + " (the phases': "
-              + ", ".join(f"{100 * r['phase']['rel']:.2f} %" for r in starts) + "; target each ≤ 2 %)."]
+              + ", ".join(f"{100 * r['phase']['rel']:.2f} %" for r in starts) + "; target each ≤ 2 %).",
+              "", "What the run's sigma leaves out: the vehicle's properties other than the carriage's load (with "
+              "the vehicle 3 % off it covers the truth less often), the railpad (held as configured: with it "
+              "50 % off, the support is off by more than the sigma says), and the inference model's own error "
+              "(on idealised-140m's uniform stretches the smoothing prior narrows the sigma below it)."]
     return "\n".join(lines) + "\n"

@@ -19,8 +19,11 @@ segment, undamped), with
   (sleepers.vehicle_uncertainty): left at the map's 15 %, it traded with the support's level,
 - the sleeper grid's offset and scale the run's own unknowns, started where the ripple along the
   run puts them (grid_from_ripple), and the start state the segment's own modes,
-all of them marginalised in each sleeper's sigma; and on neighbouring sleepers' ln k the phases'
-regulariser as a prior: Huber's, its corner (sleepers.huber_delta, 5 %) its scale too. Without it
+all of them marginalised in each sleeper's sigma (the vehicle's other properties are not: a
+property's one Gauss-Newton step from the solution on the model moved by it, as the phases
+propagate theirs, overstated its effect six times here: the bogie's mass 3 % off, 5 % in ln k by
+the step and 0.8 % re-solved); and on neighbouring sleepers' ln k the phases' regulariser as a
+prior: Huber's, its corner (sleepers.huber_delta, 5 %) its scale too. Without it
 study 4.2c's starts were 0.95-2.18 % off, two of five over 2 %; with it 1.03-1.85 % (a scale of 3 %
 smoothed the soft spots: 2.55-2.90 %; 8 % gave 1.25-1.85 %). A hanging sleeper (13.5 MN/m among
 60) is read at 14.0-14.1 either way.
