@@ -96,7 +96,9 @@ def feature_errors(prof: profiles.Profile, c: np.ndarray, k: np.ndarray,
     return out
 
 
-def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
+def case_bag(case: Case, bag: Path, base_cfg: Config, odometry: tuple[float, float] = (0.0, 1.0)) -> Config:
+    """The case's drive on its truth (the converged reference), written to ``bag`` (the odometer's
+    offset and scale ``odometry``); returns the config the case infers with."""
     cfg_true = base_cfg.replace(track={"sleeper_spacing": case.profile.sleeper_spacing,
                                        "sleeper_offset": case.profile.sleeper_offset})
     for section, key, value in case.truth:
@@ -105,12 +107,17 @@ def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
     drive = synthetic.simulate_drive(case.profile, cfg_true, 120.0, case.noise, case.seed + 1000, start_m=start)
     if case.in_motion_m > 0:
         drive = synthetic.recorded_from(drive, case.in_motion_m)
-    bag = work / f"{case.study}-{case.name}-{case.solver}".replace(" ", "_").replace("%", "pct")
-    synthetic.write_bag(drive, case.profile, bag, cfg_true.integrator.dt)
+    synthetic.write_bag(drive, case.profile, bag, cfg_true.integrator.dt, odometry=odometry)
     cfg_inf = perturbed_vehicle(cfg_true, case.vehicle_uncertainty, case.uncertainty_seed)
     cfg_inf = cfg_inf.replace(ce={"population": case.population})
     for section, key, value in case.settings:
         cfg_inf = cfg_inf.replace(**{section: {key: value}})
+    return cfg_inf
+
+
+def run_case(case: Case, work: Path, base_cfg: Config) -> dict:
+    bag = work / f"{case.study}-{case.name}-{case.solver}".replace(" ", "_").replace("%", "pct")
+    cfg_inf = case_bag(case, bag, base_cfg)
     out = bag.with_name(bag.name + "-out")
     t0 = time.perf_counter()
     summary = replay(bag, out, cfg_inf, seed=case.seed, solver=case.solver, progress=False)
@@ -1102,26 +1109,28 @@ def evaluate_joint(out: Path = Path("docs"), quick: bool = False) -> Path:
     return path
 
 
+def _evaluate_study(study: str, module, out: Path) -> Path:
+    """One study module's (its ``run(work)`` and ``markdown(rows)``) section of docs/evaluation.md
+    replaced."""
+    with tempfile.TemporaryDirectory(prefix=f"tsma-eval-{study}-") as tmp:
+        rows = module.run(Path(tmp))
+    path = _replace_section(out / "evaluation.md", f"## Study {study}", module.markdown(rows), None)
+    print(f"wrote study {study} into {path}")
+    return path
+
+
 def evaluate_run_support(out: Path = Path("docs")) -> Path:
-    """Study 4.14 alone (studies/run_support.py), its section of docs/evaluation.md replaced."""
+    """Study 4.14 alone (studies/run_support.py)."""
     from .studies import run_support
 
-    with tempfile.TemporaryDirectory(prefix="tsma-eval-support-") as tmp:
-        rows = run_support.run(Path(tmp))
-    path = _replace_section(out / "evaluation.md", "## Study 4.14", run_support.markdown(rows), None)
-    print(f"wrote study 4.14 into {path}")
-    return path
+    return _evaluate_study("4.14", run_support, out)
 
 
 def evaluate_level_passes(out: Path = Path("docs")) -> Path:
-    """Study 4.13 alone (studies/level_passes.py), its section of docs/evaluation.md replaced."""
+    """Study 4.13 alone (studies/level_passes.py)."""
     from .studies import level_passes
 
-    with tempfile.TemporaryDirectory(prefix="tsma-eval-level-") as tmp:
-        rows = level_passes.run(Path(tmp))
-    path = _replace_section(out / "evaluation.md", "## Study 4.13", level_passes.markdown(rows), None)
-    print(f"wrote study 4.13 into {path}")
-    return path
+    return _evaluate_study("4.13", level_passes, out)
 
 
 def _replace_section(path: Path, head: str, md: str, before: str | None) -> Path:

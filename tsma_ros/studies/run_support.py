@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import evaluation, profiles, synthetic
+from .. import evaluation, profiles
 from ..config import make_config
 from ..inference import metrics
 
@@ -70,19 +70,8 @@ def run(work: Path) -> list[dict]:
     base = make_config()
     rows = []
     for case, odo in _cases():
-        cfg_true = base.replace(track={"sleeper_spacing": case.profile.sleeper_spacing,
-                                       "sleeper_offset": case.profile.sleeper_offset})
-        for section, key, value in case.truth:
-            cfg_true = cfg_true.replace(**{section: {key: value}})
-        start = synthetic.default_range(case.profile)[0] + case.start_offset_m if case.start_offset_m else None
-        drive = synthetic.simulate_drive(case.profile, cfg_true, 120.0, case.noise, case.seed + 1000, start_m=start)
-        if case.in_motion_m > 0:
-            drive = synthetic.recorded_from(drive, case.in_motion_m)
         bag = work / re.sub(r"[^A-Za-z0-9+.-]+", "_", f"{case.study}-{case.name}")
-        synthetic.write_bag(drive, case.profile, bag, cfg_true.integrator.dt, odometry=odo)
-        cfg = evaluation.perturbed_vehicle(cfg_true, case.vehicle_uncertainty, case.uncertainty_seed)
-        for section, key, value in case.settings:
-            cfg = cfg.replace(**{section: {key: value}})
+        cfg = evaluation.case_bag(case, bag, base, odo)
         row = {"study": case.study, "case": case.name}
         for smoother in ("phase", "run"):
             out = bag.with_name(f"{bag.name}-{smoother}")
