@@ -145,7 +145,10 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
     phases_profile = od.profile.arrays()
     if mp is None and len(od.profile) and run_support.wanted(cfg, solver, pipe.stepper.level.uneven):
         # on smooth rail the support is solved along the whole run, not phase by phase
-        # (trackmap/run_support.py): profile.csv, the score, the map's record, the plot
+        # (trackmap/run_support.py): profile.csv, the score, the plot
+        if progress:
+            print("tsma replay: solving the support along the whole run (offline, a few seconds per 75 m; "
+                  "sleepers.smoother: phase keeps the phases')", file=sys.stderr)
         if _run_support(out, pipe, od, cfg):
             pipe.score(runs[0].truth)
             plot_profile(out / "profile.png", od.profile, last.truth, last.chainage, last.acc, fits,
