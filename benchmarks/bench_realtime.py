@@ -132,7 +132,7 @@ def main() -> None:
 def _profile(tmp: Path, bag: Path, cfg, solver: str) -> None:
     prof = cProfile.Profile()
     prof.enable()
-    replay(bag, tmp / f"prof-{solver}", cfg, solver=solver, progress=False)
+    replay(bag, tmp / f"prof-{solver}", cfg.replace(sleepers={"smoother": "phase"}), solver=solver, progress=False)
     prof.disable()
     buf = io.StringIO()
     st = pstats.Stats(prof, stream=buf).sort_stats("tottime")
