@@ -28,7 +28,7 @@ study 4.2c's starts were 0.95-2.18 % off, two of five over 2 %; with it 1.03-1.8
 smoothed the soft spots: 2.55-2.90 %; 8 % gave 1.25-1.85 %). A hanging sleeper (13.5 MN/m among
 60) is read at 14.0-14.1 either way.
 
-Offline only: 5-10 s for 75 m, where the train has 2.25 s (the phases stay the train's path).
+Offline only: 2.5-3.5 s for 75 m (study 4.14), where the train has 2.25 s: the phases stay the train's path.
 """
 
 from __future__ import annotations
