@@ -126,3 +126,21 @@ def test_the_smoothing_priors_gradient_and_precision_are_its_costs() -> None:
     np.testing.assert_allclose(ab[0], np.diag(want), rtol=1e-12)
     np.testing.assert_allclose(ab[1, :11], np.diag(want, -1), rtol=1e-12)
     assert w[5] < 0.1 * w[0] and w[6] < 0.1 * w[0]  # the hanging sleeper's edges weigh a twenty-eighth
+
+
+def test_a_long_run_is_solved_in_overlapping_windows_that_give_each_sleeper_once() -> None:
+    from tsma_ros.trackmap import run_support
+    from tsma_ros.trackmap.passdata import PassData, Run
+
+    x = np.arange(0.0, 400.0, 0.0333)
+    pd = PassData({}, 1e-3, [Run(0, 1e-3, x, np.zeros(x.size), np.ones(x.size, bool))])
+    parts = run_support.windows(pd)
+    assert len(parts) == 2  # 360 m of cores in windows of about 150 m
+    edges = [(lo, hi) for lo, hi, _ in parts]
+    assert edges[0][0] == -np.inf and edges[-1][1] == np.inf and edges[0][1] == edges[1][0]
+    for lo, hi, part in parts:  # each part's data reach OVERLAP_M beyond the sleepers it gives
+        c = part.runs[0].chainage
+        assert c[0] <= max(lo - run_support.OVERLAP_M, x[0]) + 0.05
+        assert c[-1] >= min(hi + run_support.OVERLAP_M, x[-1]) - 0.05
+    short = PassData({}, 1e-3, [Run(0, 1e-3, x[:3000], np.zeros(3000), np.ones(3000, bool))])
+    assert [(lo, hi) for lo, hi, _ in run_support.windows(short)] == [(-np.inf, np.inf)]

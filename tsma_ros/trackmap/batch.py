@@ -81,7 +81,7 @@ def _infer(bag: str, cfg: Config, solver: str, seed: int, out_dir: str | None) -
             shutil.rmtree(out)
         # the phases' level and support, as the train publishes them: the map solves both jointly
         # over every pass itself (a solve of each pass alone, trackmap/run_level.py and
-        # run_support.py, would add 5-10 s per 75 m to every bag), and `map ingest` of the node's
+        # run_support.py, would add 3-16 s per 75 m to every bag), and `map ingest` of the node's
         # spool stores the same
         summary = replay(bag, out, cfg.replace(geometry={"smoother": "phase"}, sleepers={"smoother": "phase"}),
                          seed=seed, solver=solver, progress=False)

@@ -47,6 +47,12 @@ from .run_level import RUN_DAMPING, RUN_SEGMENT_M, split_runs
 
 SMOOTH_Q = 1e-6  # the level's amplitude^2 (of the spectrum's) the rail is held at: 0.1 % of its amplitude
 PAD_HELD_SD = 1e-4  # ln: the railpad as configured
+# A long run is solved in windows of this much track, each with its own grid, load and start state
+# and OVERLAP_M of data either side whose sleepers it does not give (the start transient, the
+# beam's reach): a run's solve grows faster than its length (75 m 3 s, 140 m 8 s, 300 m 40 s and
+# 1 GB), windows as their number
+WINDOW_M = 150.0
+OVERLAP_M = 20.0
 RIPPLE_WINDOW_M = 8.0  # the sleeper grid read from the ripple over windows of a phase's length
 RIPPLE_SKIP_M = 3.0  # ... from this far into the run (the start transient rings over the first metres)
 
@@ -135,8 +141,10 @@ def grid_from_ripple(pd: PassData) -> tuple[float, float]:
     return float(np.median(y - slope * x)), 1.0 + slope
 
 
-def solve_run(pd: PassData, progress=None, max_iterations: int | None = None) -> RunSupport:
-    """The support of ``pd`` (one run) on smooth rail, solved along the whole run, in-process."""
+def solve_run(pd: PassData, progress=None, max_iterations: int | None = None, near: float = 0.0) -> RunSupport:
+    """The support of ``pd`` (one run) on smooth rail, solved along the whole run, in-process;
+    ``near``: the grid's offset at the run's start that names the sleepers (of the values the
+    ripple cannot tell apart, a sleeper apart, the one nearest it; the window before's, carried)."""
     from . import solve as jsolve
 
     cfg = joint.pass_config(pd)
@@ -154,7 +162,7 @@ def solve_run(pd: PassData, progress=None, max_iterations: int | None = None) ->
     # the offset and scale (c_frame = c + offset + (scale - 1)(c - x_ref)). The ripple tells the
     # offset modulo a sleeper; of its values the one nearest the odometry at the run's start names
     # each sleeper, as the phases' grid does (inference/grid.py).
-    whole = round(nu.offset / sol.frame.spacing) * sol.frame.spacing
+    whole = round((nu.offset - near) / sol.frame.spacing) * sol.frame.spacing
     cs = sol.frame.sleeper_chainage() - whole
     # the sleepers the data see: under the run's wheels (the beam's frame reaches beyond, on its prior)
     c_frame = x + nu.offset + (nu.scale - 1.0) * (x - x_ref) - whole
@@ -194,18 +202,49 @@ def refine(pd: PassData, chainage: np.ndarray, stiffness: np.ndarray, stddev: np
         return k, sd, [f"{len(pd.runs)} runs (the stamps jumped back): the phases' profile"], 0
     runs, notes = split_runs(pd, max_gap_samples)
     replaced = 0
+    c = np.asarray(chainage, float)
     for i, run in enumerate(runs):
         if run.runs[0].acc.size < 200:
             notes.append(f"run {i}: {run.runs[0].acc.size} samples, too few for the run's support")
             continue
-        try:
-            rs = solve_run(run)
-        except (NotPositiveDefinite, np.linalg.LinAlgError, ValueError) as exc:
-            return (np.array(stiffness, float), np.array(stddev, float),
-                    notes + [f"run {i}: the run's support not solved ({exc}): the phases' profile"], 0)
-        notes.append(f"run {i}: " + rs.notes[-1])
-        k_run, sd_run, found = rs.at(chainage)
-        found &= np.isfinite(k_run) & np.isfinite(sd_run)
-        k[found], sd[found] = k_run[found], sd_run[found]
-        replaced += int(found.sum())
+        near = None  # the grid carried from window to window (an odometer's scale error drifts it)
+        for lo, hi, part in windows(run):
+            x_ref = float(part.runs[0].chainage[0])
+            try:
+                rs = solve_run(part, near=0.0 if near is None else near[0] + (near[1] - 1.0) * (x_ref - near[2]))
+            except (NotPositiveDefinite, np.linalg.LinAlgError, ValueError) as exc:
+                return (np.array(stiffness, float), np.array(stddev, float),
+                        notes + [f"run {i}: the run's support not solved ({exc}): the phases' profile"], 0)
+            span = ("" if not (np.isfinite(lo) or np.isfinite(hi)) else f", to {hi:.0f} m" if not np.isfinite(lo)
+                    else f", from {lo:.0f} m" if not np.isfinite(hi) else f", {lo:.0f}-{hi:.0f} m")
+            where = f"run {i}{span}"
+            notes.append(f"{where}: " + rs.notes[-1])
+            near = (rs.offset, rs.scale, x_ref)
+            k_run, sd_run, found = rs.at(c)
+            found &= np.isfinite(k_run) & np.isfinite(sd_run) & (c >= lo) & (c < hi)
+            k[found], sd[found] = k_run[found], sd_run[found]
+            replaced += int(found.sum())
     return k, sd, notes, replaced
+
+
+def windows(pd: PassData) -> list[tuple[float, float, PassData]]:
+    """A run as the parts its support is solved in: (first chainage, end chainage it gives, its
+    data with OVERLAP_M more either side); one part, unbounded, where it is at most WINDOW_M and
+    its overlaps long."""
+    from .passdata import Run
+
+    r = pd.runs[0]
+    x = r.chainage
+    x0, x1 = float(x[0]), float(x[-1])
+    n = max(1, round((x1 - x0 - 2 * OVERLAP_M) / WINDOW_M))
+    if n == 1:
+        return [(-np.inf, np.inf, pd)]
+    edges = x0 + OVERLAP_M + (x1 - x0 - 2 * OVERLAP_M) * np.arange(n + 1) / n
+    edges[0], edges[-1] = -np.inf, np.inf
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        a = int(np.searchsorted(x, max(lo - OVERLAP_M, x0)))
+        b = int(np.searchsorted(x, min(hi + OVERLAP_M, x1), side="right"))
+        part = Run(r.t0_ns + int(round(a * r.dt * 1e9)), r.dt, x[a:b], r.acc[a:b], r.valid[a:b])
+        out.append((float(lo), float(hi), PassData(pd.config, pd.noise_sd, [part], pd.geometry, pd.load)))
+    return out
