@@ -105,6 +105,8 @@ def uneven_pass(tmp_path_factory):
 def test_one_pass_level_solved_along_the_run_follows_the_truth(uneven_pass) -> None:
     cfg, prof, level, out, summary = uneven_pass
     assert any("solved along the run" in n for n in summary.geometry_notes)
+    # on uneven rail one pass cannot split the level from the support: profile.csv stays the phases'
+    assert not summary.profile_notes and summary.run_solve_s == 0.0
     g = np.genfromtxt(out / "geometry.csv", delimiter=",", names=True)
     c, y, sd = g["chainage_m"], g["level_m"], g["stddev_m"]
     assert np.all(np.diff(c) > 0) and np.all(sd > 0)
