@@ -144,3 +144,22 @@ def test_a_long_run_is_solved_in_overlapping_windows_that_give_each_sleeper_once
         assert c[-1] >= min(hi + run_support.OVERLAP_M, x[-1]) - 0.05
     short = PassData({}, 1e-3, [Run(0, 1e-3, x[:3000], np.zeros(3000), np.ones(3000, bool))])
     assert [(lo, hi) for lo, hi, _ in run_support.windows(short)] == [(-np.inf, np.inf)]
+
+
+def test_a_rail_not_smooth_enough_keeps_the_phases_profile(tmp_path) -> None:
+    """The low spectrum x0.05 under a 2e-3 m/s^2 sensor floor: the phases take the rail for
+    smooth, but the rail held smooth leaves 13.6 noise variances along the run (its support 11.9 %
+    off, +-1 sigma 17 %): profile.csv stays the phases', and the summary says why."""
+    from tsma_ros.model import irregularity as irr
+    from tsma_ros.replay import replay
+
+    cfg = make_config()
+    prof = profiles.field_like(cfg.track, length_m=75.0, seed=7)
+    level = irr.generate("low", float(prof.chainage[0]) - 4.0, float(prof.chainage[-1]) + 4.0, seed=1, scale=0.05)
+    d = synthetic.simulate_drive(prof, cfg, 120.0, 0.0, 1000, irregularity=level, noise_abs=2e-3)
+    synthetic.write_bag(d, prof, tmp_path / "bag", cfg.integrator.dt)
+    s = replay(tmp_path / "bag", tmp_path / "run", cfg, solver="sleepers", progress=False)
+    replay(tmp_path / "bag", tmp_path / "phases", cfg.replace(sleepers={"smoother": "phase"}), solver="sleepers",
+           progress=False)
+    assert any("not smooth enough" in n for n in s.profile_notes), s.profile_notes
+    assert (tmp_path / "run" / "profile.csv").read_text() == (tmp_path / "phases" / "profile.csv").read_text()

@@ -201,6 +201,7 @@ def refine(pd: PassData, chainage: np.ndarray, stiffness: np.ndarray, stddev: np
     if len(pd.runs) > 1:
         return k, sd, [f"{len(pd.runs)} runs (the stamps jumped back): the phases' profile"], 0
     runs, notes = split_runs(pd, max_gap_samples)
+    limit = joint.pass_config(pd).sleepers.trusted_misfit
     replaced = 0
     c = np.asarray(chainage, float)
     for i, run in enumerate(runs):
@@ -219,6 +220,16 @@ def refine(pd: PassData, chainage: np.ndarray, stiffness: np.ndarray, stddev: np
                     else f", from {lo:.0f} m" if not np.isfinite(hi) else f", {lo:.0f}-{hi:.0f} m")
             where = f"run {i}{span}"
             notes.append(f"{where}: " + rs.notes[-1])
+            # Kept only where the rail held smooth explains the data, as a phase's fit is trusted
+            # (sleepers.trusted_misfit; smooth rail: 0.90-1.03 noise variances over study 4.14's
+            # cases). Rails the phases took for smooth, the low spectrum x0.01-0.05 under a 2e-3 m/s^2
+            # sensor floor, left 1.42-13.6 and read the support 3.5-11.9 % off with +-1 sigma holding
+            # 17-31 % (the phases': 3.7-16.1 %, 50-52 %).
+            if rs.misfit > limit:
+                return (np.array(stiffness, float), np.array(stddev, float),
+                        notes + [f"{where}: the rail held smooth leaves {rs.misfit:.2f} noise variances of misfit "
+                                 f"(over {limit:g}): not smooth enough to solve the support along the run; "
+                                 "the phases' profile"], 0)
             near = (rs.offset, rs.scale, x_ref)
             k_run, sd_run, found = rs.at(c)
             found &= np.isfinite(k_run) & np.isfinite(sd_run) & (c >= lo) & (c < hi)
