@@ -59,7 +59,8 @@ RIPPLE_SKIP_M = 3.0  # ... from this far into the run (the start transient rings
 
 @dataclass
 class RunSupport:
-    """One run's support, each sleeper at its chainage in the run's own odometry, with its sigma."""
+    """One run's support, each sleeper at its chainage on the config's grid (the name the phases give
+    it: the run's odometry moved by the grid's offset and scale), with its sigma."""
 
     chainage: np.ndarray  # m: the sleepers the run's data see
     stiffness: np.ndarray  # N/m
