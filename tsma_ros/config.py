@@ -372,10 +372,16 @@ class TrackMap:
 class Geometry:
     """The run's loaded level and its grading (trackmap/run_level.py, inference/quality.py)."""
 
-    # run: on rail a replay finds uneven, geometry.csv is the level solved along the whole run (the
-    # joint solve of the run alone: one pass of study 4.10, D1 correlation 0.56 -> 0.89; 10 s for
-    # 75 m, offline only); phase: the phases' levels stitched by height, as live
+    # The level the node publishes live (/tsma/geometry) and stiffness.mcap records is the
+    # Kalman smoother's on the vehicle above its wheelset (inference/level_smoother.py), final lag_m
+    # behind the newest data, unless phase. geometry.csv: run, on rail a replay finds uneven, the
+    # level solved along the whole run (the joint solve of the run alone; 10 s for 75 m, offline
+    # only); lag, the live level's final rows; phase, the phases' levels stitched by height.
     smoother: str = "run"
+    # m: the live level is final this far behind the newest data (half bogie on x0.5 rail, D1 error
+    # over the truth's: 0.37-0.46 at 8 m, one phase; 0.32-0.38 at 25 m; 0.02-0.27 at 41 m; 0.01 over
+    # the whole run); the rows nearer the train are published as they stand, and revised
+    lag_m: float = 41.0
     segment_m: float = 200.0  # quality.csv's segments (EN 13848-6 grades 200 m)
 
 
@@ -432,8 +438,10 @@ def validate(cfg: Config) -> None:
                           f"got '{tr.irregularity}'")
     if cfg.sleepers.smoother not in ("run", "phase"):
         raise ConfigError(f"sleepers.smoother must be run or phase, got '{cfg.sleepers.smoother}'")
-    if cfg.geometry.smoother not in ("run", "phase"):
-        raise ConfigError(f"geometry.smoother must be run or phase, got '{cfg.geometry.smoother}'")
+    if cfg.geometry.smoother not in ("run", "lag", "phase"):
+        raise ConfigError(f"geometry.smoother must be run, lag or phase, got '{cfg.geometry.smoother}'")
+    if not cfg.geometry.lag_m > 0:
+        raise ConfigError(f"geometry.lag_m must be positive, got {cfg.geometry.lag_m}")
     if not cfg.geometry.segment_m > 0:
         raise ConfigError(f"geometry.segment_m must be positive, got {cfg.geometry.segment_m}")
     if not (math.isfinite(tr.irregularity_scale) and tr.irregularity_scale > 0):

@@ -388,7 +388,8 @@ class LiveInference:
             if r.chainage.size:
                 self._published.add(r)
                 if self.spool is not None:
-                    self.spool.result(self._worker_run, r.chainage, r.stiffness, r.stddev, r.geometry)
+                    self.spool.result(self._worker_run, r.chainage, r.stiffness, r.stddev,
+                                     r.geometry if r.phase_geometry is None else r.phase_geometry)
                 if msgs is None:
                     msgs = (messages.stiffness_array(r.chainage, r.stiffness, r.stddev),
                             messages.stiffness_array(*self._published.arrays()))

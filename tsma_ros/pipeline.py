@@ -210,20 +210,28 @@ class Pipeline:
         return r, (self.record_final(r, time_ns) if r is not None else None)
 
     def final_result(self) -> PhaseResult | None:
-        """The smoother's pending sleepers as a result of their own (None if there are none)."""
+        """The smoothers' pending sleepers and level as a result of their own (None if there are
+        none): the data end, so they are final as they stand."""
         final = self.stepper.flush()
-        if len(final) == 0:
+        level = self.stepper.finish_level()
+        if len(final) == 0 and len(level) == 0:
             return None
         tr = self.cfg.track
-        c = tr.chainage(final.sleeper)
-        self.summary.sleepers += int(final.stiffness.size)
-        return PhaseResult(max(self.number - 1, 0), float(c[0]), float(c[-1] + tr.sleeper_spacing), "inferred",
-                           "end of data: the smoother's last sleepers, final as they stand",
-                           chainage=c, stiffness=final.stiffness, stddev=final.stddev)
+        c = tr.chainage(final.sleeper) if len(final) else np.zeros(0)
+        self.summary.sleepers += int(final.stiffness.size) if len(final) else 0
+        span = c if c.size else level[:, 0]
+        return PhaseResult(max(self.number - 1, 0), float(span[0]), float(span[-1] + tr.sleeper_spacing), "inferred",
+                           "end of data: the smoothers' last sleepers and level, final as they stand",
+                           chainage=c, stiffness=final.stiffness if len(final) else np.zeros(0),
+                           stddev=final.stddev if len(final) else np.zeros(0), geometry=level if len(level) else None)
 
     def record_final(self, r: PhaseResult, time_ns: int) -> tuple[dict, dict] | None:
         """Write the result of ``final_result`` to the output folder."""
-        return self.out.sleepers_done(r.chainage, r.stiffness, r.stddev, time_ns) if self.out is not None else None
+        if self.out is None:
+            return None
+        if r.geometry is not None:
+            self.out.geometry_done(r.geometry, None, time_ns)
+        return self.out.sleepers_done(r.chainage, r.stiffness, r.stddev, time_ns)
 
     def score(self, truth: np.ndarray | None) -> None:
         """E_RSS and relative RMS over the inferred sleepers, when the truth is known."""

@@ -138,7 +138,14 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
     if (out / "geometry.csv").exists():
         g = np.genfromtxt(out / "geometry.csv", delimiter=",", skip_header=1)
         geometry = g.reshape(-1, 3) if g.size else None
-    pipe.summary.pass_data = passdata.from_measurements(runs, cfg, geometry,
+    # the pass keeps the phases' level for the map, as the node's spool does (PhaseResult.phase_geometry)
+    own = [r.phase_geometry for r in pipe.results if r.phase_geometry is not None and len(r.phase_geometry)]
+    stored = geometry
+    if own:
+        g = np.concatenate(own)
+        _, last = np.unique(g[::-1, 0], return_index=True)
+        stored = g[::-1][last]
+    pipe.summary.pass_data = passdata.from_measurements(runs, cfg, stored,
                                                         measurements.load_from_bag(data, cfg.vehicle.mc))
     # the phases' profile, as the train publishes it: what the map stores of the pass, as `tsma batch`
     # and `map ingest` do (the map solves the support over all its passes itself)

@@ -60,6 +60,11 @@ class PhaseResult:
     lam_relative: float = float("nan")  # sleepers: the smoothing weight it chose
     # the loaded longitudinal level over the kept sleepers: rows (chainage m, level m, stddev m)
     geometry: np.ndarray | None = None
+    geometry_ahead: np.ndarray | None = None  # the level nearer the train, as it stands (revised later)
+    # the phases' own level (stitched by height) where ``geometry`` is the run's smoother's: what
+    # a pass stores for the map, which aligns passes by its short waves (under 3 m; the smoother's
+    # data are low-passed at 20 Hz)
+    phase_geometry: np.ndarray | None = None
     # the track map's test of the sleepers this phase made final: rows of inference/map_prior.Alert
     alerts: list = field(default_factory=list)
 

@@ -14,6 +14,7 @@ start from static equilibrium on their candidate profile instead.
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ from . import map_check, metrics
 from .budget import PhaseBudget
 from .grid import SleeperGrid
 from .grid_trials import GridTrials
+from .level_smoother import LevelSmoother
 from .map_prior import RunPrior
 from .phase import PhaseError, PhaseResult, PhaseSpec, check, first_sleeper, local, spec
 from .problem import PhaseProblem
@@ -87,6 +89,9 @@ class PhaseStepper:
         # sleepers: also compute each phase's vehicle evidence when the vehicle terms are off (calibration)
         self.collect_vehicle = False
         self.level = RailLevel(cfg)  # the rail's unevenness: the solvers' random input, its level
+        # the run's loaded level (geometry), fed every fitted phase's data; None between runs
+        self.level_smoother: LevelSmoother | None = None
+        self._sigma2: float | None = None  # the last fitted phase's noise variance
         self.map: RunPrior | None = None  # the track map's prior (sleepers solver), in this run's frame
         self._lin: tuple[Config, Config] | None = None  # (the config, its linearisation model)
 
@@ -124,6 +129,7 @@ class PhaseStepper:
                 self.cfg, self.solver = saved
         ph, tr = self.cfg.phases, self.cfg.track
         t_start = time.perf_counter()
+        self._sigma2 = None
         kept_s = np.arange(sp.s0 + ph.known, sp.s0 + ph.known + ph.kept)
         res = PhaseResult(sp.index, tr.chainage(kept_s[0]), tr.chainage(kept_s[-1] + 1), "skipped", "")
         carried = self._state is not None and self._state_j == sp.j_win0 - 1 and self._state_s0 == sp.s0
@@ -163,12 +169,49 @@ class PhaseStepper:
             res.status, res.reason = "failed", f"{exc.__class__.__name__}: {exc}".replace("\n", " ")
             self._state = None
             flushed = flushed + self.flush()
+        self._level_run(sp, meas, res)
         if len(flushed):  # published with this phase, before its own
             res.chainage = np.concatenate([tr.chainage(flushed.sleeper), res.chainage])
             res.stiffness = np.concatenate([flushed.stiffness, res.stiffness])
             res.stddev = np.concatenate([flushed.stddev, res.stddev])
         res.wall_s = time.perf_counter() - t_start
         return res
+
+    def _level_run(self, sp: PhaseSpec, meas: Measurements, res: PhaseResult) -> None:
+        """The run's loaded level (inference/level_smoother.py): each fitted phase's new data fed
+        to the run's smoother, its rows that became final given with the phase (and those nearer
+        the train, as they stand); a phase not fitted, or a gap in the buffer, ends the level's run,
+        its rows final as they stand. Given where the phases find the rail uneven, as before."""
+        cfg = self.cfg
+        if cfg.geometry.smoother == "phase" or cfg.vehicle.model != "half_bogie" or not self.level.active:
+            return
+        if res.status != "inferred":
+            self._sigma2 = None
+        sm = self.level_smoother
+        rows = [np.zeros((0, 3))]
+        gap = sm is not None and meas.j_base > sm.fed + 1
+        if sm is not None and (self._sigma2 is None or gap):
+            rows.append(self.finish_level())
+            sm = None
+        if self._sigma2 is not None:
+            if sm is None:
+                sm = self.level_smoother = LevelSmoother(cfg, cfg.geometry.lag_m)
+            n = sp.j_obj1 - meas.j_base
+            q = self.level.q if self.level.q is not None else self.level.prior_q
+            rows.append(sm.feed(meas.j_base, meas.chainage[:n], meas.speed[:n], meas.acc[:n], meas.valid[:n],
+                                meas.dt, math.sqrt(self._sigma2), q))
+        if self.level.uneven:
+            res.phase_geometry = res.geometry if res.geometry is not None else np.zeros((0, 3))
+            res.geometry = np.concatenate(rows)
+            res.geometry_ahead = sm.ahead if sm is not None else None
+
+    def finish_level(self) -> np.ndarray:
+        """The level's run ends: its rows not yet final, smoothed over all its data."""
+        sm, self.level_smoother = self.level_smoother, None
+        if sm is None:
+            return np.zeros((0, 3))
+        rows = sm.finish()
+        return rows if self.level.uneven else np.zeros((0, 3))
 
     def _mapped(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> bool:
         return (self.map is not None and self.solver == "sleepers" and self.forced_shift is None
@@ -227,6 +270,7 @@ class PhaseStepper:
         # corrected always: its rail sits on those sleepers, and a fit that trusts it reads them again
         # from the start transient (the next phase's first sleeper came out at 4 % sigma, 120 % off).
         correct = ph.state_correction and not (carried and self._fitted_to_noise and not self.level.uneven)
+        self._sigma2 = sigma2
         return PhaseData(s_model, x_odo, target, mask, known, state, sigma2, correct, sp.j_win1 - j_state - 1)
 
     def _fit(self, sp_global: PhaseSpec, meas: Measurements, j_state_global: int, carried: bool,

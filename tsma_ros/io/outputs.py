@@ -308,19 +308,29 @@ class OutputDir:
             rows = [a.row() for a in r.alerts]
             self._alerts_csv.rows([[f"{c:.3f}", f"{n:.3f}", f"{d:.4f}", f"{z:.2f}"] for c, n, d, z in rows])
             self._bag.write(ALERTS_TOPIC, messages.alert_array(rows), time_ns)
-        if r.geometry is not None and r.geometry.size:
-            self._geometry_csv.rows([[_fmt(c), _fmt(z), _fmt(s)] for c, z, s in r.geometry])
-            for c, z, s in r.geometry:
-                self.geometry.add_row(c, z, s)
-            self.last_geometry = self.geometry.message()
-            every, last = self._profile_every_ns, self._geometry_last_ns
-            if every is None or last is None or time_ns - last >= every:
-                self._bag.write(GEOMETRY_TOPIC, self.last_geometry, time_ns)
-                self._geometry_last_ns, self._geometry_pending = time_ns, None
-                self._bag.flush()
-            else:
-                self._geometry_pending = (self.last_geometry, time_ns)
+        if r.geometry is not None and (r.geometry.size or (r.geometry_ahead is not None and r.geometry_ahead.size)):
+            self.geometry_done(r.geometry, r.geometry_ahead, time_ns)
         return self.sleepers_done(r.chainage, r.stiffness, r.stddev, time_ns)
+
+    def geometry_done(self, rows: np.ndarray, ahead: np.ndarray | None, time_ns: int) -> None:
+        """Record the level's final rows (geometry.csv) and the /tsma/geometry window: the final
+        rows of the last profile_window_m, then ``ahead``, the rows nearer the train as they stand
+        (a later message revises them)."""
+        self._geometry_csv.rows([[_fmt(c), _fmt(z), _fmt(s)] for c, z, s in rows])
+        for c, z, s in rows:
+            self.geometry.add_row(c, z, s)
+        if ahead is not None and ahead.size:
+            arrays = [np.concatenate([a, b]) for a, b in zip(self.geometry.arrays(), ahead.T, strict=True)]
+            self.last_geometry = messages.point_array(arrays, GEOMETRY_LABELS)
+        else:
+            self.last_geometry = self.geometry.message()
+        every, last = self._profile_every_ns, self._geometry_last_ns
+        if every is None or last is None or time_ns - last >= every:
+            self._bag.write(GEOMETRY_TOPIC, self.last_geometry, time_ns)
+            self._geometry_last_ns, self._geometry_pending = time_ns, None
+            self._bag.flush()
+        else:
+            self._geometry_pending = (self.last_geometry, time_ns)
 
     def sleepers_done(self, chainage: np.ndarray, stiffness: np.ndarray, stddev: np.ndarray,
                       time_ns: int) -> tuple[dict, dict] | None:

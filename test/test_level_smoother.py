@@ -1,0 +1,108 @@
+"""The run's loaded level by the Kalman smoother on the vehicle above its wheelset
+(inference/level_smoother.py): its model against the finite-element model's response, its sigma
+on its own model's data, and its two schedules (fixed lag, whole run) against each other."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tsma_ros.config import make_config
+from tsma_ros.inference import level_smoother as ls
+from tsma_ros.model import simulation
+
+SPEED = 120.0 / 3.6
+
+
+def _vehicle_gain(cfg, kt: float, wavelength: float) -> float:
+    """|bogie acceleration / level| of the reduced model at a level wave, the level as input."""
+    m = ls.reduced_model(cfg, SPEED, 0.25, kt)
+    n = ls.N_VEHICLE - 2  # carriage, frame, wheelset
+    w = 2 * math.pi * SPEED / wavelength
+    X = np.linalg.solve(1j * w * np.eye(n) - m.A[:n, :n], m.A[:n, ls.R])
+    return float(abs(m.A[ls.VB, :n] @ X + m.A[ls.VB, ls.R]))
+
+
+@pytest.mark.parametrize("wavelength", [4.0, 8.0, 16.0])
+def test_reduced_model_against_the_finite_element_response(wavelength):
+    """The frame's steady response to a level wave on uniform support: the coupled beam model
+    (rail, pads, sleepers, ballast) against the three masses on the track's static spring."""
+    cfg = make_config()
+    kt, _ = ls.track_spring(cfg)
+    n_s = 200
+    k = np.full(n_s, cfg.ce.D_mean)
+    Ls = cfg.track.sleeper_spacing
+    dt = cfg.integrator.dt
+    T = int(80.0 / (SPEED * dt))
+    x = simulation.constant_speed_positions(10 * Ls, SPEED, T, dt)
+    xi = np.arange(0.0, n_s * Ls, 0.05)
+    amp = 1e-3
+    run = simulation.simulate(k, x, cfg, None, (xi, amp * np.sin(2 * math.pi * xi / wavelength)))
+    tail = run.bogie_acc[T // 2:]  # the carriage's start transient (2 % damped) has decayed
+    t = np.arange(tail.size) * dt
+    w = 2 * math.pi * SPEED / wavelength
+    basis = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
+    coef = np.linalg.lstsq(basis, tail, rcond=None)[0]
+    fe = math.hypot(coef[0], coef[1]) / amp
+    assert fe == pytest.approx(_vehicle_gain(cfg, kt, wavelength), rel=0.05)
+
+
+def _own_data(cfg, seed: int, n: int):
+    """The reduced model's own data: a level from its prior, the filtered acceleration it makes."""
+    kt, w0 = ls.track_spring(cfg)
+    m = ls.reduced_model(cfg, SPEED, 0.25, kt)
+    dt = cfg.integrator.dt
+    Phi, Q = ls.discretise(m, dt)
+    rng = np.random.default_rng(seed)
+    L = np.linalg.cholesky(Q + 1e-30 * np.eye(Q.shape[0]))
+    Ps = ls.at_rest(m)
+    x = np.linalg.cholesky(Ps + 1e-20 * np.eye(Ps.shape[0])) @ rng.normal(size=Ps.shape[0])
+    x[ls.N_VEHICLE:] = 0.0
+    level, y = np.empty(n), np.empty(n)
+    # the data are the frame's acceleration itself: the smoother low-passes them as it would a sensor's
+    acc_row = m.A[ls.VB, : ls.N_VEHICLE]
+    for i in range(n):
+        level[i], y[i] = x[ls.R], acc_row @ x[: ls.N_VEHICLE]
+        x = Phi @ x + L @ rng.normal(size=x.size)
+    chain = np.arange(n) * SPEED * dt
+    return chain, y + rng.normal(0.0, 2e-3, n), level + w0
+
+
+def test_sigma_covers_the_truth_on_its_own_model():
+    cfg = make_config()
+    inside, total = 0, 0
+    for seed in range(4):
+        c, acc, truth = _own_data(cfg, seed, 4000)
+        sm = ls.LevelSmoother(cfg, 1e9)
+        rows = np.concatenate([sm.feed(0, c, np.full(c.size, SPEED), acc, np.ones(c.size, bool), cfg.integrator.dt,
+                                       2e-3, 0.25), sm.finish()])
+        err = rows[:, 1] - np.interp(rows[:, 0], c, truth)
+        inside += int(np.sum(np.abs(err) < rows[:, 2]))
+        total += err.size
+        assert np.all(rows[:, 2] > 0)
+    assert 0.5 < inside / total < 0.85
+
+
+def test_fixed_lag_rows_are_the_smoother_on_the_data_so_far():
+    """Fed phase by phase, the rows are contiguous on the 0.25 m grid, each given once; with the
+    lag longer than the run they are the whole run's smoother, fed at once or in pieces."""
+    cfg = make_config()
+    c, acc, _ = _own_data(cfg, 7, 3000)
+    v, ok, dt = np.full(c.size, SPEED), np.ones(c.size, bool), cfg.integrator.dt
+
+    def rows_of(lag: float, chunk: int) -> np.ndarray:
+        sm = ls.LevelSmoother(cfg, lag)
+        out = [sm.feed(0, c[: j + chunk], v[: j + chunk], acc[: j + chunk], ok[: j + chunk], dt, 2e-3, 0.25)
+               for j in range(0, c.size, chunk)]  # overlapping slices, as a phase's window overlaps the last
+        return np.concatenate(out + [sm.finish()])
+
+    whole = rows_of(1e9, c.size)
+    pieces = rows_of(1e9, 245)
+    np.testing.assert_allclose(pieces, whole, rtol=1e-8, atol=1e-12)
+    lagged = rows_of(20.0, 245)
+    assert np.allclose(np.diff(lagged[:, 0]), ls.GEOMETRY_STEP_M)
+    np.testing.assert_array_equal(lagged[:, 0], whole[:, 0])
+    # behind a lag the rows differ from the whole run's, but not by more than their sigma says
+    assert np.sqrt(np.mean((lagged[:, 1] - whole[:, 1]) ** 2)) < np.mean(lagged[:, 2])
