@@ -100,7 +100,7 @@ def test_fixed_lag_rows_are_the_smoother_on_the_data_so_far():
 
     whole = rows_of(1e9, c.size)
     pieces = rows_of(1e9, 245)
-    np.testing.assert_allclose(pieces, whole, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(pieces, whole, rtol=0, atol=1e-10)  # 0.1 nm
     lagged = rows_of(20.0, 245)
     assert np.allclose(np.diff(lagged[:, 0]), ls.GEOMETRY_STEP_M)
     np.testing.assert_array_equal(lagged[:, 0], whole[:, 0])

@@ -138,13 +138,14 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
     if (out / "geometry.csv").exists():
         g = np.genfromtxt(out / "geometry.csv", delimiter=",", skip_header=1)
         geometry = g.reshape(-1, 3) if g.size else None
+    pipe.summary.geometry_notes = list(pipe.stepper.level_notes)
     # the pass keeps the phases' level for the map, as the node's spool does (PhaseResult.phase_geometry)
     own = [r.phase_geometry for r in pipe.results if r.phase_geometry is not None and len(r.phase_geometry)]
     stored = geometry
     if own:
         g = np.concatenate(own)
-        _, last = np.unique(g[::-1, 0], return_index=True)
-        stored = g[::-1][last]
+        _, newest = np.unique(g[::-1, 0], return_index=True)  # the last phase's where two gave one
+        stored = g[::-1][newest]
     pipe.summary.pass_data = passdata.from_measurements(runs, cfg, stored,
                                                         measurements.load_from_bag(data, cfg.vehicle.mc))
     # the phases' profile, as the train publishes it: what the map stores of the pass, as `tsma batch`
@@ -168,7 +169,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         from .trackmap import run_level
 
         geo, grades, notes = run_level.write(out, pipe.summary.pass_data, cfg)
-        pipe.summary.geometry_notes = notes
+        pipe.summary.geometry_notes += notes
         if geo is not None:
             # the pass keeps the phases' level to be aligned by: the map matches passes by their
             # short waves (under 3 m), which the phases read from their exact responses and a solve

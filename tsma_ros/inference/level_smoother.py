@@ -21,13 +21,14 @@ smoother backward: no stitching of windows by height. The level the model solves
 one geometry.csv gives (the wheelset's path less the mean static deflection): a soft stretch's
 extra deflection is in it, as it is in the loaded level.
 
-The start. A run begins at rest in static equilibrium on the level, as the phases take it (and as
-`tsma simulate` drives), unless the data reject that: a second filter runs from the stationary
-state of a vehicle in motion, and where its log-likelihood exceeds the at-rest one by START_NATS
-when the first level becomes final, the run is taken as begun in motion (study 4.15 measures
-both). The carriage's bounce (1.4 Hz, 2 % damped) outlasts a 75 m run, and what it was doing when
-the recording began trades against the level's waves near 24 m: begun in motion, the D1 level is
-0.1-0.6 of the truth off against 0.01 from rest.
+The start. A run may begin at rest in static equilibrium on the level (as the phases take it, and
+as `tsma simulate` drives) or in motion, and the data hardly tell which: the carriage's bounce
+(1.4 Hz, 2 % damped) outlasts a 75 m run, and what it was doing when the recording began trades
+against the level's waves near 24 m. So two filters run, one from rest and one from the stationary
+state of a vehicle long in motion on this rail, and the level is their mixture, each weighed by its
+posterior probability (equal priors, the data's likelihood): its sigma holds the spread between
+them. Measured (benchmarks/bench_level_smoother.py): from rest the D1 level is 0.01-0.06 of the
+truth off, begun in motion 0.1-0.9.
 
 Two schedules of one problem: ``feed`` makes the level final LAG behind the newest data
 (fixed-lag: the smoother's backward pass over the rows not yet final), ``finish`` smooths what is
@@ -48,7 +49,6 @@ from ..model import irregularity as irr
 FILTER_HZ = 20.0  # the data's low-pass: above it the wheelset-track resonance (about 40-50 Hz)
 FILTER_ORDER = 4
 DECIMATE = 10  # the filter's step: every 10th 1 kHz sample (100 Hz, five times the low-pass)
-START_NATS = 3.0  # log-likelihood by which the data must prefer "in motion" to "at rest"
 SPEED_STEP = 0.05  # m/s: transition matrices are cached at speeds rounded to this
 Q_FLOOR = 1e-4  # amplitude^2 below which the spectrum is held (smooth rail still has a level)
 GEOMETRY_STEP_M = 0.25  # geometry.csv's spacing (CONVENTIONS.md)
@@ -166,12 +166,14 @@ class _Filter:
         if use:
             h = H[0]
             Ph = self.P @ h
-            S = float(h @ Ph) + R
+            S = max(float(h @ Ph), 0.0) + R
             e = y - float(h @ self.x)
             K = Ph / S
             self.x = self.x + K * e
-            self.P = self.P - np.outer(K, Ph)
-            self.P = 0.5 * (self.P + self.P.T)
+            # Joseph's form: the covariance stays symmetric positive semi-definite in floating point
+            # (the at-rest start's is of rank two, and the simple update lost it on smooth rail)
+            IKH = np.eye(K.size) - np.outer(K, h)
+            self.P = IKH @ self.P @ IKH.T + R * np.outer(K, K)
             self.ll += -0.5 * (e * e / S + math.log(2 * math.pi * S))
         self.xf.append(self.x)
         self.Pf.append(self.P)
@@ -218,7 +220,7 @@ class LevelSmoother:
         self.kt, self.w0 = track_spring(self.cfg)
         self._cache: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
         self._filters: dict[str, _Filter] | None = None
-        self.start: str | None = None  # "at rest" or "in motion", once decided
+        self.weights: dict[str, float] = {}  # the starts' posterior probabilities at the last rows
         self._fed = -1  # the last global 1 kHz index fed
         self._zi: np.ndarray | None = None  # the digital data filter's state
         self._sos: np.ndarray | None = None
@@ -278,16 +280,16 @@ class LevelSmoother:
 
     def _live(self) -> list[_Filter]:
         assert self._filters is not None
-        return list(self._filters.values()) if self.start is None else [self._filters[self.start]]
+        return list(self._filters.values())
 
-    def _decide(self) -> str:
-        f = self._filters
-        assert f is not None
-        gain = f["in motion"].ll - f["at rest"].ll
-        self.start = "in motion" if gain > START_NATS else "at rest"
-        self.notes.append(f"the run's level: the run taken as begun {self.start} (log-likelihood "
-                          f"{gain:+.1f} for in motion)")
-        return self.start
+    def _weigh(self) -> dict[str, float]:
+        """Each start's posterior probability (equal priors)."""
+        assert self._filters is not None
+        ll = {k: f.ll for k, f in self._filters.items()}
+        top = max(ll.values())
+        w = {k: math.exp(v - top) for k, v in ll.items()}
+        total = sum(w.values())
+        return {k: v / total for k, v in w.items()}
 
     def _emit(self, until: float) -> np.ndarray:
         """Rows up to chainage ``until`` final (and ``ahead``, the rest so far): the smoother's
@@ -302,15 +304,27 @@ class LevelSmoother:
         last = math.floor(min(until, c[-1]) / GEOMETRY_STEP_M + 1e-9)
         if end < first:
             return np.zeros((0, 3))
-        # before the start is decided (no row final yet), the rows ahead are the at-rest filter's
-        f = self._filters[self.start or ("at rest" if last < first else self._decide())]
-        xs, var, _ = f.smoothed()
+        said = bool(self.weights)
+        self.weights = self._weigh()
+        means, variances = [], []
+        for f in self._filters.values():
+            xs, var, _ = f.smoothed()
+            means.append(xs[:, R])
+            variances.append(var)
+        w = np.array(list(self.weights.values()))[:, None]
+        mean = np.sum(w * np.array(means), axis=0)
+        var = np.sum(w * (np.array(variances) + (np.array(means) - mean) ** 2), axis=0)
         grid = np.arange(first, end + 1) * GEOMETRY_STEP_M
-        every = np.column_stack([grid, np.interp(grid, c, xs[:, R]) + self.w0, np.sqrt(np.interp(grid, c, var))])
+        every = np.column_stack([grid, np.interp(grid, c, mean) + self.w0, np.sqrt(np.interp(grid, c, var))])
         n_final = max(last - first + 1, 0)
         rows, self.ahead = every[:n_final], every[n_final:]
         if not n_final:
+            self.weights = {} if not said else self.weights
             return rows
+        if not said or until == math.inf:
+            self.notes.append("the run's level: begun at rest with probability "
+                              f"{self.weights['at rest']:.2f}, in motion {self.weights['in motion']:.2f}"
+                              + (" (the run's end)" if until == math.inf else " (its first final rows)"))
         self._final_c = float(rows[-1, 0])
         # the steps wholly behind the last final row are not needed again
         k = max(int(np.searchsorted(c, self._final_c, side="right")) - 1, 0)

@@ -92,6 +92,7 @@ class PhaseStepper:
         # the run's loaded level (geometry), fed every fitted phase's data; None between runs
         self.level_smoother: LevelSmoother | None = None
         self._sigma2: float | None = None  # the last fitted phase's noise variance
+        self.level_notes: list[str] = []  # what the level's smoother said (replay's summary)
         self.map: RunPrior | None = None  # the track map's prior (sleepers solver), in this run's frame
         self._lin: tuple[Config, Config] | None = None  # (the config, its linearisation model)
 
@@ -185,6 +186,15 @@ class PhaseStepper:
         cfg = self.cfg
         if cfg.geometry.smoother == "phase" or cfg.vehicle.model != "half_bogie" or not self.level.active:
             return
+        try:
+            self._level_phase(sp, meas, res)
+        except Exception as exc:  # the level must not cost the line its stiffness: its run ends, said
+            self.level_smoother = None
+            res.reason = "; ".join(x for x in (res.reason, f"the level's smoother failed ({exc.__class__.__name__}: "
+                                               f"{exc}); its run ends here") if x)
+
+    def _level_phase(self, sp: PhaseSpec, meas: Measurements, res: PhaseResult) -> None:
+        cfg = self.cfg
         if res.status != "inferred":
             self._sigma2 = None
         sm = self.level_smoother
@@ -200,6 +210,8 @@ class PhaseStepper:
             q = self.level.q if self.level.q is not None else self.level.prior_q
             rows.append(sm.feed(meas.j_base, meas.chainage[:n], meas.speed[:n], meas.acc[:n], meas.valid[:n],
                                 meas.dt, math.sqrt(self._sigma2), q))
+            self.level_notes += sm.notes
+            sm.notes.clear()
         if self.level.uneven:
             res.phase_geometry = res.geometry if res.geometry is not None else np.zeros((0, 3))
             res.geometry = np.concatenate(rows)
@@ -210,7 +222,13 @@ class PhaseStepper:
         sm, self.level_smoother = self.level_smoother, None
         if sm is None:
             return np.zeros((0, 3))
-        rows = sm.finish()
+        try:
+            rows = sm.finish()
+        except Exception as exc:  # as in _level_run: said, and the sleepers go on
+            self.level_notes.append(f"the level's smoother failed at its run's end ({exc.__class__.__name__}: {exc}): "
+                                    "its last rows are not given")
+            return np.zeros((0, 3))
+        self.level_notes += sm.notes
         return rows if self.level.uneven else np.zeros((0, 3))
 
     def _mapped(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> bool:
