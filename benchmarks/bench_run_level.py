@@ -68,7 +68,8 @@ def _case(work: Path, name: str, seed: int, amp: float, load: float, model: str,
     shutil.rmtree(out, ignore_errors=True)  # a run before this one left its outputs
     s = replay(bag, out, cfg.replace(geometry={"smoother": "phase"}), solver="sleepers",
                progress=False)
-    return s.pass_data, prof, level, truth_cfg
+    # the amplitude^2 the phases read: what the smoother's prior is given live
+    return s.pass_data, prof, level, truth_cfg, s.level_q
 
 
 def _score(rl, prof, level, truth_cfg) -> dict:
@@ -92,7 +93,10 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/tsma-bench-run-level")
     ap.add_argument("--only", nargs="*", default=None, help="case names (default: all)")
     ap.add_argument("--long", action="store_true", help="also the 260 m runs")
+    ap.add_argument("--kalman-only", action="store_true",
+                    help="only the Kalman smoother over the whole run (inference/level_smoother.py)")
     args = ap.parse_args()
+    from tsma_ros.inference import level_smoother
     from tsma_ros.trackmap import run_level
     from tsma_ros.trackmap import solve as jsolve
 
@@ -105,8 +109,23 @@ def main() -> None:
     for name, spec in {**CASES, **(LONG if args.long or args.only else {})}.items():
         if args.only and name not in args.only:
             continue
-        pd, prof, level, truth_cfg = _case(work, name, *spec)
+        pd, prof, level, truth_cfg, q_read = _case(work, name, *spec)
         ten, seg = jsolve.joint.LEVEL_PER_BAY, jsolve.joint.SEGMENT_M
+        # the Kalman smoother on the vehicle above its wheelset, over the whole run, at the amplitude
+        # the phases read (the half bogie only: its model has one wheelset)
+        if spec[3] == "half_bogie":
+            label = "the Kalman smoother, whole run"
+            run = pd.runs[0]
+            t = time.perf_counter()
+            rl = level_smoother.smooth_run(jsolve.joint.pass_config(pd), run.chainage, run.acc, run.valid, run.dt,
+                                           pd.noise_sd, q_read)
+            wall = time.perf_counter() - t
+            s = _score(rl, prof, level, truth_cfg)
+            pooled.setdefault(label, []).append(s["z2"])
+            print(f"| {name} | {label} | {s['corr']:.3f} | {s['err']:.3f} | {100 * s['cover1']:.0f} % | "
+                  f"{100 * s['cover2']:.0f} % | {s['sd_over_err']:.2f} | - | {wall:.1f} s |", flush=True)
+        if args.kalman_only:
+            continue
         for label, damping, per_bay, segment_m in (
                 ("the run's: one segment, undamped, 5 nodes a bay", run_level.RUN_DAMPING, run_level.RUN_PER_BAY,
                  run_level.RUN_SEGMENT_M),

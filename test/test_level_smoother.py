@@ -106,3 +106,44 @@ def test_fixed_lag_rows_are_the_smoother_on_the_data_so_far():
     np.testing.assert_array_equal(lagged[:, 0], whole[:, 0])
     # behind a lag the rows differ from the whole run's, but not by more than their sigma says
     assert np.sqrt(np.mean((lagged[:, 1] - whole[:, 1]) ** 2)) < np.mean(lagged[:, 2])
+
+
+def test_the_whole_runs_covariance_is_the_dense_posteriors():
+    """The functionals' covariance from the smoother's gains against the dense Gaussian posterior
+    of the same linear model (every step's state stacked, solved by numpy)."""
+    cfg = make_config()
+    c, acc, _ = _own_data(cfg, 3, 800)
+    run = ls.smooth_run(cfg, c, acc, np.ones(c.size, bool), cfg.integrator.dt, 2e-3, 0.25)
+    rng = np.random.default_rng(0)
+    G = rng.normal(size=(run.chainage.size, 3))
+    # dense: x = (x_0..x_T) with prior from the chain, data at the used steps; each start alone
+    sm = run._sm
+    kt, _ = ls.track_spring(cfg)
+    # at the speed and amplitude the smoother's cache holds them (rounded: SPEED_STEP, 1 % in q)
+    m = ls.reduced_model(cfg, round(SPEED / ls.SPEED_STEP) * ls.SPEED_STEP, math.exp(round(math.log(0.25), 2)), kt)
+    n = m.A.shape[0]
+    Phi, Q = ls.discretise(m, ls.DECIMATE * cfg.integrator.dt)
+    T = len(sm._c)
+    R = (2e-3) ** 2 * 2.0 * ls.FILTER_HZ * cfg.integrator.dt * 1.03
+    dense = []
+    for P0 in (ls.at_rest(m), ls.stationary(m)):
+        # the prior covariance of the stacked states, by the chain's recursion
+        S = np.zeros((T * n, T * n))
+        S[:n, :n] = P0
+        for t in range(1, T):
+            S[t * n:(t + 1) * n, : t * n] = Phi @ S[(t - 1) * n: t * n, : t * n]
+            S[: t * n, t * n:(t + 1) * n] = S[t * n:(t + 1) * n, : t * n].T
+            S[t * n:(t + 1) * n, t * n:(t + 1) * n] = Phi @ S[(t - 1) * n: t * n, (t - 1) * n: t * n] @ Phi.T + Q
+        Hs = np.zeros((T, T * n))
+        for t in range(T):
+            Hs[t, t * n:(t + 1) * n] = m.H[0]
+        K = S @ Hs.T @ np.linalg.inv(Hs @ S @ Hs.T + R * np.eye(Hs.shape[0]))
+        post = S - K @ Hs @ S
+        Rr = post[ls.R::n, ls.R::n]
+        g = run._W.T @ G
+        dense.append(g.T @ Rr @ g)
+    # each start's own covariance, from the gains, against its dense posterior
+    for f, C in zip(sm._filters.values(), dense, strict=True):
+        one = ls.SmoothedRun(run.chainage, run.level, run.sd, [], sm, run._W)
+        sm.weights = {k: float(v is f) for k, v in sm._filters.items()}
+        np.testing.assert_allclose(one.covariance(G), C, rtol=2e-3, atol=1e-12 * np.abs(C).max())

@@ -378,10 +378,11 @@ class Geometry:
     # level solved along the whole run (the joint solve of the run alone; 10 s for 75 m, offline
     # only); lag, the live level's final rows; phase, the phases' levels stitched by height.
     smoother: str = "run"
-    # m: the live level is final this far behind the newest data (half bogie on x0.5 rail, D1 error
-    # over the truth's: 0.37-0.46 at 8 m, one phase; 0.32-0.38 at 25 m; 0.02-0.27 at 41 m; 0.01 over
-    # the whole run); the rows nearer the train are published as they stand, and revised
-    lag_m: float = 41.0
+    # m: the live level is final this far behind the newest data; the rows nearer the train are
+    # published as they stand, and revised. D1 error over the truth's on 260 m runs (x0.5 rail, half
+    # bogie; benchmarks/bench_level_smoother.py): 0.22-0.42 at 41 m, 0.18-0.33 at 80 m, 0.14-0.29 at
+    # 120 m, 0.015-0.27 over the whole run; one phase (8 m) left 75 m runs 0.37-1.8 off
+    lag_m: float = 80.0
     segment_m: float = 200.0  # quality.csv's segments (EN 13848-6 grades 200 m)
 
 

@@ -46,6 +46,7 @@ class Summary:
     geometry_notes: list[str] = field(default_factory=list)  # the run's level solved along the run (replay)
     profile_notes: list[str] = field(default_factory=list)  # the run's support solved along the run (replay)
     run_solve_s: float = 0.0  # s spent on it, offline: not in wall_s, the train's path
+    level_q: float = 0.0  # the rail level's amplitude^2 the phases read last (relative to the spectrum's)
 
     @property
     def rtf(self) -> float:

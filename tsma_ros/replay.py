@@ -139,6 +139,8 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         g = np.genfromtxt(out / "geometry.csv", delimiter=",", skip_header=1)
         geometry = g.reshape(-1, 3) if g.size else None
     pipe.summary.geometry_notes = list(pipe.stepper.level_notes)
+    lv = pipe.stepper.level
+    pipe.summary.level_q = float(lv.q if lv.q is not None else lv.prior_q)
     # the pass keeps the phases' level for the map, as the node's spool does (PhaseResult.phase_geometry)
     own = [r.phase_geometry for r in pipe.results if r.phase_geometry is not None and len(r.phase_geometry)]
     stored = geometry
@@ -168,7 +170,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         from .io.outputs import GeometryStore
         from .trackmap import run_level
 
-        geo, grades, notes = run_level.write(out, pipe.summary.pass_data, cfg)
+        geo, grades, notes = run_level.write(out, pipe.summary.pass_data, cfg, pipe.summary.level_q)
         pipe.summary.geometry_notes += notes
         if geo is not None:
             # the pass keeps the phases' level to be aligned by: the map matches passes by their

@@ -218,7 +218,7 @@ class LevelSmoother:
 
     def __post_init__(self) -> None:
         self.kt, self.w0 = track_spring(self.cfg)
-        self._cache: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: dict[tuple[int, float], tuple[ReducedModel, np.ndarray, np.ndarray]] = {}
         self._filters: dict[str, _Filter] | None = None
         self.weights: dict[str, float] = {}  # the starts' posterior probabilities at the last rows
         self._fed = -1  # the last global 1 kHz index fed
@@ -226,18 +226,17 @@ class LevelSmoother:
         self._sos: np.ndarray | None = None
         self._c: list[float] = []  # chainage of each held step
         self._final_c = -math.inf  # the last chainage given as final
-        self._model: ReducedModel | None = None
         self.ahead = np.zeros((0, 3))  # the rows beyond the final ones, smoothed on the data so far
 
     # -- the model at a speed --------------------------------------------------------------------
-    def _transition(self, speed: float, q: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _transition(self, speed: float, q: float, dt: float) -> tuple[ReducedModel, np.ndarray, np.ndarray]:
+        """The model at the speed and amplitude rounded to the cache's keys, and its transition and
+        process noise over dt."""
         key = (int(round(speed / SPEED_STEP)), round(math.log(max(q, Q_FLOOR)), 2))
         if key not in self._cache:
             m = reduced_model(self.cfg, key[0] * SPEED_STEP, math.exp(key[1]), self.kt)
-            self._cache[key] = discretise(m, dt)
-            self._model = m
-        Phi, Q = self._cache[key]
-        return Phi, Q, self._model.H
+            self._cache[key] = (m, *discretise(m, dt))
+        return self._cache[key]
 
     def feed(self, j0: int, chainage: np.ndarray, speed: np.ndarray, acc: np.ndarray, valid: np.ndarray,
              dt: float, noise_sd: float, q: float) -> np.ndarray:
@@ -249,8 +248,7 @@ class LevelSmoother:
         chainage, speed, acc, valid = chainage[skip:], speed[skip:], acc[skip:], np.asarray(valid[skip:], bool)
         j0 += skip
         if self._sos is None:
-            m = reduced_model(self.cfg, max(float(np.mean(speed)), 1.0), q, self.kt)
-            self._model = m
+            m = self._transition(max(float(np.mean(speed)), 1.0), q, DECIMATE * dt)[0]
             b, a = signal.butter(FILTER_ORDER, 2 * math.pi * FILTER_HZ, analog=True)
             bz, az = signal.bilinear(b, a, fs=1.0 / dt)
             self._sos = signal.tf2sos(bz, az)
@@ -266,9 +264,9 @@ class LevelSmoother:
             j = j0 + i
             if (j - self._first) % DECIMATE:
                 continue
-            Phi, Q, H = self._transition(float(speed[i]), q, DECIMATE * dt)
+            m, Phi, Q = self._transition(float(speed[i]), q, DECIMATE * dt)
             for f in self._live():
-                f.step(Phi, Q, H, float(yf[i]), R, not bad[i])
+                f.step(Phi, Q, m.H, float(yf[i]), R, not bad[i])
             self._c.append(float(chainage[i]))
         self._fed = j0 + a.size - 1
         return self._emit(self._c[-1] - self.lag_m if self._c else -math.inf)
@@ -301,7 +299,7 @@ class LevelSmoother:
         first = math.floor(self._final_c / GEOMETRY_STEP_M + 1e-9) + 1 if math.isfinite(self._final_c) else \
             math.ceil(c[0] / GEOMETRY_STEP_M - 1e-9)
         end = math.floor(c[-1] / GEOMETRY_STEP_M + 1e-9)
-        last = math.floor(min(until, c[-1]) / GEOMETRY_STEP_M + 1e-9)
+        last = math.floor(min(until, c[-1]) / GEOMETRY_STEP_M + 1e-9) if until > -math.inf else first - 1
         if end < first:
             return np.zeros((0, 3))
         said = bool(self.weights)
@@ -327,7 +325,8 @@ class LevelSmoother:
                               + (" (the run's end)" if until == math.inf else " (its first final rows)"))
         self._final_c = float(rows[-1, 0])
         # the steps wholly behind the last final row are not needed again
-        k = max(int(np.searchsorted(c, self._final_c, side="right")) - 1, 0)
+        # (the whole run's schedule keeps them all: its posterior between steps, SmoothedRun)
+        k = max(int(np.searchsorted(c, self._final_c, side="right")) - 1, 0) if math.isfinite(self.lag_m) else 0
         for g in self._filters.values():
             g.drop(k)
         del self._c[:k]
@@ -336,3 +335,61 @@ class LevelSmoother:
     def finish(self) -> np.ndarray:
         """The rows not yet final, smoothed over all the run's data (the run ends)."""
         return self._emit(math.inf)
+
+
+@dataclass
+class SmoothedRun:
+    """A whole run's loaded level (the smoother over all its data) and its posterior."""
+
+    chainage: np.ndarray
+    level: np.ndarray  # m, positive down
+    sd: np.ndarray  # m
+    notes: list[str]
+    _sm: LevelSmoother
+    _W: np.ndarray  # (n_grid, n_steps) linear interpolation from the filter's steps to the grid
+
+    def covariance(self, G: np.ndarray) -> np.ndarray:
+        """(m, m) the posterior covariance of m linear functionals G (n_grid, m) of the level: each
+        start's smoother covariance between steps (through the smoother's gains, backward), mixed
+        with the spread between the starts' means."""
+        g = self._W.T @ np.asarray(G, float)  # (n_steps, m)
+        sm = self._sm
+        assert sm._filters is not None
+        out = np.zeros((g.shape[1], g.shape[1]))
+        means, covs = [], []
+        for f in sm._filters.values():
+            xs, _, gains = f.smoothed()
+            P = f._covs
+            T = len(P)
+            C = np.zeros_like(out)
+            H = np.zeros((xs.shape[1], g.shape[1]))  # sum over later steps s of Cov(x_t, r_s) g_s
+            for t in range(T - 1, -1, -1):
+                if t < T - 1:
+                    H = gains[t] @ (np.outer(P[t + 1][:, R], g[t + 1]) + H)
+                cross = np.outer(g[t], H[R])
+                C += P[t][R, R] * np.outer(g[t], g[t]) + cross + cross.T
+            means.append(g.T @ xs[:, R])
+            covs.append(C)
+        w = np.array([sm.weights[k] for k in sm._filters])
+        mean = sum(wk * m for wk, m in zip(w, means, strict=True))
+        for wk, m, C in zip(w, means, covs, strict=True):
+            out += wk * (C + np.outer(m - mean, m - mean))
+        return out
+
+
+def smooth_run(cfg: Config, chainage: np.ndarray, acc: np.ndarray, valid: np.ndarray, dt: float, noise_sd: float,
+               q: float) -> SmoothedRun:
+    """One run's level over all its data (offline: geometry.csv and quality.csv), with its
+    posterior; the speed is the chainage's rate."""
+    sm = LevelSmoother(cfg, math.inf)
+    speed = np.gradient(np.asarray(chainage, float), dt)
+    sm.feed(0, chainage, speed, acc, valid, dt, noise_sd, q)
+    c_steps = np.asarray(sm._c)
+    rows = sm.finish()
+    c = rows[:, 0]
+    j = np.clip(np.searchsorted(c_steps, c) - 1, 0, c_steps.size - 2)
+    t = (c - c_steps[j]) / (c_steps[j + 1] - c_steps[j])
+    W = np.zeros((c.size, c_steps.size))
+    W[np.arange(c.size), j] = 1.0 - t
+    W[np.arange(c.size), j + 1] = t
+    return SmoothedRun(c, rows[:, 1], rows[:, 2], list(sm.notes), sm, W)

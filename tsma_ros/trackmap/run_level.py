@@ -207,15 +207,21 @@ def split_runs(pd: PassData, max_gap_samples: int = 5) -> tuple[list[PassData], 
     return out, notes
 
 
-def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list, list[str]]:
+def write(out_dir, pd: PassData, cfg: Config, q: float | None = None) -> tuple[np.ndarray | None, list, list[str]]:
     """geometry.csv from the run's level solved along each run, and quality.csv, into out_dir:
     (the geometry rows, the grades: inference/quality.Grade, notes). Where a run's solve fails the
-    phases' geometry.csv stays as it was and the note says why (nothing already computed is lost)."""
+    phases' geometry.csv stays as it was and the note says why (nothing already computed is lost).
+
+    The half bogie's level is the Kalman smoother's over the whole run (inference/level_smoother.py,
+    at the amplitude^2 q the phases read): on benchmarks/bench_run_level.py's cases 0.01-0.26 of the
+    truth off in D1 where this run's joint solve was 0.10-0.39, in milliseconds for seconds. The
+    full bogie's is the joint solve of the run alone (solve_run): the smoother's model has one
+    wheelset."""
     import csv
     import os
     from pathlib import Path
 
-    from ..inference import quality
+    from ..inference import level_smoother, quality
     from ..trackmap.banded import NotPositiveDefinite
 
     out_dir = Path(out_dir)
@@ -226,11 +232,20 @@ def write(out_dir, pd: PassData, cfg: Config) -> tuple[np.ndarray | None, list, 
             notes.append(f"run {i}: {run.runs[0].acc.size} samples, too few for the run's level")
             continue
         try:
-            rl = solve_run(run)
+            if cfg.vehicle.model == "half_bogie":
+                r = run.runs[0]
+                rl = level_smoother.smooth_run(joint.pass_config(run), r.chainage, r.acc, r.valid, r.dt, run.noise_sd,
+                                               q if q is not None else cfg.track.irregularity_scale ** 2)
+            else:
+                rl = solve_run(run)
         except (NotPositiveDefinite, np.linalg.LinAlgError, ValueError) as exc:
             notes.append(f"run {i}: the run's level not solved ({exc}); geometry.csv is the phases'")
             return None, [], notes
-        notes.append(f"run {i}: " + rl.notes[-1])
+        if cfg.vehicle.model == "half_bogie":
+            notes.append(f"run {i}: the run's level solved along the run (the Kalman smoother over the whole run)"
+                         + (f"; {rl.notes[-1]}" if rl.notes else ""))
+        else:
+            notes.append(f"run {i}: " + rl.notes[-1])
         rows.append(np.column_stack([rl.chainage, rl.level, rl.sd]))
         grades += quality.grade(rl.chainage, rl.level, rl.covariance, cfg.geometry.segment_m)
     if not rows:
