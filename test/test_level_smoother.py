@@ -113,7 +113,7 @@ def test_the_whole_runs_covariance_is_the_dense_posteriors():
     of the same linear model (every step's state stacked, solved by numpy)."""
     cfg = make_config()
     c, acc, _ = _own_data(cfg, 3, 800)
-    run = ls.smooth_run(cfg, c, acc, np.ones(c.size, bool), cfg.integrator.dt, 2e-3, 0.25)
+    run = ls.smooth_run(cfg, c, acc, np.ones(c.size, bool), cfg.integrator.dt, 2e-3, 0.25, load_sd=0.0)
     rng = np.random.default_rng(0)
     G = rng.normal(size=(run.chainage.size, 3))
     # dense: x = (x_0..x_T) with prior from the chain, data at the used steps; each start alone
@@ -145,5 +145,23 @@ def test_the_whole_runs_covariance_is_the_dense_posteriors():
     # each start's own covariance, from the gains, against its dense posterior
     for f, C in zip(sm._filters.values(), dense, strict=True):
         one = ls.SmoothedRun(run.chainage, run.level, run.sd, [], sm, run._W)
-        sm.weights = {k: float(v is f) for k, v in sm._filters.items()}
+        sm.weights = {k: (1.0 if v is f else 0.0) for k, v in sm._filters.items()}
         np.testing.assert_allclose(one.covariance(G), C, rtol=2e-3, atol=1e-12 * np.abs(C).max())
+
+
+def test_rows_not_wanted_are_forgotten_and_the_rows_wanted_later_follow_on():
+    """On rail found smooth the smoother only filters (no row is wanted) and forgets what the lag
+    has passed; the rows wanted afterwards start where it stopped forgetting, on the grid."""
+    cfg = make_config()
+    c, acc, _ = _own_data(cfg, 5, 4000)
+    v, ok, dt = np.full(c.size, SPEED), np.ones(c.size, bool), cfg.integrator.dt
+    sm = ls.LevelSmoother(cfg, 20.0, load_sd=0.0)
+    out = []
+    for j in range(0, c.size, 245):
+        out.append(sm.feed(0, c[: j + 245], v[: j + 245], acc[: j + 245], ok[: j + 245], dt, 2e-3, 0.25,
+                           emit=j >= 2000))
+        if j < 2000:
+            assert len(sm._c) < 20.0 / (SPEED * dt * ls.DECIMATE) + 60  # the held steps stay bounded
+    rows = np.concatenate(out + [sm.finish()])
+    assert rows[0, 0] > 20.0 and rows[-1, 0] == pytest.approx(c[-1], abs=ls.DECIMATE * SPEED * dt + ls.GEOMETRY_STEP_M)
+    assert np.allclose(np.diff(rows[:, 0]), ls.GEOMETRY_STEP_M)

@@ -41,6 +41,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from scipy import linalg, signal
 
 from ..config import GRAVITY, Config
@@ -52,6 +53,16 @@ DECIMATE = 10  # the filter's step: every 10th 1 kHz sample (100 Hz, five times 
 SPEED_STEP = 0.05  # m/s: transition matrices are cached at speeds rounded to this
 Q_FLOOR = 1e-4  # amplitude^2 below which the spectrum is held (smooth rail still has a level)
 GEOMETRY_STEP_M = 0.25  # geometry.csv's spacing (CONVENTIONS.md)
+# The carriage's load (relative to vehicle.mc): a bank of filters at three loads, Gauss-Hermite's
+# nodes of the load's prior (mean +- sqrt(3) sd), weighed by the prior and the data. One pass hardly
+# tells the load (over 75 m the likelihood moves 1-2 nats over -10..+30 %), but it moves the
+# carriage's anti-resonance, which the level's 24 m waves are read through: at the config's load a
+# +15 % carriage left the D1 level 0.22 of the truth off. The prior is the load measured
+# (`/vehicle/load`), else the vehicle known as the phases take it (sleepers.vehicle_uncertainty,
+# 3 %). A bank over the map's prior for a load not measured (15 %, -20..+30 %) took the nominal
+# load's 0.01-0.04 to 0.11-0.21 and a run begun in motion to 0.42, at 11-17 ms a phase.
+GH_NODES = (-math.sqrt(3.0), 0.0, math.sqrt(3.0))
+W_NEGLIGIBLE = 1e-4  # a hypothesis of less posterior probability is left out of the mixture
 # the states: carriage, frame, wheelset (displacement, velocity), the level and its slope (m/m),
 # then the data filter's
 ZC, VC, ZB, VB, ZW, VW, R, RX = range(8)
@@ -139,69 +150,81 @@ def at_rest(m: ReducedModel) -> np.ndarray:
     return T @ P[np.ix_([R, RX], [R, RX])] @ T.T + 1e-16 * np.eye(m.A.shape[0])
 
 
-class _Filter:
-    """One start hypothesis's Kalman filter, with the history the smoother needs."""
+@njit(cache=True)
+def _forward(x, P, Phis, Qs, h, ys, R, use, started):  # pragma: no cover - compiled
+    """The Kalman filter over a chunk of steps (Phis[t], Qs[t]: the transition into step t; Joseph's
+    update keeps the covariance symmetric positive semi-definite in floating point: the at-rest
+    start's is of rank two, and the simple update lost it on smooth rail)."""
+    T, n = ys.size, x.size
+    xp, xf = np.empty((T, n)), np.empty((T, n))
+    Pp, Pf = np.empty((T, n, n)), np.empty((T, n, n))
+    ll = 0.0
+    eye = np.eye(n)
+    for t in range(T):
+        if started or t > 0:
+            x = Phis[t] @ x
+            P = Phis[t] @ P @ Phis[t].T + Qs[t]
+        xp[t], Pp[t] = x, P
+        if use[t]:
+            Ph = P @ h
+            S = max(h @ Ph, 0.0) + R
+            e = ys[t] - h @ x
+            K = Ph / S
+            x = x + K * e
+            IKH = eye - np.outer(K, h)
+            P = IKH @ P @ IKH.T + R * np.outer(K, K)
+            ll += -0.5 * (e * e / S + np.log(2 * np.pi * S))
+        xf[t], Pf[t] = x, P
+    return x, P, xp, Pp, xf, Pf, ll
 
-    def __init__(self, P0: np.ndarray) -> None:
+
+@njit(cache=True)
+def _backward(xf, Pf, xp, Pp, Phis):  # pragma: no cover - compiled
+    """The Rauch-Tung-Striebel pass: smoothed means and covariances, and the gains."""
+    T, n = xf.shape
+    xs, Ps, G = np.empty((T, n)), np.empty((T, n, n)), np.zeros((T, n, n))
+    xs[T - 1], Ps[T - 1] = xf[T - 1], Pf[T - 1]
+    for t in range(T - 2, -1, -1):
+        Gt = np.linalg.solve(Pp[t + 1], Phis[t + 1] @ Pf[t]).T
+        xs[t] = xf[t] + Gt @ (xs[t + 1] - xp[t + 1])
+        Ps[t] = Pf[t] + Gt @ (Ps[t + 1] - Pp[t + 1]) @ Gt.T
+        G[t] = Gt
+    return xs, Ps, G
+
+
+class _Filter:
+    """One hypothesis's Kalman filter (a start and a load), with the steps the smoother still needs."""
+
+    def __init__(self, P0: np.ndarray, log_prior: float) -> None:
         n = P0.shape[0]
         self.x, self.P = np.zeros(n), P0.copy()
-        self.ll = 0.0
+        self.ll = log_prior  # the prior's log-probability plus the data's log-likelihood so far
         self.started = False
-        # per step not yet final: filtered and predicted mean and covariance, and the transition
-        # into the step
-        self.xf: list[np.ndarray] = []
-        self.Pf: list[np.ndarray] = []
-        self.xp: list[np.ndarray] = []
-        self.Pp: list[np.ndarray] = []
-        self.Phi: list[np.ndarray] = []
+        # per step not yet final: predicted and filtered mean and covariance, the transition into it
+        self.xp, self.xf = np.zeros((0, n)), np.zeros((0, n))
+        self.Pp, self.Pf = np.zeros((0, n, n)), np.zeros((0, n, n))
+        self.Phi = np.zeros((0, n, n))
 
-    def step(self, Phi: np.ndarray, Q: np.ndarray, H: np.ndarray, y: float, R: float, use: bool) -> None:
-        if self.started:
-            self.x = Phi @ self.x
-            self.P = Phi @ self.P @ Phi.T + Q
+    def steps(self, Phis: np.ndarray, Qs: np.ndarray, h: np.ndarray, ys: np.ndarray, R: float,
+              use: np.ndarray) -> None:
+        self.x, self.P, xp, Pp, xf, Pf, ll = _forward(self.x, self.P, Phis, Qs, h, ys, R, use, self.started)
         self.started = True
-        self.xp.append(self.x)
-        self.Pp.append(self.P)
-        self.Phi.append(Phi)
-        if use:
-            h = H[0]
-            Ph = self.P @ h
-            S = max(float(h @ Ph), 0.0) + R
-            e = y - float(h @ self.x)
-            K = Ph / S
-            self.x = self.x + K * e
-            # Joseph's form: the covariance stays symmetric positive semi-definite in floating point
-            # (the at-rest start's is of rank two, and the simple update lost it on smooth rail)
-            IKH = np.eye(K.size) - np.outer(K, h)
-            self.P = IKH @ self.P @ IKH.T + R * np.outer(K, K)
-            self.ll += -0.5 * (e * e / S + math.log(2 * math.pi * S))
-        self.xf.append(self.x)
-        self.Pf.append(self.P)
+        self.ll += ll
+        self.xp, self.Pp = np.concatenate([self.xp, xp]), np.concatenate([self.Pp, Pp])
+        self.xf, self.Pf = np.concatenate([self.xf, xf]), np.concatenate([self.Pf, Pf])
+        self.Phi = np.concatenate([self.Phi, Phis])
 
-    def smoothed(self) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    def smoothed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The RTS pass over the held steps: means (n_steps, n), the level's variance, and the
-        smoother gains (for the covariance between steps)."""
-        T = len(self.xf)
-        xs = np.empty((T, self.x.size))
-        var = np.empty(T)
-        gains: list[np.ndarray] = [np.zeros((self.x.size, self.x.size))] * T
-        x, P = self.xf[-1], self.Pf[-1]
-        xs[-1], var[-1] = x, P[R, R]
-        covs = [P]
-        for t in range(T - 2, -1, -1):
-            G = np.linalg.solve(self.Pp[t + 1], self.Phi[t + 1] @ self.Pf[t]).T
-            x = self.xf[t] + G @ (x - self.xp[t + 1])
-            P = self.Pf[t] + G @ (P - self.Pp[t + 1]) @ G.T
-            xs[t], var[t] = x, P[R, R]
-            gains[t] = G
-            covs.append(P)
-        self._covs = covs[::-1]
-        return xs, var, gains
+        smoother gains (for the covariance between steps); the covariances in ``_covs``."""
+        xs, Ps, G = _backward(self.xf, self.Pf, self.xp, self.Pp, self.Phi)
+        self._covs = Ps
+        return xs, Ps[:, R, R].copy(), G
 
     def drop(self, k: int) -> None:
         """Forget the first k held steps (final)."""
         for name in ("xf", "Pf", "xp", "Pp", "Phi"):
-            del getattr(self, name)[:k]
+            setattr(self, name, getattr(self, name)[k:])
 
 
 @dataclass
@@ -215,12 +238,21 @@ class LevelSmoother:
     cfg: Config
     lag_m: float
     notes: list[str] = field(default_factory=list)
+    # the carriage's load relative to the config's (vehicle.mc), and its prior sd: the bank's loads
+    # are weighed by it and by the data
+    load_mean: float = 0.0
+    load_sd: float | None = None  # None: sleepers.vehicle_uncertainty
 
     def __post_init__(self) -> None:
         self.kt, self.w0 = track_spring(self.cfg)
-        self._cache: dict[tuple[int, float], tuple[ReducedModel, np.ndarray, np.ndarray]] = {}
-        self._filters: dict[str, _Filter] | None = None
-        self.weights: dict[str, float] = {}  # the starts' posterior probabilities at the last rows
+        if self.load_sd is None:
+            self.load_sd = self.cfg.sleepers.vehicle_uncertainty
+        self.loads = tuple(self.load_mean + self.load_sd * g for g in GH_NODES) if self.load_sd > 0 else \
+            (self.load_mean,)
+        self._cfgs = [self.cfg.replace(vehicle={"mc": self.cfg.vehicle.mc * (1.0 + x)}) for x in self.loads]
+        self._cache: dict[tuple[int, int, float], tuple[ReducedModel, np.ndarray, np.ndarray]] = {}
+        self._filters: dict[tuple[str, float], _Filter] | None = None
+        self.weights: dict[tuple[str, float], float] = {}  # the hypotheses' posterior probabilities
         self._fed = -1  # the last global 1 kHz index fed
         self._zi: np.ndarray | None = None  # the digital data filter's state
         self._sos: np.ndarray | None = None
@@ -229,65 +261,96 @@ class LevelSmoother:
         self.ahead = np.zeros((0, 3))  # the rows beyond the final ones, smoothed on the data so far
 
     # -- the model at a speed --------------------------------------------------------------------
-    def _transition(self, speed: float, q: float, dt: float) -> tuple[ReducedModel, np.ndarray, np.ndarray]:
-        """The model at the speed and amplitude rounded to the cache's keys, and its transition and
-        process noise over dt."""
-        key = (int(round(speed / SPEED_STEP)), round(math.log(max(q, Q_FLOOR)), 2))
+    def _transition(self, load: int, speed: float, q: float, dt: float) -> tuple[ReducedModel, np.ndarray, np.ndarray]:
+        """The model of the bank's load ``load`` at the speed and amplitude rounded to the cache's
+        keys, and its transition and process noise over dt."""
+        key = (load, int(round(speed / SPEED_STEP)), round(math.log(max(q, Q_FLOOR)), 2))
         if key not in self._cache:
-            m = reduced_model(self.cfg, key[0] * SPEED_STEP, math.exp(key[1]), self.kt)
+            m = reduced_model(self._cfgs[load], key[1] * SPEED_STEP, math.exp(key[2]), self.kt)
             self._cache[key] = (m, *discretise(m, dt))
         return self._cache[key]
 
     def feed(self, j0: int, chainage: np.ndarray, speed: np.ndarray, acc: np.ndarray, valid: np.ndarray,
-             dt: float, noise_sd: float, q: float) -> np.ndarray:
+             dt: float, noise_sd: float, q: float, emit: bool = True) -> np.ndarray:
         """Take the 1 kHz samples of global indices j0.. (those already fed are passed over);
-        returns the rows that became final."""
+        returns the rows that became final. ``emit`` False only filters (no row is wanted: the
+        rail found smooth), forgetting the steps the lag has passed, so the run's filters stay
+        ready for the rows wanted later."""
         skip = max(self._fed + 1 - j0, 0)
         if skip >= acc.size:
             return np.zeros((0, 3))
         chainage, speed, acc, valid = chainage[skip:], speed[skip:], acc[skip:], np.asarray(valid[skip:], bool)
         j0 += skip
         if self._sos is None:
-            m = self._transition(max(float(np.mean(speed)), 1.0), q, DECIMATE * dt)[0]
             b, a = signal.butter(FILTER_ORDER, 2 * math.pi * FILTER_HZ, analog=True)
             bz, az = signal.bilinear(b, a, fs=1.0 / dt)
             self._sos = signal.tf2sos(bz, az)
             self._zi = np.zeros((self._sos.shape[0], 2))
-            self._filters = {"at rest": _Filter(at_rest(m)), "in motion": _Filter(stationary(m))}
+            v0 = max(float(np.mean(speed)), 1.0)
+            prior = np.exp(-0.5 * ((np.asarray(self.loads) - self.load_mean) / max(self.load_sd, 1e-9)) ** 2)
+            prior /= prior.sum()
+            self._filters = {}
+            for i, x in enumerate(self.loads):
+                m = self._transition(i, v0, q, DECIMATE * dt)[0]
+                for start, P0 in (("at rest", at_rest(m)), ("in motion", stationary(m))):
+                    self._filters[(start, x)] = _Filter(P0, math.log(0.5 * prior[i]))
             self._first = j0
         a = np.where(valid, acc, 0.0)
         yf, self._zi = signal.sosfilt(self._sos, a, zi=self._zi)
         # a step's datum is used if no invalid sample lies within the filter's memory before it
         bad = np.convolve((~valid).astype(float), np.ones(int(round(0.05 / dt))), mode="full")[: a.size] > 0
         R = noise_sd**2 * 2.0 * FILTER_HZ * dt * 1.03  # the white noise's variance through the filter
-        for i in range(a.size):
-            j = j0 + i
-            if (j - self._first) % DECIMATE:
-                continue
-            m, Phi, Q = self._transition(float(speed[i]), q, DECIMATE * dt)
-            for f in self._live():
-                f.step(Phi, Q, m.H, float(yf[i]), R, not bad[i])
-            self._c.append(float(chainage[i]))
+        idx = np.flatnonzero((np.arange(j0, j0 + a.size) - self._first) % DECIMATE == 0)
         self._fed = j0 + a.size - 1
+        if idx.size:
+            for i, x in enumerate(self.loads):
+                mats = [self._transition(i, float(speed[k]), q, DECIMATE * dt) for k in idx]
+                Phis = np.array([m[1] for m in mats])
+                Qs = np.array([m[2] for m in mats])
+                h = mats[0][0].H[0]
+                for start in ("at rest", "in motion"):
+                    self._filters[(start, x)].steps(Phis, Qs, h, yf[idx], R, ~bad[idx])
+            self._c.extend(float(v) for v in chainage[idx])
+        if not emit:
+            self._forget(self._c[-1] - self.lag_m if self._c else -math.inf)
+            return np.zeros((0, 3))
         return self._emit(self._c[-1] - self.lag_m if self._c else -math.inf)
+
+    def _forget(self, until: float) -> None:
+        """Drop the steps before chainage ``until`` unsmoothed: their rows are not wanted."""
+        c = np.asarray(self._c)
+        k = int(np.searchsorted(c, until, side="right")) - 1
+        if k <= 0 or not math.isfinite(self.lag_m):
+            return
+        assert self._filters is not None
+        for f in self._filters.values():
+            f.drop(k)
+        del self._c[:k]
+        self._final_c = max(self._final_c, math.floor(float(c[k]) / GEOMETRY_STEP_M) * GEOMETRY_STEP_M)
 
     @property
     def fed(self) -> int:
         """The last global 1 kHz index fed (-1 before any)."""
         return self._fed
 
-    def _live(self) -> list[_Filter]:
-        assert self._filters is not None
-        return list(self._filters.values())
-
-    def _weigh(self) -> dict[str, float]:
-        """Each start's posterior probability (equal priors)."""
+    def _weigh(self) -> dict[tuple[str, float], float]:
+        """Each hypothesis's posterior probability."""
         assert self._filters is not None
         ll = {k: f.ll for k, f in self._filters.items()}
         top = max(ll.values())
         w = {k: math.exp(v - top) for k, v in ll.items()}
         total = sum(w.values())
         return {k: v / total for k, v in w.items()}
+
+    def probability(self, start: str) -> float:
+        """The posterior probability that the run began ``start`` (at rest, in motion)."""
+        return sum(w for (s, _), w in self.weights.items() if s == start)
+
+    def load(self) -> tuple[float, float]:
+        """The carriage's load the data say (relative): the posterior's mean and sd over the bank."""
+        m = sum(w * x for (_, x), w in self.weights.items())
+        v = sum(w * (x - m) ** 2 for (_, x), w in self.weights.items())
+        return m, math.sqrt(v)
 
     def _emit(self, until: float) -> np.ndarray:
         """Rows up to chainage ``until`` final (and ``ahead``, the rest so far): the smoother's
@@ -304,12 +367,15 @@ class LevelSmoother:
             return np.zeros((0, 3))
         said = bool(self.weights)
         self.weights = self._weigh()
-        means, variances = [], []
-        for f in self._filters.values():
+        means, variances, ws = [], [], []
+        for key, f in self._filters.items():
+            if self.weights[key] < W_NEGLIGIBLE:  # (its smoother pass is not worth its cost)
+                continue
             xs, var, _ = f.smoothed()
             means.append(xs[:, R])
             variances.append(var)
-        w = np.array(list(self.weights.values()))[:, None]
+            ws.append(self.weights[key])
+        w = np.array(ws)[:, None] / sum(ws)
         mean = np.sum(w * np.array(means), axis=0)
         var = np.sum(w * (np.array(variances) + (np.array(means) - mean) ** 2), axis=0)
         grid = np.arange(first, end + 1) * GEOMETRY_STEP_M
@@ -320,8 +386,9 @@ class LevelSmoother:
             self.weights = {} if not said else self.weights
             return rows
         if not said or until == math.inf:
-            self.notes.append("the run's level: begun at rest with probability "
-                              f"{self.weights['at rest']:.2f}, in motion {self.weights['in motion']:.2f}"
+            load, load_sd = self.load()
+            self.notes.append(f"the run's level: begun at rest with probability {self.probability('at rest'):.2f}, "
+                              f"the carriage's load {100 * load:+.0f} +- {100 * load_sd:.0f} %"
                               + (" (the run's end)" if until == math.inf else " (its first final rows)"))
         self._final_c = float(rows[-1, 0])
         # the steps wholly behind the last final row are not needed again
@@ -357,7 +424,8 @@ class SmoothedRun:
         assert sm._filters is not None
         out = np.zeros((g.shape[1], g.shape[1]))
         means, covs = [], []
-        for f in sm._filters.values():
+        kept = [k for k in sm._filters if sm.weights[k] >= W_NEGLIGIBLE]
+        for f in (sm._filters[k] for k in kept):
             xs, _, gains = f.smoothed()
             P = f._covs
             T = len(P)
@@ -370,7 +438,8 @@ class SmoothedRun:
                 C += P[t][R, R] * np.outer(g[t], g[t]) + cross + cross.T
             means.append(g.T @ xs[:, R])
             covs.append(C)
-        w = np.array([sm.weights[k] for k in sm._filters])
+        w = np.array([sm.weights[k] for k in kept])
+        w /= w.sum()
         mean = sum(wk * m for wk, m in zip(w, means, strict=True))
         for wk, m, C in zip(w, means, covs, strict=True):
             out += wk * (C + np.outer(m - mean, m - mean))
@@ -378,10 +447,15 @@ class SmoothedRun:
 
 
 def smooth_run(cfg: Config, chainage: np.ndarray, acc: np.ndarray, valid: np.ndarray, dt: float, noise_sd: float,
-               q: float) -> SmoothedRun:
+               q: float, measured_load: tuple[float, float] | None = None,
+               load_sd: float | None = None) -> SmoothedRun:
     """One run's level over all its data (offline: geometry.csv and quality.csv), with its
-    posterior; the speed is the chainage's rate."""
-    sm = LevelSmoother(cfg, math.inf)
+    posterior; the speed is the chainage's rate. ``measured_load`` (ln of mass / vehicle.mc, its
+    sd; `/vehicle/load`) is the load's prior, else sleepers.vehicle_uncertainty (or ``load_sd``)."""
+    if measured_load is not None:
+        sm = LevelSmoother(cfg, math.inf, load_mean=math.exp(measured_load[0]) - 1.0, load_sd=measured_load[1])
+    else:
+        sm = LevelSmoother(cfg, math.inf, load_sd=load_sd)
     speed = np.gradient(np.asarray(chainage, float), dt)
     sm.feed(0, chainage, speed, acc, valid, dt, noise_sd, q)
     c_steps = np.asarray(sm._c)

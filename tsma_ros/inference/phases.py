@@ -209,7 +209,7 @@ class PhaseStepper:
             n = sp.j_obj1 - meas.j_base
             q = self.level.q if self.level.q is not None else self.level.prior_q
             rows.append(sm.feed(meas.j_base, meas.chainage[:n], meas.speed[:n], meas.acc[:n], meas.valid[:n],
-                                meas.dt, math.sqrt(self._sigma2), q))
+                                meas.dt, math.sqrt(self._sigma2), q, emit=self.level.uneven))
             self.level_notes += sm.notes
             sm.notes.clear()
         if self.level.uneven:

@@ -235,7 +235,8 @@ def write(out_dir, pd: PassData, cfg: Config, q: float | None = None) -> tuple[n
             if cfg.vehicle.model == "half_bogie":
                 r = run.runs[0]
                 rl = level_smoother.smooth_run(joint.pass_config(run), r.chainage, r.acc, r.valid, r.dt, run.noise_sd,
-                                               q if q is not None else cfg.track.irregularity_scale ** 2)
+                                               q if q is not None else cfg.track.irregularity_scale ** 2,
+                                               measured_load=pd.load)
             else:
                 rl = solve_run(run)
         except (NotPositiveDefinite, np.linalg.LinAlgError, ValueError) as exc:
