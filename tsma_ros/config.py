@@ -380,9 +380,10 @@ class Geometry:
     smoother: str = "run"
     # m: the live level is final this far behind the newest data; the rows nearer the train are
     # published as they stand, and revised. D1 error over the truth's on 260 m runs (x0.5 rail, half
-    # bogie; benchmarks/bench_level_smoother.py): 0.22-0.42 at 41 m, 0.18-0.33 at 80 m, 0.14-0.29 at
-    # 120 m, 0.015-0.27 over the whole run; one phase (8 m) left 75 m runs 0.37-1.8 off
-    lag_m: float = 80.0
+    # bogie; benchmarks/bench_level_smoother.py): 0.22-0.42 at 41 m, 0.18-0.39 at 80 m, 0.13-0.29 at
+    # 120 m, 0.02-0.28 over the whole run; one phase (8 m) left 75 m runs 0.37-1.8 off. The backward
+    # pass over it costs about 0.1 ms a metre a phase.
+    lag_m: float = 120.0
     segment_m: float = 200.0  # quality.csv's segments (EN 13848-6 grades 200 m)
 
 
