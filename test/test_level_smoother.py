@@ -16,21 +16,25 @@ from tsma_ros.model import simulation
 SPEED = 120.0 / 3.6
 
 
-def _vehicle_gain(cfg, kt: float, wavelength: float) -> float:
-    """|bogie acceleration / level| of the reduced model at a level wave, the level as input."""
-    m = ls.reduced_model(cfg, SPEED, 0.25, kt)
-    n = ls.N_VEHICLE - 2  # carriage, frame, wheelset
+def _vehicle_gain(cfg, wavelength: float) -> float:
+    """|sensor acceleration / level| of the reduced model at a level wave, the level as input (the
+    trailing wheelset's a wheelbase later)."""
+    Ct, _ = ls.track_compliance(cfg)
+    m = ls.reduced_model(cfg, SPEED, 0.25, Ct, delay=0 if Ct.shape[0] == 1 else 12)
+    n = m.r  # the vehicle's displacements and velocities
     w = 2 * math.pi * SPEED / wavelength
-    X = np.linalg.solve(1j * w * np.eye(n) - m.A[:n, :n], m.A[:n, ls.R])
-    return float(abs(m.A[ls.VB, :n] @ X + m.A[ls.VB, ls.R]))
+    u = m.A[:n, m.r] + (0.0 if m.B2 is None else m.B2[:n] * np.exp(-1j * w * m.lag_s))
+    X = np.linalg.solve(1j * w * np.eye(n) - m.A[:n, :n], u)
+    return float(abs(m.acc[:n] @ X + m.acc[m.r]))
 
 
+@pytest.mark.parametrize("vehicle", [{}, {"model": "bogie", "sensor_x": 0.0}, {"model": "bogie", "sensor_x": 1.5}])
 @pytest.mark.parametrize("wavelength", [4.0, 8.0, 16.0])
-def test_reduced_model_against_the_finite_element_response(wavelength):
-    """The frame's steady response to a level wave on uniform support: the coupled beam model
-    (rail, pads, sleepers, ballast) against the three masses on the track's static spring."""
-    cfg = make_config()
-    kt, _ = ls.track_spring(cfg)
+def test_reduced_model_against_the_finite_element_response(wavelength, vehicle):
+    """The sensor's steady response to a level wave on uniform support: the coupled beam model
+    (rail, pads, sleepers, ballast) against the vehicle on the track's static compliance (the half
+    bogie; the full bogie at the frame's centre and over the leading wheelset)."""
+    cfg = make_config().replace(vehicle=vehicle)
     n_s = 200
     k = np.full(n_s, cfg.ce.D_mean)
     Ls = cfg.track.sleeper_spacing
@@ -46,25 +50,24 @@ def test_reduced_model_against_the_finite_element_response(wavelength):
     basis = np.column_stack([np.sin(w * t), np.cos(w * t), np.ones_like(t)])
     coef = np.linalg.lstsq(basis, tail, rcond=None)[0]
     fe = math.hypot(coef[0], coef[1]) / amp
-    assert fe == pytest.approx(_vehicle_gain(cfg, kt, wavelength), rel=0.05)
+    assert fe == pytest.approx(_vehicle_gain(cfg, wavelength), rel=0.05)
 
 
 def _own_data(cfg, seed: int, n: int):
     """The reduced model's own data: a level from its prior, the filtered acceleration it makes."""
-    kt, w0 = ls.track_spring(cfg)
-    m = ls.reduced_model(cfg, SPEED, 0.25, kt)
+    Ct, w0 = ls.track_compliance(cfg)
+    m = ls.reduced_model(cfg, SPEED, 0.25, Ct)
     dt = cfg.integrator.dt
     Phi, Q = ls.discretise(m, dt)
     rng = np.random.default_rng(seed)
     L = np.linalg.cholesky(Q + 1e-30 * np.eye(Q.shape[0]))
-    Ps = ls.at_rest(m)
+    Ps = ls.at_rest(m, dt)
     x = np.linalg.cholesky(Ps + 1e-20 * np.eye(Ps.shape[0])) @ rng.normal(size=Ps.shape[0])
-    x[ls.N_VEHICLE:] = 0.0
+    x[m.r + 2:] = 0.0  # the data filter settled
     level, y = np.empty(n), np.empty(n)
     # the data are the frame's acceleration itself: the smoother low-passes them as it would a sensor's
-    acc_row = m.A[ls.VB, : ls.N_VEHICLE]
     for i in range(n):
-        level[i], y[i] = x[ls.R], acc_row @ x[: ls.N_VEHICLE]
+        level[i], y[i] = x[m.r], m.acc @ x
         x = Phi @ x + L @ rng.normal(size=x.size)
     chain = np.arange(n) * SPEED * dt
     return chain, y + rng.normal(0.0, 2e-3, n), level + w0
@@ -108,25 +111,27 @@ def test_fixed_lag_rows_are_the_smoother_on_the_data_so_far():
     assert np.sqrt(np.mean((lagged[:, 1] - whole[:, 1]) ** 2)) < np.mean(lagged[:, 2])
 
 
-def test_the_whole_runs_covariance_is_the_dense_posteriors():
+@pytest.mark.parametrize("vehicle", [{}, {"model": "bogie", "sensor_x": 1.5}])
+def test_the_whole_runs_covariance_is_the_dense_posteriors(vehicle):
     """The functionals' covariance from the smoother's gains against the dense Gaussian posterior
-    of the same linear model (every step's state stacked, solved by numpy)."""
-    cfg = make_config()
-    c, acc, _ = _own_data(cfg, 3, 800)
+    of the same linear model (every step's state stacked, solved by numpy); the full bogie's with
+    its delay line."""
+    c, acc, _ = _own_data(make_config(), 3, 800)
+    cfg = make_config().replace(vehicle=vehicle)
     run = ls.smooth_run(cfg, c, acc, np.ones(c.size, bool), cfg.integrator.dt, 2e-3, 0.25, load_sd=0.0)
     rng = np.random.default_rng(0)
     G = rng.normal(size=(run.chainage.size, 3))
     # dense: x = (x_0..x_T) with prior from the chain, data at the used steps; each start alone
     sm = run._sm
-    kt, _ = ls.track_spring(cfg)
-    # at the speed and amplitude the smoother's cache holds them (rounded: SPEED_STEP, 1 % in q)
-    m = ls.reduced_model(cfg, round(SPEED / ls.SPEED_STEP) * ls.SPEED_STEP, math.exp(round(math.log(0.25), 2)), kt)
-    n = m.A.shape[0]
-    Phi, Q = ls.discretise(m, ls.DECIMATE * cfg.integrator.dt)
+    # the model the smoother stepped with: one speed, one load, one entry in its cache
+    ((m, Phi, Q),) = sm._cache.values()
+    step = ls.DECIMATE * cfg.integrator.dt
+    n = Phi.shape[0]
+    assert (m.delay > 0) == bool(vehicle)
     T = len(sm._c)
     R = (2e-3) ** 2 * 2.0 * ls.FILTER_HZ * cfg.integrator.dt * 1.03
     dense = []
-    for P0 in (ls.at_rest(m), ls.stationary(m)):
+    for P0 in (ls.at_rest(m, step), ls.stationary(m, step)):
         # the prior covariance of the stacked states, by the chain's recursion
         S = np.zeros((T * n, T * n))
         S[:n, :n] = P0
@@ -139,7 +144,7 @@ def test_the_whole_runs_covariance_is_the_dense_posteriors():
             Hs[t, t * n:(t + 1) * n] = m.H[0]
         K = S @ Hs.T @ np.linalg.inv(Hs @ S @ Hs.T + R * np.eye(Hs.shape[0]))
         post = S - K @ Hs @ S
-        Rr = post[ls.R::n, ls.R::n]
+        Rr = post[m.r::n, m.r::n]
         g = run._W.T @ G
         dense.append(g.T @ Rr @ g)
     # each start's own covariance, from the gains, against its dense posterior

@@ -304,16 +304,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluation import evaluate, evaluate_joint, evaluate_level_passes, evaluate_run_support
+    from .evaluation import evaluate, evaluate_joint, evaluate_level_passes, evaluate_run_support, evaluate_uneven
 
-    if args.study == "4.11":
+    if args.study == "4.10":
+        evaluate_uneven(out=Path(args.out))
+    elif args.study == "4.11":
         evaluate_joint(out=Path(args.out), quick=args.quick)
     elif args.study == "4.13":
         evaluate_level_passes(out=Path(args.out))
     elif args.study == "4.14":
         evaluate_run_support(out=Path(args.out))
     elif args.study is not None:
-        raise UsageError(f"--study takes 4.11 (the joint solve), 4.13 (the level) or 4.14 (the run's support), "
+        raise UsageError(f"--study takes 4.10 (one pass, uneven rail), 4.11 (the joint solve), 4.13 (the level) or "
+                         f"4.14 (the run's support), "
                          f"got '{args.study}'")
     else:
         evaluate(quick=args.quick, out=Path(args.out))
@@ -463,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="the paper's Section 4 studies -> docs/evaluation.md")
     e.add_argument("--quick", action="store_true", help="shorter tracks and fewer repeats")
-    e.add_argument("--study", default=None, help="run one study alone and replace its section (4.11, 4.13, 4.14)")
+    e.add_argument("--study", default=None, help="run one study alone and replace its section (4.10, 4.11, 4.13, 4.14)")
     e.add_argument("--out", default="docs")
     e.set_defaults(func=cmd_evaluate)
 

@@ -372,17 +372,18 @@ class TrackMap:
 class Geometry:
     """The run's loaded level and its grading (trackmap/run_level.py, inference/quality.py)."""
 
-    # The level the node publishes live (/tsma/geometry) and stiffness.mcap records is the
-    # Kalman smoother's on the vehicle above its wheelset (inference/level_smoother.py), final lag_m
-    # behind the newest data, unless phase. geometry.csv: run, on rail a replay finds uneven, the
-    # level solved along the whole run (the joint solve of the run alone; 10 s for 75 m, offline
-    # only); lag, the live level's final rows; phase, the phases' levels stitched by height.
+    # The level the node publishes live (/tsma/geometry) and stiffness.mcap records is the half
+    # bogie's Kalman smoother on the vehicle above its wheelset (inference/level_smoother.py), final
+    # lag_m behind the newest data, unless phase (the full bogie's is its phases': its smoother costs
+    # 74 ms a phase). geometry.csv: run, on rail a replay finds uneven, the Kalman smoother over the
+    # whole run (either vehicle); lag, the live level's final rows; phase, the phases' levels
+    # stitched by height.
     smoother: str = "run"
     # m: the live level is final this far behind the newest data; the rows nearer the train are
     # published as they stand, and revised. D1 error over the truth's on 260 m runs (x0.5 rail, half
     # bogie; benchmarks/bench_level_smoother.py): 0.22-0.42 at 41 m, 0.18-0.39 at 80 m, 0.13-0.29 at
     # 120 m, 0.02-0.28 over the whole run; one phase (8 m) left 75 m runs 0.37-1.8 off. The backward
-    # pass over it costs about 0.1 ms a metre a phase.
+    # pass over it costs 14 ms a phase at 120 m.
     lag_m: float = 120.0
     segment_m: float = 200.0  # quality.csv's segments (EN 13848-6 grades 200 m)
 

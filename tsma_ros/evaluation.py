@@ -386,85 +386,6 @@ def pad_study(work: Path, base_cfg: Config, quick: bool = False) -> dict:
     return res
 
 
-# The linearised bound filed with issue 25 (one pass at 120 km/h, a Gaussian prior on the rail's
-# level from the low spectrum, everything else known, accelerometer noise 1.4e-3 m/s^2 RMS): the
-# relative sigma of the support per sleeper and as 3-sleeper means, by the spectrum's amplitude
-UNEVEN_BOUND = {0.25: (0.29, 0.23), 0.5: (0.45, 0.30), 1.0: (0.64, 0.37)}
-UNEVEN_SCALES = (0.25, 0.5, 1.0)
-
-
-def uneven_study(work: Path, base_cfg: Config, quick: bool = False) -> list[dict]:
-    """Study 4.10 (issue 25), uneven rail, one pass: field-like-7 (75 m) on the low spectrum at a
-    quarter, half and its full amplitude (two rail seeds each), converged truth, an accelerometer
-    noise floor of 2e-3 m/s^2 RMS, 120 km/h, track.irregularity auto: the sleepers solver, and ce
-    at half the amplitude.
-    Scored: the support (relative RMS per sleeper and as 3-sleeper means, +-1 and +-2 sigma
-    coverage), the soft-spot alerts away from the profile's features, and geometry.csv against the
-    true loaded level in EN 13848's D1 band (correlation, error std over the truth's)."""
-    from .model import irregularity as irr
-
-    prof = profiles.field_like(base_cfg.track, length_m=60.0 if quick else 75.0, seed=7)
-    rows = []
-    for scale in ((0.5,) if quick else UNEVEN_SCALES):
-        for rail_seed in ((1,) if quick else (1, 2)):
-            lo, hi = float(prof.chainage[0]) - 2.0, float(prof.chainage[-1]) + 2.0
-            level = irr.generate("low", lo, hi, seed=rail_seed, scale=scale)
-            drive = synthetic.simulate_drive(prof, base_cfg, 120.0, 0.0, 1000 + rail_seed, irregularity=level,
-                                             noise_abs=2e-3)
-            bag = work / f"uneven-{scale:g}-{rail_seed}"
-            synthetic.write_bag(drive, prof, bag, base_cfg.integrator.dt)
-            for solver in ("sleepers", "ce") if scale == 0.5 else ("sleepers",):
-                rows.append(_uneven_row(prof, level, bag, base_cfg, solver, scale, rail_seed))
-    return rows
-
-
-def _uneven_row(prof: profiles.Profile, level, bag: Path, base_cfg: Config, solver: str, scale: float,
-                rail_seed: int) -> dict:
-    """One replay of study 4.10, scored."""
-    from .trackmap.fusion import soft_spot_zones
-
-    out = bag.with_name(f"{bag.name}-{solver}-out")
-    summary = replay(bag, out, base_cfg, solver=solver, progress=False)
-    data = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
-    c, k, sd = (np.atleast_1d(data[n]) for n in ("chainage_m", "stiffness_n_per_m", "stddev_n_per_m"))
-    spots = soft_spot_zones(k, sd, 0.7)
-    real = [f.chainage_m for f in prof.features if f.size < 0]
-    false = [float(c[j]) for _, _, j, _, _ in spots
-             if not any(abs(c[j] - r) <= 2 * prof.sleeper_spacing for r in real)]
-    geo = np.genfromtxt(out / "geometry.csv", delimiter=",", names=True)
-    gc, gl = np.atleast_1d(geo["chainage_m"]), np.atleast_1d(geo["level_m"])
-    truth = synthetic.loaded_level(prof, base_cfg, level, gc)
-    inner = (gc > gc[0] + 3.0) & (gc < gc[-1] - 3.0)  # the band-pass's edges left out
-    scores = _profile_scores(c, k, sd, prof.chainage, prof.stiffness)
-    del scores["sleepers"]
-    return {"solver": solver, "scale": scale, "seed": rail_seed, **scores, "false_spots": false,
-            **_level_scores(gc, gl, truth, inner), "rtf": summary.rtf}
-
-
-def _uneven_markdown(rows: list[dict]) -> str:
-    if not rows:
-        return ""
-    lines = ["", "## Study 4.10: uneven rail, one pass (issue 25)", "",
-             "field-like-7 on the low spectrum at a quarter, half and its full amplitude (two rail seeds each), "
-             "converged truth, accelerometer noise 2e-3 m/s² RMS, 120 km/h, `--solver sleepers` (and `ce` at x0.5) "
-             "with `track.irregularity: auto`. The bound is the linearised one filed with the issue (the rail's level "
-             "with the spectrum's prior, everything else known, noise 1.4e-3 m/s²): what no method reaches from "
-             "one pass. Targets at x0.5: ±1σ 50-90 %, ±2σ ≥ 85 %, no soft spot away from a feature, geometry "
-             "correlation ≥ 0.9 and error ≤ 0.35 of the truth in the D1 band; ce's ±1σ ≥ 50 %.", "",
-             "| solver | amplitude | rail seed | per sleeper (bound) | 3-sleeper means (bound) | ±1σ | ±2σ | "
-             "median σ | false soft spots | D1 level std (mm) | geometry corr | geometry error / truth | RTF |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        b1, b3 = UNEVEN_BOUND.get(r["scale"], (float("nan"), float("nan")))
-        spots = ", ".join(f"{x:.2f} m" for x in r["false_spots"]) or "none"
-        lines.append(f"| {r['solver']} | x{r['scale']:g} | {r['seed']} | {100 * r['rel']:.0f} % ({100 * b1:.0f} %) | "
-                     f"{100 * r['rel3']:.0f} % ({100 * b3:.0f} %) | {100 * r['cov1']:.0f} % | "
-                     f"{100 * r['cov2']:.0f} % | "
-                     f"{100 * r['sd']:.0f} % | {spots} | {r['d1_mm']:.2f} | {r['corr']:.2f} | {r['err']:.2f} | "
-                     f"{r['rtf']:.2f} |")
-    return "\n".join(lines) + "\n"
-
-
 def _pad_markdown(r: dict) -> str:
     if not r:
         return ""
@@ -719,7 +640,9 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
         calib = {} if skip_calibration else calibration_study(Path(tmp), base, quick)
         pads = {} if quick else pad_study(Path(tmp), base, quick)
         lags = lag_study(Path(tmp), base, quick)
-        uneven = uneven_study(Path(tmp), base, quick)
+        from .studies import uneven_one_pass
+
+        uneven = uneven_one_pass.run(Path(tmp), quick)
         joint_rows = joint_study(Path(tmp), base, quick)
     from .studies import change_bound, level_bound
 
@@ -736,7 +659,8 @@ def evaluate(quick: bool = False, out: Path = Path("docs"), skip_calibration: bo
                 _plot(mine, figs / f"eval-{study.split()[0]}{'' if solver == 'ce' else '-sleepers'}.png",
                       f"{study} ({solver})")
     md = (_markdown(cases, studies, quick, total) + _passes_markdown(passes) + _calibration_markdown(calib)
-          + _pad_markdown(pads) + _uneven_markdown(uneven) + _joint_markdown(joint_rows) + _lag_markdown(lags, base)
+          + _pad_markdown(pads) + uneven_one_pass.markdown(uneven) + _joint_markdown(joint_rows)
+          + _lag_markdown(lags, base)
           + change_bound.markdown(change) + level_bound.markdown(level))
     path = out / "evaluation.md"
     path.write_text(md)
@@ -1117,6 +1041,13 @@ def _evaluate_study(study: str, module, out: Path) -> Path:
     path = _replace_section(out / "evaluation.md", f"## Study {study}", module.markdown(rows), None)
     print(f"wrote study {study} into {path}")
     return path
+
+
+def evaluate_uneven(out: Path = Path("docs")) -> Path:
+    """Study 4.10 alone (studies/uneven_one_pass.py)."""
+    from .studies import uneven_one_pass
+
+    return _evaluate_study("4.10", uneven_one_pass, out)
 
 
 def evaluate_run_support(out: Path = Path("docs")) -> Path:

@@ -1,5 +1,5 @@
-"""The run's loaded level as one estimate, live (issue 35, item 4): a Kalman filter and
-Rauch-Tung-Striebel smoother on the vehicle above its wheelset, with the rail's level in the
+"""The run's loaded level as one estimate (issue 35, items 1 and 4): a Kalman filter and
+Rauch-Tung-Striebel smoother on the vehicle above its wheelsets, with the rail's level in the
 German spectrum's state-space form.
 
 Why a reduced model, and why it holds. The bogie's accelerometer sees the rail only through the
@@ -29,6 +29,18 @@ state of a vehicle long in motion on this rail, and the level is their mixture, 
 posterior probability (equal priors, the data's likelihood): its sigma holds the spread between
 them. Measured (benchmarks/bench_level_smoother.py): from rest the D1 level is 0.01-0.06 of the
 truth off, begun in motion 0.1-0.9.
+
+The full bogie. Its two wheelsets ride the same level a wheelbase apart: the frame bounces on
+their mean and pitches on their difference, so an accelerometer at the frame's centre is blind to
+the waves whose half-wavelength fits the wheelbase an odd number of times (6 m and 2 m on a 3 m
+bogie), and the level there is read only through the filter's memory and the spectrum's prior.
+The state holds the level's past values at the filter's steps (a delay line as long as the
+wheelbase at the run's slowest speed), and the trailing wheelset rides the value the leading one
+rode wheelbase / speed before, interpolated between them; the vehicle is vehicle.model's own (its
+mass, springs and sensor), on the track's static compliance between the wheelsets (the rail under
+one wheelset deflects under the other's load too). The delay line makes the state three times the
+half bogie's, and the filter's cost goes with its cube: the full bogie's level is smoothed
+offline, over the whole run (the node keeps its phases' level live).
 
 Two schedules of one problem: ``feed`` makes the level final LAG behind the newest data
 (fixed-lag: the smoother's backward pass over the rows not yet final), ``finish`` smooths what is
@@ -63,107 +75,218 @@ GEOMETRY_STEP_M = 0.25  # geometry.csv's spacing (CONVENTIONS.md)
 # load's 0.01-0.04 to 0.11-0.21 and a run begun in motion to 0.42, at 11-17 ms a phase.
 GH_NODES = (-math.sqrt(3.0), 0.0, math.sqrt(3.0))
 W_NEGLIGIBLE = 1e-4  # a hypothesis of less posterior probability is left out of the mixture
-# the states: carriage, frame, wheelset (displacement, velocity), the level and its slope (m/m),
-# then the data filter's
-ZC, VC, ZB, VB, ZW, VW, R, RX = range(8)
-N_VEHICLE = 8
+# The full bogie's trailing wheelset rides the level the leading one rode wheelbase / speed before:
+# the level's past values at the filter's steps are held in a delay line long enough for this
+# speed (a slower train's delay is clamped to the line's end, and the run's notes say so).
+MIN_SPEED = 15.0  # m/s: the live delay line's slowest speed (offline: the run's own, down to 5 m/s)
+SLOWEST = 5.0  # m/s
 
 
-def track_spring(cfg: Config) -> tuple[float, float]:
-    """The rail's static stiffness at the wheelset (N/m) on uniform support at ce.D_mean, and its
-    static deflection under the wheel load (m): the loaded level's mean offset."""
+def track_compliance(cfg: Config) -> tuple[np.ndarray, float]:
+    """The rail's static compliance between the wheelsets (m/N; nw x nw, leading first) on uniform
+    support at ce.D_mean, and the rail top's static deflection under the leading wheelset (m): the
+    loaded level's mean offset. One wheelset's own term from the rail under it alone; the other's
+    (the full bogie's, 3 m away) from the deflection under both less that."""
     from .rail_level import static_deflection
 
     Ls = cfg.track.sleeper_spacing
     k = np.full(80, cfg.ce.D_mean)
-    w = float(static_deflection(k, np.array([40.5 * Ls]), cfg)[0])
-    return cfg.vehicle.total_mass * GRAVITY / w, w
+    at = np.array([40.5 * Ls])
+    P = cfg.vehicle.total_mass * GRAVITY
+    one = float(static_deflection(k, at, cfg.replace(vehicle={"model": "half_bogie"}))[0])
+    if cfg.vehicle.model == "half_bogie":
+        return np.array([[one / P]]), one
+    both = float(static_deflection(k, at, cfg)[0])
+    c12 = (both - one) / P
+    return np.array([[one / P, c12], [c12, one / P]]), both
+
+
+def track_spring(cfg: Config) -> tuple[float, float]:
+    """The rail's static stiffness at a lone wheelset (N/m) on uniform support at ce.D_mean, and
+    the loaded level's mean offset (m)."""
+    Ct, w0 = track_compliance(cfg)
+    return 1.0 / float(Ct[0, 0]), w0
 
 
 @dataclass(frozen=True)
 class ReducedModel:
-    """The continuous-time model at a speed: dx/dt = A x + B w (w white, intensity q_c), the data
-    y = H x + noise."""
+    """The model at a speed. The state: the vehicle's displacements and velocities (vehicle.model's
+    degrees of freedom), the level at the leading wheelset and its slope (m/m), the data filter's
+    states, then ``delay`` past values of the level (the full bogie's). The continuous block
+    (the first n_c states): dx/dt = A x + B w + B2 u (w white, intensity q_c; u the trailing
+    wheelset's level); the data y = H x + noise."""
 
-    A: np.ndarray
-    B: np.ndarray
+    A: np.ndarray  # (n_c, n_c)
+    B: np.ndarray  # (n_c, 1)
     q_c: float
-    H: np.ndarray
+    H: np.ndarray  # (1, n): over the whole state
+    acc: np.ndarray  # (n_c,) the sensor's acceleration (before the data filter)
+    r: int  # the level's index
+    speed: float
+    static: np.ndarray  # (nv, nw) the vehicle's static displacement per unit level at each wheelset
+    B2: np.ndarray | None = None  # (n_c,) the trailing wheelset's level (bogie)
+    delay: int = 0
+    lag_s: float = 0.0  # the trailing wheelset's delay behind the leading, s
 
 
-def reduced_model(cfg: Config, speed: float, q: float, kt: float) -> ReducedModel:
-    """The half bogie (carriage, frame, wheelset) on the track spring kt, riding the level of the
-    config's spectrum at amplitude^2 q, seen through the data filter, at ``speed`` m/s."""
-    V = cfg.vehicle
-    ke = 1.0 / (1.0 / kt + 1.0 / V.kH)
+def reduced_model(cfg: Config, speed: float, q: float, compliance: np.ndarray, delay: int = 0) -> ReducedModel:
+    """vehicle.model's vehicle on the track's static compliance (with the Hertzian springs in
+    series), riding the level of the config's spectrum at amplitude^2 q, seen through the data
+    filter, at ``speed`` m/s; ``delay``: the delay line's length (the full bogie's)."""
+    from ..model import vehicle
+
+    vm = vehicle.model(cfg.vehicle)
+    nv, nw = vm.nv, vm.wheels.size
+    if nw > 2 or (nw == 2 and delay < 2):
+        raise ValueError("the level smoother takes one wheelset, or two with a delay line")
+    E = np.zeros((nv, nw))
+    E[vm.wheels, np.arange(nw)] = 1.0
+    Ke = np.linalg.inv(compliance + np.eye(nw) / vm.kH)  # wheel forces per (wheel - level)
+    Kf = vm.K + E @ Ke @ E.T
+    Minv = 1.0 / vm.M
     wr, wc = irr.OMEGA_R, irr.OMEGA_C
     b, a = signal.butter(FILTER_ORDER, 2 * math.pi * FILTER_HZ, analog=True)
     Af, Bf, Cf, Df = signal.tf2ss(b, a)
-    n = N_VEHICLE + Af.shape[0]
-    A = np.zeros((n, n))
-    A[ZC, VC] = A[ZB, VB] = A[ZW, VW] = 1.0
-    A[VC, [ZC, VC, ZB, VB]] = np.array([-V.ks, -V.cs, V.ks, V.cs]) / V.mc
-    A[VB, [ZC, VC, ZB, VB, ZW, VW]] = np.array([V.ks, V.cs, -(V.ks + V.kp), -(V.cs + V.cp), V.kp, V.cp]) / V.mb
-    A[VW, [ZB, VB, ZW, VW, R]] = np.array([V.kp, V.cp, -(V.kp + ke), -V.cp, ke]) / V.mw
-    A[R, RX] = speed
-    A[RX, R], A[RX, RX] = -speed * wr * wc, -speed * (wr + wc)
-    acc = A[VB, :N_VEHICLE]  # the frame's acceleration: what the accelerometer measures
-    A[N_VEHICLE:, :N_VEHICLE] = Bf @ acc[None, :]
-    A[N_VEHICLE:, N_VEHICLE:] = Af
-    B = np.zeros((n, 1))
-    B[RX, 0] = 1.0
-    H = np.zeros((1, n))
-    H[0, N_VEHICLE:] = Cf[0]
-    H[0, :N_VEHICLE] += Df[0, 0] * acc
+    r = 2 * nv
+    nf = Af.shape[0]
+    n_c = r + 2 + nf
+    A = np.zeros((n_c, n_c))
+    A[:nv, nv:r] = np.eye(nv)
+    A[nv:r, :nv] = -Minv[:, None] * Kf
+    A[nv:r, nv:r] = -Minv[:, None] * vm.C
+    A[nv:r, r] = Minv * (E @ Ke[:, 0])
+    A[r, r + 1] = speed
+    A[r + 1, r], A[r + 1, r + 1] = -speed * wr * wc, -speed * (wr + wc)
+    acc = np.zeros(n_c)
+    acc[: r + 2] = vm.sensor @ A[nv:r, : r + 2]  # what the accelerometer measures
+    B2 = None
+    if nw == 2:
+        B2 = np.zeros(n_c)
+        B2[nv:r] = Minv * (E @ Ke[:, 1])
+        if abs(vm.sensor @ B2[nv:r]) > 0.0:
+            raise ValueError("the sensor must sit on the frame, not on a wheelset")
+    A[r + 2:, :] += np.outer(Bf[:, 0], acc)
+    A[r + 2:, r + 2:] = Af
+    B = np.zeros((n_c, 1))
+    B[r + 1, 0] = 1.0
+    H = np.zeros((1, n_c + delay))
+    H[0, r + 2: n_c] = Cf[0]
+    H[0, :n_c] += Df[0, 0] * acc
     # white noise in space of intensity pi A_v Oc^2 q through 1/((s+Or)(s+Oc)) is the one-sided
     # spectrum S; at speed v its slope's driving noise has intensity v times that in time
     spectrum = "high" if cfg.track.irregularity == "high" else "low"
     q_c = math.pi * irr.A_V[spectrum] * wc**2 * max(q, Q_FLOOR) * speed
-    return ReducedModel(A, B, q_c, H)
+    static = np.linalg.solve(Kf, E @ Ke)
+    lag_s = float(vm.offsets[-1]) / speed if nw == 2 else 0.0
+    return ReducedModel(A, B, q_c, H, acc, r, speed, static, B2, delay, lag_s)
+
+
+def _history(m: ReducedModel, f: float) -> tuple[list[int], list[float], bool]:
+    """The state indices and weights that interpolate the level ``f`` filter steps back (0: now),
+    and whether the delay line had to be clamped (too short for this speed)."""
+    n_c = m.A.shape[0]
+    idx = [m.r] + [n_c + k for k in range(m.delay)]
+    j = int(math.floor(f))
+    clamped = j + 1 > m.delay
+    if clamped:
+        return [idx[-1]], [1.0], True
+    p = f - j
+    return [idx[j], idx[j + 1]], [1.0 - p, p], False
 
 
 def discretise(m: ReducedModel, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Transition and process noise over dt (Van Loan)."""
-    n = m.A.shape[0]
-    M = np.zeros((2 * n, 2 * n))
-    M[:n, :n] = -m.A
-    M[:n, n:] = (m.B @ m.B.T) * m.q_c
-    M[n:, n:] = m.A.T
+    """Transition and process noise over dt (Van Loan); with a delay line, the trailing
+    wheelset's level over the step is the level's value half a step after its delay behind the
+    step's start, interpolated between the line's samples."""
+    n_c = m.A.shape[0]
+    M = np.zeros((2 * n_c, 2 * n_c))
+    M[:n_c, :n_c] = -m.A
+    M[:n_c, n_c:] = (m.B @ m.B.T) * m.q_c
+    M[n_c:, n_c:] = m.A.T
     E = linalg.expm(M * dt)
-    Phi = E[n:, n:].T
-    Q = Phi @ E[:n, n:]
-    return Phi, 0.5 * (Q + Q.T)
+    Phi_c = E[n_c:, n_c:].T
+    Q_c = Phi_c @ E[:n_c, n_c:]
+    n = n_c + m.delay
+    Phi, Q = np.zeros((n, n)), np.zeros((n, n))
+    Phi[:n_c, :n_c] = Phi_c
+    Q[:n_c, :n_c] = 0.5 * (Q_c + Q_c.T)
+    if m.delay:
+        Z = np.zeros((n_c + 1, n_c + 1))
+        Z[:n_c, :n_c] = m.A
+        Z[:n_c, n_c] = m.B2
+        gamma = linalg.expm(Z * dt)[:n_c, n_c]  # the response to a unit level held over the step
+        for i, w in zip(*_history(m, m.lag_s / dt - 0.5)[:2], strict=True):
+            Phi[:n_c, i] += w * gamma
+        Phi[n_c, m.r] = 1.0
+        Phi[n_c + 1:, n_c:n - 1] = np.eye(m.delay - 1)
+    return Phi, Q
 
 
-def stationary(m: ReducedModel) -> np.ndarray:
-    """The state's covariance of a vehicle long in motion on this rail."""
-    return linalg.solve_continuous_lyapunov(m.A, -(m.B @ m.B.T) * m.q_c)
+def stationary(m: ReducedModel, dt: float) -> np.ndarray:
+    """The state's covariance of a vehicle long in motion on this rail (the filter's steps dt)."""
+    if not m.delay:
+        P = linalg.solve_continuous_lyapunov(m.A, -(m.B @ m.B.T) * m.q_c)
+    else:
+        Phi, Q = discretise(m, dt)
+        P = linalg.solve_discrete_lyapunov(Phi, Q)
+    return 0.5 * (P + P.T)
 
 
-def at_rest(m: ReducedModel) -> np.ndarray:
-    """At rest in static equilibrium on the level: every mass displaced as the rail is, nothing
-    moving, the data filter settled; the level and its slope as the spectrum has them."""
-    P = stationary(m)
-    T = np.zeros((m.A.shape[0], 2))
-    T[[ZC, ZB, ZW, R], 0] = 1.0
-    T[RX, 1] = 1.0
-    return T @ P[np.ix_([R, RX], [R, RX])] @ T.T + 1e-16 * np.eye(m.A.shape[0])
+def _level_history(m: ReducedModel, dt: float) -> tuple[np.ndarray, list[int]]:
+    """The spectrum's joint covariance of the level, its slope and the delay line's past levels
+    (the level in space: lags of k speed dt), and their indices in the state."""
+    wr, wc = irr.OMEGA_R, irr.OMEGA_C
+    F = np.array([[0.0, 1.0], [-wr * wc, -(wr + wc)]])
+    P2 = linalg.solve_continuous_lyapunov(F, -np.array([[0.0, 0.0], [0.0, m.q_c / m.speed]]))
+    n_c = m.A.shape[0]
+    idx = [m.r, m.r + 1] + [n_c + k for k in range(m.delay)]
+    lags = m.speed * dt * np.arange(1, m.delay + 1)
+    S = np.zeros((len(idx), len(idx)))
+    S[:2, :2] = P2
+    for i, d in enumerate(lags):
+        c = linalg.expm(F * d) @ P2  # Cov(x(s), x(s - d))
+        S[:2, 2 + i] = S[2 + i, :2] = c[:, 0]
+        for j in range(i, m.delay):
+            S[2 + i, 2 + j] = S[2 + j, 2 + i] = (linalg.expm(F * (lags[j] - d)) @ P2)[0, 0]
+    return S, idx
+
+
+def at_rest(m: ReducedModel, dt: float) -> np.ndarray:
+    """At rest in static equilibrium on the level: the vehicle displaced as its springs hold it on
+    the wheelsets' levels, nothing moving, the data filter settled; the level, its slope and its
+    past values (the delay line) as the spectrum has them."""
+    S, idx = _level_history(m, dt)
+    n = m.H.shape[1]
+    nv = m.static.shape[0]
+    T = np.zeros((n, len(idx)))
+    for k, i in enumerate(idx):
+        T[i, k] = 1.0
+    T[:nv, 0] = m.static[:, 0]  # the leading wheelset's level
+    if m.delay:
+        for i, w in zip(*_history(m, m.lag_s / dt)[:2], strict=True):
+            T[:nv, idx.index(i)] += w * m.static[:, 1]
+    return T @ S @ T.T + 1e-16 * np.eye(n)
 
 
 @njit(cache=True)
 def _forward(x, P, Phis, Qs, h, ys, R, use, started):  # pragma: no cover - compiled
     """The Kalman filter over a chunk of steps (Phis[t], Qs[t]: the transition into step t; Joseph's
     update keeps the covariance symmetric positive semi-definite in floating point: the at-rest
-    start's is of rank two, and the simple update lost it on smooth rail)."""
+    start's is of rank two, and the simple update lost it on smooth rail). Each step's smoother
+    gain from the step before (Gin[t]) depends on the filter alone: computed here once, not at
+    every backward pass over the lag."""
     T, n = ys.size, x.size
     xp, xf = np.empty((T, n)), np.empty((T, n))
     Pp, Pf = np.empty((T, n, n)), np.empty((T, n, n))
+    Gin = np.zeros((T, n, n))
     ll = 0.0
     eye = np.eye(n)
     for t in range(T):
         if started or t > 0:
             x = Phis[t] @ x
-            P = Phis[t] @ P @ Phis[t].T + Qs[t]
+            PF = Phis[t] @ P
+            P = PF @ Phis[t].T + Qs[t]
+            Gin[t] = np.linalg.solve(P, PF).T
         xp[t], Pp[t] = x, P
         if use[t]:
             Ph = P @ h
@@ -175,17 +298,18 @@ def _forward(x, P, Phis, Qs, h, ys, R, use, started):  # pragma: no cover - comp
             P = IKH @ P @ IKH.T + R * np.outer(K, K)
             ll += -0.5 * (e * e / S + np.log(2 * np.pi * S))
         xf[t], Pf[t] = x, P
-    return x, P, xp, Pp, xf, Pf, ll
+    return x, P, xp, Pp, xf, Pf, Gin, ll
 
 
 @njit(cache=True)
-def _backward(xf, Pf, xp, Pp, Phis):  # pragma: no cover - compiled
-    """The Rauch-Tung-Striebel pass: smoothed means and covariances, and the gains."""
+def _backward(xf, Pf, xp, Pp, Gin):  # pragma: no cover - compiled
+    """The Rauch-Tung-Striebel pass: smoothed means and covariances, and the gains (G[t] from
+    step t to t + 1)."""
     T, n = xf.shape
     xs, Ps, G = np.empty((T, n)), np.empty((T, n, n)), np.zeros((T, n, n))
     xs[T - 1], Ps[T - 1] = xf[T - 1], Pf[T - 1]
     for t in range(T - 2, -1, -1):
-        Gt = np.linalg.solve(Pp[t + 1], Phis[t + 1] @ Pf[t]).T
+        Gt = Gin[t + 1]
         xs[t] = xf[t] + Gt @ (xs[t + 1] - xp[t + 1])
         Ps[t] = Pf[t] + Gt @ (Ps[t + 1] - Pp[t + 1]) @ Gt.T
         G[t] = Gt
@@ -195,35 +319,36 @@ def _backward(xf, Pf, xp, Pp, Phis):  # pragma: no cover - compiled
 class _Filter:
     """One hypothesis's Kalman filter (a start and a load), with the steps the smoother still needs."""
 
-    def __init__(self, P0: np.ndarray, log_prior: float) -> None:
+    def __init__(self, P0: np.ndarray, log_prior: float, r: int) -> None:
         n = P0.shape[0]
+        self.r = r  # the level's index in the state
         self.x, self.P = np.zeros(n), P0.copy()
         self.ll = log_prior  # the prior's log-probability plus the data's log-likelihood so far
         self.started = False
-        # per step not yet final: predicted and filtered mean and covariance, the transition into it
+        # per step not yet final: predicted and filtered mean and covariance, the smoother's gain into it
         self.xp, self.xf = np.zeros((0, n)), np.zeros((0, n))
         self.Pp, self.Pf = np.zeros((0, n, n)), np.zeros((0, n, n))
-        self.Phi = np.zeros((0, n, n))
+        self.Gin = np.zeros((0, n, n))
 
     def steps(self, Phis: np.ndarray, Qs: np.ndarray, h: np.ndarray, ys: np.ndarray, R: float,
               use: np.ndarray) -> None:
-        self.x, self.P, xp, Pp, xf, Pf, ll = _forward(self.x, self.P, Phis, Qs, h, ys, R, use, self.started)
+        self.x, self.P, xp, Pp, xf, Pf, Gin, ll = _forward(self.x, self.P, Phis, Qs, h, ys, R, use, self.started)
         self.started = True
         self.ll += ll
         self.xp, self.Pp = np.concatenate([self.xp, xp]), np.concatenate([self.Pp, Pp])
         self.xf, self.Pf = np.concatenate([self.xf, xf]), np.concatenate([self.Pf, Pf])
-        self.Phi = np.concatenate([self.Phi, Phis])
+        self.Gin = np.concatenate([self.Gin, Gin])
 
     def smoothed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The RTS pass over the held steps: means (n_steps, n), the level's variance, and the
         smoother gains (for the covariance between steps); the covariances in ``_covs``."""
-        xs, Ps, G = _backward(self.xf, self.Pf, self.xp, self.Pp, self.Phi)
+        xs, Ps, G = _backward(self.xf, self.Pf, self.xp, self.Pp, self.Gin)
         self._covs = Ps
-        return xs, Ps[:, R, R].copy(), G
+        return xs, Ps[:, self.r, self.r].copy(), G
 
     def drop(self, k: int) -> None:
         """Forget the first k held steps (final)."""
-        for name in ("xf", "Pf", "xp", "Pp", "Phi"):
+        for name in ("xf", "Pf", "xp", "Pp", "Gin"):
             setattr(self, name, getattr(self, name)[k:])
 
 
@@ -242,9 +367,12 @@ class LevelSmoother:
     # are weighed by it and by the data
     load_mean: float = 0.0
     load_sd: float | None = None  # None: sleepers.vehicle_uncertainty
+    min_speed: float = MIN_SPEED  # m/s: the full bogie's delay line holds the wheelbase down to this
 
     def __post_init__(self) -> None:
-        self.kt, self.w0 = track_spring(self.cfg)
+        self.compliance, self.w0 = track_compliance(self.cfg)
+        self.delay = 0  # the delay line's length, set with the filter's step (the full bogie's)
+        self.r = -1  # the level's index in the state
         if self.load_sd is None:
             self.load_sd = self.cfg.sleepers.vehicle_uncertainty
         self.loads = tuple(self.load_mean + self.load_sd * g for g in GH_NODES) if self.load_sd > 0 else \
@@ -266,7 +394,10 @@ class LevelSmoother:
         keys, and its transition and process noise over dt."""
         key = (load, int(round(speed / SPEED_STEP)), round(math.log(max(q, Q_FLOOR)), 2))
         if key not in self._cache:
-            m = reduced_model(self._cfgs[load], key[1] * SPEED_STEP, math.exp(key[2]), self.kt)
+            m = reduced_model(self._cfgs[load], key[1] * SPEED_STEP, math.exp(key[2]), self.compliance, self.delay)
+            if m.delay and _history(m, m.lag_s / dt - 0.5)[2] and not any("delay line" in n for n in self.notes):
+                self.notes.append(f"the run's level: below {self.min_speed * 3.6:.0f} km/h the trailing wheelset's "
+                                  "level is taken where the delay line ends (nearer than the wheelbase)")
             self._cache[key] = (m, *discretise(m, dt))
         return self._cache[key]
 
@@ -287,13 +418,16 @@ class LevelSmoother:
             self._sos = signal.tf2sos(bz, az)
             self._zi = np.zeros((self._sos.shape[0], 2))
             v0 = max(float(np.mean(speed)), 1.0)
+            if self.cfg.vehicle.model != "half_bogie":
+                self.delay = math.ceil(self.cfg.vehicle.wheelbase / (max(self.min_speed, SLOWEST) * DECIMATE * dt)) + 2
             prior = np.exp(-0.5 * ((np.asarray(self.loads) - self.load_mean) / max(self.load_sd, 1e-9)) ** 2)
             prior /= prior.sum()
             self._filters = {}
             for i, x in enumerate(self.loads):
                 m = self._transition(i, v0, q, DECIMATE * dt)[0]
-                for start, P0 in (("at rest", at_rest(m)), ("in motion", stationary(m))):
-                    self._filters[(start, x)] = _Filter(P0, math.log(0.5 * prior[i]))
+                self.r = m.r
+                for start, P0 in (("at rest", at_rest(m, DECIMATE * dt)), ("in motion", stationary(m, DECIMATE * dt))):
+                    self._filters[(start, x)] = _Filter(P0, math.log(0.5 * prior[i]), m.r)
             self._first = j0
         a = np.where(valid, acc, 0.0)
         yf, self._zi = signal.sosfilt(self._sos, a, zi=self._zi)
@@ -372,7 +506,7 @@ class LevelSmoother:
             if self.weights[key] < W_NEGLIGIBLE:  # (its smoother pass is not worth its cost)
                 continue
             xs, var, _ = f.smoothed()
-            means.append(xs[:, R])
+            means.append(xs[:, self.r])
             variances.append(var)
             ws.append(self.weights[key])
         w = np.array(ws)[:, None] / sum(ws)
@@ -422,6 +556,7 @@ class SmoothedRun:
         g = self._W.T @ np.asarray(G, float)  # (n_steps, m)
         sm = self._sm
         assert sm._filters is not None
+        r = sm.r
         out = np.zeros((g.shape[1], g.shape[1]))
         means, covs = [], []
         kept = [k for k in sm._filters if sm.weights[k] >= W_NEGLIGIBLE]
@@ -433,10 +568,10 @@ class SmoothedRun:
             H = np.zeros((xs.shape[1], g.shape[1]))  # sum over later steps s of Cov(x_t, r_s) g_s
             for t in range(T - 1, -1, -1):
                 if t < T - 1:
-                    H = gains[t] @ (np.outer(P[t + 1][:, R], g[t + 1]) + H)
-                cross = np.outer(g[t], H[R])
-                C += P[t][R, R] * np.outer(g[t], g[t]) + cross + cross.T
-            means.append(g.T @ xs[:, R])
+                    H = gains[t] @ (np.outer(P[t + 1][:, r], g[t + 1]) + H)
+                cross = np.outer(g[t], H[r])
+                C += P[t][r, r] * np.outer(g[t], g[t]) + cross + cross.T
+            means.append(g.T @ xs[:, r])
             covs.append(C)
         w = np.array([sm.weights[k] for k in kept])
         w /= w.sum()
@@ -452,11 +587,13 @@ def smooth_run(cfg: Config, chainage: np.ndarray, acc: np.ndarray, valid: np.nda
     """One run's level over all its data (offline: geometry.csv and quality.csv), with its
     posterior; the speed is the chainage's rate. ``measured_load`` (ln of mass / vehicle.mc, its
     sd; `/vehicle/load`) is the load's prior, else sleepers.vehicle_uncertainty (or ``load_sd``)."""
-    if measured_load is not None:
-        sm = LevelSmoother(cfg, math.inf, load_mean=math.exp(measured_load[0]) - 1.0, load_sd=measured_load[1])
-    else:
-        sm = LevelSmoother(cfg, math.inf, load_sd=load_sd)
     speed = np.gradient(np.asarray(chainage, float), dt)
+    slowest = max(float(np.min(speed[valid])) if np.any(valid) else MIN_SPEED, SLOWEST)
+    if measured_load is not None:
+        sm = LevelSmoother(cfg, math.inf, load_mean=math.exp(measured_load[0]) - 1.0, load_sd=measured_load[1],
+                           min_speed=slowest)
+    else:
+        sm = LevelSmoother(cfg, math.inf, load_sd=load_sd, min_speed=slowest)
     sm.feed(0, chainage, speed, acc, valid, dt, noise_sd, q)
     c_steps = np.asarray(sm._c)
     rows = sm.finish()

@@ -145,6 +145,44 @@ def one_pass_vehicle(vehicle_sd: float, speed_kmh: float = SPEEDS[0], load: floa
     return math.sqrt(float(np.trace(W @ full @ W.T)) / float(np.trace(Bi @ cov @ Bi.T)))
 
 
+def smoother_bound(vehicle: dict | None = None, start: str = "in motion", speed_kmh: float = SPEEDS[0],
+                   x0: float = X0, x1: float = X1, edge_m: float = INNER_M) -> float:
+    """One pass's loaded-level bound from the level smoother's own model (inference/level_smoother.py,
+    the vehicle above its wheelsets on the track's static compliance; the full bogie's two
+    wheelsets and its sensor's place): the D1 error std over the truth's over x0..x1 less edge_m at
+    either end, the load known, the run begun ``start``: "in motion" (the start state unknown: the
+    stationary state of a vehicle long in motion) or "at rest" (in static equilibrium on the
+    level). The model is linear and Gaussian, so the posterior does not depend on the data's
+    values: the smoother's covariance on zero data is the bound."""
+    from scipy import linalg
+
+    from ..inference import level_smoother as ls
+    from ..model import irregularity as irr
+
+    cfg = make_config().replace(vehicle=vehicle or {})
+    dt, v = cfg.integrator.dt, speed_kmh / 3.6
+    x = x0 + v * dt * np.arange(int((x1 - x0) / (v * dt)))
+    run = ls.smooth_run(cfg, x, np.zeros(x.size), np.ones(x.size, bool), dt, SIGMA, Q, load_sd=0.0)
+    sm = run._sm
+    assert sm._filters is not None
+    sm.weights = {k: float(k[0] == start) for k in sm._filters}
+    c = run.chainage
+    step = float(c[1] - c[0])
+    inner = (c >= x0 + edge_m) & (c <= x1 - edge_m)
+    Bi = band_operator(c.size, step)[inner]
+    post = run.covariance(Bi.T)
+    # the spectrum's covariance on the grid: its two states in space, stationary, at lags k step
+    wr, wc = irr.OMEGA_R, irr.OMEGA_C
+    F = np.array([[0.0, 1.0], [-wr * wc, -(wr + wc)]])
+    P2 = linalg.solve_continuous_lyapunov(F, -np.diag([0.0, math.pi * irr.A_V["low"] * wc**2 * Q]))
+    E, M, cov = linalg.expm(F * step), P2.copy(), np.empty(c.size)
+    for k in range(c.size):
+        cov[k] = M[0, 0]
+        M = E @ M
+    lag = np.abs(np.arange(c.size)[:, None] - np.arange(c.size)[None, :])
+    return math.sqrt(float(np.trace(post)) / float(np.trace(Bi @ cov[lag] @ Bi.T)))
+
+
 def markdown(rows: list[Row]) -> str:
     lines = ["", "## The rail's level from one pass and from many: the bound (issue 35: the limit first)", "",
              "The linearised bound (`tsma_ros/studies/level_bound.py`): a 60 m window of the two-layer track "

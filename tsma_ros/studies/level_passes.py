@@ -9,7 +9,10 @@ odometry offsets up to 1.3 m and scale errors up to 0.2 %) through `tsma batch` 
 solve` (the unloaded level, scored in the truth's frame). Then one pass with the full bogie
 (``vehicle.model: bogie``, its wheelsets 3 m apart) and the accelerometer at the frame's centre and
 over the leading wheelset. The D1 band is model/irregularity.band_passed's, over each level's
-record less 3 m at either end; the bound is studies/level_bound.py's.
+record less 3 m at either end. Two bounds (studies/level_bound.py): the beam model's, linearised
+with the support, the load and the start state unknown (the half bogie's one pass, and the joint
+solve's), and the level smoother's own model's (``smoother_bound``, the load known) for the run's
+record begun at rest, as these are, and begun in motion.
 
 Run: ``tsma evaluate --study 4.13`` (about 6 minutes on two cores).
 """
@@ -25,6 +28,7 @@ import numpy as np
 from .. import profiles, synthetic
 from ..config import Config, make_config
 from ..model import irregularity as irr
+from . import level_bound
 
 # the bound (studies/level_bound.py, recomputed 2026-12-24): one pass's loaded level (its reduced
 # normal equations' route; the dense route gives 0.170), and the unloaded level of 2, 4, 6 passes
@@ -64,8 +68,13 @@ def _one_pass(work: Path, name: str, prof, level, cfg: Config, truth_cfg: Config
         replay(bag, out, cfg.replace(geometry={"smoother": smoother}), solver="sleepers", progress=False)
         g = np.genfromtxt(out / "geometry.csv", delimiter=",", names=True)
         c, y = g["chainage_m"], g["level_m"]
-        rows.append({"case": name, "passes": 1, "method": f"one pass, {smoother}", "wall_s": time.perf_counter() - t,
-                     **_scores(c, y, lambda x: synthetic.loaded_level(prof, truth_cfg, level, x))})
+        row = {"case": name, "passes": 1, "method": f"one pass, {smoother}", "wall_s": time.perf_counter() - t,
+               **_scores(c, y, lambda x: synthetic.loaded_level(prof, truth_cfg, level, x))}
+        if smoother == "run":
+            row["smoother_bound"] = tuple(level_bound.smoother_bound(
+                dataclasses.asdict(cfg.vehicle), start, x0=float(prof.chainage[0]), x1=float(prof.chainage[-1]),
+                edge_m=3.0) for start in ("at rest", "in motion"))
+        rows.append(row)
     return rows
 
 
@@ -116,13 +125,17 @@ def run(work: Path) -> list[dict]:
 def markdown(rows: list[dict]) -> str:
     lines = ["", "## Study 4.13: the rail's level against the number of passes and the sensor's place (issue 35)", "",
              __doc__.split("\n\n")[1].replace("\n", " "), "",
-             "| case | passes | method | D1 correlation | D1 error / truth's | bound | D1 std / truth's | "
+             "| case | passes | method | D1 correlation | D1 error / truth's | bound: beam model | "
+             "bound: smoother's model, at rest / in motion | D1 std / truth's | "
              "frame onto the truth's: shift, correlation, error | time |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        b = BOUND.get(r["passes"]) if r["method"] != "one pass, phase" else None
+        b = BOUND.get(r["passes"]) if r["method"] != "one pass, phase" and not r["case"].startswith("full bogie") \
+            else None
+        sb = r.get("smoother_bound")
+        sbt = f"{sb[0]:.3f} / {sb[1]:.3f}" if sb else ""
         lines.append(f"| {r['case']} | {r['passes']} | {r['method']} | {r['corr']:.3f} | {r['err']:.3f} | "
-                     f"{'' if b is None else f'{b:.3f}'} | {r['std_ratio']:.2f} | {r['shift']:+.2f} m, "
+                     f"{'' if b is None else f'{b:.3f}'} | {sbt} | {r['std_ratio']:.2f} | {r['shift']:+.2f} m, "
                      f"{r['corr_aligned']:.3f}, {r['err_aligned']:.3f} | {r['wall_s']:.0f} s |")
     lines += ["", "One pass is the loaded level against the truth's loaded level; the joint solve's the unloaded "
               "level against the rail's own. The bound of one pass is its loaded level's.", ""]

@@ -212,17 +212,16 @@ def write(out_dir, pd: PassData, cfg: Config, q: float | None = None) -> tuple[n
     (the geometry rows, the grades: inference/quality.Grade, notes). Where a run's solve fails the
     phases' geometry.csv stays as it was and the note says why (nothing already computed is lost).
 
-    The half bogie's level is the Kalman smoother's over the whole run (inference/level_smoother.py,
-    at the amplitude^2 q the phases read): on benchmarks/bench_run_level.py's cases 0.01-0.26 of the
-    truth off in D1 where this run's joint solve was 0.10-0.39, in milliseconds for seconds. The
-    full bogie's is the joint solve of the run alone (solve_run): the smoother's model has one
-    wheelset."""
+    The level is the Kalman smoother's over the whole run (inference/level_smoother.py, at the
+    amplitude^2 q the phases read), for either vehicle: on benchmarks/bench_run_level.py's cases
+    0.01-0.26 of the truth off in D1 where this run's joint solve (solve_run) was 0.10-0.39, in
+    milliseconds for seconds; the full bogie's (study 4.13) 0.07-0.15 where the joint solve's was
+    0.32-0.75."""
     import csv
     import os
     from pathlib import Path
 
     from ..inference import level_smoother, quality
-    from ..trackmap.banded import NotPositiveDefinite
 
     out_dir = Path(out_dir)
     rows, grades = [], []
@@ -232,21 +231,15 @@ def write(out_dir, pd: PassData, cfg: Config, q: float | None = None) -> tuple[n
             notes.append(f"run {i}: {run.runs[0].acc.size} samples, too few for the run's level")
             continue
         try:
-            if cfg.vehicle.model == "half_bogie":
-                r = run.runs[0]
-                rl = level_smoother.smooth_run(joint.pass_config(run), r.chainage, r.acc, r.valid, r.dt, run.noise_sd,
-                                               q if q is not None else cfg.track.irregularity_scale ** 2,
-                                               measured_load=pd.load)
-            else:
-                rl = solve_run(run)
-        except (NotPositiveDefinite, np.linalg.LinAlgError, ValueError) as exc:
+            r = run.runs[0]
+            rl = level_smoother.smooth_run(joint.pass_config(run), r.chainage, r.acc, r.valid, r.dt, run.noise_sd,
+                                           q if q is not None else cfg.track.irregularity_scale ** 2,
+                                           measured_load=pd.load)
+        except (np.linalg.LinAlgError, ValueError) as exc:
             notes.append(f"run {i}: the run's level not solved ({exc}); geometry.csv is the phases'")
             return None, [], notes
-        if cfg.vehicle.model == "half_bogie":
-            notes.append(f"run {i}: the run's level solved along the run (the Kalman smoother over the whole run)"
-                         + (f"; {rl.notes[-1]}" if rl.notes else ""))
-        else:
-            notes.append(f"run {i}: " + rl.notes[-1])
+        notes.append(f"run {i}: the run's level solved along the run (the Kalman smoother over the whole run)"
+                     + "".join(f"; {n}" for n in rl.notes))
         rows.append(np.column_stack([rl.chainage, rl.level, rl.sd]))
         grades += quality.grade(rl.chainage, rl.level, rl.covariance, cfg.geometry.segment_m)
     if not rows:
