@@ -39,7 +39,7 @@ lint: venv
 	$(BIN)/ruff check tsma_ros test benchmarks
 
 test: venv $(COLCON_STAMP) lint
-	$(BIN)/python -m pytest -q test
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup test
 
 evaluate: venv
 	$(BIN)/python -m tsma_ros.cli evaluate
