@@ -23,6 +23,10 @@ def cfg():
 PROCESS_FILES = {"test_node.py", "test_colcon.py", "test_joint.py", "test_trackmap.py"}
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "xdist_group(name): the tests of one name run on one xdist worker")
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         name = item.path.name

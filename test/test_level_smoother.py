@@ -170,3 +170,30 @@ def test_rows_not_wanted_are_forgotten_and_the_rows_wanted_later_follow_on():
     rows = np.concatenate(out + [sm.finish()])
     assert rows[0, 0] > 20.0 and rows[-1, 0] == pytest.approx(c[-1], abs=ls.DECIMATE * SPEED * dt + ls.GEOMETRY_STEP_M)
     assert np.allclose(np.diff(rows[:, 0]), ls.GEOMETRY_STEP_M)
+
+
+def test_a_standstill_pauses_the_level_and_the_rows_stay_finite():
+    """A minute at a standstill (the odometry's speed zero, the sensor's noise running on) inside a
+    run: neither the filter nor the data's low-pass steps while standing (at speed zero the
+    filter's covariance goes singular and the smoother's gains overflowed), so the level is the
+    run's without the stop."""
+    cfg = make_config()
+    c, acc, truth = _own_data(cfg, 11, 3000)
+    dt, stop, n_stop = cfg.integrator.dt, 1500, 60_000
+    rng = np.random.default_rng(1)
+    cs = np.concatenate([c[:stop], np.full(n_stop, c[stop - 1]), c[stop:]])
+    accs = np.concatenate([acc[:stop], rng.normal(0.0, 2e-3, n_stop), acc[stop:]])
+    vs = np.concatenate([np.full(stop, SPEED), np.zeros(n_stop), np.full(c.size - stop, SPEED)])
+    ok = np.ones(cs.size, bool)
+    rows = []
+    for j0 in range(0, cs.size, 2450):  # fed in phases, as the node feeds it
+        sm = sm if j0 else ls.LevelSmoother(cfg, 1e9, load_sd=0.0)
+        rows.append(sm.feed(0, cs[: j0 + 2450], vs[: j0 + 2450], accs[: j0 + 2450], ok[: j0 + 2450], dt, 2e-3, 0.25))
+    rows = np.concatenate(rows + [sm.finish()])
+    assert np.all(np.isfinite(rows)) and np.allclose(np.diff(rows[:, 0]), ls.GEOMETRY_STEP_M)
+    moving = ls.LevelSmoother(cfg, 1e9, load_sd=0.0)
+    ref = np.concatenate([moving.feed(0, c, np.full(c.size, SPEED), acc, np.ones(c.size, bool), dt, 2e-3, 0.25),
+                          moving.finish()])
+    np.testing.assert_array_equal(rows[:, 0], ref[:, 0])
+    # standing, nothing steps, so the stop leaves the run as it was (to round-off)
+    np.testing.assert_allclose(rows[:, 1:], ref[:, 1:], rtol=1e-6, atol=1e-9)

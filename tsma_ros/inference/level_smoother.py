@@ -80,6 +80,12 @@ W_NEGLIGIBLE = 1e-4  # a hypothesis of less posterior probability is left out of
 # speed (a slower train's delay is clamped to the line's end, and the run's notes say so).
 MIN_SPEED = 15.0  # m/s: the live delay line's slowest speed (offline: the run's own, down to 5 m/s)
 SLOWEST = 5.0  # m/s
+# Standing (odometry below this speed) the wheel does not move over the rail, and the data tell
+# nothing of it: the filter does not step, nor does the data's low-pass. Why not step it at speed zero: the level's states stop
+# and their noise with them, the covariance goes singular, and over a minute in a station the
+# smoother's gains overflowed. Below 0.5 m/s the D1 waves pass the vehicle under 0.2 Hz, where it
+# rides them statically, so the state it stops in is the one it stands in.
+STANDING = 0.5  # m/s
 
 
 def track_compliance(cfg: Config) -> tuple[np.ndarray, float]:
@@ -417,7 +423,8 @@ class LevelSmoother:
             bz, az = signal.bilinear(b, a, fs=1.0 / dt)
             self._sos = signal.tf2sos(bz, az)
             self._zi = np.zeros((self._sos.shape[0], 2))
-            v0 = max(float(np.mean(speed)), 1.0)
+            # the start state is that of the speed the run begins moving at
+            v0 = max(float(speed[np.argmax(speed >= STANDING)]), 1.0)
             if self.cfg.vehicle.model != "half_bogie":
                 self.delay = math.ceil(self.cfg.vehicle.wheelbase / (max(self.min_speed, SLOWEST) * DECIMATE * dt)) + 2
             prior = np.exp(-0.5 * ((np.asarray(self.loads) - self.load_mean) / max(self.load_sd, 1e-9)) ** 2)
@@ -428,13 +435,18 @@ class LevelSmoother:
                 self.r = m.r
                 for start, P0 in (("at rest", at_rest(m, DECIMATE * dt)), ("in motion", stationary(m, DECIMATE * dt))):
                     self._filters[(start, x)] = _Filter(P0, math.log(0.5 * prior[i]), m.r)
-            self._first = j0
+            self._moving = 0  # samples fed while moving
+        # standing, the data filter stops with the model's (STANDING): its state is the model's
+        moving = speed >= STANDING
         a = np.where(valid, acc, 0.0)
-        yf, self._zi = signal.sosfilt(self._sos, a, zi=self._zi)
+        yf = np.zeros(a.size)
+        if moving.any():
+            yf[moving], self._zi = signal.sosfilt(self._sos, a[moving], zi=self._zi)
         # a step's datum is used if no invalid sample lies within the filter's memory before it
         bad = np.convolve((~valid).astype(float), np.ones(int(round(0.05 / dt))), mode="full")[: a.size] > 0
         R = noise_sd**2 * 2.0 * FILTER_HZ * dt * 1.03  # the white noise's variance through the filter
-        idx = np.flatnonzero((np.arange(j0, j0 + a.size) - self._first) % DECIMATE == 0)
+        idx = np.flatnonzero(moving & ((self._moving + np.cumsum(moving) - 1) % DECIMATE == 0))
+        self._moving += int(np.count_nonzero(moving))
         self._fed = j0 + a.size - 1
         if idx.size:
             for i, x in enumerate(self.loads):
@@ -588,7 +600,8 @@ def smooth_run(cfg: Config, chainage: np.ndarray, acc: np.ndarray, valid: np.nda
     posterior; the speed is the chainage's rate. ``measured_load`` (ln of mass / vehicle.mc, its
     sd; `/vehicle/load`) is the load's prior, else sleepers.vehicle_uncertainty (or ``load_sd``)."""
     speed = np.gradient(np.asarray(chainage, float), dt)
-    slowest = max(float(np.min(speed[valid])) if np.any(valid) else MIN_SPEED, SLOWEST)
+    moving = valid & (speed >= STANDING)
+    slowest = max(float(np.min(speed[moving])) if np.any(moving) else MIN_SPEED, SLOWEST)
     if measured_load is not None:
         sm = LevelSmoother(cfg, math.inf, load_mean=math.exp(measured_load[0]) - 1.0, load_sd=measured_load[1],
                            min_speed=slowest)
