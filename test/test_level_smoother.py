@@ -186,8 +186,8 @@ def test_a_standstill_pauses_the_level_and_the_rows_stay_finite():
     vs = np.concatenate([np.full(stop, SPEED), np.zeros(n_stop), np.full(c.size - stop, SPEED)])
     ok = np.ones(cs.size, bool)
     rows = []
+    sm = ls.LevelSmoother(cfg, 1e9, load_sd=0.0)
     for j0 in range(0, cs.size, 2450):  # fed in phases, as the node feeds it
-        sm = sm if j0 else ls.LevelSmoother(cfg, 1e9, load_sd=0.0)
         rows.append(sm.feed(0, cs[: j0 + 2450], vs[: j0 + 2450], accs[: j0 + 2450], ok[: j0 + 2450], dt, 2e-3, 0.25))
     rows = np.concatenate(rows + [sm.finish()])
     assert np.all(np.isfinite(rows)) and np.allclose(np.diff(rows[:, 0]), ls.GEOMETRY_STEP_M)
