@@ -83,8 +83,9 @@ SLOWEST = 5.0  # m/s
 # Standing (odometry below this speed) the wheel does not move over the rail, and the data tell
 # nothing of it: the filter does not step, nor does the data's low-pass. Why not step it at speed
 # zero: the level's states stop and their noise with them, the covariance goes singular, and over
-# a minute in a station the smoother's gains overflowed. Below 0.5 m/s the D1 waves pass the vehicle under 0.2 Hz, where it
-# rides them statically, so the state it stops in is the one it stands in.
+# a minute in a station the smoother's gains overflowed. Below 0.5 m/s the D1 waves pass the
+# vehicle under 0.2 Hz, where it rides them statically, so the state it stops in is the one it
+# stands in.
 STANDING = 0.5  # m/s
 
 
