@@ -17,10 +17,10 @@ def cfg():
 
 
 # `make test` runs two workers (pytest-xdist, --dist loadgroup), a test file to a worker so that its
-# module fixtures are built once. The files whose tests start processes that talk over DDS or to a
-# dask scheduler share one group: they run one at a time (each test its own ROS_DOMAIN_ID, each
-# cluster its own ports), beside the numerical tests on the other worker.
-PROCESS_FILES = {"test_node.py", "test_colcon.py", "test_joint.py", "test_trackmap.py"}
+# module fixtures are built once. The files whose tests start processes that talk over DDS share one
+# group, and those that start dask clusters another: each group runs one test at a time (each test
+# its own ROS_DOMAIN_ID, each cluster its own ports), beside the other tests on the other worker.
+GROUPS = {"test_node.py": "ros", "test_colcon.py": "ros", "test_joint.py": "dask", "test_trackmap.py": "dask"}
 
 
 def pytest_configure(config):
@@ -29,5 +29,20 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        name = item.path.name
-        item.add_marker(pytest.mark.xdist_group("processes" if name in PROCESS_FILES else name))
+        item.add_marker(pytest.mark.xdist_group(GROUPS.get(item.path.name, item.path.name)))
+
+
+@pytest.fixture(autouse=True)
+def _one_compiled_thread_beside_the_other_worker(request):
+    """Under two workers a numerical test's kernels run on one thread: two workers of two threads
+    each on two cores ran the heaviest tests at half their speed. The process tests keep every
+    thread (their nodes and clusters are separate processes, whose threads are their own)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ or request.node.path.name in GROUPS:
+        yield
+        return
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(before)
