@@ -136,8 +136,9 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
 
     geometry = None
     if (out / "geometry.csv").exists():
-        g = np.genfromtxt(out / "geometry.csv", delimiter=",", skip_header=1)
-        geometry = g.reshape(-1, 3) if g.size else None
+        rows = (out / "geometry.csv").read_text().splitlines()[1:]  # the header alone: no level (rail smooth)
+        if rows:
+            geometry = np.loadtxt(rows, delimiter=",", ndmin=2).reshape(-1, 3)
     pipe.summary.geometry_notes = list(pipe.stepper.level_notes)
     lv = pipe.stepper.level
     pipe.summary.level_q = float(lv.q if lv.q is not None else lv.prior_q)
