@@ -220,7 +220,7 @@ class PhaseStepper:
     def finish_level(self) -> np.ndarray:
         """The level's run ends: its rows not yet final, smoothed over all its data."""
         sm, self.level_smoother = self.level_smoother, None
-        if sm is None:
+        if sm is None or not self.level.uneven:  # rail found smooth: no level is wanted, nor said of it
             return np.zeros((0, 3))
         try:
             rows = sm.finish()
@@ -229,7 +229,7 @@ class PhaseStepper:
                                     "its last rows are not given")
             return np.zeros((0, 3))
         self.level_notes += sm.notes
-        return rows if self.level.uneven else np.zeros((0, 3))
+        return rows
 
     def _mapped(self, sp: PhaseSpec, meas: Measurements, j_state: int) -> bool:
         return (self.map is not None and self.solver == "sleepers" and self.forced_shift is None
