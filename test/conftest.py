@@ -30,6 +30,10 @@ def pytest_configure(config):
 def pytest_collection_modifyitems(config, items):
     for item in items:
         item.add_marker(pytest.mark.xdist_group(GROUPS.get(item.path.name, item.path.name)))
+    # the two groups are the longest (dask 4-5 min, DDS 3 min of the suite's 11): given first, one to
+    # each worker, the rest fill in beside them; given last, one worker ran on alone
+    first = {"dask": 0, "ros": 1}
+    items.sort(key=lambda item: first.get(GROUPS.get(item.path.name, ""), 2))
 
 
 @pytest.fixture(autouse=True)
