@@ -108,13 +108,6 @@ def track_compliance(cfg: Config) -> tuple[np.ndarray, float]:
     return np.array([[one / P, c12], [c12, one / P]]), both
 
 
-def track_spring(cfg: Config) -> tuple[float, float]:
-    """The rail's static stiffness at a lone wheelset (N/m) on uniform support at ce.D_mean, and
-    the loaded level's mean offset (m)."""
-    Ct, w0 = track_compliance(cfg)
-    return 1.0 / float(Ct[0, 0]), w0
-
-
 @dataclass(frozen=True)
 class ReducedModel:
     """The model at a speed. The state: the vehicle's displacements and velocities (vehicle.model's
