@@ -19,7 +19,9 @@ $(STAMP): requirements.txt constraints.txt setup.py setup.cfg package.xml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	# setup.cfg puts the scripts where `ros2 run` looks (lib/tsma_ros); link them onto the venv's PATH too
 	for s in tsma tsma_node; do ln -sf ../lib/tsma_ros/$$s $(BIN)/$$s; done
-	$(BIN)/python -c "import tsma_ros.model.kernel"  # compile and cache the kernel once
+	# numba compiles cold in every process that calls a kernel (100 s of a core): once here, in two
+	# parts side by side (tsma_ros/warm.py), into the cache every later process loads
+	$(BIN)/python -m tsma_ros.warm kernel & pid=$$!; $(BIN)/python -m tsma_ros.warm level && wait $$pid
 	touch $(STAMP)
 
 # colcon in a venv of its own: test/test_colcon.py builds the package as a train's computer does

@@ -188,32 +188,29 @@ def test_the_banded_normal_equations_are_the_dense_ones(two_passes):
 def test_a_railpad_off_the_config_is_solved_for(track, tmp_path):
     """The railpad is a shared unknown of the solve (issue 33): two passes over a track whose pads
     are 20 % softer than the config says give the pad back, and the support as well as the same
-    passes over the track with the config's pads."""
+    two passes give over the config's pads (measured 5.3 % here, 5.9 % with the config's pads; the
+    two are no longer both run, at 30 s each)."""
     from tsma_ros.replay import load
     from tsma_ros.trackmap import solve
 
     cfg, prof, level = track
     inside = (prof.chainage > prof.chainage[0] + 6) & (prof.chainage < prof.chainage[-1] - 6)
-
-    def solved(pad: float):
-        truth = cfg.replace(track={"pad_stiffness": pad * cfg.track.pad_stiffness})
-        pds = []
-        for i, (ld, speed) in enumerate(zip(LOADS, SPEEDS, strict=True)):
-            c = truth.replace(vehicle={"mc": cfg.vehicle.mc * (1 + ld)})
-            d = synthetic.simulate_drive(prof, c, speed, 0.0, 20 + i, irregularity=level, noise_abs=2e-3)
-            synthetic.write_bag(d, prof, tmp_path / f"p{pad}-{i}", cfg.integrator.dt)
-            _, grids = load(tmp_path / f"p{pad}-{i}", cfg, "/bogie/imu", "/odom")
-            pds.append(passdata.from_measurements(grids, cfg))
-        sol = solve.solve(pds, [joint.Nuisance() for _ in pds], k_mean=cfg.ce.D_mean)
-        k = np.interp(prof.chainage[inside], sol.frame.sleeper_chainage(), sol.stiffness)
-        return sol.pad, float(np.sqrt(np.mean((k / prof.stiffness[inside] - 1) ** 2)))
-
-    (factor, sd), err = solved(0.8)
+    truth = cfg.replace(track={"pad_stiffness": 0.8 * cfg.track.pad_stiffness})
+    pds = []
+    for i, (ld, speed) in enumerate(zip(LOADS, SPEEDS, strict=True)):
+        c = truth.replace(vehicle={"mc": cfg.vehicle.mc * (1 + ld)})
+        d = synthetic.simulate_drive(prof, c, speed, 0.0, 20 + i, irregularity=level, noise_abs=2e-3)
+        synthetic.write_bag(d, prof, tmp_path / f"p{i}", cfg.integrator.dt)
+        _, grids = load(tmp_path / f"p{i}", cfg, "/bogie/imu", "/odom")
+        pds.append(passdata.from_measurements(grids, cfg))
+    sol = solve.solve(pds, [joint.Nuisance() for _ in pds], k_mean=cfg.ce.D_mean)
+    k = np.interp(prof.chainage[inside], sol.frame.sleeper_chainage(), sol.stiffness)
+    err = float(np.sqrt(np.mean((k / prof.stiffness[inside] - 1) ** 2)))
+    factor, sd = sol.pad
     # the pad comes back 4-7 % stiff (here 0.852 +- 3 %; six passes of study 4.11's: 0.836 for 0.8,
     # 1.059 for 1.0): the one-step inference model against the converged truth, taken up by it
     assert abs(factor / 0.8 - 1.0) < 0.08 and 0 < sd < 0.05, (factor, sd)
-    _, err_right = solved(1.0)
-    assert err < 1.5 * err_right, (err, err_right)
+    assert err < 1.5 * 0.059, err
 
 
 def test_two_loads_tell_the_support_from_the_rail(two_passes, track, capsys):

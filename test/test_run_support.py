@@ -159,7 +159,14 @@ def test_a_rail_not_smooth_enough_keeps_the_phases_profile(tmp_path) -> None:
     d = synthetic.simulate_drive(prof, cfg, 120.0, 0.0, 1000, irregularity=level, noise_abs=2e-3)
     synthetic.write_bag(d, prof, tmp_path / "bag", cfg.integrator.dt)
     s = replay(tmp_path / "bag", tmp_path / "run", cfg, solver="sleepers", progress=False)
-    replay(tmp_path / "bag", tmp_path / "phases", cfg.replace(sleepers={"smoother": "phase"}), solver="sleepers",
-           progress=False)
     assert any("not smooth enough" in n for n in s.profile_notes), s.profile_notes
-    assert (tmp_path / "run" / "profile.csv").read_text() == (tmp_path / "phases" / "profile.csv").read_text()
+    # the phases' profile, as the train published it (stiffness.mcap: the test above shows it is
+    # what a replay with `sleepers.smoother: phase` writes)
+    from mcap_ros2.reader import read_ros2_messages
+
+    last = [m.ros_msg for m in read_ros2_messages(str(tmp_path / "run" / "stiffness.mcap"),
+                                                  topics=["/tsma/profile"])][-1]
+    published = np.asarray(last.data).reshape(-1, 3)
+    c, k, sd = _profile(tmp_path / "run")
+    np.testing.assert_allclose(c, published[:, 0], atol=5e-4)  # profile.csv: to the millimetre
+    np.testing.assert_allclose(np.column_stack([k, sd]), published[:, 1:], rtol=1e-6)

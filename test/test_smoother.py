@@ -88,7 +88,7 @@ def test_a_lag_publishes_every_sleeper_once_and_late_by_at_most_lag_plus_one_pha
     make_bag(tmp_path / "bag", prof, noise=0.03)
     got = {}
     for lag in (0, 1):
-        cfg = make_config({"phases": {"lag": lag}})
+        cfg = make_config({"phases": {"lag": lag}, "sleepers": {"smoother": "phase"}})  # profile.csv: as published
         out = tmp_path / f"lag{lag}"
         s = replay(tmp_path / "bag", out, cfg, solver="sleepers", progress=False)
         c = np.array([float(r["chainage_m"]) for r in _rows(out / "profile.csv")])

@@ -179,7 +179,9 @@ def test_grid_trials_keep_the_level_at_160_kmh(tmp_path):
     errs = {}
     for trial in (0.0, cfg.phases.grid_trial_m):
         out = tmp_path / f"out-{trial}"
-        replay(bag, out, cfg.replace(phases={"grid_trial_m": trial}), solver="sleepers", progress=False)
+        # the phases' profile, which the trials are for (not the run's solve of it)
+        replay(bag, out, cfg.replace(phases={"grid_trial_m": trial}, sleepers={"smoother": "phase"}),
+               solver="sleepers", progress=False)
         d = np.genfromtxt(out / "profile.csv", delimiter=",", names=True)
         kt = np.interp(d["chainage_m"], prof.chainage, prof.stiffness)
         errs[trial] = float(np.sqrt(np.mean((d["stiffness_n_per_m"] / kt - 1) ** 2)))
