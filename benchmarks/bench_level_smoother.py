@@ -28,6 +28,8 @@ from tsma_ros.config import make_config
 from tsma_ros.model import irregularity as irr
 
 # name: rail seed, amplitude, km/h, length (m), metres the recording starts after the drive
+# (and, optionally, the carriage's true load over vehicle.mc's, and whether the bag carries it as
+# /vehicle/load, measured to 1 %)
 CASES = {
     "x0.5 rail 1": (1, 0.5, 120.0, 75.0, 0.0),
     "x0.5 rail 2": (2, 0.5, 120.0, 75.0, 0.0),
@@ -37,6 +39,8 @@ CASES = {
     "x0.5 rail 1, 160 km/h": (1, 0.5, 160.0, 75.0, 0.0),
     "x0.5 rail 1, recorded from 20 m in": (1, 0.5, 120.0, 95.0, 20.0),
     "x0.5 rail 2, recorded from 20 m in": (2, 0.5, 120.0, 95.0, 20.0),
+    "x0.5 rail 1, load +15 % not measured": (1, 0.5, 120.0, 75.0, 0.0, 0.15, False),
+    "x0.5 rail 1, load +15 % measured": (1, 0.5, 120.0, 75.0, 0.0, 0.15, True),
 }
 LONG = {
     "x0.5 rail 1, 260 m": (1, 0.5, 120.0, 260.0, 0.0),
@@ -64,6 +68,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="/tmp/tsma-bench-level-smoother")
     ap.add_argument("--long", action="store_true")
+    ap.add_argument("--only", default="", help="the cases whose name holds this")
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -71,15 +76,20 @@ def main() -> None:
     print(f"| case | live rows (lag {cfg.geometry.lag_m:g} m): D1 corr / error | the whole run's smoother | start "
           "| smoother ms a phase | the phase's fit ms |")
     print("|---|---|---|---|---|---|")
-    for name, (seed, amp, speed, length, in_motion) in {**CASES, **(LONG if args.long else {})}.items():
+    for name, case in {**CASES, **(LONG if args.long else {})}.items():
+        if args.only not in name:
+            continue
+        seed, amp, speed, length, in_motion, load, measured = (*case, 0.0, False)[:7]
         prof = profiles.field_like(cfg.track, length_m=length, seed=7)
         level = irr.generate("low", float(prof.chainage[0]) - 4.0, float(prof.chainage[-1]) + 4.0, seed=seed,
                              scale=amp)
-        d = synthetic.simulate_drive(prof, cfg, speed, 0.0, 1001, irregularity=level, noise_abs=2e-3)
+        truth_cfg = cfg.replace(vehicle={"mc": cfg.vehicle.mc * (1.0 + load)})
+        d = synthetic.simulate_drive(prof, truth_cfg, speed, 0.0, 1001, irregularity=level, noise_abs=2e-3)
         if in_motion:
             d = synthetic.recorded_from(d, in_motion)
-        bag = work / name.replace(" ", "_").replace(",", "")
-        synthetic.write_bag(d, prof, bag, cfg.integrator.dt)
+        bag = work / name.replace(" ", "_").replace(",", "").replace("%", "pc")
+        mass = truth_cfg.vehicle.mc
+        synthetic.write_bag(d, prof, bag, cfg.integrator.dt, measured_load=(mass, 0.01 * mass) if measured else None)
         scores, starts = [], []
         for lag in (cfg.geometry.lag_m, 1e6):
             out = work / f"{bag.name}-out-{lag:g}"
@@ -87,7 +97,7 @@ def main() -> None:
             s = replay(bag, out, cfg.replace(geometry={"smoother": "lag", "lag_m": lag}), solver="sleepers",
                        progress=False)
             geo = np.genfromtxt(out / "geometry.csv", delimiter=",", skip_header=1).reshape(-1, 3)
-            scores.append(_score(geo, prof, level, cfg))
+            scores.append(_score(geo, prof, level, truth_cfg))
             starts.append("; ".join(n for n in s.geometry_notes if "begun" in n) or "-")
             fit_ms = 1e3 * s.wall_s / max(s.phases, 1)
         # the smoother's own cost, phase by phase over the same data

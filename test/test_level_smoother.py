@@ -11,6 +11,7 @@ import pytest
 
 from tsma_ros.config import make_config
 from tsma_ros.inference import level_smoother as ls
+from tsma_ros.model import irregularity as irr
 from tsma_ros.model import simulation
 
 SPEED = 120.0 / 3.6
@@ -197,3 +198,23 @@ def test_a_standstill_pauses_the_level_and_the_rows_stay_finite():
     np.testing.assert_array_equal(rows[:, 0], ref[:, 0])
     # standing, nothing steps, so the stop leaves the run as it was (to round-off)
     np.testing.assert_allclose(rows[:, 1:], ref[:, 1:], rtol=1e-6, atol=1e-9)
+
+
+def test_a_measured_load_is_the_banks_prior_live_and_offline():
+    """A carriage 15 % heavier than the config's (a 5-sigma load for the vehicle's 3 %): with the
+    load the train measured (/vehicle/load) as the bank's prior the level comes closer to the
+    truth, and the run says the load it was given (live: test_rail_level.py)."""
+    cfg = make_config()
+    heavy = cfg.replace(vehicle={"mc": 1.15 * cfg.vehicle.mc})
+    c, acc, truth = _own_data(heavy, 3, 4000)
+    ok, dt = np.ones(c.size, bool), cfg.integrator.dt
+    measured = (math.log(1.15), 0.01)
+    errs = {}
+    for name, load in (("vehicle's", None), ("measured", measured)):
+        run = ls.smooth_run(cfg, c, acc, ok, dt, 2e-3, 0.25, measured_load=load)
+        tr = np.interp(run.chainage, c, truth)
+        e, t = (irr.band_passed(irr.Irregularity(run.chainage, y)) for y in (run.level - tr, tr))
+        errs[name] = float(np.std(e) / np.std(t))  # in EN 13848's D1 band: 0.17 and 0.016 measured
+        if load is not None:
+            assert any("the carriage's load +15 +- 1 %" in n for n in run.notes), run.notes
+    assert errs["measured"] < 0.3 * errs["vehicle's"], errs

@@ -248,3 +248,23 @@ def test_the_thin_svd_from_the_gram_matrix_is_the_svd():
     np.testing.assert_allclose(d[:k], sv[:k] ** 2, rtol=1e-6)
     np.testing.assert_allclose(P.T @ P, np.eye(d.size), atol=1e-5)
     np.testing.assert_allclose(P[:, :k] @ P[:, :k].T, Pn[:, :k] @ Pn[:, :k].T, atol=1e-6)
+
+
+def test_the_live_level_takes_the_load_the_train_measured(tmp_path):
+    """/vehicle/load in the bag: the stepper's level smoother (what /tsma/geometry carries) takes
+    it as its load's prior, as the whole run's does; without it, the vehicle's own 3 %."""
+    cfg = make_config(None)
+    prof = profiles.field_like(cfg.track, length_m=40.0, seed=7)
+    level = spectra.generate("low", float(prof.chainage[0]) - 2, float(prof.chainage[-1]) + 2, seed=1, scale=0.5)
+    heavy = cfg.replace(vehicle={"mc": 1.15 * cfg.vehicle.mc})
+    drive = synthetic.simulate_drive(prof, heavy, 120.0, 0.0, 5, fidelity="inference", irregularity=level,
+                                     noise_abs=2e-3)
+    notes = {}
+    for name, load in (("measured", (1.15 * cfg.vehicle.mc, 0.01 * 1.15 * cfg.vehicle.mc)), ("none", None)):
+        bag = tmp_path / f"bag-{name}"
+        synthetic.write_bag(drive, prof, bag, cfg.integrator.dt, measured_load=load)
+        s = replay(bag, tmp_path / f"out-{name}", cfg.replace(geometry={"smoother": "lag"}), solver="ce",
+                   progress=False)
+        notes[name] = [n for n in s.geometry_notes if "the carriage's load" in n]
+    assert notes["measured"] and all("the carriage's load +15 +- 1 %" in n for n in notes["measured"]), notes
+    assert notes["none"] and all("+- 3 %" in n for n in notes["none"]), notes

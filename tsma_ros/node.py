@@ -26,7 +26,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from .config import ConfigError, calibration_sections, make_config
 from .inference.phases import PhaseResult
 from .io import messages
-from .io.measurements import LOAD_TOPIC, load_value
+from .io.measurements import LOAD_TOPIC, load_value, relative_load
 from .io.outputs import OutputDir
 from .live import LiveInference, LiveInput
 from .params import NodeParam, node_params
@@ -126,8 +126,8 @@ class TsmaNode(Node):
                                 durability=DurabilityPolicy.VOLATILE)
         self.create_subscription(Imu, g("imu_topic").value, self._on_imu, sensor_qos)
         self.create_subscription(Odometry, g("odom_topic").value, self._on_odom, sensor_qos)
-        # the carriage's measured load (its load weighing), for the map's solve of the pass: a
-        # volatile reader takes both a latched and a volatile writer
+        # the carriage's measured load (its load weighing), for the map's solve of the pass and the
+        # level's smoother: a volatile reader takes both a latched and a volatile writer
         self.create_subscription(Float64MultiArray, LOAD_TOPIC, self._on_load,
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                                             durability=DurabilityPolicy.VOLATILE))
@@ -213,6 +213,8 @@ class TsmaNode(Node):
         if load is not None:
             if self.live.spool is not None:
                 self.live.spool.measured_load(*load)
+            # the level's smoother takes it as the load's prior from its next run on
+            self.live.pipeline.measured_load(relative_load([load], self.live.pipeline.cfg.vehicle.mc))
         elif not self._bad_load_said:  # one line, not one a message
             self._bad_load_said = True
             self.get_logger().warning(f"{LOAD_TOPIC}: a message not [mass_kg > 0, stddev_kg > 0]: the load is not "

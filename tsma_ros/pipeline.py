@@ -118,6 +118,7 @@ class Pipeline:
             self.summary.alerts = 0
         # does the vehicle still match its parameters (the node's /diagnostics, replay's summary)
         self.drift = calibration.DriftMonitor()
+        self._measured_load: tuple[float, float] | None = None  # /vehicle/load: measured_load()
         self.reset_stepper()
         # before any data: the first phase must not pay for loading the compiled kernel
         simulation.warm_up(cfg)
@@ -141,9 +142,17 @@ class Pipeline:
         self._run_next = 0
         self.summary.runs += 1
 
+    def measured_load(self, load: tuple[float, float] | None) -> None:
+        """The carriage's load the train measured (`/vehicle/load`, as
+        io.measurements.relative_load gives it), for every level run begun from now on: this
+        stepper's and those after a reset."""
+        self._measured_load = load
+        self.stepper.measured_load = load
+
     def reset_stepper(self) -> None:
         self.stepper = PhaseStepper(self.cfg, self.seed, self.solver)
         self.stepper.collect_vehicle = self.collect_vehicle
+        self.stepper.measured_load = self._measured_load
         if self.map_prior is not None:  # a new run finds its frame in the map again
             self.stepper.map = RunPrior(self.map_prior, self.cfg, self.map_inflation)
 

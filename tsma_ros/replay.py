@@ -89,6 +89,8 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         for k, v in meas.rejected.items():
             if v:
                 pipe.summary.rejected[k] = pipe.summary.rejected.get(k, 0) + v
+    measured_load = measurements.load_from_bag(data, cfg.vehicle.mc)  # the train's load weighing, if it has one
+    pipe.measured_load(measured_load)
     pipe.summary.warnings = list(data.warnings)
     pipe.summary.start_ns = int(runs[0].t0_ns)
     pipe.summary.mean_speed = float(np.mean(np.concatenate([m.speed for m in runs])))
@@ -149,8 +151,7 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         g = np.concatenate(own)
         _, newest = np.unique(g[::-1, 0], return_index=True)  # the last phase's where two gave one
         stored = g[::-1][newest]
-    pipe.summary.pass_data = passdata.from_measurements(runs, cfg, stored,
-                                                        measurements.load_from_bag(data, cfg.vehicle.mc))
+    pipe.summary.pass_data = passdata.from_measurements(runs, cfg, stored, measured_load)
     # the phases' profile, as the train publishes it: what the map stores of the pass, as `tsma batch`
     # and `map ingest` do (the map solves the support over all its passes itself)
     phases_profile = od.profile.arrays()

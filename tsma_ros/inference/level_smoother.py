@@ -587,6 +587,15 @@ class SmoothedRun:
         return out
 
 
+def load_prior(measured_load: tuple[float, float] | None, load_sd: float | None = None) -> dict[str, float | None]:
+    """The bank's load prior (LevelSmoother's ``load_mean``, ``load_sd``): the load the train
+    measured (`/vehicle/load`, as io.measurements.relative_load gives it: ln of mass / vehicle.mc,
+    its sd), else the vehicle's own (``load_sd``, None: sleepers.vehicle_uncertainty)."""
+    if measured_load is None:
+        return {"load_mean": 0.0, "load_sd": load_sd}
+    return {"load_mean": math.exp(measured_load[0]) - 1.0, "load_sd": float(measured_load[1])}
+
+
 def smooth_run(cfg: Config, chainage: np.ndarray, acc: np.ndarray, valid: np.ndarray, dt: float, noise_sd: float,
                q: float, measured_load: tuple[float, float] | None = None,
                load_sd: float | None = None) -> SmoothedRun:
@@ -596,11 +605,7 @@ def smooth_run(cfg: Config, chainage: np.ndarray, acc: np.ndarray, valid: np.nda
     speed = np.gradient(np.asarray(chainage, float), dt)
     moving = valid & (speed >= STANDING)
     slowest = max(float(np.min(speed[moving])) if np.any(moving) else MIN_SPEED, SLOWEST)
-    if measured_load is not None:
-        sm = LevelSmoother(cfg, math.inf, load_mean=math.exp(measured_load[0]) - 1.0, load_sd=measured_load[1],
-                           min_speed=slowest)
-    else:
-        sm = LevelSmoother(cfg, math.inf, load_sd=load_sd, min_speed=slowest)
+    sm = LevelSmoother(cfg, math.inf, min_speed=slowest, **load_prior(measured_load, load_sd))
     sm.feed(0, chainage, speed, acc, valid, dt, noise_sd, q)
     c_steps = np.asarray(sm._c)
     rows = sm.finish()

@@ -27,7 +27,7 @@ from . import map_check, metrics
 from .budget import PhaseBudget
 from .grid import SleeperGrid
 from .grid_trials import GridTrials
-from .level_smoother import LevelSmoother
+from .level_smoother import LevelSmoother, load_prior
 from .map_prior import RunPrior
 from .phase import PhaseError, PhaseResult, PhaseSpec, check, first_sleeper, local, spec
 from .problem import PhaseProblem
@@ -93,6 +93,9 @@ class PhaseStepper:
         self.level_smoother: LevelSmoother | None = None
         self._sigma2: float | None = None  # the last fitted phase's noise variance
         self.level_notes: list[str] = []  # what the level's smoother said (replay's summary)
+        # the carriage's load the train measured (/vehicle/load; ln of mass / vehicle.mc, its sd):
+        # the prior of each level run begun after it came, else the vehicle's own 3 %
+        self.measured_load: tuple[float, float] | None = None
         self.map: RunPrior | None = None  # the track map's prior (sleepers solver), in this run's frame
         self._lin: tuple[Config, Config] | None = None  # (the config, its linearisation model)
 
@@ -205,7 +208,7 @@ class PhaseStepper:
             sm = None
         if self._sigma2 is not None:
             if sm is None:
-                sm = self.level_smoother = LevelSmoother(cfg, cfg.geometry.lag_m)
+                sm = self.level_smoother = LevelSmoother(cfg, cfg.geometry.lag_m, **load_prior(self.measured_load))
             n = sp.j_obj1 - meas.j_base
             q = self.level.q if self.level.q is not None else self.level.prior_q
             rows.append(sm.feed(meas.j_base, meas.chainage[:n], meas.speed[:n], meas.acc[:n], meas.valid[:n],
