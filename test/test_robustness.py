@@ -72,3 +72,13 @@ def test_unwritable_output_reports_an_error_and_still_publishes(tmp_path, monkey
     r, msgs = got[0]
     assert r.status == "inferred" and msgs is not None  # published although nothing could be written
     assert msgs[0]["layout"]["dim"][0]["size"] == 15
+
+
+def test_the_compile_step_names_its_parts_on_a_wrong_one(capsys):
+    """`python -m tsma_ros.warm` (make venv's compile step): a part it does not know is one line
+    and exit status 2, before any compiling."""
+    from tsma_ros import warm
+
+    assert warm.main(["kernels"]) == 2 and warm.main([]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("kernel|level" in e for e in err)
