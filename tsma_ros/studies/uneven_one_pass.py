@@ -16,7 +16,14 @@ Targets at x0.5: the support's +-1 sigma 50-90 %, +-2 sigma >= 85 %, no soft spo
 feature; the level's D1 correlation >= 0.9, error <= 0.35 of the truth's, standard deviation within
 10 % of the truth's, largest isolated defect within 1 m of the truth's; ce's +-1 sigma >= 50 %.
 
-Run: ``tsma evaluate --study 4.10`` (about 4 minutes on two cores).
+The line's own level: one pass over uneven rail does not tell it, so the published support is the
+prior's level (ce.D_mean, 60 MN/m) refined. Its sigma is then right only over lines whose levels
+spread as the prior says (ce.D_std over ce.D_mean, 33 %), not on one line: the x0.5 rail-1 drive is
+repeated on the same profile at 40, 50, 72 and 90 MN/m (ln offsets of -0.41 to +0.41 from the
+prior's mean: an RMS of 0.29 with 60), and the +-1 sigma coverage pooled over the five lines is the
+test of the sigma.
+
+Run: ``tsma evaluate --study 4.10`` (about 7 minutes on two cores).
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ SUPPORT_BOUND = {0.25: (0.29, 0.23), 0.5: (0.45, 0.30), 1.0: (0.64, 0.37)}
 LEVEL_BOUND = 0.107  # studies/level_bound.py: one pass's loaded level, D1 error over the truth's
 SCALES = (0.25, 0.5, 1.0)
 SOFT_SPOT = 0.7  # a soft spot: the support below 0.7 of its surroundings (trackmap/fusion.py)
+LINE_MEANS = (40.0e6, 50.0e6, 72.0e6, 90.0e6)  # the lines' levels beside the prior's 60 MN/m
 
 
 def _level_grades(c: np.ndarray, level: np.ndarray, segment_m: float) -> quality.Grade | None:
@@ -69,7 +77,8 @@ def _row(prof: profiles.Profile, level: irr.Irregularity, bag: Path, cfg: Config
     if mine is not None and true is not None:
         graded = {"std_ratio": mine.std / true.std, "peak_off_m": mine.peak_at_m - true.peak_at_m,
                   "peak_ratio": mine.peak / true.peak}
-    return {"solver": solver, "scale": scale, "seed": rail_seed, **scores, "false_spots": false,
+    return {"solver": solver, "scale": scale, "seed": rail_seed, "line": float(np.mean(prof.stiffness)),
+            **scores, "false_spots": false,
             **_level_scores(gc, gl, truth, inner), **graded, "rtf": summary.rtf}
 
 
@@ -87,6 +96,14 @@ def run(work: Path, quick: bool = False) -> list[dict]:
             synthetic.write_bag(drive, prof, bag, cfg.integrator.dt)
             for solver in ("sleepers", "ce") if scale == 0.5 else ("sleepers",):
                 rows.append(_row(prof, level, bag, cfg, solver, scale, rail_seed))
+    for mean in (() if quick else LINE_MEANS):
+        line = profiles.field_like(cfg.track, length_m=75.0, seed=7, mean=mean)
+        level = irr.generate("low", float(line.chainage[0]) - 2.0, float(line.chainage[-1]) + 2.0, seed=1, scale=0.5)
+        drive = synthetic.simulate_drive(line, cfg, 120.0, 0.0, 1001, irregularity=level, noise_abs=2e-3)
+        bag = work / f"line-{mean / 1e6:g}"
+        synthetic.write_bag(drive, line, bag, cfg.integrator.dt)
+        for solver in ("sleepers", "ce"):
+            rows.append({**_row(line, level, bag, cfg, solver, 0.5, 1), "line_level": True})
     return rows
 
 
@@ -99,7 +116,7 @@ def markdown(rows: list[dict]) -> str:
              "median σ | false soft spots | D1 truth's std (mm) | level D1 corr | D1 error / truth's (bound) | "
              "D1 std / truth's | largest defect: off (m), its size / truth's | RTF |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
+    for r in (r for r in rows if not r.get("line_level")):
         b1, b3 = SUPPORT_BOUND.get(r["scale"], (float("nan"), float("nan")))
         spots = ", ".join(f"{x:.2f} m" for x in r["false_spots"]) or "none"
         peak = f"{r['peak_off_m']:+.2f}, {r['peak_ratio']:.2f}" if "peak_off_m" in r else "–"
@@ -108,4 +125,23 @@ def markdown(rows: list[dict]) -> str:
                      f"{100 * r['rel3']:.0f} % ({100 * b3:.0f} %) | {100 * r['cov1']:.0f} % | "
                      f"{100 * r['cov2']:.0f} % | {100 * r['sd']:.0f} % | {spots} | {r['d1_mm']:.2f} | "
                      f"{r['corr']:.3f} | {r['err']:.3f} ({LEVEL_BOUND:.3f}) | {ratio} | {peak} | {r['rtf']:.2f} |")
+    lines += _line_levels(rows)
     return "\n".join(lines) + "\n"
+
+
+def _line_levels(rows: list[dict]) -> list[str]:
+    """The x0.5 rail-1 drive on lines at other levels: each line's coverage, and pooled."""
+    lines_rows = [r for r in rows if r.get("line_level") or (r["scale"] == 0.5 and r["seed"] == 1)]
+    if not any(r.get("line_level") for r in lines_rows):
+        return []
+    out = ["", " ".join(__doc__.split("\n\n")[3].split()), "",
+           "| solver | the line's mean support (MN/m) | support per sleeper | ±1σ | ±2σ | median σ |",
+           "|---|---|---|---|---|---|"]
+    for r in sorted(lines_rows, key=lambda r: (r["solver"], r["line"])):
+        out.append(f"| {r['solver']} | {r['line'] / 1e6:.0f} | {100 * r['rel']:.0f} % | {100 * r['cov1']:.0f} % | "
+                   f"{100 * r['cov2']:.0f} % | {100 * r['sd']:.0f} % |")
+    for solver in sorted({r["solver"] for r in lines_rows}):
+        rs = [r for r in lines_rows if r["solver"] == solver]
+        c1, c2 = (100 * np.mean([r[k] for r in rs]) for k in ("cov1", "cov2"))
+        out.append(f"| {solver} | pooled over the {len(rs)} lines | – | {c1:.0f} % | {c2:.0f} % | – |")
+    return out
