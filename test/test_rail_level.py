@@ -268,3 +268,24 @@ def test_the_live_level_takes_the_load_the_train_measured(tmp_path):
         notes[name] = [n for n in s.geometry_notes if "the carriage's load" in n]
     assert notes["measured"] and all("the carriage's load +15 +- 1 %" in n for n in notes["measured"]), notes
     assert notes["none"] and all("+- 3 %" in n for n in notes["none"]), notes
+
+
+def test_one_pass_over_uneven_rail_gives_the_lines_level_its_prior_sigma(tmp_path):
+    """One pass over uneven rail does not tell the line's support level: on a line at 40 MN/m (the
+    prior's 60, ce.D_std over ce.D_mean 33 %) the sleepers solver stays near 60, and its sigma must
+    say so (study 4.10: before the line's level was in it, +-2 sigma held 47 % of such a line)."""
+    from tsma_ros.inference.solve_sleepers import LEVEL_PRIOR
+
+    cfg = make_config(None)
+    prof = profiles.field_like(cfg.track, length_m=45.0, seed=7, mean=40.0e6)
+    level = spectra.generate("low", float(prof.chainage[0]) - 2, float(prof.chainage[-1]) + 2, seed=1, scale=0.5)
+    drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.0, 5, fidelity="inference", irregularity=level,
+                                     noise_abs=2e-3)
+    synthetic.write_bag(drive, prof, tmp_path / "bag", cfg.integrator.dt)
+    replay(tmp_path / "bag", tmp_path / "out", cfg, solver="sleepers", progress=False)
+    d = np.genfromtxt(tmp_path / "out" / "profile.csv", delimiter=",", names=True)
+    k, sd = d["stiffness_n_per_m"], d["stddev_n_per_m"]
+    kt = np.interp(d["chainage_m"], prof.chainage, prof.stiffness)
+    assert np.median(k) > 1.2 * np.median(kt)  # the prior's level, as the data cannot move it
+    assert np.all(sd / k >= LEVEL_PRIOR)
+    assert np.mean(np.abs(k - kt) <= 2 * sd) >= 0.85

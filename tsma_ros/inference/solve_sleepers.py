@@ -186,6 +186,13 @@ class SleepersSolver:
         J_theta, sims_theta = self._theta_jacobian(pb, best_k, w, Q, in_w, collect_vehicle)
         sims += sims_theta + out.simulations
         self._published_variance(out, J_theta, b, a_sens, sl, pb.grid_sd)
+        if uneven:
+            # the run's support level, which one pass does not tell (its direction is out of the
+            # data): the estimate stays at the prior's level, so the level's whole prior variance
+            # is in each sleeper's, common to all. Left out, the sigma covered the truth at 86 %
+            # on a line at the prior's 60 MN/m and at 6 % on one at 38 (41 % pooled over lines at
+            # 38-86 MN/m: study 4.10)
+            self.var = self.var + LEVEL_PRIOR**2
         evidence = None
         if sl.vehicle_uncertainty > 0 or sl.model_error > 0 or sl.track_uncertainty > 0 or collect_vehicle:
             evidence = calibration.phase_evidence(out, J_theta[:, :GRID], pb.n_obj,

@@ -21,7 +21,9 @@ prior's level (ce.D_mean, 60 MN/m) refined. Its sigma is then right only over li
 spread as the prior says (ce.D_std over ce.D_mean, 33 %), not on one line: the x0.5 rail-1 drive is
 repeated on the same profile at 40, 50, 72 and 90 MN/m (ln offsets of -0.41 to +0.41 from the
 prior's mean: an RMS of 0.29 with 60), and the +-1 sigma coverage pooled over the five lines is the
-test of the sigma.
+test of the sigma. The sleepers solver's sigma holds the line's level (solve_sleepers.LEVEL_PRIOR);
+before it did, that was 41 % pooled (+-2 sigma 79 %), 6 % on the line at 38 MN/m, and 74-89 % on
+the lines at the prior's level above.
 
 Run: ``tsma evaluate --study 4.10`` (about 7 minutes on two cores).
 """
