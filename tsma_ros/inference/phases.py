@@ -91,7 +91,7 @@ class PhaseStepper:
         self.level = RailLevel(cfg)  # the rail's unevenness: the solvers' random input, its level
         # the run's loaded level (geometry), fed every fitted phase's data; None between runs
         self.level_smoother: LevelSmoother | None = None
-        self._sigma2: float | None = None  # the last fitted phase's noise variance
+        self._sigma2: float | None = None  # the last fitted phase's sensor noise variance (tapered)
         self.level_notes: list[str] = []  # what the level's smoother said (replay's summary)
         # the carriage's load the train measured (/vehicle/load; ln of mass / vehicle.mc, its sd):
         # the prior of each level run begun after it came, else the vehicle's own 3 %
@@ -291,7 +291,11 @@ class PhaseStepper:
         # corrected always: its rail sits on those sleepers, and a fit that trusts it reads them again
         # from the start transient (the next phase's first sleeper came out at 4 % sigma, 120 % off).
         correct = ph.state_correction and not (carried and self._fitted_to_noise and not self.level.uneven)
-        self._sigma2 = sigma2
+        # the level's smoother takes the sensor's noise as it is (the tapered estimate), whichever
+        # solver: the CE path's boxcar estimate holds the low band's leakage, on uneven rail
+        # enough that a run begun in motion came out 0.48 of the truth's D1 off against 0.27
+        self._sigma2 = sigma2 if self.solver == "sleepers" else max(
+            metrics.noise_variance(target[mask > 0], cfg.integrator.dt), 1e-8 * float(np.mean(target[mask > 0] ** 2)))
         return PhaseData(s_model, x_odo, target, mask, known, state, sigma2, correct, sp.j_win1 - j_state - 1)
 
     def _fit(self, sp_global: PhaseSpec, meas: Measurements, j_state_global: int, carried: bool,
