@@ -218,3 +218,17 @@ def test_a_measured_load_is_the_banks_prior_live_and_offline():
         if load is not None:
             assert any("the carriage's load +15 +- 1 %" in n for n in run.notes), run.notes
     assert errs["measured"] < 0.3 * errs["vehicle's"], errs
+
+
+def test_a_service_days_speeds_and_amplitudes_keep_the_model_cache_bounded():
+    """A run can last a day: every speed (0.05 m/s keys) and the run's amplitude as it settles
+    make models; at most CACHE_SIZE are kept, the oldest leaving, and a model asked for again is
+    made again as it was."""
+    cfg = make_config()
+    sm = ls.LevelSmoother(cfg, 120.0, load_sd=0.0)
+    first = sm._transition(0, 10.0, 0.25, 0.01)
+    for i in range(ls.CACHE_SIZE + 100):
+        sm._transition(0, 10.0 + 0.05 * (i + 1), 0.25 * math.exp(0.01 * (i % 7)), 0.01)
+    assert len(sm._cache) == ls.CACHE_SIZE
+    again = sm._transition(0, 10.0, 0.25, 0.01)
+    assert again is not first and np.array_equal(again[1], first[1]) and np.array_equal(again[2], first[2])

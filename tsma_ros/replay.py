@@ -143,7 +143,8 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
             geometry = np.loadtxt(rows, delimiter=",", ndmin=2).reshape(-1, 3)
     pipe.summary.geometry_notes = list(pipe.stepper.level_notes)
     lv = pipe.stepper.level
-    pipe.summary.level_q = float(lv.q if lv.q is not None else lv.prior_q)
+    run_q = pipe.stepper.run_q()  # the run's amplitude, its phases' geometric mean (PhaseStepper.run_q)
+    pipe.summary.level_q = float(run_q if run_q is not None else lv.q if lv.q is not None else lv.prior_q)
     # the pass keeps the phases' level for the map, as the node's spool does (PhaseResult.phase_geometry)
     own = [r.phase_geometry for r in pipe.results if r.phase_geometry is not None and len(r.phase_geometry)]
     stored = geometry

@@ -64,6 +64,9 @@ FILTER_ORDER = 4
 DECIMATE = 10  # the filter's step: every 10th 1 kHz sample (100 Hz, five times the low-pass)
 SPEED_STEP = 0.05  # m/s: transition matrices are cached at speeds rounded to this
 Q_FLOOR = 1e-4  # amplitude^2 below which the spectrum is held (smooth rail still has a level)
+# models cached at most (0.6 ms each to make): a run can last a service day, through every speed
+# and the run's amplitude as it settles, and each entry holds the model and its transition
+CACHE_SIZE = 512
 GEOMETRY_STEP_M = 0.25  # geometry.csv's spacing (CONVENTIONS.md)
 # The carriage's load (relative to vehicle.mc): a bank of filters at three loads, Gauss-Hermite's
 # nodes of the load's prior (mean +- sqrt(3) sd), weighed by the prior and the data. One pass hardly
@@ -398,6 +401,8 @@ class LevelSmoother:
             if m.delay and _history(m, m.lag_s / dt - 0.5)[2] and not any("delay line" in n for n in self.notes):
                 self.notes.append(f"the run's level: below {self.min_speed * 3.6:.0f} km/h the trailing wheelset's "
                                   "level is taken where the delay line ends (nearer than the wheelbase)")
+            if len(self._cache) >= CACHE_SIZE:  # a day's speeds and amplitudes: the oldest goes
+                del self._cache[next(iter(self._cache))]
             self._cache[key] = (m, *discretise(m, dt))
         return self._cache[key]
 

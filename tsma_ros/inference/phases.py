@@ -93,6 +93,8 @@ class PhaseStepper:
         self.level_smoother: LevelSmoother | None = None
         self._sigma2: float | None = None  # the last fitted phase's sensor noise variance (tapered)
         self.level_notes: list[str] = []  # what the level's smoother said (replay's summary)
+        self.level_lnq: list[float] = []  # ln of each fitted phase's level amplitude^2 (run_q)
+        self._level_first_q = 0  # the first of them the level's smoother run took
         # the carriage's load the train measured (/vehicle/load; ln of mass / vehicle.mc, its sd):
         # the prior of each level run begun after it came, else the vehicle's own 3 %
         self.measured_load: tuple[float, float] | None = None
@@ -187,6 +189,9 @@ class PhaseStepper:
         the train, as they stand); a phase not fitted, or a gap in the buffer, ends the level's run,
         its rows final as they stand. Given where the phases find the rail uneven, as before."""
         cfg = self.cfg
+        if res.status == "inferred" and self.level.active:
+            q = self.level.q if self.level.q is not None else self.level.prior_q
+            self.level_lnq.append(math.log(max(q, 1e-12)))
         if cfg.geometry.smoother == "phase" or cfg.vehicle.model != "half_bogie" or not self.level.active:
             return
         try:
@@ -195,6 +200,15 @@ class PhaseStepper:
             self.level_smoother = None
             res.reason = "; ".join(x for x in (res.reason, f"the level's smoother failed ({exc.__class__.__name__}: "
                                                f"{exc}); its run ends here") if x)
+
+    def run_q(self, first: int = 0) -> float | None:
+        """The rail level's amplitude^2 (relative to the spectrum's) over the run's phases from
+        ``first``: their geometric mean. One phase reads it from 8 m, and its reading jumps by
+        factors of 1.3-1.8 between phases; the level's smoother, which the spectrum's long waves
+        go through, takes the run's (measured over 75 m runs: a run begun in motion 0.269 -> 0.231
+        of the truth's D1 off, 0.158 -> 0.132; begun at rest 0.099 -> 0.089, 0.061 -> 0.050)."""
+        lnq = self.level_lnq[first:]
+        return math.exp(sum(lnq) / len(lnq)) if lnq else None
 
     def _level_phase(self, sp: PhaseSpec, meas: Measurements, res: PhaseResult) -> None:
         cfg = self.cfg
@@ -209,10 +223,11 @@ class PhaseStepper:
         if self._sigma2 is not None:
             if sm is None:
                 sm = self.level_smoother = LevelSmoother(cfg, cfg.geometry.lag_m, **load_prior(self.measured_load))
+                self._level_first_q = len(self.level_lnq) - 1  # this phase's, just read
             n = sp.j_obj1 - meas.j_base
-            q = self.level.q if self.level.q is not None else self.level.prior_q
             rows.append(sm.feed(meas.j_base, meas.chainage[:n], meas.speed[:n], meas.acc[:n], meas.valid[:n],
-                                meas.dt, math.sqrt(self._sigma2), q, emit=self.level.uneven))
+                                meas.dt, math.sqrt(self._sigma2), self.run_q(self._level_first_q),
+                                emit=self.level.uneven))
             self.level_notes += sm.notes
             sm.notes.clear()
         if self.level.uneven:
