@@ -289,3 +289,17 @@ def test_one_pass_over_uneven_rail_gives_the_lines_level_its_prior_sigma(tmp_pat
     assert np.median(k) > 1.2 * np.median(kt)  # the prior's level, as the data cannot move it
     assert np.all(sd / k >= LEVEL_PRIOR)
     assert np.mean(np.abs(k - kt) <= 2 * sd) >= 0.85
+
+
+def test_a_load_message_that_is_no_load_is_said_once_and_the_replay_goes_on(tmp_path, capsys):
+    """/vehicle/load with a mass of zero: one warning line, the vehicle's own load prior, and
+    the replay's results as without the message."""
+    cfg = make_config(None)
+    prof = profiles.field_like(cfg.track, length_m=40.0, seed=7)
+    drive = synthetic.simulate_drive(prof, cfg, 120.0, 0.03, 5, fidelity="inference")
+    synthetic.write_bag(drive, prof, tmp_path / "bag", cfg.integrator.dt, measured_load=(0.0, 10.0))
+    s = replay(tmp_path / "bag", tmp_path / "out", cfg, solver="ce", progress=False)
+    err = capsys.readouterr().err
+    said = [line for line in err.splitlines() if "/vehicle/load" in line]
+    assert len(said) == 1 and "the load is not used" in said[0] and "Traceback" not in err, err
+    assert s.inferred == s.phases > 0

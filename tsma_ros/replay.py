@@ -89,7 +89,10 @@ def replay(bag: str | Path, out: str | Path, cfg: Config, seed: int = 0, imu_top
         for k, v in meas.rejected.items():
             if v:
                 pipe.summary.rejected[k] = pipe.summary.rejected.get(k, 0) + v
+    said = len(data.warnings)
     measured_load = measurements.load_from_bag(data, cfg.vehicle.mc)  # the train's load weighing, if it has one
+    for w in data.warnings[said:]:  # a load message not usable: said, not dropped silently
+        print(f"tsma replay: warning: {w}", file=sys.stderr)
     pipe.measured_load(measured_load)
     pipe.summary.warnings = list(data.warnings)
     pipe.summary.start_ns = int(runs[0].t0_ns)
