@@ -225,6 +225,8 @@ def test_in_process_round_trip(tmp_path, bag, solver):
 
             mc = node.cfg.vehicle.mc  # the measured load, as load_from_bag would give it from a bag
             assert PassData.from_blob(store.pass_data(p2.id)).load == pytest.approx((math.log(14850.0 / mc), 0.02))
+            # ... and the live level's smoother takes it as its load prior
+            assert node.live.pipeline.stepper.measured_load == pytest.approx((math.log(14850.0 / mc), 0.02))
             got_rows = np.array([r[:3] for r in store.estimates(p2.id)], float)
             assert np.allclose(got_rows, np.array([r[:3] for r in est], float))
             store.close()
