@@ -73,7 +73,7 @@ def main() -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     cfg = make_config()
-    print(f"| case | live rows (lag {cfg.geometry.lag_m:g} m): D1 corr / error | the whole run's smoother | start "
+    print(f"| case | live rows (lag {cfg.geometry.lag_m:g} m): D1 corr / error | lag ∞ (all final at the end) | start "
           "| smoother ms a phase | the phase's fit ms |")
     print("|---|---|---|---|---|---|")
     for name, case in {**CASES, **(LONG if args.long else {})}.items():
