@@ -93,8 +93,9 @@ class PhaseStepper:
         self.level_smoother: LevelSmoother | None = None
         self._sigma2: float | None = None  # the last fitted phase's sensor noise variance (tapered)
         self.level_notes: list[str] = []  # what the level's smoother said (replay's summary)
-        self.level_lnq: list[float] = []  # ln of each fitted phase's level amplitude^2 (run_q)
-        self._level_first_q = 0  # the first of them the level's smoother run took
+        # sums of ln (and counts of) the fitted phases' level amplitude^2 (run_q): over the run,
+        # and over the level smoother's run
+        self._lnq_run, self._lnq_level = [0.0, 0], [0.0, 0]
         # the carriage's load the train measured (/vehicle/load; ln of mass / vehicle.mc, its sd):
         # the prior of each level run begun after it came, else the vehicle's own 3 %
         self.measured_load: tuple[float, float] | None = None
@@ -191,7 +192,9 @@ class PhaseStepper:
         cfg = self.cfg
         if res.status == "inferred" and self.level.active:
             q = self.level.q if self.level.q is not None else self.level.prior_q
-            self.level_lnq.append(math.log(max(q, 1e-12)))
+            for acc in (self._lnq_run, self._lnq_level):
+                acc[0] += math.log(max(q, 1e-12))
+                acc[1] += 1
         if cfg.geometry.smoother == "phase" or cfg.vehicle.model != "half_bogie" or not self.level.active:
             return
         try:
@@ -201,14 +204,15 @@ class PhaseStepper:
             res.reason = "; ".join(x for x in (res.reason, f"the level's smoother failed ({exc.__class__.__name__}: "
                                                f"{exc}); its run ends here") if x)
 
-    def run_q(self, first: int = 0) -> float | None:
-        """The rail level's amplitude^2 (relative to the spectrum's) over the run's phases from
-        ``first``: their geometric mean. One phase reads it from 8 m, and its reading jumps by
-        factors of 1.3-1.8 between phases; the level's smoother, which the spectrum's long waves
-        go through, takes the run's (measured over 75 m runs: a run begun in motion 0.269 -> 0.231
-        of the truth's D1 off, 0.158 -> 0.132; begun at rest 0.099 -> 0.089, 0.061 -> 0.050)."""
-        lnq = self.level_lnq[first:]
-        return math.exp(sum(lnq) / len(lnq)) if lnq else None
+    def run_q(self, level_run: bool = False) -> float | None:
+        """The rail level's amplitude^2 (relative to the spectrum's) over the run's fitted phases
+        (``level_run``: over the level smoother's run's): their geometric mean. One phase reads it
+        from 8 m, and its reading jumps by factors of 1.3-1.8 between phases; the level's smoother,
+        which the spectrum's long waves go through, takes the run's (measured over 75 m runs: a
+        run begun in motion 0.269 -> 0.231 of the truth's D1 off, 0.158 -> 0.132; begun at rest
+        0.099 -> 0.089, 0.061 -> 0.050)."""
+        total, n = self._lnq_level if level_run else self._lnq_run
+        return math.exp(total / n) if n else None
 
     def _level_phase(self, sp: PhaseSpec, meas: Measurements, res: PhaseResult) -> None:
         cfg = self.cfg
@@ -223,10 +227,11 @@ class PhaseStepper:
         if self._sigma2 is not None:
             if sm is None:
                 sm = self.level_smoother = LevelSmoother(cfg, cfg.geometry.lag_m, **load_prior(self.measured_load))
-                self._level_first_q = len(self.level_lnq) - 1  # this phase's, just read
+                q = self.level.q if self.level.q is not None else self.level.prior_q
+                self._lnq_level = [math.log(max(q, 1e-12)), 1]  # this phase's, just read
             n = sp.j_obj1 - meas.j_base
             rows.append(sm.feed(meas.j_base, meas.chainage[:n], meas.speed[:n], meas.acc[:n], meas.valid[:n],
-                                meas.dt, math.sqrt(self._sigma2), self.run_q(self._level_first_q),
+                                meas.dt, math.sqrt(self._sigma2), self.run_q(level_run=True),
                                 emit=self.level.uneven))
             self.level_notes += sm.notes
             sm.notes.clear()
@@ -307,8 +312,7 @@ class PhaseStepper:
         # from the start transient (the next phase's first sleeper came out at 4 % sigma, 120 % off).
         correct = ph.state_correction and not (carried and self._fitted_to_noise and not self.level.uneven)
         # the level's smoother takes the sensor's noise as it is (the tapered estimate), whichever
-        # solver: the CE path's boxcar estimate holds the low band's leakage, on uneven rail
-        # enough that a run begun in motion came out 0.48 of the truth's D1 off against 0.27
+        # solver: the CE path's boxcar estimate holds the low band's leakage (metrics.noise_variance)
         self._sigma2 = sigma2 if self.solver == "sleepers" else max(
             metrics.noise_variance(target[mask > 0], cfg.integrator.dt), 1e-8 * float(np.mean(target[mask > 0] ** 2)))
         return PhaseData(s_model, x_odo, target, mask, known, state, sigma2, correct, sp.j_win1 - j_state - 1)
