@@ -191,9 +191,8 @@ class PhaseStepper:
         its rows final as they stand. Given where the phases find the rail uneven, as before."""
         cfg = self.cfg
         if res.status == "inferred" and self.level.active:
-            q = self.level.q if self.level.q is not None else self.level.prior_q
             for acc in (self._lnq_run, self._lnq_level):
-                acc[0] += math.log(max(q, 1e-12))
+                acc[0] += self._phase_lnq()
                 acc[1] += 1
         if cfg.geometry.smoother == "phase" or cfg.vehicle.model != "half_bogie" or not self.level.active:
             return
@@ -203,6 +202,10 @@ class PhaseStepper:
             self.level_smoother = None
             res.reason = "; ".join(x for x in (res.reason, f"the level's smoother failed ({exc.__class__.__name__}: "
                                                f"{exc}); its run ends here") if x)
+
+    def _phase_lnq(self) -> float:
+        """ln of the rail level's amplitude^2 this phase read (the prior's where it read none)."""
+        return math.log(max(self.level.q if self.level.q is not None else self.level.prior_q, 1e-12))
 
     def run_q(self, level_run: bool = False) -> float | None:
         """The rail level's amplitude^2 (relative to the spectrum's) over the run's fitted phases
@@ -227,8 +230,7 @@ class PhaseStepper:
         if self._sigma2 is not None:
             if sm is None:
                 sm = self.level_smoother = LevelSmoother(cfg, cfg.geometry.lag_m, **load_prior(self.measured_load))
-                q = self.level.q if self.level.q is not None else self.level.prior_q
-                self._lnq_level = [math.log(max(q, 1e-12)), 1]  # this phase's, just read
+                self._lnq_level = [self._phase_lnq(), 1]  # this phase's, just read
             n = sp.j_obj1 - meas.j_base
             rows.append(sm.feed(meas.j_base, meas.chainage[:n], meas.speed[:n], meas.acc[:n], meas.valid[:n],
                                 meas.dt, math.sqrt(self._sigma2), self.run_q(level_run=True),
@@ -301,9 +303,14 @@ class PhaseStepper:
         # the level's behind the window (its nodes there) and the start-state correction's.
         state = self._state if carried and not self.level.uneven else None
         carried = carried and state is not None
-        sigma2 = metrics.noise_variance(target[mask > 0], cfg.integrator.dt, taper=self.solver == "sleepers")
+        seen = target[mask > 0]
+        # the sensor's noise as it is (the tapered estimate): the level's smoother takes it whichever
+        # solver; the CE path's boxcar estimate holds the low band's leakage (metrics.noise_variance)
+        tapered = metrics.noise_variance(seen, cfg.integrator.dt)
+        sigma2 = tapered if self.solver == "sleepers" else metrics.noise_variance(seen, cfg.integrator.dt, taper=False)
         # a noiseless signal would give sigma ~ 0 and a target no model reaches in floating point
-        sigma2 = max(sigma2, 1e-8 * float(np.mean(target[mask > 0] ** 2)))
+        floor = 1e-8 * float(np.mean(seen**2))
+        sigma2 = max(sigma2, floor)
         # The start state is corrected unless it is the one a fit to the noise carried over: then
         # it is as good as the data can tell, and a correction would only take up some of the
         # signal of a change near the window's start (a dip's far flank).
@@ -311,10 +318,7 @@ class PhaseStepper:
         # corrected always: its rail sits on those sleepers, and a fit that trusts it reads them again
         # from the start transient (the next phase's first sleeper came out at 4 % sigma, 120 % off).
         correct = ph.state_correction and not (carried and self._fitted_to_noise and not self.level.uneven)
-        # the level's smoother takes the sensor's noise as it is (the tapered estimate), whichever
-        # solver: the CE path's boxcar estimate holds the low band's leakage (metrics.noise_variance)
-        self._sigma2 = sigma2 if self.solver == "sleepers" else max(
-            metrics.noise_variance(target[mask > 0], cfg.integrator.dt), 1e-8 * float(np.mean(target[mask > 0] ** 2)))
+        self._sigma2 = max(tapered, floor)
         return PhaseData(s_model, x_odo, target, mask, known, state, sigma2, correct, sp.j_win1 - j_state - 1)
 
     def _fit(self, sp_global: PhaseSpec, meas: Measurements, j_state_global: int, carried: bool,
